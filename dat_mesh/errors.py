@@ -1,0 +1,49 @@
+"""The project's one errors module.
+
+Foreign errors (pydantic, msgpack, zenoh, cvxpy) are translated at the edge into these and
+chained with ``from e``, so callers catch one family and the CLI can print one clear line.
+"""
+
+from __future__ import annotations
+
+
+class DatMeshError(Exception):
+    """Base of every error the project raises on purpose."""
+
+
+class ScenarioError(DatMeshError):
+    """A scenario file or value is invalid: names the field, the value and what was expected."""
+
+    def __init__(self, field: str, value: object, expected: str, source: str | None = None):
+        self.field = field
+        self.value = value
+        self.expected = expected
+        self.source = source
+        where = f"{source}: " if source else ""
+        super().__init__(f"{where}{field} = {value!r}: expected {expected}")
+
+
+class GraphError(DatMeshError):
+    """An edge list or membership that does not form the graph the caller needs."""
+
+
+class WireError(DatMeshError):
+    """A network message that cannot be decoded or validated; carries the drop reason."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+class InfeasibleError(DatMeshError):
+    """An LMI had no certificate; carries the solver status."""
+
+    def __init__(self, what: str, status: str):
+        self.what = what
+        self.status = status
+        super().__init__(f"{what}: solver status {status!r}")
+
+
+class RuntimeFailure(DatMeshError):
+    """A networked run could not proceed (a child died, a router could not start, a timeout)."""

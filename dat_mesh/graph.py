@@ -1,0 +1,157 @@
+"""Undirected communication graphs: Laplacian, oriented incidence matrix, lambda_2.
+
+Agents are 1-based in scenario files and messages (as in the paper) and 0-based in arrays.
+The oriented incidence matrix follows Remark 4 and the example of Section V-A: for the edge
+e = (i, j) with i < j, ``B[i, e] = +1`` and ``B[j, e] = -1``; edges are ordered
+lexicographically, which reproduces the paper's B for Fig. 2(a) exactly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from dat_mesh.errors import GraphError
+
+
+def normalize_edges(edges: Iterable[Sequence[int]], n: int, *, one_based: bool = True) -> np.ndarray:
+    """Return a canonical (E, 2) int array of 0-based edges with i < j, sorted, no repeats.
+
+    Raises GraphError naming the offending edge (self loop, agent out of range, duplicate).
+    """
+    off = 1 if one_based else 0
+    out: list[tuple[int, int]] = []
+    seen: set[tuple[int, int]] = set()
+    for raw in edges:
+        if len(raw) != 2:
+            raise GraphError(f"edge {tuple(raw)!r} must name exactly two agents")
+        a, b = int(raw[0]), int(raw[1])
+        for v in (a, b):
+            if not off <= v < n + off:
+                lo, hi = off, n - 1 + off
+                raise GraphError(
+                    f"edge ({a}, {b}) names agent {v}, but the network has {n} agents "
+                    f"(ids {lo}..{hi})"
+                )
+        if a == b:
+            raise GraphError(f"edge ({a}, {b}) is a self loop")
+        e = (min(a, b) - off, max(a, b) - off)
+        if e in seen:
+            raise GraphError(f"edge ({a}, {b}) is listed twice")
+        seen.add(e)
+        out.append(e)
+    arr = np.array(sorted(out), dtype=np.int64).reshape(-1, 2)
+    return arr
+
+
+@dataclass(frozen=True)
+class Topology:
+    """An undirected graph on ``n`` agents with 0-based canonical ``edges`` of shape (E, 2)."""
+
+    n: int
+    edges: np.ndarray
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @classmethod
+    def from_edges(cls, n: int, edges: Iterable[Sequence[int]], *, one_based: bool = True) -> Topology:
+        if n < 1:
+            raise GraphError(f"a network needs at least one agent, got n = {n}")
+        return cls(n=n, edges=normalize_edges(edges, n, one_based=one_based))
+
+    @property
+    def n_edges(self) -> int:
+        return int(self.edges.shape[0])
+
+    def incidence(self) -> np.ndarray:
+        """Oriented incidence matrix B, shape (N, E) (Remark 4)."""
+        B = np.zeros((self.n, self.n_edges))
+        cols = np.arange(self.n_edges)
+        B[self.edges[:, 0], cols] = 1.0
+        B[self.edges[:, 1], cols] = -1.0
+        return B
+
+    def incidence_sparse(self) -> sp.csr_matrix:
+        """B as a CSR matrix (N, E), for the vectorised simulator."""
+        if "Bs" not in self._cache:
+            e = self.n_edges
+            rows = np.concatenate([self.edges[:, 0], self.edges[:, 1]])
+            cols = np.concatenate([np.arange(e), np.arange(e)])
+            vals = np.concatenate([np.ones(e), -np.ones(e)])
+            self._cache["Bs"] = sp.csr_matrix((vals, (rows, cols)), shape=(self.n, e))
+        return self._cache["Bs"]
+
+    def adjacency(self) -> np.ndarray:
+        A = np.zeros((self.n, self.n))
+        A[self.edges[:, 0], self.edges[:, 1]] = 1.0
+        A[self.edges[:, 1], self.edges[:, 0]] = 1.0
+        return A
+
+    def laplacian(self) -> np.ndarray:
+        """L = D - A = B B^T (Lemma 1), shape (N, N)."""
+        A = self.adjacency()
+        return np.diag(A.sum(axis=1)) - A
+
+    def lambda2(self) -> float:
+        """Algebraic connectivity: the second smallest eigenvalue of L (0 if disconnected)."""
+        if self.n < 2:
+            return 0.0
+        return float(np.linalg.eigvalsh(self.laplacian())[1])
+
+    def neighbours(self, i: int) -> list[int]:
+        """0-based neighbours of 0-based agent i, ascending."""
+        e = self.edges
+        nb = np.concatenate([e[e[:, 0] == i, 1], e[e[:, 1] == i, 0]])
+        return sorted(int(v) for v in nb)
+
+    def components(self, live: np.ndarray | None = None) -> list[list[int]]:
+        """Connected components (0-based, ascending) of the graph induced by ``live``."""
+        live_mask = np.ones(self.n, bool) if live is None else np.asarray(live, bool)
+        sub = self.induced(live_mask)
+        adj = sp.csr_matrix(
+            (np.ones(sub.n_edges), (sub.edges[:, 0], sub.edges[:, 1])), shape=(self.n, self.n)
+        )
+        _, labels = connected_components(adj, directed=False)
+        comps: dict[int, list[int]] = {}
+        for i in np.flatnonzero(live_mask):
+            comps.setdefault(int(labels[i]), []).append(int(i))
+        return sorted(comps.values())
+
+    def is_connected(self, live: np.ndarray | None = None) -> bool:
+        return len(self.components(live)) <= 1
+
+    def induced(self, live: np.ndarray) -> Topology:
+        """The graph induced by the live agents (Fig. 2(b)): same n, edges between live agents."""
+        live = np.asarray(live, bool)
+        keep = live[self.edges[:, 0]] & live[self.edges[:, 1]]
+        return Topology(n=self.n, edges=self.edges[keep])
+
+    def induced_lambda2(self, live: np.ndarray) -> float:
+        """lambda_2 of the Laplacian restricted to the live agents."""
+        live = np.asarray(live, bool)
+        idx = np.flatnonzero(live)
+        if idx.size < 2:
+            return 0.0
+        L = self.induced(live).laplacian()[np.ix_(idx, idx)]
+        return float(np.linalg.eigvalsh(L)[1])
+
+    def edges_one_based(self) -> list[list[int]]:
+        return (self.edges + 1).tolist()
+
+
+def random_sparse_graph(n: int, mean_degree: float, seed: int) -> Topology:
+    """A connected random graph: a ring (for connectivity) plus random chords to the mean degree."""
+    rng = np.random.default_rng(seed)
+    ring = np.stack([np.arange(n), (np.arange(n) + 1) % n], axis=1)
+    extra = max(0, int(round(n * mean_degree / 2)) - n)
+    a = rng.integers(0, n, size=extra * 2)
+    b = rng.integers(0, n, size=extra * 2)
+    chords = np.stack([a, b], axis=1)
+    allE = np.concatenate([ring, chords])
+    allE = allE[allE[:, 0] != allE[:, 1]]
+    allE = np.sort(allE, axis=1)
+    allE = np.unique(allE, axis=0)
+    return Topology(n=n, edges=allE.astype(np.int64))

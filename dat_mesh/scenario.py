@@ -1,0 +1,353 @@
+"""Scenario files: TOML parsed to dicts, then validated by pydantic models.
+
+A scenario fixes everything a run needs: clock, step, duration, seed, agents and edges, the law
+and its gains, reference signals, injections, membership events and expectations. Invalid
+input raises :class:`~dat_mesh.errors.ScenarioError` naming the field, the value and what
+was expected.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from dat_mesh import signals as sig
+from dat_mesh.errors import DatMeshError, GraphError, ScenarioError
+from dat_mesh.graph import Topology
+from dat_mesh.laws import LAWS, SWITCHES, LawParams
+
+PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RunSection(_Model):
+    clock: Literal["lock-step", "real-time"] = "lock-step"
+    dt: PosFloat = Field(0.001, description="Euler step h in seconds (Remark 10)")
+    duration: PosFloat = 30.0
+    seed: int = 1
+    record_every: int = Field(1, ge=1, description="record one round in this many")
+    age_limit: PosFloat = Field(0.05, description="real-time: oldest neighbour estimate used, s")
+
+
+class NetworkSection(_Model):
+    agents: int = Field(ge=1)
+    edges: list[tuple[int, int]]
+    lease_ms: int = Field(1000, ge=10)
+
+
+class ObserverSection(_Model):
+    """Disturbance observer (eq. 8) and the exosystem model it assumes (eq. 7)."""
+
+    A: list[list[Finite]]
+    C: list[list[Finite]]
+    K: list[Finite]
+
+
+class EsoSection(_Model):
+    """Extended state observer gains (eq. 25)."""
+
+    beta1: PosFloat
+    beta2: PosFloat
+
+
+class LawSection(_Model):
+    kind: str
+    alpha: NonNeg
+    gamma: PosFloat
+    switch: str = "sign"
+    width: NonNeg = 0.0
+    observer: ObserverSection | None = None
+    eso: EsoSection | None = None
+
+    @field_validator("kind")
+    @classmethod
+    def _kind(cls, v: str) -> str:
+        if v not in LAWS:
+            raise ValueError(f"must be one of {list(LAWS)}")
+        return v
+
+    @field_validator("switch")
+    @classmethod
+    def _switch(cls, v: str) -> str:
+        if v not in SWITCHES:
+            raise ValueError(f"must be one of {sorted(SWITCHES)}")
+        return v
+
+    @model_validator(mode="after")
+    def _needs(self) -> LawSection:
+        if self.switch != "sign" and self.width <= 0:
+            raise ValueError(f"switch {self.switch!r} needs width > 0")
+        if self.kind == "ad-dat" and self.observer is None:
+            raise ValueError("law 'ad-dat' needs a [law.observer] table with A, C, K")
+        if self.kind == "aa-dat" and self.eso is None:
+            raise ValueError("law 'aa-dat' needs a [law.eso] table with beta1, beta2")
+        return self
+
+
+class TermSpec(_Model):
+    kind: Literal["sin", "cos", "poly", "const"]
+    dim: int = Field(0, ge=0)
+    amp: Finite = 0.0
+    omega: Finite = 0.0
+    phase: Finite = 0.0
+    coeffs: list[Finite] = []
+    value: Finite = 0.0
+
+
+class AgentSignal(_Model):
+    id: int = Field(ge=1)
+    terms: list[TermSpec]
+
+
+class SignalsSection(_Model):
+    dim: int = Field(1, ge=1)
+    preset: Literal["eq48", "ugv"] | None = None
+    agent: list[AgentSignal] = []
+
+    @model_validator(mode="after")
+    def _one(self) -> SignalsSection:
+        if self.preset is None and not self.agent:
+            raise ValueError("give a preset ('eq48', 'ugv') or [[signals.agent]] tables")
+        return self
+
+
+class InitSection(_Model):
+    """Initial internal states z_i(0): uniform in [low, high] (the paper's [0, 1]), or explicit."""
+
+    low: Finite = 0.0
+    high: Finite = 1.0
+    z: list[list[Finite]] | None = None
+    positions: list[list[Finite]] | None = Field(
+        None, description="formation: initial positions p_i(0) = z_i(0) + phi_i(0) + b_i"
+    )
+
+
+class FormationSection(_Model):
+    offsets: list[list[Finite]] = Field(description="b_i (eq. 51c): one vector per agent")
+
+
+Targets = Literal["all"] | list[int] | dict[str, int]
+Param = float | list[float] | list[list[float]]
+
+
+class InjectionSpec(_Model):
+    """A disturbance (eq. 7) or FDIA signal (eq. 50, Assumption 3) on control channels."""
+
+    kind: Literal["harmonic", "eq50", "bias", "step", "ramp", "decaying"]
+    targets: Targets = "all"
+    start: NonNeg = 0.0
+    stop: float = math.inf
+    # harmonic exosystem (eq. 7): xi0 per target (or one for all), A, C
+    A: list[list[Finite]] | None = None
+    C: list[list[Finite]] | None = None
+    xi0: Param | None = None
+    # FDIA families: per-target scalars or lists
+    a: Param | None = None
+    b: Param | None = None
+    c: Param | None = None
+    value: Param | None = None
+    rise: Param | None = None
+    amp: Param | None = None
+    decay: Param | None = None
+    omega: Param | None = None
+    phase: Param | None = None
+
+    @model_validator(mode="after")
+    def _window(self) -> InjectionSpec:
+        if not self.stop > self.start:
+            raise ValueError(f"stop ({self.stop}) must be after start ({self.start})")
+        need = {
+            "harmonic": ("A", "C", "xi0"),
+            "eq50": ("a", "b", "c"),
+            "bias": ("value",),
+            "step": ("value",),
+            "ramp": ("value", "rise"),
+            "decaying": ("amp", "decay", "omega"),
+        }[self.kind]
+        missing = [f for f in need if getattr(self, f) is None]
+        if missing:
+            raise ValueError(f"injection kind {self.kind!r} needs {missing}")
+        return self
+
+
+class EventSpec(_Model):
+    t: NonNeg
+    kind: Literal["leave", "crash", "freeze", "rejoin", "partition", "heal"]
+    agents: list[int]
+    state: Literal["preserved", "fresh"] = "preserved"
+
+
+class ExpectSection(_Model):
+    tail: tuple[NonNeg, NonNeg] | None = None
+    error_bound: PosFloat = 0.06
+    verdict: Literal["track", "fail"] = "track"
+    settle_tol: PosFloat = 0.1
+
+
+class Scenario(_Model):
+    name: str
+    description: str = ""
+    run: RunSection = RunSection()
+    network: NetworkSection
+    law: LawSection
+    signals: SignalsSection
+    init: InitSection = InitSection()
+    formation: FormationSection | None = None
+    injections: list[InjectionSpec] = []
+    events: list[EventSpec] = []
+    expect: ExpectSection = ExpectSection()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Scenario:
+        n = self.network.agents
+        try:
+            topo = Topology.from_edges(n, self.network.edges)
+        except GraphError as e:
+            raise ValueError(str(e)) from None
+        if not topo.is_connected():
+            comps = [[i + 1 for i in c] for c in topo.components()]
+            raise ValueError(f"the graph is disconnected: components {comps}")
+        p = self.signals.dim
+        for a in self.signals.agent:
+            if a.id > n:
+                raise ValueError(f"signals.agent id {a.id} > {n} agents")
+            for t in a.terms:
+                if t.dim >= p:
+                    raise ValueError(f"agent {a.id}: term dim {t.dim} >= signals.dim {p}")
+        if self.law.observer is not None:
+            A = np.asarray(self.law.observer.A, float)
+            C = np.asarray(self.law.observer.C, float)
+            K = np.asarray(self.law.observer.K, float)
+            s = A.shape[0]
+            if A.shape != (s, s) or C.shape != (1, s) or K.shape != (s,):
+                raise ValueError(
+                    f"observer shapes A {A.shape}, C {C.shape}, K {K.shape}: "
+                    f"expected ({s}, {s}), (1, {s}), ({s},)"
+                )
+            if sig.observability_rank(A, C) < s:
+                raise ValueError(f"(A, C) = ({A.tolist()}, {C.tolist()}) is not observable "
+                                 "(Assumption 1)")
+        for ev in self.events:
+            for a in ev.agents:
+                if not 1 <= a <= n:
+                    raise ValueError(f"event at t={ev.t} names agent {a}; ids are 1..{n}")
+        for inj in self.injections:
+            if isinstance(inj.targets, list):
+                bad = [a for a in inj.targets if not 1 <= a <= n]
+                if bad:
+                    raise ValueError(f"injection targets {bad} are not agents 1..{n}")
+        if self.formation is not None and len(self.formation.offsets) != n:
+            raise ValueError(f"formation.offsets has {len(self.formation.offsets)} rows, "
+                             f"expected {n}")
+        return self
+
+    # ---------------------------------------------------------------- derived objects
+    @property
+    def n_rounds(self) -> int:
+        return int(round(self.run.duration / self.run.dt))
+
+    def topology(self) -> Topology:
+        return Topology.from_edges(self.network.agents, self.network.edges)
+
+    def law_params(self) -> LawParams:
+        law = self.law
+        kw: dict[str, Any] = {}
+        if law.observer is not None:
+            kw.update(
+                A=np.asarray(law.observer.A, float),
+                C=np.asarray(law.observer.C, float),
+                K=np.asarray(law.observer.K, float),
+            )
+        if law.eso is not None:
+            kw.update(beta1=law.eso.beta1, beta2=law.eso.beta2)
+        return LawParams(law.kind, law.alpha, law.gamma, law.switch, law.width, **kw)
+
+    def reference_bank(self) -> sig.ReferenceBank:
+        n, p = self.network.agents, self.signals.dim
+        terms: list[list[sig.Term]] = [[] for _ in range(n)]
+        if self.signals.preset is not None:
+            preset = sig.REFERENCE_PRESETS[self.signals.preset](n)
+            for i in range(min(n, len(preset))):
+                terms[i] = list(preset[i])
+        for a in self.signals.agent:
+            terms[a.id - 1] = [
+                sig.Term(t.kind, t.dim, t.amp if t.kind != "const" else t.value, t.omega,
+                         t.phase, tuple(t.coeffs))
+                for t in a.terms
+            ]
+        return sig.build_bank(terms, p)
+
+    def offsets(self) -> np.ndarray:
+        n, p = self.network.agents, self.signals.dim
+        if self.formation is None:
+            return np.zeros((n, p))
+        return np.asarray(self.formation.offsets, float).reshape(n, p)
+
+
+def _loc(loc: tuple) -> str:
+    return ".".join(str(x) for x in loc) if loc else "(root)"
+
+
+def _translate(e: ValidationError, source: str | None, data: Any) -> ScenarioError:
+    err = e.errors()[0]
+    field = _loc(err["loc"])
+    value: Any = err.get("input")
+    msg = err["msg"]
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, "):]
+    if err["type"] == "missing":
+        return ScenarioError(field, None, f"a value (the field is required); {msg}", source)
+    if err["type"] == "extra_forbidden":
+        return ScenarioError(field, value, "no such field (check the spelling)", source)
+    return ScenarioError(field, value, msg, source)
+
+
+def parse_scenario(data: dict[str, Any], source: str | None = None) -> Scenario:
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as e:
+        raise _translate(e, source, data) from e
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ScenarioError("file", str(path), f"a readable file ({e.strerror})") from e
+    return loads_scenario(text, source=str(path))
+
+
+def loads_scenario(text: str, source: str | None = None) -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError("toml", source or "<text>", f"valid TOML ({e})") from e
+    return parse_scenario(data, source)
+
+
+def with_overrides(sc: Scenario, **changes: Any) -> Scenario:
+    """A copy with dotted-path overrides, e.g. ``{"law.kind": "dat", "run.duration": 5}``."""
+    data = sc.model_dump()
+    for dotted, v in changes.items():
+        cur = data
+        parts = dotted.split(".")
+        for p_ in parts[:-1]:
+            cur = cur[p_]
+        cur[parts[-1]] = v
+    return parse_scenario(data, source=f"{sc.name} (overridden)")
+
+
+__all__ = ["Scenario", "load_scenario", "loads_scenario", "parse_scenario", "with_overrides",
+           "DatMeshError"]
