@@ -96,7 +96,7 @@ def resolve(sc: Scenario) -> list[ResolvedInjection]:
             s = A.shape[0]
             if A.shape != (s, s) or C.shape != (1, s):
                 raise ScenarioError(f"injections[{i}].A/C", (A.tolist(), C.tolist()),
-                                    f"A of shape (s, s) and C of shape (1, s)")
+                                    "A of shape (s, s) and C of shape (1, s)")
             xi0 = np.asarray(spec.xi0, float)
             if xi0.shape == (s,):
                 xi0 = np.broadcast_to(xi0, (nt, p, s)).copy()

@@ -151,8 +151,8 @@ REFERENCE_PRESETS = {"eq48": eq48_terms, "ugv": lambda n=4: ugv_terms()}
 
 def observability_rank(A: np.ndarray, C: np.ndarray) -> int:
     s = A.shape[0]
-    O = np.vstack([C @ np.linalg.matrix_power(A, k) for k in range(s)])
-    return int(np.linalg.matrix_rank(O))
+    obs = np.vstack([C @ np.linalg.matrix_power(A, k) for k in range(s)])
+    return int(np.linalg.matrix_rank(obs))
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,76 @@
+"""Terminal output: progress bars and verdict tables (rich), quiet when not a terminal."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from collections.abc import Iterator
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+console = Console(stderr=False)
+err_console = Console(stderr=True)
+
+
+@contextlib.contextmanager
+def progress_bar(label: str, total: int, enabled: bool = True) -> Iterator:
+    """Yields ``update(done, total, **fields)``; draws a bar on a terminal, nothing otherwise."""
+    if not enabled or not sys.stderr.isatty():
+        yield lambda done, total=total, **kw: None
+        return
+    prog = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                    TextColumn("{task.completed}/{task.total}"), TextColumn("{task.fields[info]}"),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=err_console,
+                    transient=False)
+    with prog:
+        task = prog.add_task(label, total=total, info="")
+
+        def update(done: int, total: int = total, info: str = "") -> None:
+            prog.update(task, completed=done, total=total, info=info)
+
+        yield update
+
+
+def fmt(v: object, digits: int = 4) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def verdict_table(summary: dict) -> Table:
+    t = Table(title=f"{summary['scenario']} ({summary['mode']}, {summary['clock']})")
+    t.add_column("figure")
+    t.add_column("value", justify="right")
+    rows = [
+        ("law", summary.get("law")),
+        ("rounds", summary.get("rounds")),
+        ("tail window [s]", "{:g}..{:g}".format(*summary["tail_window"])),
+        ("tail max error", fmt(summary["tail_max_error"])),
+        ("error bound", fmt(summary["error_bound"])),
+        ("settling time [s]", fmt(summary["settling_time"])),
+        ("expected", summary["expected"]),
+        ("converged", str(summary["converged"])),
+        ("verdict", ("[green]pass" if summary["verdict"] == "pass" else "[red]fail")),
+        ("wall seconds", fmt(summary.get("wall_seconds"), 3)),
+    ]
+    for k, v in rows:
+        t.add_row(k, str(v))
+    return t
+
+
+def phase_table(summary: dict) -> Table | None:
+    phases = summary.get("phases") or []
+    if len(phases) <= 1:
+        return None
+    t = Table(title="phases")
+    for c in ("from [s]", "to [s]", "live", "components", "settle [s]", "tail err", "verdict"):
+        t.add_column(c)
+    for ph in phases:
+        comps = " | ".join(",".join(map(str, c)) for c in ph["components"])
+        t.add_row(fmt(ph["start"]), fmt(ph["end"]), ",".join(map(str, ph["live"])), comps,
+                  fmt(ph["settling_time"]), fmt(ph["tail_max_error"]), ph["verdict"])
+    return t

@@ -1,0 +1,45 @@
+"""Running a scenario in-process and writing its run directory (``dat-mesh simulate``)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from dat_mesh import metrics, output
+from dat_mesh.scenario import Scenario
+from dat_mesh.simulator import Record, simulate
+
+
+def summarize(sc: Scenario, rec: Record, *, mode: str, wall: float, **extra: object) -> dict:
+    verdict = metrics.judge(sc, rec.t, rec.error(), rec.live, rec.components)
+    rounds = sc.n_rounds
+    return {
+        "scenario": sc.name,
+        "description": sc.description,
+        "mode": mode,
+        "clock": sc.run.clock,
+        "law": sc.law.kind,
+        "switch": sc.law.switch,
+        "width": sc.law.width,
+        "dt": sc.run.dt,
+        "duration": sc.run.duration,
+        "seed": sc.run.seed,
+        "agents": sc.network.agents,
+        "rounds": rounds,
+        "wall_seconds": wall,
+        "rounds_per_second": rounds / wall if wall > 0 else None,
+        **verdict,
+        **extra,
+    }
+
+
+def simulate_to_dir(sc: Scenario, out: Path | None, progress=None) -> tuple[dict, Record]:
+    t0 = time.perf_counter()
+    rec = simulate(sc, progress=progress)
+    wall = time.perf_counter() - t0
+    summary = summarize(sc, rec, mode="simulate", wall=wall)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        output.write_summary(out / "summary.json", summary)
+        output.write_trajectory(out / "trajectory.csv", rec, sc.offsets())
+    return summary, rec

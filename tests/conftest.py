@@ -1,0 +1,20 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from dat_mesh.scenario import Scenario, load_scenario, with_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "scenarios"
+
+
+def scenario(name: str, **overrides: object) -> Scenario:
+    sc = load_scenario(SCENARIOS / f"{name}.toml")
+    return with_overrides(sc, **overrides) if overrides else sc
+
+
+@pytest.fixture
+def scen():
+    return scenario
