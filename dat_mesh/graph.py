@@ -24,6 +24,18 @@ def normalize_edges(edges: Iterable[Sequence[int]], n: int, *, one_based: bool =
     Raises GraphError naming the offending edge (self loop, agent out of range, duplicate).
     """
     off = 1 if one_based else 0
+    arr = np.asarray(edges if not isinstance(edges, np.ndarray) else edges)
+    if arr.ndim == 2 and arr.shape[1] == 2 and arr.dtype.kind in "iu" and arr.shape[0] > 1000:
+        # large graphs: the same checks, vectorised
+        a = arr.astype(np.int64) - off
+        if a.min() < 0 or a.max() >= n or np.any(a[:, 0] == a[:, 1]):
+            return normalize_edges(arr[: 0].tolist() + _first_bad(arr, n, off), n,
+                                   one_based=one_based)
+        a = np.sort(a, axis=1)
+        u = np.unique(a, axis=0)
+        if u.shape[0] != a.shape[0]:
+            raise GraphError("an edge is listed twice")
+        return u
     out: list[tuple[int, int]] = []
     seen: set[tuple[int, int]] = set()
     for raw in edges:
@@ -46,6 +58,13 @@ def normalize_edges(edges: Iterable[Sequence[int]], n: int, *, one_based: bool =
         out.append(e)
     arr = np.array(sorted(out), dtype=np.int64).reshape(-1, 2)
     return arr
+
+
+def _first_bad(arr: np.ndarray, n: int, off: int) -> list[list[int]]:
+    for a, b in arr.tolist():
+        if not (off <= a < n + off and off <= b < n + off) or a == b:
+            return [[a, b]]
+    return []
 
 
 @dataclass(frozen=True)

@@ -99,7 +99,7 @@ def resolve(sc: Scenario) -> list[ResolvedInjection]:
                                     "A of shape (s, s) and C of shape (1, s)")
             xi0 = np.asarray(spec.xi0, float)
             if xi0.shape == (s,):
-                xi0 = np.broadcast_to(xi0, (nt, p, s)).copy()
+                xi0 = xi0.reshape(1, 1, s)  # one initial state for all: evaluate once, broadcast
             elif xi0.shape == (nt, s):
                 xi0 = np.broadcast_to(xi0[:, None, :], (nt, p, s)).copy()
             else:

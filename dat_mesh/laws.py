@@ -88,11 +88,16 @@ class LawParams:
     beta1: float = 0.0
     beta2: float = 0.0
     sigma: Callable = field(init=False, repr=False, compare=False)
+    AKC: np.ndarray | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.kind not in LAWS:
             raise DatMeshError(f"law must be one of {list(LAWS)}, got {self.kind!r}")
         object.__setattr__(self, "sigma", switch(self.switch))
+        akc = None
+        if self.A is not None and self.C is not None and self.K is not None:
+            akc = self.A - np.outer(self.K, self.C[0])
+        object.__setattr__(self, "AKC", akc)
 
     @property
     def s(self) -> int:
@@ -163,14 +168,14 @@ class StepOut:
 
 def _mv(M: np.ndarray, v: np.ndarray) -> np.ndarray:
     """(M v) over the last axis of v, as explicit sums in a fixed order (see module doc)."""
-    s = M.shape[1]
-    rows = []
-    for a in range(M.shape[0]):
+    r, s = M.shape
+    out = np.empty(v.shape[:-1] + (r,))
+    for a in range(r):
         acc = M[a, 0] * v[..., 0]
         for b in range(1, s):
             acc = acc + M[a, b] * v[..., b]
-        rows.append(acc)
-    return np.stack(rows, axis=-1)
+        out[..., a] = acc
+    return out
 
 
 def observer_estimate(params: LawParams, state: LawState) -> np.ndarray | None:
@@ -198,9 +203,8 @@ def step(
     u = -params.alpha * S if est is None else -params.alpha * S - est
     z_next = z + h * (-g * z + u + d)
     if params.kind == "ad-dat":
-        A, C, K = params.A, params.C, params.K
-        assert A is not None and C is not None and K is not None and state.w is not None
-        AKC = A - np.outer(K, C[0])
+        K, AKC = params.K, params.AKC
+        assert K is not None and AKC is not None and state.w is not None
         xi_hat = K * z[..., None] + state.w
         # eq. 8a: w' = (A - K C)(K z + w) - K(-gamma z + u)
         w_dot = _mv(AKC, xi_hat) - K * (-g * z + u)[..., None]

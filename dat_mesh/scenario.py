@@ -111,13 +111,15 @@ class AgentSignal(_Model):
 
 class SignalsSection(_Model):
     dim: int = Field(1, ge=1)
-    preset: Literal["eq48", "ugv"] | None = None
+    preset: Literal["eq48", "ugv", "random"] | None = None
     agent: list[AgentSignal] = []
 
     @model_validator(mode="after")
     def _one(self) -> SignalsSection:
         if self.preset is None and not self.agent:
-            raise ValueError("give a preset ('eq48', 'ugv') or [[signals.agent]] tables")
+            raise ValueError("give a preset ('eq48', 'ugv', 'random') or [[signals.agent]] tables")
+        if self.preset == "random" and self.agent:
+            raise ValueError("preset 'random' cannot be combined with [[signals.agent]] tables")
         return self
 
 
@@ -274,6 +276,8 @@ class Scenario(_Model):
 
     def reference_bank(self) -> sig.ReferenceBank:
         n, p = self.network.agents, self.signals.dim
+        if self.signals.preset == "random":
+            return sig.random_bank(n, p, self.run.seed)
         terms: list[list[sig.Term]] = [[] for _ in range(n)]
         if self.signals.preset is not None:
             preset = sig.REFERENCE_PRESETS[self.signals.preset](n)

@@ -46,7 +46,12 @@ class ReferenceBank:
         """phi at times t: shape (N, p) for scalar t, (T, N, p) for t of shape (T,)."""
         t = np.asarray(t, dtype=float)
         tt = t[..., None, None, None]
-        s = (self.amp * np.sin(self.omega * tt + self.phase)).sum(axis=-1)
+        if self.amp.shape[-1] == 1:  # one sinusoid per component: skip the reduction
+            s = self.amp[..., 0] * np.sin(self.omega[..., 0] * tt[..., 0] + self.phase[..., 0])
+        else:
+            s = (self.amp * np.sin(self.omega * tt + self.phase)).sum(axis=-1)
+        if self.poly.shape[-1] == 1 and not self.poly.any():
+            return s
         return s + _polyval(self.poly, t)
 
     def derivative(self, t: np.ndarray | float) -> np.ndarray:
@@ -143,6 +148,14 @@ def ugv_terms() -> list[list[Term]]:
     ]
 
 
+def random_bank(n: int, dim: int, seed: int) -> ReferenceBank:
+    """Seeded random sinusoids a sin(w t + psi) (a in [-4, 4], w in [0.1, 1.5]) for large-N sweeps."""
+    rng = np.random.default_rng([int(seed), 0x5EED])
+    shape = (n, dim, 1)
+    return ReferenceBank(rng.uniform(-4, 4, shape), rng.uniform(0.1, 1.5, shape),
+                         rng.uniform(-np.pi, np.pi, shape), np.zeros((n, dim, 1)))
+
+
 REFERENCE_PRESETS = {"eq48": eq48_terms, "ugv": lambda n=4: ugv_terms()}
 
 
@@ -171,12 +184,16 @@ class Exosystem:
         tau = np.asarray(tau, float)
         lam, V = np.linalg.eig(self.A)
         if np.linalg.cond(V) < 1e8:
-            Vinv = np.linalg.inv(V)
-            cv = (self.C @ V)[0]  # (s,)
-            coef = cv * (xi0 @ Vinv.T)  # (..., s)
+            # d = Re sum_k c_k e^{lambda_k t} = sum_k (Re c_k Re e - Im c_k Im e), in real arithmetic
+            coef = (self.C @ V)[0] * (xi0 @ np.linalg.inv(V).T)  # (..., s)
             ex = np.exp(np.multiply.outer(tau, lam))  # (T, s)
-            ex = ex.reshape((tau.shape[0],) + (1,) * (xi0.ndim - 1) + (lam.shape[0],))
-            return np.real((coef * ex).sum(axis=-1))
+            er = ex.real.reshape((tau.shape[0],) + (1,) * (xi0.ndim - 1) + (lam.shape[0],))
+            ei = ex.imag.reshape(er.shape)
+            cr, ci = coef.real, coef.imag
+            out = cr[..., 0] * er[..., 0] - ci[..., 0] * ei[..., 0]
+            for k in range(1, lam.shape[0]):
+                out = out + (cr[..., k] * er[..., k] - ci[..., k] * ei[..., k])
+            return out
         out = np.empty((tau.shape[0],) + xi0.shape[:-1])
         for k, t in enumerate(tau):
             out[k] = (xi0 @ sla.expm(self.A * t).T @ self.C.T)[..., 0]

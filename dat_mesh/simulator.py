@@ -92,18 +92,33 @@ def rejoin_z(sc: Scenario, agent: int, incarnation: int) -> np.ndarray:
                          sc.init.high)
 
 
-def live_incidence(topo: Topology, linked_running: np.ndarray) -> sp.csr_matrix:
-    sub = topo.induced(linked_running)
-    e = sub.n_edges
-    rows = np.concatenate([sub.edges[:, 0], sub.edges[:, 1]])
-    cols = np.concatenate([np.arange(e), np.arange(e)])
-    vals = np.concatenate([np.ones(e), -np.ones(e)])
-    return sp.csr_matrix((vals, (rows, cols)), shape=(topo.n, e))
+DENSE_MAX = 64  # below this many agents a dense B is faster than a sparse one
 
 
-def coupling(Bs: sp.csr_matrix, x: np.ndarray, params: laws.LawParams) -> np.ndarray:
-    """S = B sigma(B^T x), (N, p); row i sums its live neighbours in ascending id order."""
-    return Bs @ params.sigma(Bs.T @ x, params.width)
+class Coupler:
+    """S = B sigma(B^T x) over the live edges, (N, p) (the compact form eq. 12c).
+
+    B and B^T are built once per membership change. Row i of the CSR product sums agent i's
+    live neighbours in ascending id order, the order an agent process uses.
+    """
+
+    def __init__(self, topo: Topology, live: np.ndarray, params: laws.LawParams):
+        sub = topo.induced(live)
+        e = sub.n_edges
+        rows = np.concatenate([sub.edges[:, 0], sub.edges[:, 1]])
+        cols = np.concatenate([np.arange(e), np.arange(e)])
+        vals = np.concatenate([np.ones(e), -np.ones(e)])
+        B = sp.csr_matrix((vals, (rows, cols)), shape=(topo.n, e))
+        if topo.n <= DENSE_MAX:
+            self.B: np.ndarray | sp.csr_matrix = B.toarray()
+            self.BT: np.ndarray | sp.csr_matrix = np.ascontiguousarray(self.B.T)
+        else:
+            self.B, self.BT = B, B.T.tocsr()
+        self.sigma = params.sigma
+        self.width = params.width
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return self.B @ self.sigma(self.BT @ x, self.width)
 
 
 @dataclass
@@ -146,9 +161,15 @@ ProgressFn = Callable[[int, int], None]
 
 def simulate(
     sc: Scenario, *, record_every: int | None = None, progress: ProgressFn | None = None,
-    record: bool = True,
+    record: bool = True, timings: dict | None = None,
 ) -> Record:
-    """Run the scenario in-process. ``progress(k, n_rounds)`` is called now and then."""
+    """Run the scenario in-process. ``progress(k, n_rounds)`` is called now and then.
+
+    ``timings``, if given, receives ``setup_s`` and ``loop_s`` (the stepping alone).
+    """
+    import time
+
+    t_setup = time.perf_counter()
     n, p, h = sc.network.agents, sc.signals.dim, sc.run.dt
     K = sc.n_rounds
     every = record_every or sc.run.record_every
@@ -159,7 +180,7 @@ def simulate(
     trans = schedule(sc)
     state = laws.initial_state(params, initial_z(sc, bank))
     mem = Membership(np.ones(n, bool), np.ones(n, bool), np.zeros(n, int))
-    Bs = live_incidence(topo, mem.live)
+    couple = Coupler(topo, mem.live, params)
 
     R = (K + every - 1) // every if record else 0
     rec_k = np.arange(0, K, every)[:R]
@@ -176,6 +197,7 @@ def simulate(
     comps: list[tuple[int, list[list[int]]]] = [(0, topo.components(mem.live))]
 
     chunk = max(1, min(K, 2_000_000 // max(1, n * p)))
+    t_loop = time.perf_counter()
     ti = 0
     r = 0
     frozen_state = state
@@ -200,10 +222,10 @@ def simulate(
                         state = state.put(back, laws.initial_state(params, fresh))
                 changed = True
             if changed:
-                Bs = live_incidence(topo, mem.live)
+                couple = Coupler(topo, mem.live, params)
                 comps.append((k, topo.components(mem.live)))
             x = state.z + phis[j]
-            S = coupling(Bs, x, params)
+            S = couple(x)
             frozen_state = state
             state, out = laws.step(params, state, S, ds[j], h)
             stopped = ~mem.running
@@ -224,4 +246,7 @@ def simulate(
                                "large for the gains?")
         if progress is not None:
             progress(k1, K)
+    if timings is not None:
+        timings["setup_s"] = t_loop - t_setup
+        timings["loop_s"] = time.perf_counter() - t_loop
     return Record(rec_k, rec_k * h, X, Z, PHI, U, D, EST, XH, LIVE, RUN, comps)

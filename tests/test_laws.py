@@ -69,18 +69,24 @@ def test_one_agent_and_n_agents_take_identical_steps(kind):
         st = new
 
 
-def test_coupling_from_neighbours_matches_incidence_product():
-    from dat_mesh.simulator import coupling, live_incidence
+@pytest.mark.parametrize("sw, width", [("sign", 0.0), ("tanh", 0.1)])
+@pytest.mark.parametrize("dense_max", [64, 0])
+def test_coupling_from_neighbours_matches_incidence_product(monkeypatch, sw, width, dense_max):
+    from dat_mesh import simulator
 
+    monkeypatch.setattr(simulator, "DENSE_MAX", dense_max)
     sc = scenario("fig4_ad_dat")
     topo = sc.topology()
-    p = laws.LawParams("dat", 1.0, 1.0, switch="tanh", width=0.1)
+    p = laws.LawParams("dat", 1.0, 1.0, switch=sw, width=width)
     x = np.random.default_rng(2).normal(size=(6, 1))
-    S = coupling(live_incidence(topo, np.ones(6, bool)), x, p)
+    S = simulator.Coupler(topo, np.ones(6, bool), p)(x)
     for i in range(6):
         mine = laws.coupling_from_neighbours(x[i], [x[j] for j in topo.neighbours(i)], p.sigma,
                                              p.width)
-        assert np.array_equal(mine, S[i])
+        if sw == "sign":
+            assert np.array_equal(mine, S[i])  # sums of +-1: exact in any order
+        else:
+            np.testing.assert_allclose(mine, S[i], rtol=0, atol=1e-14)
 
 
 def test_unknown_switch_lists_the_valid_ones():
