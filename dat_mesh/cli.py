@@ -75,6 +75,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("scenario")
     g.add_argument("--json", action="store_true")
     g.set_defaults(func=cmd_gains)
+
+    from dat_mesh.compare import add_compare_parser
+    from dat_mesh.report import add_report_parser
+
+    add_report_parser(sub)
+    add_compare_parser(sub)
     return p
 
 

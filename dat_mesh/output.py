@@ -82,5 +82,8 @@ def read_trajectory(path: Path) -> dict[str, np.ndarray]:
     """Columns of a trajectory.csv as arrays (NaN for empty cells)."""
     with path.open() as f:
         header = next(csv.reader(f))
-    data = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
+    try:  # loadtxt is several times faster; genfromtxt copes with empty cells
+        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except ValueError:
+        data = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
     return {name: data[:, j] for j, name in enumerate(header)}

@@ -1,0 +1,31 @@
+# Two targets a newcomer needs: `make demo` (set up, run the flagship drill) and `make test`.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+DEMO ?= scenarios/fig4_ad_dat.toml
+
+.PHONY: setup demo test bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/dat-mesh simulate $(DEMO) --out runs/demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q -p no:cacheprovider
+
+bench: $(STAMP)
+	$(BIN)/dat-mesh bench
+
+lint: $(STAMP)
+	$(BIN)/ruff check dat_mesh agents injector tests
+
+clean:
+	rm -rf $(VENV) runs build *.egg-info
