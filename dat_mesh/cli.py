@@ -29,8 +29,9 @@ def cmd_simulate(a: argparse.Namespace) -> int:
     from dat_mesh.scenario import load_scenario, with_overrides
 
     sc = load_scenario(a.scenario)
-    if a.duration:
-        sc = with_overrides(sc, **{"run.duration": a.duration})
+    ov = _overrides(a)
+    if ov:
+        sc = with_overrides(sc, **ov)
     out = Path(a.out) if a.out else _default_out(sc.name)
     with con.progress_bar(f"simulate {sc.name}", sc.n_rounds, not a.quiet) as upd:
         summary, _ = simulate_to_dir(sc, out, progress=lambda k, n: upd(k, n))
@@ -58,6 +59,63 @@ def cmd_gains(a: argparse.Namespace) -> int:
     return 0
 
 
+def _overrides(a: argparse.Namespace) -> dict:
+    from dat_mesh.scenario import parse_set
+
+    ov = parse_set(getattr(a, "set", None))
+    if getattr(a, "duration", None):
+        ov["run.duration"] = a.duration
+    if getattr(a, "clock", None):
+        ov["run.clock"] = a.clock
+    return ov
+
+
+def cmd_run(a: argparse.Namespace) -> int:
+    from dat_mesh import console as con
+    from dat_mesh.supervisor import RunOptions, run_networked
+
+    path = Path(a.scenario)
+    from dat_mesh.scenario import load_scenario
+
+    sc = load_scenario(path)  # fail fast, before any process starts
+    out = Path(a.out) if a.out else _default_out(sc.name)
+    opts = RunOptions(scenario_path=path, out=out, router=a.router, mode=a.mode,
+                      spawn=not a.attach, run_id=a.run_id, zenoh_config=a.zenoh_config,
+                      progress=not a.quiet, overrides=_overrides(a))
+    summary = run_networked(opts)
+    if a.json:
+        print(json.dumps(json.loads((out / "summary.json").read_text()), indent=2))
+    else:
+        con.console.print(con.verdict_table(summary))
+        pt = con.phase_table(summary)
+        if pt is not None:
+            con.console.print(pt)
+        con.console.print(con.network_table(summary))
+        con.console.print(f"wrote {out}/summary.json, trajectory.csv and recording.mcap")
+    if summary.get("interrupted"):
+        return 130
+    return 0 if summary["verdict"] == "pass" or not a.check else 1
+
+
+def cmd_router(a: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from dat_mesh.transport import open_router
+
+    r = open_router(a.port, a.host)
+    print(f"zenoh router listening on {r.endpoint} (Ctrl-C to stop)", flush=True)
+    done = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: done.set())
+    try:
+        while not done.wait(0.5):
+            pass
+    finally:
+        r.close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dat-mesh", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -69,7 +127,31 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print summary.json instead of tables")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--check", action="store_true", help="exit 1 if the verdict is not pass")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="scenario override")
     s.set_defaults(func=cmd_simulate)
+
+    r = sub.add_parser("run", help="run a scenario as networked processes over Zenoh")
+    r.add_argument("scenario")
+    r.add_argument("--out", help="run directory (default runs/<name>-<time>)")
+    r.add_argument("--duration", type=float, help="override run.duration (s)")
+    r.add_argument("--clock", choices=["lock-step", "real-time"], help="override run.clock")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="scenario override")
+    r.add_argument("--router", help="external router endpoint (default: an embedded router)")
+    r.add_argument("--mode", choices=["peer", "client"], default="peer",
+                   help="zenoh mode of the processes (default peer)")
+    r.add_argument("--attach", action="store_true",
+                   help="do not spawn agents: supervise agents started by hand")
+    r.add_argument("--run-id", help="key-expression prefix dat/<run-id> (default: name + random)")
+    r.add_argument("--zenoh-config", help="a zenoh JSON5 file applied under our settings")
+    r.add_argument("--json", action="store_true")
+    r.add_argument("--quiet", action="store_true")
+    r.add_argument("--check", action="store_true", help="exit 1 if the verdict is not pass")
+    r.set_defaults(func=cmd_run)
+
+    ro = sub.add_parser("router", help="run a zenoh router (for processes started by hand)")
+    ro.add_argument("--port", type=int, default=7447)
+    ro.add_argument("--host", default="127.0.0.1")
+    ro.set_defaults(func=cmd_router)
 
     g = sub.add_parser("gains", help="Theorem 1/2 gain conditions and LMI certificates")
     g.add_argument("scenario")

@@ -74,3 +74,22 @@ def phase_table(summary: dict) -> Table | None:
         t.add_row(fmt(ph["start"]), fmt(ph["end"]), ",".join(map(str, ph["live"])), comps,
                   fmt(ph["settling_time"]), fmt(ph["tail_max_error"]), ph["verdict"])
     return t
+
+
+def network_table(summary: dict) -> Table:
+    t = Table(title=f"network run {summary.get('run_id', '')}")
+    for c in ("agent", "est out", "est in", "resent", "drops", "tel gaps"):
+        t.add_column(c, justify="right")
+    msgs = summary.get("messages", {})
+    drops = summary.get("drops", {})
+    gaps = summary.get("telemetry_gaps", {})
+    for a in sorted(msgs, key=int):
+        m = msgs[a]
+        d = drops.get(a, {})
+        t.add_row(a, str(m.get("est_out", "-")), str(m.get("est_in", "-")), str(m.get("resent", "-")),
+                  ", ".join(f"{k}={v}" for k, v in d.items()) or "0", str(gaps.get(a, "-")))
+    rps = summary.get("rounds_per_second")
+    t.caption = (f"{summary.get('rounds')} rounds in {fmt(summary.get('wall_seconds'), 3)} s = "
+                 f"{fmt(rps, 4)} rounds/s; recorded {summary.get('recorded_messages')} messages"
+                 + ("; INTERRUPTED" if summary.get("interrupted") else ""))
+    return t

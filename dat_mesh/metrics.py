@@ -17,9 +17,11 @@ from dat_mesh.scenario import Scenario
 
 
 def tail_window(sc: Scenario) -> tuple[float, float]:
-    if sc.expect.tail is not None:
-        return float(sc.expect.tail[0]), float(sc.expect.tail[1])
+    """The scenario's tail window; the last third of the run when none is given or when the
+    run was shortened (e.g. ``--duration`` in CI) so that the window lies past its end."""
     d = sc.run.duration
+    if sc.expect.tail is not None and sc.expect.tail[0] < d:
+        return float(sc.expect.tail[0]), min(float(sc.expect.tail[1]), d)
     return 2 * d / 3, d
 
 

@@ -341,6 +341,22 @@ def loads_scenario(text: str, source: str | None = None) -> Scenario:
     return parse_scenario(data, source)
 
 
+def parse_set(items: list[str] | None) -> dict[str, Any]:
+    """``["run.duration=5", "law.kind=\"dat\""]`` -> overrides; values are JSON (or bare strings)."""
+    import json
+
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ScenarioError("--set", item, "KEY=VALUE, e.g. run.duration=5")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
 def with_overrides(sc: Scenario, **changes: Any) -> Scenario:
     """A copy with dotted-path overrides, e.g. ``{"law.kind": "dat", "run.duration": 5}``."""
     data = sc.model_dump()
@@ -348,6 +364,8 @@ def with_overrides(sc: Scenario, **changes: Any) -> Scenario:
         cur = data
         parts = dotted.split(".")
         for p_ in parts[:-1]:
+            if not isinstance(cur.get(p_), dict):
+                raise ScenarioError(dotted, v, f"a path into the scenario ({p_!r} is not a table)")
             cur = cur[p_]
         cur[parts[-1]] = v
     return parse_scenario(data, source=f"{sc.name} (overridden)")

@@ -1,0 +1,1 @@
+"""The agent process: ``python -m agents`` or ``dat-mesh-agent``."""

@@ -1,0 +1,67 @@
+"""Entry point of one agent process: parse, validate into an AgentConfig, run.
+
+    python -m agents --scenario scenarios/fig4_ad_dat.toml --id 3 --run demo \
+        --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from dat_mesh.errors import DatMeshError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dat-mesh-agent", description="one DAT agent process")
+    p.add_argument("--scenario", required=True, help="scenario TOML file")
+    p.add_argument("--id", type=int, required=True, help="agent id, 1-based")
+    p.add_argument("--run", required=True, help="run id: the key-expression prefix dat/<run>")
+    p.add_argument("--connect", required=True, help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--mode", choices=["peer", "client"], default="peer")
+    p.add_argument("--zenoh-config", help="a zenoh JSON5 file applied under our settings")
+    p.add_argument("--lease-ms", type=int, help="override network.lease_ms")
+    p.add_argument("--incarnation", type=int, default=0, help="0 at launch, +1 per rejoin")
+    p.add_argument("--start-round", type=int, help="rejoin: start at this round without 'start'")
+    p.add_argument("--epoch", type=float, help="real-time: the run's start epoch (time.time())")
+    p.add_argument("--checkpoint-dir", help="where leave writes / rejoin reads the state")
+    p.add_argument("--resume", action="store_true", help="rejoin with the checkpointed state")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="scenario override, e.g. run.duration=5 (as given to the supervisor)")
+    p.add_argument("--log-level", default="WARNING")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
+                        format=f"agent {a.id} %(levelname)s %(message)s")
+    try:
+        from agents.agent import AgentConfig, amain
+        from dat_mesh.scenario import load_scenario, parse_set, with_overrides
+        from dat_mesh.transport import ZenohTransport
+        from dat_mesh.zconf import agent_config
+
+        sc = load_scenario(a.scenario)
+        if a.set:
+            sc = with_overrides(sc, **parse_set(a.set))
+        lease = a.lease_ms or sc.network.lease_ms
+        zcfg = agent_config(a.connect, a.mode, lease, override=a.zenoh_config)
+        cfg = AgentConfig(agent=a.id, run=a.run, scenario=sc, incarnation=a.incarnation,
+                          start_round=a.start_round, epoch=a.epoch,
+                          checkpoint_dir=Path(a.checkpoint_dir) if a.checkpoint_dir else None,
+                          resume=a.resume)
+        return asyncio.run(amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop)))
+    except DatMeshError as e:
+        print(f"agent {a.id}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,532 @@
+"""One DAT agent as an asyncio OS process.
+
+The agent owns z_i, its reference phi_i(t), its law and observer (from :mod:`dat_mesh.laws`,
+the same step function the reference simulator uses), publishes its estimate x_i on
+``est/<i>``, reads its neighbours' estimates and its control channel ``ctrl/<i>``, sends
+telemetry to the supervisor and obeys its commands.
+
+Clocks (chosen by the scenario):
+
+- lock-step: round k is computed when the round-k estimates of every live neighbour (and the
+  round-k control input, when an injector serves this agent) are in hand. Lost or late
+  messages are covered by re-sending the current estimate when a round stalls; receivers keep
+  the newest copy. The result equals the simulator's to round-off.
+- real-time: ticks at period h on the drift-free schedule epoch + k h; each tick uses the
+  newest neighbour estimates younger than the age limit and integrates with the fixed step h,
+  taking several steps when the loop was late.
+
+Membership: the scenario's events apply at their rounds (lock-step, deterministic) and
+liveliness tells which neighbours are really there (a neighbour whose token disappears is
+dropped at once, and re-admitted when it comes back).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import logging
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dat_mesh import laws, wire
+from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
+from dat_mesh.injection import resolve as resolve_injections
+from dat_mesh.keys import RunKeys
+from dat_mesh.scenario import Scenario
+from dat_mesh.simulator import Membership, apply_transition, initial_z, rejoin_z, schedule
+from dat_mesh.transport import Transport
+
+log = logging.getLogger("dat_mesh.agent")
+
+#: Re-send the current estimate when a lock-step round has waited this long [s].
+RESEND_AFTER = 0.02
+#: Telemetry rows per message (lock-step) and the longest a row waits to be sent [s].
+TEL_BATCH = 200
+TEL_MAX_AGE = 0.05
+
+
+class AgentStatus(enum.Enum):
+    STARTING = "starting"
+    READY = "ready"
+    RUNNING = "running"
+    DONE = "done"
+    STOPPED = "stopped"
+    FAILED = "failed"
+
+
+@dataclass
+class AgentConfig:
+    agent: int  # 1-based
+    run: str
+    scenario: Scenario
+    incarnation: int = 0
+    start_round: int | None = None  # rejoin: begin here without waiting for "start"
+    epoch: float | None = None  # real-time: the run's start epoch (time.time())
+    checkpoint_dir: Path | None = None
+    resume: bool = False  # rejoin with the checkpointed state ("preserved")
+    finish_timeout: float = 30.0  # after the horizon, wait this long for "stop"
+
+
+@dataclass
+class Lateness:
+    """Tick lateness of the real-time loop [s]: how long after its due time a step ran."""
+
+    samples: list[float] = field(default_factory=list)
+    catchup_steps: int = 0
+
+    def stats(self) -> dict[str, float]:
+        if not self.samples:
+            return {}
+        a = np.asarray(self.samples)
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+                "max": float(a.max()), "mean": float(a.mean()), "ticks": float(a.size),
+                "catchup_steps": float(self.catchup_steps)}
+
+
+class Agent:
+    """The agent's state machine; :meth:`run` drives it until the horizon or a stop."""
+
+    def __init__(self, cfg: AgentConfig, transport: Transport):
+        sc = cfg.scenario
+        self.cfg = cfg
+        self.sc = sc
+        self.tr = transport
+        self.keys = RunKeys(cfg.run)
+        self.i = cfg.agent - 1
+        if not 0 <= self.i < sc.network.agents:
+            raise DatMeshError(f"--id {cfg.agent}: the scenario has agents 1..{sc.network.agents}")
+        self.p = sc.signals.dim
+        self.h = sc.run.dt
+        self.K = sc.n_rounds
+        self.params = sc.law_params()
+        self.bank = sc.reference_bank().subset([self.i])
+        self.topo = sc.topology()
+        self.all_nbrs = self.topo.neighbours(self.i)  # 0-based, ascending
+        self.schedule = schedule(sc)
+        self.targeted = any(self.i in inj.targets for inj in resolve_injections(sc))
+        self.status = AgentStatus.STARTING
+        self.drops = wire.DropCounter(f"agent {cfg.agent}")
+        self.guard = wire.SequenceGuard()
+        self.msgs = {"est_out": 0, "est_in": 0, "ctrl_in": 0, "tel_out": 0, "resent": 0}
+        self.seq = 0
+        self.tel_seq = 0
+        self.k = cfg.start_round or 0
+        self.state = self._initial_state()
+        # neighbour id (0-based) -> {round: x}; lock-step keeps at most a couple of rounds
+        self.est: dict[int, dict[int, np.ndarray]] = {j: {} for j in self.all_nbrs}
+        self.latest: dict[int, tuple[float, np.ndarray]] = {}  # real-time: j -> (t, x)
+        self.ctrl: dict[int, np.ndarray] = {}  # lock-step: round -> d
+        self.ctrl_latest: tuple[float, float, np.ndarray] | None = None  # (arrived, valid, d)
+        self.alive: set[int] = set()  # 0-based agents whose token is up
+        self.injector_alive = False
+        self.wake = asyncio.Event()
+        self.started = asyncio.Event()
+        self.stop_requested = asyncio.Event()
+        self.tel_rows: list[dict] = []
+        self.tel_first = 0.0
+        self.lateness = Lateness()
+        self.detail = ""
+        self.last_pub: tuple[int, np.ndarray] | None = None
+        self.mem = Membership(np.ones(sc.network.agents, bool), np.ones(sc.network.agents, bool),
+                              np.zeros(sc.network.agents, int))
+        self.ti = 0
+        self._advance_schedule(self.k, initial=True)
+
+    def __repr__(self) -> str:
+        return (f"<Agent {self.cfg.agent} {self.status.value} k={self.k}/{self.K} "
+                f"inc={self.cfg.incarnation} drops={self.drops.total()}>")
+
+    # ---------------------------------------------------------------- state
+    def _initial_state(self) -> laws.LawState:
+        cfg = self.cfg
+        if cfg.resume and cfg.checkpoint_dir is not None:
+            ck = load_checkpoint(cfg.checkpoint_dir, cfg.agent)
+            if ck is not None:
+                return ck
+            log.warning("agent %d: no checkpoint to resume from; starting fresh", cfg.agent)
+        if cfg.incarnation == 0:
+            z0 = initial_z(self.sc)[self.i:self.i + 1]
+        else:
+            z0 = rejoin_z(self.sc, self.i, cfg.incarnation)[None]
+        return laws.initial_state(self.params, z0)
+
+    def _advance_schedule(self, k: int, initial: bool = False) -> list[str]:
+        """Apply the scenario's membership events up to round k; return this agent's own."""
+        mine = []
+        while self.ti < len(self.schedule) and self.schedule[self.ti].k <= k:
+            tr = self.schedule[self.ti]
+            self.ti += 1
+            self.mem = apply_transition(self.mem, tr)
+            if self.i in tr.agents and not initial and tr.k == k:
+                mine.append(tr.kind)
+        if initial:
+            # a rejoining process starts as live even though its rejoin event is this round
+            self.mem.running[self.i] = True
+            self.mem.linked[self.i] = True
+        return mine
+
+    def live_nbrs(self) -> list[int]:
+        """Neighbours counted this round: scheduled live, linked, and (once seen) alive."""
+        live = self.mem.live
+        if not live[self.i]:
+            return []
+        return [j for j in self.all_nbrs if live[j] and j in self.alive]
+
+    # ---------------------------------------------------------------- messages
+    def on_estimate(self, key: str, payload: bytes, kind: str) -> None:
+        if kind != "put":
+            return
+        try:
+            j1 = self.keys.agent_of(key)
+            msg = wire.decode_estimate(payload, key_agent=j1, dim=self.p)
+        except WireError as e:
+            self.drops.drop_error(e, key)
+            return
+        j = msg.sender - 1
+        if j not in self.est:
+            self.drops.drop("not_neighbour", f"agent {msg.sender}", key)
+            return
+        reason = self.guard.check(("est", j), msg.k, msg.seq, msg.inc)
+        if reason is not None:
+            self.drops.drop(reason, f"agent {msg.sender} round {msg.k}", key)
+            return
+        self.msgs["est_in"] += 1
+        x = np.asarray(msg.x, float)
+        if self.sc.run.clock == "lock-step":
+            if msg.k >= self.k:
+                self.est[j][msg.k] = x
+        else:
+            self.latest[j] = (msg.t, x)
+        self.wake.set()
+
+    def on_control(self, key: str, payload: bytes, kind: str) -> None:
+        if kind != "put":
+            return
+        try:
+            msg = wire.decode_control(payload, key_agent=self.cfg.agent, dim=self.p)
+        except WireError as e:
+            self.drops.drop_error(e, key)
+            return
+        reason = self.guard.check("ctrl", msg.k, msg.seq)
+        if reason is not None:
+            self.drops.drop(reason, f"control round {msg.k}", key)
+            return
+        self.msgs["ctrl_in"] += 1
+        d = np.asarray(msg.d, float) if msg.active else np.zeros(self.p)
+        if self.sc.run.clock == "lock-step":
+            if msg.k >= self.k:
+                self.ctrl[msg.k] = d
+        else:
+            self.ctrl_latest = (time.monotonic(), msg.valid_for, d)
+        self.wake.set()
+
+    def on_command(self, key: str, payload: bytes, kind: str) -> None:
+        if kind != "put":
+            return
+        try:
+            msg = wire.decode_command(payload)
+        except WireError as e:
+            self.drops.drop_error(e, key)
+            return
+        if msg.cmd == "start":
+            if self.cfg.epoch is None:
+                ep = msg.args.get("epoch")
+                self.cfg.epoch = float(ep) if isinstance(ep, int | float) else time.time()
+            self.started.set()
+        elif msg.cmd == "stop":
+            self.stop_requested.set()
+            self.started.set()
+        self.wake.set()
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        parts = self.keys.parse(key)
+        if parts is None:
+            return
+        if parts.kind == "alive" and parts.agent is not None:
+            j = parts.agent - 1
+            if alive:
+                self.alive.add(j)
+            else:
+                self.alive.discard(j)
+                self.guard.forget(("est", j))
+                self.latest.pop(j, None)
+        elif key == self.keys.alive_injector():
+            self.injector_alive = alive
+        self.wake.set()
+
+    # ---------------------------------------------------------------- publishing
+    def publish_estimate(self, k: int, x: np.ndarray) -> None:
+        self.seq += 1
+        self.tr.put(self.keys.est(self.cfg.agent),
+                    wire.encode_estimate(self.cfg.agent, k, k * self.h, self.seq, x.tolist(),
+                                         self.cfg.incarnation))
+        self.msgs["est_out"] += 1
+
+    def telemetry(self, k: int, x, z, phi, u, d, est, xhat, nbrs) -> None:
+        row = {"k": k, "t": k * self.h, "z": z.tolist(), "x": x.tolist(), "phi": phi.tolist(),
+               "u": u.tolist(), "d": d.tolist(), "nbrs": [j + 1 for j in nbrs]}
+        if self.params.kind == "ad-dat":
+            row["dhat"] = est.tolist()
+        elif self.params.kind == "aa-dat":
+            row["deltahat"] = est.tolist()
+            row["xhat"] = xhat.tolist()
+        if not self.tel_rows:
+            self.tel_first = time.monotonic()
+        self.tel_rows.append(row)
+        if len(self.tel_rows) >= TEL_BATCH or time.monotonic() - self.tel_first > TEL_MAX_AGE:
+            self.flush_telemetry()
+
+    def flush_telemetry(self) -> None:
+        if not self.tel_rows:
+            return
+        self.tel_seq += 1
+        msg = {"v": wire.VERSION, "sender": self.cfg.agent, "seq": self.tel_seq,
+               "inc": self.cfg.incarnation, "rows": self.tel_rows}
+        self.tr.put(self.keys.tel(self.cfg.agent), wire.encode(wire.Telemetry.model_construct(**msg)))
+        self.msgs["tel_out"] += 1
+        self.tel_rows = []
+
+    def publish_status(self) -> None:
+        self.seq += 1
+        st = {"v": wire.VERSION, "sender": self.cfg.agent, "seq": self.seq, "t": self.k * self.h,
+              "inc": self.cfg.incarnation, "state": _wire_state(self.status), "rounds": self.k,
+              "drops": self.drops.as_dict(), "msgs": dict(self.msgs),
+              "lateness": self.lateness.stats(), "detail": self.detail}
+        self.tr.put(self.keys.status(self.cfg.agent), wire.encode(wire.Status.model_construct(**st)))
+
+    # ---------------------------------------------------------------- one step
+    def _step(self, k: int, x: np.ndarray, phi: np.ndarray, nbr_x: list[np.ndarray],
+              d: np.ndarray, nbrs: list[int]) -> None:
+        p = self.params
+        S = laws.coupling_from_neighbours(x[0], nbr_x, p.sigma, p.width)[None]
+        pre = self.state
+        new, out = laws.step(p, pre, S, d[None], self.h)
+        if not new.is_finite():
+            raise RuntimeFailure(f"agent {self.cfg.agent}: state became non-finite at round {k}"
+                                 " (refusing to publish it)")
+        self.state = new
+        xhat = None if pre.zhat is None else pre.zhat[0] + phi[0]
+        self.telemetry(k, x[0], pre.z[0], phi[0], out.u[0], d,
+                       None if out.est is None else out.est[0], xhat, nbrs)
+
+    def x_now(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(x_i, phi_i) at t_k with x = z + phi (eq. 5b), each of shape (1, p)."""
+        phi = self.bank.value(k * self.h)
+        return self.state.z + phi, phi
+
+    # ---------------------------------------------------------------- clocks
+    async def run_lockstep(self) -> None:
+        while self.k < self.K and not self.stop_requested.is_set():
+            k = self.k
+            own = self._advance_schedule(k)
+            if any(kind in ("leave", "crash", "freeze") for kind in own):
+                await self._scheduled_exit(k, own)
+                return
+            x, phi = self.x_now(k)
+            self.publish_estimate(k, x[0])
+            self.last_pub = (k, x[0])
+            last_send = time.monotonic()
+            while True:
+                nbrs = self.live_nbrs()
+                ready = all(k in self.est[j] for j in nbrs)
+                need_ctrl = self.targeted and self.injector_alive
+                if ready and (not need_ctrl or k in self.ctrl):
+                    break
+                if self.stop_requested.is_set():
+                    return
+                self.wake.clear()
+                try:
+                    await asyncio.wait_for(self.wake.wait(), RESEND_AFTER)
+                except TimeoutError:
+                    pass
+                if time.monotonic() - last_send > RESEND_AFTER:
+                    self.publish_estimate(k, x[0])  # a lost estimate must not stall the round
+                    self.msgs["resent"] += 1
+                    last_send = time.monotonic()
+            nbr_x = [self.est[j][k] for j in nbrs]
+            d = self.ctrl.pop(k, None) if self.targeted else None
+            self._step(k, x, phi, nbr_x, np.zeros(self.p) if d is None else d, nbrs)
+            for j in self.all_nbrs:
+                self.est[j].pop(k - 1, None)
+            self.k = k + 1
+            if self.k % 1000 == 0:
+                self.publish_status()
+                await asyncio.sleep(0)  # let the loop breathe in long runs
+
+    async def run_realtime(self) -> None:
+        assert self.cfg.epoch is not None
+        epoch, h = self.cfg.epoch, self.h
+        age = self.sc.run.age_limit
+        while self.k < self.K and not self.stop_requested.is_set():
+            now = time.time()
+            due = min(self.K - 1, int(math.floor((now - epoch) / h)))
+            if due < self.k:
+                await asyncio.sleep(max(0.0, epoch + self.k * h - time.time()))
+                continue
+            steps = 0
+            while self.k <= due and self.k < self.K:
+                k = self.k
+                own = self._advance_schedule(k)
+                if any(kind in ("leave", "crash", "freeze") for kind in own):
+                    await self._scheduled_exit(k, own)
+                    return
+                t = k * h
+                nbrs = [j for j in self.live_nbrs()
+                        if j in self.latest and t - self.latest[j][0] <= age]
+                x, phi = self.x_now(k)
+                d = np.zeros(self.p)
+                if self.ctrl_latest is not None:
+                    arrived, valid, dv = self.ctrl_latest
+                    if time.monotonic() - arrived <= valid:
+                        d = dv
+                self._step(k, x, phi, [self.latest[j][1] for j in nbrs], d, nbrs)
+                self.lateness.samples.append(time.time() - (epoch + k * h))
+                self.k = k + 1
+                steps += 1
+            self.lateness.catchup_steps += max(0, steps - 1)
+            xn, _ = self.x_now(self.k)
+            self.publish_estimate(self.k, xn[0])
+            if self.k % 1000 < steps:
+                self.publish_status()
+            await asyncio.sleep(max(0.0, epoch + self.k * h - time.time()))
+
+    async def _scheduled_exit(self, k: int, kinds: list[str]) -> None:
+        """Leave at the scheduled round: checkpoint, say so, and exit (or wait to be killed)."""
+        if self.cfg.checkpoint_dir is not None:
+            save_checkpoint(self.cfg.checkpoint_dir, self.cfg.agent, self.state, k)
+        self.flush_telemetry()
+        self.detail = f"{kinds[0]} at round {k}"
+        self.status = AgentStatus.STOPPED
+        self.publish_status()
+        if "leave" not in kinds:
+            # crash / freeze drills: the supervisor delivers SIGKILL / SIGSTOP to this process
+            await self.stop_requested.wait()
+
+    # ---------------------------------------------------------------- lifecycle
+    async def run(self) -> int:
+        tr, keys, a = self.tr, self.keys, self.cfg.agent
+        tr.declare_publisher(keys.tel(a), block=True)
+        tr.declare_publisher(keys.status(a), block=True)
+        tr.declare_publisher(keys.est(a))
+        for j in self.all_nbrs:
+            tr.subscribe(keys.est(j + 1), self.on_estimate)
+        tr.subscribe(keys.ctrl(a), self.on_control)
+        tr.subscribe(keys.cmd(a), self.on_command)
+        tr.subscribe(keys.cmd_all(), self.on_command)
+        tr.watch_liveliness(keys.alive_all(), self.on_liveliness)
+        tr.declare_token(keys.alive_agent(a))
+        self.status = AgentStatus.READY
+        self.publish_status()
+        try:
+            if self.cfg.start_round is None:
+                while not self.started.is_set():
+                    try:
+                        await asyncio.wait_for(self.started.wait(), 0.5)
+                    except TimeoutError:
+                        self.publish_status()  # the supervisor may have missed the first one
+            if self.stop_requested.is_set():
+                self.status = AgentStatus.STOPPED
+                return 0
+            if self.cfg.epoch is None:
+                self.cfg.epoch = time.time()
+            self.status = AgentStatus.RUNNING
+            self.publish_status()
+            if self.sc.run.clock == "lock-step":
+                await self._wait_for_peers()
+                await self.run_lockstep()
+            else:
+                await self.run_realtime()
+            self.flush_telemetry()
+            if self.status is AgentStatus.STOPPED:
+                return 0
+            self.status = AgentStatus.DONE if self.k >= self.K else AgentStatus.STOPPED
+            self.publish_status()
+            if self.status is AgentStatus.DONE:
+                await self._serve_until_stop()
+            self.status = AgentStatus.STOPPED
+            return 0
+        except RuntimeFailure as e:
+            self.status = AgentStatus.FAILED
+            self.detail = str(e)
+            log.error("%s", e)
+            return 1
+        finally:
+            self.flush_telemetry()
+            self.publish_status()
+
+    async def _serve_until_stop(self) -> None:
+        """After the horizon, keep the last estimate available for slower neighbours."""
+        deadline = time.monotonic() + self.cfg.finish_timeout
+        while not self.stop_requested.is_set() and time.monotonic() < deadline:
+            try:
+                await asyncio.wait_for(self.stop_requested.wait(), 0.1)
+            except TimeoutError:
+                if self.last_pub is not None and self.sc.run.clock == "lock-step":
+                    self.publish_estimate(*self.last_pub)
+                self.publish_status()
+
+    async def _wait_for_peers(self, timeout: float = 15.0) -> None:
+        """Lock-step must start with the same neighbours (and injector) as the simulator."""
+        deadline = time.monotonic() + timeout
+        while True:
+            live = self.mem.live
+            missing = [j + 1 for j in self.all_nbrs if live[j] and j not in self.alive]
+            need_inj = self.targeted and not self.injector_alive
+            if not missing and not need_inj:
+                return
+            if time.monotonic() > deadline:
+                what = f"neighbours {missing}" if missing else ""
+                if need_inj:
+                    what += (" and " if what else "") + "the injector"
+                raise RuntimeFailure(f"agent {self.cfg.agent}: {what} not live after {timeout:g} s")
+            self.wake.clear()
+            try:
+                await asyncio.wait_for(self.wake.wait(), 0.1)
+            except TimeoutError:
+                pass
+
+
+def _wire_state(s: AgentStatus) -> str:
+    return {"ready": "starting", "done": "stopped"}.get(s.value, s.value)
+
+
+# -------------------------------------------------------------------- checkpoints
+def _ck_path(d: Path, agent: int) -> Path:
+    return d / f"agent-{agent}.npz"
+
+
+def save_checkpoint(d: Path, agent: int, st: laws.LawState, k: int) -> None:
+    d.mkdir(parents=True, exist_ok=True)
+    arrays = {name: a for name, a in zip(("z", "w", "zhat", "deltahat"), st.arrays(), strict=True)
+              if a is not None}
+    tmp = d / f".agent-{agent}.tmp.npz"
+    np.savez(tmp, k=np.array(k), **arrays)
+    os.replace(tmp, _ck_path(d, agent))
+
+
+def load_checkpoint(d: Path, agent: int) -> laws.LawState | None:
+    p = _ck_path(d, agent)
+    if not p.exists():
+        return None
+    with np.load(p) as f:
+        get = {n: (f[n].copy() if n in f.files else None) for n in ("z", "w", "zhat", "deltahat")}
+    return laws.LawState(get["z"], get["w"], get["zhat"], get["deltahat"])
+
+
+# -------------------------------------------------------------------- process entry
+async def amain(cfg: AgentConfig, make_transport) -> int:
+    loop = asyncio.get_running_loop()
+    tr = make_transport(loop)
+    agent = Agent(cfg, tr)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, agent.stop_requested.set)
+    try:
+        return await agent.run()
+    finally:
+        tr.close()

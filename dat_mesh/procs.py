@@ -1,0 +1,95 @@
+"""Child processes of a run: spawn, follow, stop — only the PIDs we started.
+
+Children get ``PR_SET_PDEATHSIG = SIGTERM`` on Linux, so a supervisor that is SIGKILLed does
+not leave agents behind. Each child's stderr goes to a log file whose last lines are reported
+when it dies.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ctypes
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+    os.setpgrp()  # Ctrl-C in the terminal reaches the supervisor only; it stops the children
+
+
+@dataclass
+class Child:
+    """One spawned process: its role ("agent 3", "injector"), its PID and its log."""
+
+    role: str
+    proc: asyncio.subprocess.Process
+    log_path: Path
+    started: float = field(default_factory=time.monotonic)
+    expected_exit: bool = False  # set when we asked it to stop or to leave
+    reported: bool = False
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self.proc.returncode
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+    def signal(self, sig: int) -> None:
+        if self.proc.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.proc.send_signal(sig)
+
+    def __repr__(self) -> str:
+        rc = self.proc.returncode
+        return f"<Child {self.role} pid={self.pid} {'running' if rc is None else f'exit {rc}'}>"
+
+
+async def spawn(role: str, argv: list[str], log_path: Path, env: dict | None = None) -> Child:
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    logf = log_path.open("ab")
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            *argv, stdin=asyncio.subprocess.DEVNULL, stdout=logf, stderr=logf,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            env={**os.environ, **(env or {})})
+    finally:
+        logf.close()
+    return Child(role, proc, log_path)
+
+
+async def stop_all(children: list[Child], grace: float = 3.0) -> None:
+    """SIGTERM everything still running, wait ``grace`` s, then SIGKILL what is left."""
+    live = [c for c in children if c.returncode is None]
+    for c in live:
+        c.expected_exit = True
+        c.signal(signal.SIGCONT)  # a frozen child cannot act on SIGTERM
+        c.signal(signal.SIGTERM)
+    if not live:
+        return
+    try:
+        await asyncio.wait_for(asyncio.gather(*(c.proc.wait() for c in live)), grace)
+    except TimeoutError:
+        for c in live:
+            c.signal(signal.SIGKILL)
+        await asyncio.gather(*(c.proc.wait() for c in live), return_exceptions=True)

@@ -1,0 +1,451 @@
+"""The supervisor: router, processes, recording, progress and the verdict of a networked run.
+
+``dat-mesh run SCENARIO`` = :func:`run_networked`. The supervisor opens an embedded
+router-mode zenoh session on 127.0.0.1 (or uses an external router), publishes the run
+metadata, spawns one process per agent (and the injector when the scenario injects), waits
+until all are live (liveliness), starts the clock, shows live progress, records every message
+under ``dat/<run>/`` to ``recording.mcap``, and at the end writes ``summary.json`` and
+``trajectory.csv`` in the same format as ``dat-mesh simulate``.
+
+It decides first and then does I/O: the monitor computes what changed (a child died, all
+agents are done, the user interrupted), then acts on it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import signal
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dat_mesh import output, wire
+from dat_mesh.errors import RuntimeFailure, WireError
+from dat_mesh.injection import resolve as resolve_injections
+from dat_mesh.keys import RunKeys
+from dat_mesh.procs import Child, spawn, stop_all
+from dat_mesh.recorder import Recorder
+from dat_mesh.runs import summarize
+from dat_mesh.scenario import Scenario, load_scenario, with_overrides
+from dat_mesh.simulator import Membership, Record, apply_transition, schedule
+from dat_mesh.transport import ZenohTransport, open_router
+from dat_mesh.zconf import agent_config
+
+log = logging.getLogger("dat_mesh.supervisor")
+
+
+@dataclass
+class RunOptions:
+    scenario_path: Path
+    out: Path
+    router: str | None = None  # external router endpoint; None = embedded
+    mode: str = "peer"
+    spawn: bool = True  # False: attach to agents started by hand
+    run_id: str | None = None
+    zenoh_config: str | None = None
+    progress: bool = True
+    live_timeout: float = 30.0
+    horizon_slack: float = 60.0  # real-time: give up this long after the horizon
+    overrides: dict[str, object] = field(default_factory=dict)  # dotted scenario overrides
+
+
+@dataclass
+class AgentView:
+    """What the supervisor knows of one agent, from its messages and its token."""
+
+    agent: int
+    alive: bool = False
+    state: str = "unknown"
+    rounds: int = 0
+    status: dict = field(default_factory=dict)
+    rows: dict[int, dict] = field(default_factory=dict)  # round -> telemetry row
+    tel_seq: list[tuple[int, int]] = field(default_factory=list)  # (inc, seq) received
+    incarnation: int = 0
+
+
+class Supervisor:
+    def __init__(self, sc: Scenario, opts: RunOptions, scenario_text: str):
+        self.sc = sc
+        self.opts = opts
+        self.scenario_text = scenario_text
+        self.run_id = opts.run_id or f"{sc.name}-{uuid.uuid4().hex[:6]}"
+        self.keys = RunKeys(self.run_id)
+        n = sc.network.agents
+        self.views = {a: AgentView(a) for a in range(1, n + 1)}
+        self.children: dict[str, Child] = {}
+        self.drops = wire.DropCounter("supervisor")
+        self.interrupted = False
+        self.stop_event = asyncio.Event()
+        self.wake = asyncio.Event()
+        self.injector = {"alive": False, "status": {}, "lost": False, "lost_at": None}
+        self.events_log: list[dict] = []
+        self.failures: list[dict] = []
+        self.injections = resolve_injections(sc)
+        self.router = None
+        self.endpoint: str = ""
+        self.tr: ZenohTransport | None = None
+        self.rec: Recorder | None = None
+        self.t_start: float | None = None
+        self.t_end: float | None = None
+        self.epoch: float | None = None
+
+    # ------------------------------------------------------------ messages
+    def on_sample(self, key: str, payload: bytes, kind: str) -> None:
+        if self.rec is not None:
+            self.rec.record(key, payload, kind)
+        parts = self.keys.parse(key)
+        if parts is None or kind != "put":
+            return
+        try:
+            if parts.kind == "tel":
+                msg = wire.decode_telemetry(payload, key_agent=parts.agent, dim=self.sc.signals.dim)
+                v = self.views[msg.sender]
+                v.tel_seq.append((msg.inc, msg.seq))
+                for row in msg.rows:
+                    v.rows[row.k] = row.model_dump()
+                if msg.rows:
+                    v.rounds = max(v.rounds, msg.rows[-1].k + 1)
+            elif parts.kind == "status":
+                msg = wire.decode_status(payload, key_agent=parts.agent)
+                if msg.sender == "injector":
+                    self.injector["status"] = msg.model_dump()
+                else:
+                    v = self.views[msg.sender]
+                    v.status = msg.model_dump()
+                    v.state = msg.state
+                    v.incarnation = msg.inc
+                    v.rounds = max(v.rounds, msg.rounds) if msg.inc == v.incarnation else msg.rounds
+                    self.wake.set()
+        except WireError as e:
+            self.drops.drop_error(e, key)
+        except KeyError:
+            self.drops.drop("not_agent", key, key)
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        if self.rec is not None:
+            self.rec.record(key, b"", "put" if alive else "delete")
+        parts = self.keys.parse(key)
+        if parts is None:
+            return
+        now = self.now()
+        if parts.agent is not None and parts.agent in self.views:
+            self.views[parts.agent].alive = alive
+            self.events_log.append({"t": now, "agent": parts.agent,
+                                    "event": "alive" if alive else "gone"})
+        elif key == self.keys.alive_injector():
+            if self.injector["alive"] and not alive and not self.stop_event.is_set():
+                self.injector["lost"] = True
+                self.injector["lost_at"] = now
+                log.warning("the injector left the run at t = %.3f s", now)
+            self.injector["alive"] = alive
+        self.wake.set()
+
+    def now(self) -> float:
+        """Run time [s]: since the start epoch, or 0 before the start."""
+        return 0.0 if self.epoch is None else time.time() - self.epoch
+
+    # ------------------------------------------------------------ processes
+    def _agent_argv(self, a: int, extra: list[str] | None = None) -> list[str]:
+        argv = [sys.executable, "-m", "agents", "--scenario", str(self.opts.scenario_path),
+                "--id", str(a), "--run", self.run_id, "--connect", self.endpoint,
+                "--mode", self.opts.mode, "--checkpoint-dir", str(self.opts.out / "state")]
+        return argv + self._common_args() + (extra or [])
+
+    def _common_args(self) -> list[str]:
+        args = []
+        if self.opts.zenoh_config:
+            args += ["--zenoh-config", self.opts.zenoh_config]
+        for k, v in self.opts.overrides.items():
+            args += ["--set", f"{k}={json.dumps(v)}"]
+        return args
+
+    def _injector_argv(self) -> list[str]:
+        argv = [sys.executable, "-m", "injector", "--scenario", str(self.opts.scenario_path),
+                "--run", self.run_id, "--connect", self.endpoint, "--mode", self.opts.mode]
+        return argv + self._common_args()
+
+    async def spawn_all(self) -> None:
+        logs = self.opts.out / "logs"
+        if self.injections:
+            self.children["injector"] = await spawn("injector", self._injector_argv(),
+                                                    logs / "injector.log")
+        for a in self.views:
+            self.children[f"agent {a}"] = await spawn(f"agent {a}", self._agent_argv(a),
+                                                      logs / f"agent-{a}.log")
+
+    def check_children(self) -> None:
+        """Report every child that died without being asked to."""
+        for c in self.children.values():
+            rc = c.returncode
+            if rc is None or c.reported:
+                continue
+            c.reported = True
+            if c.expected_exit and rc in (0, -signal.SIGTERM, -signal.SIGKILL):
+                continue
+            if c.role.startswith("agent"):
+                a = int(c.role.split()[1])
+                if self.views[a].state == "stopped" and rc == 0:
+                    continue
+            info = {"role": c.role, "pid": c.pid, "exit_code": rc, "t": self.now(),
+                    "stderr_tail": c.tail()}
+            self.failures.append(info)
+            log.error("%s (pid %d) exited with code %s at t = %.3f s; last lines:\n%s",
+                      c.role, c.pid, rc, info["t"], info["stderr_tail"])
+            if c.role == "injector" and not self.injector["lost"]:
+                self.injector["lost"] = True
+                self.injector["lost_at"] = self.now()
+
+    # ------------------------------------------------------------ phases
+    async def wait_live(self) -> None:
+        deadline = time.monotonic() + self.opts.live_timeout
+        while True:
+            missing = [a for a, v in self.views.items() if not (v.alive and v.state != "unknown")]
+            need_inj = bool(self.injections) and not self.injector["alive"]
+            if not missing and not need_inj:
+                return
+            self.check_children()
+            dead = [f for f in self.failures]
+            if dead or time.monotonic() > deadline or self.stop_event.is_set():
+                what = ", ".join(map(str, missing)) or "-"
+                tails = "\n".join(f"--- {f['role']} exit {f['exit_code']}:\n{f['stderr_tail']}"
+                                  for f in dead)
+                if self.stop_event.is_set():
+                    raise RuntimeFailure("interrupted while waiting for the agents")
+                raise RuntimeFailure(
+                    f"agents not live after {self.opts.live_timeout:g} s: {what}"
+                    + (" and the injector" if need_inj else "") + (f"\n{tails}" if tails else ""))
+            self.wake.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.wake.wait(), 0.1)
+
+    def send(self, cmd: str, target: int | None = None, **args: object) -> None:
+        assert self.tr is not None
+        key = self.keys.cmd_all() if target is None else self.keys.cmd(target)
+        self._cmd_seq = getattr(self, "_cmd_seq", 0) + 1
+        msg = wire.Command(seq=self._cmd_seq, t=self.now(), cmd=cmd, args=args)  # type: ignore[arg-type]
+        self.tr.put(key, wire.encode(msg))
+
+    async def start_clock(self) -> None:
+        # a little in the future so every real-time agent starts its schedule together
+        self.epoch = time.time() + (0.3 if self.sc.run.clock == "real-time" else 0.0)
+        self.t_start = time.monotonic()
+        self.publish_meta()
+        deadline = time.monotonic() + 10.0
+        while True:
+            self.send("start", epoch=self.epoch)
+            if all(v.state in ("running", "stopped") for v in self.views.values()):
+                return
+            if time.monotonic() > deadline:
+                slow = [a for a, v in self.views.items() if v.state not in ("running", "stopped")]
+                raise RuntimeFailure(f"agents {slow} did not start within 10 s")
+            self.wake.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.wake.wait(), 0.2)
+
+    def publish_meta(self) -> None:
+        assert self.tr is not None
+        live = [a for a, v in self.views.items() if v.alive]
+        meta = wire.Meta(seq=1, t=self.now(), run=self.run_id, scenario=self.scenario_text,
+                         start=self.epoch or time.time(),
+                         edges=[tuple(e) for e in self.sc.topology().edges_one_based()],
+                         live=live, info={"clock": self.sc.run.clock, "endpoint": self.endpoint})
+        self.tr.put(self.keys.meta("run"), wire.encode(meta))
+
+    def done(self) -> bool:
+        return all(v.state == "stopped" or v.rounds >= self.sc.n_rounds
+                   for v in self.views.values())
+
+    def current_error(self) -> tuple[int, float]:
+        """(round, max tracking error) at the newest round every running agent reported."""
+        ks = [max(v.rows) for v in self.views.values() if v.rows and v.state != "stopped"]
+        if not ks:
+            return 0, math.nan
+        k = min(ks)
+        rows = [v.rows[k] for v in self.views.values() if k in v.rows]
+        if not rows:
+            return k, math.nan
+        x = np.array([r["x"] for r in rows])
+        phi = np.array([r["phi"] for r in rows])
+        return k, float(np.abs(x - phi.mean(axis=0)).max())
+
+    async def monitor(self, update) -> None:
+        K = self.sc.n_rounds
+        limit = self.sc.run.duration + self.opts.horizon_slack
+        while not self.stop_event.is_set():
+            self.check_children()
+            agent_failures = [f for f in self.failures if f["role"].startswith("agent")]
+            if self.done():
+                return
+            if agent_failures and self.sc.run.clock == "lock-step" and not self.sc.events:
+                raise RuntimeFailure(f"{agent_failures[0]['role']} died (exit "
+                                     f"{agent_failures[0]['exit_code']}):\n"
+                                     f"{agent_failures[0]['stderr_tail']}")
+            if self.sc.run.clock == "real-time" and self.now() > limit:
+                raise RuntimeFailure(f"the run passed its horizon by {self.opts.horizon_slack:g} s")
+            k, err = self.current_error()
+            live = sum(v.alive for v in self.views.values())
+            update(min(k + 1, K), K, info=f"t={k * self.sc.run.dt:.2f}s live {live}/"
+                   f"{len(self.views)} err {err:.3g}")
+            if self.rec is not None:
+                self.rec.flush()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stop_event.wait(), 0.25)
+
+    # ------------------------------------------------------------ results
+    def record(self) -> Record:
+        """The networked trajectory assembled from telemetry, in the simulator's shape."""
+        sc = self.sc
+        n, p, h = sc.network.agents, sc.signals.dim, sc.run.dt
+        K = max([sc.n_rounds] + [0])
+        kind = sc.law.kind
+        X, Z, PHI, U, D = (np.full((K, n, p), np.nan) for _ in range(5))
+        EST = np.full((K, n, p), np.nan) if kind != "dat" else None
+        XH = np.full((K, n, p), np.nan) if kind == "aa-dat" else None
+        RUN = np.zeros((K, n), bool)
+        for a, v in self.views.items():
+            i = a - 1
+            for k, r in v.rows.items():
+                if not 0 <= k < K:
+                    continue
+                X[k, i], Z[k, i], PHI[k, i], U[k, i], D[k, i] = r["x"], r["z"], r["phi"], r["u"], r["d"]
+                RUN[k, i] = True
+                if EST is not None:
+                    EST[k, i] = r["dhat"] if kind == "ad-dat" else r["deltahat"]
+                if XH is not None:
+                    XH[k, i] = r["xhat"]
+        # membership: the scenario's schedule, intersected with who actually reported
+        trans = schedule(sc)
+        mem = Membership(np.ones(n, bool), np.ones(n, bool), np.zeros(n, int))
+        topo = sc.topology()
+        LIVE = np.zeros((K, n), bool)
+        comps: list[tuple[int, list[list[int]]]] = []
+        ti = 0
+        prev = None
+        for k in range(K):
+            while ti < len(trans) and trans[ti].k <= k:
+                mem = apply_transition(mem, trans[ti])
+                ti += 1
+            LIVE[k] = mem.live & RUN[k]
+            key = LIVE[k].tobytes()
+            if key != prev:
+                comps.append((k, topo.components(LIVE[k])))
+                prev = key
+        if not comps:
+            comps = [(0, topo.components())]
+        rounds = np.arange(K)
+        return Record(rounds, rounds * h, X, Z, PHI, U, D, EST, XH, LIVE, RUN, comps)
+
+    def telemetry_gaps(self) -> dict[str, int]:
+        gaps = {}
+        for a, v in self.views.items():
+            missing = 0
+            by_inc: dict[int, list[int]] = {}
+            for inc, s in v.tel_seq:
+                by_inc.setdefault(inc, []).append(s)
+            for seqs in by_inc.values():
+                seqs.sort()
+                missing += (seqs[-1] - seqs[0] + 1) - len(set(seqs))
+            gaps[str(a)] = missing
+        return gaps
+
+    def summary(self, rec: Record, wall: float) -> dict:
+        rounds_done = min((v.rounds for v in self.views.values()), default=0)
+        per_agent_msgs = {str(a): v.status.get("msgs", {}) for a, v in self.views.items()}
+        per_agent_drops = {str(a): v.status.get("drops", {}) for a, v in self.views.items()}
+        lateness = {str(a): v.status.get("lateness", {}) for a, v in self.views.items()}
+        s = summarize(self.sc, rec, mode="run", wall=wall,
+                      run_id=self.run_id, endpoint=self.endpoint, interrupted=self.interrupted,
+                      rounds_completed=rounds_done, messages=per_agent_msgs, drops=per_agent_drops,
+                      supervisor_drops=self.drops.as_dict(), lateness=lateness,
+                      telemetry_gaps=self.telemetry_gaps(), failures=self.failures,
+                      injector={k: v for k, v in self.injector.items()},
+                      liveliness_events=self.events_log,
+                      recorded_messages=self.rec.count if self.rec else 0)
+        s["rounds"] = rounds_done
+        s["rounds_per_second"] = rounds_done / wall if wall > 0 else None
+        return s
+
+    # ------------------------------------------------------------ the whole run
+    async def run(self) -> dict:
+        opts = self.opts
+        opts.out.mkdir(parents=True, exist_ok=True)
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self._interrupt)
+        from dat_mesh.console import progress_bar
+
+        wall = 0.0
+        try:
+            if opts.router is None:
+                self.router = open_router()
+                self.endpoint = self.router.endpoint
+            else:
+                self.endpoint = opts.router
+            self.tr = ZenohTransport.open(
+                agent_config(self.endpoint, opts.mode, self.sc.network.lease_ms,
+                             override=opts.zenoh_config), loop)
+            self.rec = Recorder(opts.out / "recording.mcap")
+            self.tr.declare_publisher(self.keys.cmd_all(), block=True)
+            self.tr.subscribe(self.keys.everything(), self.on_sample)
+            self.tr.watch_liveliness(self.keys.alive_all(), self.on_liveliness)
+            self.tr.declare_token(self.keys.alive_supervisor())
+            self.publish_meta()
+            if opts.spawn:
+                await self.spawn_all()
+            await self.wait_live()
+            await self.start_clock()
+            with progress_bar(f"run {self.sc.name}", self.sc.n_rounds, opts.progress) as upd:
+                await self.monitor(upd)
+            self.t_end = time.monotonic()
+        finally:
+            if self.t_start is not None:
+                wall = (self.t_end or time.monotonic()) - self.t_start
+            await self._shutdown()
+        rec = self.record()
+        summary = self.summary(rec, wall)
+        output.write_summary(opts.out / "summary.json", summary)
+        output.write_trajectory(opts.out / "trajectory.csv", rec, self.sc.offsets())
+        return summary
+
+    def _interrupt(self) -> None:
+        self.interrupted = True
+        self.stop_event.set()
+
+    async def _shutdown(self) -> None:
+        """Stop agents (command, then signals), close the recording, the session, the router."""
+        try:
+            if self.tr is not None and not self.tr.closed:
+                with contextlib.suppress(Exception):
+                    self.send("stop")
+            kids = list(self.children.values())
+            if kids:
+                deadline = time.monotonic() + 2.0
+                while any(c.returncode is None for c in kids) and time.monotonic() < deadline:
+                    await asyncio.sleep(0.05)
+                await stop_all(kids, grace=2.0)
+            # let the last telemetry in flight arrive before closing the recording
+            await asyncio.sleep(0.1)
+        finally:
+            if self.tr is not None:
+                self.tr.close()
+            if self.rec is not None:
+                self.rec.close()
+            if self.router is not None:
+                self.router.close()
+
+
+def run_networked(opts: RunOptions) -> dict:
+    text = opts.scenario_path.read_text()
+    sc = load_scenario(opts.scenario_path)
+    if opts.overrides:
+        sc = with_overrides(sc, **opts.overrides)
+    sup = Supervisor(sc, opts, text)
+    return asyncio.run(sup.run())

@@ -1,0 +1,1 @@
+"""The injector process: ``python -m injector`` or ``dat-mesh-injector``."""

@@ -1,0 +1,53 @@
+"""Entry point of the injector process."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import sys
+from collections.abc import Sequence
+
+from dat_mesh.errors import DatMeshError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dat-mesh-injector",
+                                description="inject disturbances / FDIA on control channels")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--run", required=True)
+    p.add_argument("--connect", required=True)
+    p.add_argument("--mode", choices=["peer", "client"], default="peer")
+    p.add_argument("--zenoh-config")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    p.add_argument("--period", type=float, help="real-time sample period [s]")
+    p.add_argument("--valid-for", type=float, help="real-time validity of a sample [s]")
+    p.add_argument("--log-level", default="WARNING")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
+                        format="injector %(levelname)s %(message)s")
+    try:
+        from dat_mesh.scenario import load_scenario, parse_set, with_overrides
+        from dat_mesh.transport import ZenohTransport
+        from dat_mesh.zconf import agent_config
+        from injector.injector import InjectorConfig, amain
+
+        sc = load_scenario(a.scenario)
+        if a.set:
+            sc = with_overrides(sc, **parse_set(a.set))
+        zcfg = agent_config(a.connect, a.mode, sc.network.lease_ms, override=a.zenoh_config)
+        cfg = InjectorConfig(run=a.run, scenario=sc, period=a.period, valid_for=a.valid_for)
+        return asyncio.run(amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop)))
+    except DatMeshError as e:
+        print(f"injector: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

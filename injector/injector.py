@@ -1,0 +1,186 @@
+"""Adds harmonic disturbances (eq. 7, 49) and FDIA signals (eq. 50, Assumption 3) to chosen
+agents' control channels ``ctrl/<i>``, as an adversary or the environment would.
+
+The signal values come from :mod:`dat_mesh.injection`, the same plan the reference simulator
+sums, so a lock-step drill stays equal to the simulator.
+
+- lock-step: the injector follows each target's estimates; when agent i publishes round k it
+  makes sure rounds k .. k + WINDOW - 1 are on their way (a re-sent estimate means the agent is
+  still waiting: the round's control value is sent again).
+- real-time: it streams timestamped samples at its own period; each is valid for
+  ``valid_for`` seconds, so a dead feed expires at the agent instead of holding its last value.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from dat_mesh import injection as inj
+from dat_mesh import wire
+from dat_mesh.errors import WireError
+from dat_mesh.keys import RunKeys
+from dat_mesh.scenario import Scenario
+from dat_mesh.transport import Transport
+
+log = logging.getLogger("dat_mesh.injector")
+
+WINDOW = 64  # lock-step rounds sent ahead of each target
+
+
+@dataclass
+class InjectorConfig:
+    run: str
+    scenario: Scenario
+    period: float | None = None  # real-time sample period [s]; default the scenario's h
+    valid_for: float | None = None  # real-time validity of a sample [s]; default 5 periods
+    only: list[int] | None = None  # 1-based agents to serve (default: every target in the plan)
+    duration: float | None = None  # stop after this long (ad hoc injection)
+
+
+class Injector:
+    def __init__(self, cfg: InjectorConfig, tr: Transport):
+        self.cfg = cfg
+        self.sc = cfg.scenario
+        self.tr = tr
+        self.keys = RunKeys(cfg.run)
+        self.plan = inj.resolve(self.sc)
+        self.p = self.sc.signals.dim
+        self.h = self.sc.run.dt
+        self.K = self.sc.n_rounds
+        targets = sorted({int(a) for r in self.plan for a in r.targets})
+        if cfg.only is not None:
+            targets = [a for a in targets if a + 1 in cfg.only] or [a - 1 for a in cfg.only]
+        self.targets = targets  # 0-based
+        self.sent_upto = {a: 0 for a in targets}  # lock-step: rounds [0, sent_upto) sent
+        self.last_est = {a: -1 for a in targets}
+        self.cache: dict[int, tuple[int, np.ndarray]] = {}  # agent -> (k0, values (W, p))
+        self.seq = 0
+        self.sent = 0
+        self.drops = wire.DropCounter("injector")
+        self.stop = asyncio.Event()
+        self.started = asyncio.Event()
+        self.epoch: float | None = None
+
+    def __repr__(self) -> str:
+        return f"<Injector targets={[a + 1 for a in self.targets]} sent={self.sent}>"
+
+    def values(self, a: int, k0: int, k1: int) -> np.ndarray:
+        """Control input of agent a (0-based) for rounds k0..k1-1: (k1 - k0, p)."""
+        return inj.for_agent(self.plan, a, np.arange(k0, k1) * self.h, self.p)
+
+    def send(self, a: int, k: int, t: float, d: np.ndarray, valid_for: float) -> None:
+        self.seq += 1
+        msg = wire.Control.model_construct(v=wire.VERSION, sender="injector", target=a + 1, k=k,
+                                           t=t, seq=self.seq, d=d.tolist(), valid_for=valid_for,
+                                           active=True)
+        self.tr.put(self.keys.ctrl(a + 1), wire.encode(msg))
+        self.sent += 1
+
+    def on_estimate(self, key: str, payload: bytes, kind: str) -> None:
+        if kind != "put":
+            return
+        try:
+            msg = wire.decode_estimate(payload, key_agent=self.keys.agent_of(key), dim=self.p)
+        except WireError as e:
+            self.drops.drop_error(e, key)
+            return
+        a = msg.sender - 1
+        if a not in self.sent_upto or self.sc.run.clock != "lock-step":
+            return
+        k = msg.k
+        if k <= self.last_est[a] and k < self.sent_upto[a]:
+            self.send(a, k, k * self.h, self.values(a, k, k + 1)[0], 1.0)  # the agent waits: resend
+        self.last_est[a] = max(self.last_est[a], k)
+        hi = min(self.K, k + WINDOW)
+        lo = max(self.sent_upto[a], k)
+        if hi > lo:
+            vals = self.values(a, lo, hi)
+            for j, kk in enumerate(range(lo, hi)):
+                self.send(a, kk, kk * self.h, vals[j], 1.0)
+            self.sent_upto[a] = hi
+
+    def on_command(self, key: str, payload: bytes, kind: str) -> None:
+        try:
+            msg = wire.decode_command(payload)
+        except WireError as e:
+            self.drops.drop_error(e, key)
+            return
+        if msg.cmd == "start":
+            ep = msg.args.get("epoch")
+            self.epoch = float(ep) if isinstance(ep, int | float) else time.time()
+            self.started.set()
+        elif msg.cmd == "stop":
+            self.stop.set()
+
+    def publish_status(self, state: str) -> None:
+        self.seq += 1
+        st = wire.Status.model_construct(
+            v=wire.VERSION, sender="injector", seq=self.seq, t=time.time(), inc=0, state=state,
+            rounds=0, drops=self.drops.as_dict(), msgs={"ctrl_out": self.sent}, lateness={},
+            detail=f"targets {[a + 1 for a in self.targets]}")
+        self.tr.put(self.keys.status_injector(), wire.encode(st))
+
+    async def stream(self) -> None:
+        """Real-time: one sample per target per period, on a drift-free schedule."""
+        await self.started.wait()
+        assert self.epoch is not None
+        period = self.cfg.period or self.h
+        valid = self.cfg.valid_for or 5 * period
+        n = 0
+        end = self.sc.run.duration if self.cfg.duration is None else time.time() - self.epoch + \
+            self.cfg.duration
+        while not self.stop.is_set():
+            t_due = n * period
+            delay = self.epoch + t_due - time.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            t = time.time() - self.epoch
+            if t > end:
+                return
+            tt = np.array([max(t, 0.0)])
+            for a in self.targets:
+                self.send(a, int(t / self.h), t, inj.for_agent(self.plan, a, tt, self.p)[0], valid)
+            n = max(n + 1, int(t / period) + 1)  # skip missed periods rather than burst
+
+    async def run(self) -> int:
+        tr, keys = self.tr, self.keys
+        for a in self.targets:
+            tr.declare_publisher(keys.ctrl(a + 1))
+            tr.subscribe(keys.est(a + 1), self.on_estimate)
+        tr.declare_publisher(keys.status_injector(), block=True)
+        tr.subscribe(keys.cmd_all(), self.on_command)
+        tr.declare_token(keys.alive_injector())
+        self.publish_status("running")
+        try:
+            if self.sc.run.clock == "real-time":
+                task = asyncio.ensure_future(self.stream())
+                await asyncio.wait([task, asyncio.ensure_future(self.stop.wait())],
+                                   return_when=asyncio.FIRST_COMPLETED)
+                task.cancel()
+            else:
+                while not self.stop.is_set():
+                    try:
+                        await asyncio.wait_for(self.stop.wait(), 1.0)
+                    except TimeoutError:
+                        self.publish_status("running")
+            return 0
+        finally:
+            self.publish_status("stopped")
+
+
+async def amain(cfg: InjectorConfig, make_transport) -> int:
+    loop = asyncio.get_running_loop()
+    tr = make_transport(loop)
+    injector = Injector(cfg, tr)
+    for s in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(s, injector.stop.set)
+    try:
+        return await injector.run()
+    finally:
+        tr.close()
