@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -55,7 +56,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                           start_round=a.start_round, epoch=a.epoch,
                           checkpoint_dir=Path(a.checkpoint_dir) if a.checkpoint_dir else None,
                           resume=a.resume)
-        return asyncio.run(amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop)))
+        coro = amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop))
+        prof_dir = os.environ.get("DAT_MESH_PROFILE")
+        if prof_dir:  # performance work: one cProfile dump per agent process
+            import cProfile
+
+            prof = cProfile.Profile()
+            try:
+                return prof.runcall(asyncio.run, coro)
+            finally:
+                prof.dump_stats(os.path.join(prof_dir, f"agent-{a.id}.prof"))
+        return asyncio.run(coro)
     except DatMeshError as e:
         print(f"agent {a.id}: error: {e}", file=sys.stderr)
         return 2

@@ -213,17 +213,21 @@ class Agent:
         except WireError as e:
             self.drops.drop_error(e, key)
             return
-        reason = self.guard.check("ctrl", msg.k, msg.seq)
-        if reason is not None:
-            self.drops.drop(reason, f"control round {msg.k}", key)
-            return
-        self.msgs["ctrl_in"] += 1
         d = np.asarray(msg.d, float) if msg.active else np.zeros(self.p)
         if self.sc.run.clock == "lock-step":
-            if msg.k >= self.k:
-                self.ctrl[msg.k] = d
+            # control values arrive a window ahead, and a stalled round's value is re-sent:
+            # what counts is whether this round is still to come, not the order of arrival
+            if msg.k < self.k:
+                self.drops.drop("stale", f"control round {msg.k}", key)
+                return
+            self.ctrl[msg.k] = d
         else:
+            reason = self.guard.check("ctrl", msg.k, msg.seq)
+            if reason is not None:
+                self.drops.drop(reason, f"control round {msg.k}", key)
+                return
             self.ctrl_latest = (time.monotonic(), msg.valid_for, d)
+        self.msgs["ctrl_in"] += 1
         self.wake.set()
 
     def on_command(self, key: str, payload: bytes, kind: str) -> None:

@@ -89,7 +89,10 @@ def network_table(summary: dict) -> Table:
         t.add_row(a, str(m.get("est_out", "-")), str(m.get("est_in", "-")), str(m.get("resent", "-")),
                   ", ".join(f"{k}={v}" for k, v in d.items()) or "0", str(gaps.get(a, "-")))
     rps = summary.get("rounds_per_second")
-    t.caption = (f"{summary.get('rounds')} rounds in {fmt(summary.get('wall_seconds'), 3)} s = "
+    ref = summary.get("simulator") or {}
+    sim = (f"simulator: tail {fmt(ref.get('tail_max_error'))}, verdict {ref.get('verdict')}, "
+           f"max |x - x_sim| {fmt(ref.get('max_abs_diff_x'))}\n") if ref else ""
+    t.caption = sim + (f"{summary.get('rounds')} rounds in {fmt(summary.get('wall_seconds'), 3)} s = "
                  f"{fmt(rps, 4)} rounds/s; recorded {summary.get('recorded_messages')} messages"
                  + ("; INTERRUPTED" if summary.get("interrupted") else ""))
     return t

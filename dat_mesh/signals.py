@@ -12,7 +12,7 @@ coefficients (ascending powers) of shape (N, p, D+1).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg as sla
@@ -178,14 +178,20 @@ class Exosystem:
 
     A: np.ndarray  # (s, s)
     C: np.ndarray  # (1, s)
+    _modes: tuple | None = field(default=None, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        lam, V = np.linalg.eig(self.A)
+        modes = (lam, (self.C @ V)[0], np.linalg.inv(V)) if np.linalg.cond(V) < 1e8 else None
+        object.__setattr__(self, "_modes", modes)
 
     def value(self, tau: np.ndarray, xi0: np.ndarray) -> np.ndarray:
         """d at local times tau (T,) for initial states xi0 (..., s): shape (T, ...)."""
         tau = np.asarray(tau, float)
-        lam, V = np.linalg.eig(self.A)
-        if np.linalg.cond(V) < 1e8:
+        if self._modes is not None:
             # d = Re sum_k c_k e^{lambda_k t} = sum_k (Re c_k Re e - Im c_k Im e), in real arithmetic
-            coef = (self.C @ V)[0] * (xi0 @ np.linalg.inv(V).T)  # (..., s)
+            lam, cv, Vinv = self._modes
+            coef = cv * (xi0 @ Vinv.T)  # (..., s)
             ex = np.exp(np.multiply.outer(tau, lam))  # (T, s)
             er = ex.real.reshape((tau.shape[0],) + (1,) * (xi0.ndim - 1) + (lam.shape[0],))
             ei = ex.imag.reshape(er.shape)

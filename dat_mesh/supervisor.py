@@ -190,10 +190,11 @@ class Supervisor:
             c.reported = True
             if c.expected_exit and rc in (0, -signal.SIGTERM, -signal.SIGKILL):
                 continue
-            if c.role.startswith("agent"):
+            if c.role.startswith("agent") and rc == 0:
                 a = int(c.role.split()[1])
-                if self.views[a].state == "stopped" and rc == 0:
-                    continue
+                v = self.views[a]
+                if v.state == "stopped" or v.rounds >= self.sc.n_rounds:
+                    continue  # a scheduled leave, or done with the horizon
             info = {"role": c.role, "pid": c.pid, "exit_code": rc, "t": self.now(),
                     "stderr_tail": c.tail()}
             self.failures.append(info)
@@ -411,6 +412,7 @@ class Supervisor:
             await self._shutdown()
         rec = self.record()
         summary = self.summary(rec, wall)
+        summary["simulator"] = reference_comparison(self.sc, rec)
         output.write_summary(opts.out / "summary.json", summary)
         output.write_trajectory(opts.out / "trajectory.csv", rec, self.sc.offsets())
         return summary
@@ -440,6 +442,29 @@ class Supervisor:
                 self.rec.close()
             if self.router is not None:
                 self.router.close()
+
+
+def reference_comparison(sc: Scenario, rec: Record) -> dict:
+    """The oracle next to the networked run: the simulator's verdict for the same scenario and,
+    over the rounds both have, the largest |x_net - x_sim| (round-off in lock-step)."""
+    from dat_mesh import metrics
+    from dat_mesh.simulator import simulate
+
+    ref = simulate(sc)
+    v = metrics.judge(sc, ref.t, ref.error(), ref.live, ref.components)
+    both = rec.running & ref.running[: rec.running.shape[0]]
+    k = min(ref.x.shape[0], rec.x.shape[0])
+    diff = np.abs(rec.x[:k] - ref.x[:k]).max(axis=-1)[both[:k]]
+    out = {"tail_max_error": v["tail_max_error"], "verdict": v["verdict"],
+           "settling_time": v["settling_time"],
+           "max_abs_diff_x": float(diff.max()) if diff.size else None,
+           "compared_rows": int(diff.size)}
+    for name in ("z", "est"):
+        a, b = getattr(rec, name), getattr(ref, name)
+        if a is not None and b is not None:
+            dd = np.abs(a[:k] - b[:k]).max(axis=-1)[both[:k]]
+            out[f"max_abs_diff_{name}"] = float(dd.max()) if dd.size else None
+    return out
 
 
 def run_networked(opts: RunOptions) -> dict:

@@ -97,8 +97,11 @@ class Injector:
         if k <= self.last_est[a] and k < self.sent_upto[a]:
             self.send(a, k, k * self.h, self.values(a, k, k + 1)[0], 1.0)  # the agent waits: resend
         self.last_est[a] = max(self.last_est[a], k)
-        hi = min(self.K, k + WINDOW)
         lo = max(self.sent_upto[a], k)
+        if lo - k < WINDOW // 2:  # refill half a window at a time: one evaluation per batch
+            hi = min(self.K, k + WINDOW)
+        else:
+            hi = lo
         if hi > lo:
             vals = self.values(a, lo, hi)
             for j, kk in enumerate(range(lo, hi)):

@@ -1,0 +1,80 @@
+"""Helpers of the networked tests: run the real CLI as a subprocess and account for every PID."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+
+from tests.conftest import ROOT, SCENARIOS
+
+
+def cli_argv(*args: str) -> list[str]:
+    return [sys.executable, "-m", "dat_mesh.cli", *args]
+
+
+class ProcessWatch:
+    """Remembers every descendant PID seen; at the end none may be alive (they are killed)."""
+
+    def __init__(self) -> None:
+        self.seen: dict[int, str] = {}
+        self.me = psutil.Process()
+
+    def scan(self) -> None:
+        for p in self.me.children(recursive=True):
+            try:
+                self.seen.setdefault(p.pid, " ".join(p.cmdline()[:6]))
+            except psutil.Error:
+                pass
+
+    def leftovers(self) -> list[str]:
+        self.scan()
+        alive = []
+        for pid, cmd in self.seen.items():
+            try:
+                p = psutil.Process(pid)
+                if p.status() != psutil.STATUS_ZOMBIE:
+                    alive.append(f"{pid} {cmd}")
+            except psutil.NoSuchProcess:
+                pass
+        return alive
+
+    def kill_leftovers(self) -> None:
+        for pid in self.seen:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+
+
+def run_cli(*args: str, timeout: float = 240, watch: ProcessWatch | None = None,
+            env: dict | None = None) -> subprocess.CompletedProcess:
+    proc = subprocess.Popen(cli_argv(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=ROOT, env={**os.environ, **(env or {})})
+    try:
+        deadline = time.monotonic() + timeout
+        while proc.poll() is None and time.monotonic() < deadline:
+            if watch is not None:
+                watch.scan()
+            time.sleep(0.2)
+        if proc.poll() is None:
+            proc.kill()
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def scenario_path(name: str) -> str:
+    return str(SCENARIOS / f"{name}.toml")

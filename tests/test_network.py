@@ -1,0 +1,173 @@
+"""Networked runs: real processes on a real Zenoh router on loopback, against the simulator."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import threading
+import time
+
+import numpy as np
+import psutil
+import pytest
+
+from dat_mesh.output import read_trajectory
+from dat_mesh.recorder import iter_messages
+from dat_mesh.runs import simulate_to_dir
+from tests.conftest import ROOT, scenario
+from tests.netutil import ProcessWatch, cli_argv, run_cli, scenario_path, summary
+
+pytestmark = [pytest.mark.network, pytest.mark.timeout(300)]
+
+
+@pytest.fixture
+def watch():
+    w = ProcessWatch()
+    yield w
+    left = w.leftovers()
+    w.kill_leftovers()
+    assert not left, f"processes left behind: {left}"
+
+
+def assert_equal_to_simulator(out, name, duration, tmp_path, cols=("x_0", "z_0")):
+    sc = scenario(name, **{"run.duration": duration})
+    simulate_to_dir(sc, tmp_path / "sim")
+    net = read_trajectory(out / "trajectory.csv")
+    sim = read_trajectory(tmp_path / "sim" / "trajectory.csv")
+    assert net["round"].size == sim["round"].size == sc.n_rounds * sc.network.agents
+    np.testing.assert_array_equal(net["round"], sim["round"])
+    np.testing.assert_array_equal(net["agent"], sim["agent"])
+    for c in cols:
+        assert np.isfinite(net[c]).all(), c
+        err = np.abs(net[c] - sim[c]).max()
+        assert err <= 1e-9, f"{c}: max |net - sim| = {err:g}"
+
+
+@pytest.mark.parametrize("name, cols", [
+    ("fig4_ad_dat", ("x_0", "z_0", "dhat_0", "u_0", "d_0")),
+    ("fig8_aa_dat", ("x_0", "z_0", "deltahat_0", "xhat_0", "u_0", "d_0")),
+])
+def test_lockstep_equals_simulator(tmp_path, watch, name, cols):
+    out = tmp_path / "net"
+    r = run_cli("run", scenario_path(name), "--duration", "1.5", "--out", str(out), "--quiet",
+                watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert s["mode"] == "run" and s["clock"] == "lock-step" and not s["interrupted"]
+    assert s["rounds"] == 1500 and s["rounds_per_second"] > 0
+    assert s["simulator"]["max_abs_diff_x"] <= 1e-9
+    assert all(g == 0 for g in s["telemetry_gaps"].values())
+    assert_equal_to_simulator(out, name, 1.5, tmp_path, cols)
+    # the injector ran as its own process and every agent counted its messages
+    assert any(c.startswith("python") or "injector" in c for c in watch.seen.values())
+    assert all(m["est_out"] >= 1500 for m in s["messages"].values())
+    # every message went to the recording, readable with the mcap library
+    topics = {t for t, _, _ in iter_messages(out / "recording.mcap")}
+    assert {f"dat/{s['run_id']}/est/{a}" for a in range(1, 7)} <= topics
+    assert {f"dat/{s['run_id']}/ctrl/{a}" for a in range(1, 7)} <= topics
+
+
+def test_realtime_six_agents_converge(tmp_path, watch):
+    out = tmp_path / "rt"
+    r = run_cli("run", scenario_path("rt_dat_six"), "--out", str(out), "--quiet", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert s["clock"] == "real-time"
+    print(f"\nreal-time tail error {s['tail_max_error']:.4f} (simulator at the same h: "
+          f"{s['simulator']['tail_max_error']:.4f}); lateness agent 1: {s['lateness']['1']}")
+    assert s["converged"], s["tail_max_error"]
+    assert s["simulator"]["tail_max_error"] < 0.2
+    for a, lat in s["lateness"].items():
+        assert lat["ticks"] > 0 and "p99" in lat, a
+
+
+def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path, watch):
+    out = tmp_path / "term"
+    proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--out", str(out),
+                                     "--quiet"), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        me = psutil.Process(proc.pid)
+        deadline = time.monotonic() + 60
+        kids: list[psutil.Process] = []
+        # wait until the run is under way: all agents spawned and the recording growing
+        while time.monotonic() < deadline:
+            kids = me.children(recursive=True)
+            watch.scan()
+            rec = out / "recording.mcap"
+            if len(kids) >= 7 and rec.exists() and rec.stat().st_size > 200_000:
+                break
+            time.sleep(0.2)
+        assert len(kids) >= 7, "the run did not get going"
+        pids = [k.pid for k in kids]
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        gone, alive = psutil.wait_procs(kids, timeout=5)
+        assert not alive, f"children alive 5 s after SIGTERM: {[p.pid for p in alive]}"
+        proc.wait(timeout=60)
+        print(f"\nall {len(pids)} children gone {time.monotonic() - t0:.2f} s after SIGTERM")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+    assert proc.returncode == 130
+    s = summary(out)
+    assert s["interrupted"] is True
+    assert 0 < s["rounds"] < 30000
+    n = sum(1 for _ in iter_messages(out / "recording.mcap"))
+    assert n > 1000
+
+
+def test_malformed_estimates_are_dropped_and_counted(tmp_path, watch):
+    from dat_mesh.transport import open_router
+    from dat_mesh.zconf import agent_config
+
+    import zenoh
+
+    router = open_router()
+    run_id = "malformed"
+    stop = threading.Event()
+    sent = [0]
+
+    def attacker() -> None:
+        s = zenoh.open(agent_config(router.endpoint, "client"))
+        try:
+            junk = [b"\xc1garbage", b"\x81\xa1v\x02", b""]
+            while not stop.is_set():
+                for j in junk:
+                    s.put(f"dat/{run_id}/est/3", j)
+                    sent[0] += 1
+                time.sleep(0.005)
+        finally:
+            s.close()
+
+    th = threading.Thread(target=attacker, daemon=True)
+    th.start()
+    out = tmp_path / "mal"
+    try:
+        r = run_cli("run", scenario_path("fig4_ad_dat"), "--duration", "1.0", "--out", str(out),
+                    "--quiet", "--router", router.endpoint, "--run-id", run_id, watch=watch)
+    finally:
+        stop.set()
+        th.join(10)
+        router.close()
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert sent[0] > 50
+    # agent 3's neighbours (1 and 4) dropped what they could not decode, by reason
+    for a in ("1", "4"):
+        d = s["drops"][a]
+        assert d.get("undecodable", 0) + d.get("schema", 0) + d.get("version", 0) > 0, d
+    assert s["simulator"]["max_abs_diff_x"] <= 1e-9  # and nothing of it was applied
+    assert_equal_to_simulator(out, "fig4_ad_dat", 1.0, tmp_path)
+
+
+def test_bad_scenario_spawns_nothing(tmp_path, watch):
+    bad = tmp_path / "bad.toml"
+    bad.write_text((ROOT / "scenarios" / "fig4_ad_dat.toml").read_text()
+                   .replace('kind = "ad-dat"', 'kind = "pid"'))
+    r = run_cli("run", str(bad), "--out", str(tmp_path / "o"), watch=watch)
+    assert r.returncode == 2 and "law.kind" in r.stderr and "Traceback" not in r.stderr
+    assert not watch.seen or all("dat_mesh.cli" in c for c in watch.seen.values())
+    assert os.path.exists(tmp_path / "o") is False
