@@ -116,6 +116,38 @@ def cmd_router(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_drill(a: argparse.Namespace) -> int:
+    from dat_mesh.drill import attack_drill, print_drill
+
+    out = Path(a.out) if a.out else _default_out(f"drill-{Path(a.scenario).stem}")
+    res = attack_drill(Path(a.scenario), out, networked=not a.sim, overrides=_overrides(a),
+                       progress=not a.quiet, mode=a.mode)
+    (out / "drill.json").write_text(json.dumps(res, indent=2) + "\n")
+    if a.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print_drill(res)
+        print(f"wrote {out}/drill.json")
+    return 0 if res["robust_tracks_where_baseline_fails"] or not a.check else 1
+
+
+def cmd_inject(a: argparse.Namespace) -> int:
+    from dat_mesh.adhoc import inject_adhoc
+
+    n = inject_adhoc(scenario=Path(a.scenario), run_id=a.run_id, router=a.router,
+                     agents=[int(x) for x in a.agents.split(",")], kind=a.kind,
+                     params=_overrides_params(a.param), duration=a.duration, period=a.period,
+                     mode=a.mode)
+    print(f"sent {n} control samples")
+    return 0
+
+
+def _overrides_params(items: list[str] | None) -> dict:
+    from dat_mesh.scenario import parse_set
+
+    return parse_set(items)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dat-mesh", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -147,6 +179,35 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true")
     r.add_argument("--check", action="store_true", help="exit 1 if the verdict is not pass")
     r.set_defaults(func=cmd_run)
+
+    d = sub.add_parser("drill", help="drills: `drill attack` = baseline DAT vs the robust law")
+    dsub = d.add_subparsers(dest="drill", required=True)
+    da = dsub.add_parser("attack", help="run a scenario with DAT and with its robust law")
+    da.add_argument("scenario")
+    da.add_argument("--out")
+    da.add_argument("--sim", action="store_true", help="in-process simulator instead of processes")
+    da.add_argument("--duration", type=float)
+    da.add_argument("--set", action="append", metavar="KEY=VALUE")
+    da.add_argument("--mode", choices=["peer", "client"], default="peer")
+    da.add_argument("--json", action="store_true")
+    da.add_argument("--quiet", action="store_true")
+    da.add_argument("--check", action="store_true",
+                    help="exit 1 unless the robust law tracks where the baseline fails")
+    da.set_defaults(func=cmd_drill)
+
+    ij = sub.add_parser("inject", help="inject into named agents of a live real-time run")
+    ij.add_argument("scenario", help="the run's scenario (for the dimension)")
+    ij.add_argument("--run-id", required=True)
+    ij.add_argument("--router", required=True, help="the run's router endpoint")
+    ij.add_argument("--agents", required=True, help="comma-separated agent ids, e.g. 2,5")
+    ij.add_argument("--kind", default="bias",
+                    choices=["harmonic", "eq50", "bias", "step", "ramp", "decaying"])
+    ij.add_argument("--param", action="append", metavar="NAME=VALUE",
+                    help="signal parameter, e.g. value=1.5 or a=2 (JSON values)")
+    ij.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
+    ij.add_argument("--period", type=float, default=0.005, help="sample period [s]")
+    ij.add_argument("--mode", choices=["peer", "client"], default="peer")
+    ij.set_defaults(func=cmd_inject)
 
     ro = sub.add_parser("router", help="run a zenoh router (for processes started by hand)")
     ro.add_argument("--port", type=int, default=7447)
