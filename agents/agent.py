@@ -124,6 +124,9 @@ class Agent:
         self.ctrl: dict[int, np.ndarray] = {}  # lock-step: round -> d
         self.ctrl_latest: tuple[float, float, np.ndarray] | None = None  # (arrived, valid, d)
         self.alive: set[int] = set()  # 0-based agents whose token is up
+        self.dead: set[int] = set()  # lock-step: due neighbours whose token vanished
+        self.partitioned = False  # links cut (a partition drill): no estimates in or out
+        self.token = None
         self.injector_alive = False
         self.wake = asyncio.Event()
         self.started = asyncio.Event()
@@ -136,6 +139,8 @@ class Agent:
         self.mem = Membership(np.ones(sc.network.agents, bool), np.ones(sc.network.agents, bool),
                               np.zeros(sc.network.agents, int))
         self.ti = 0
+        self.leave_requested = False
+        self.last_checkpoint = 0.0
         self._advance_schedule(self.k, initial=True)
 
     def __repr__(self) -> str:
@@ -157,8 +162,14 @@ class Agent:
         return laws.initial_state(self.params, z0)
 
     def _advance_schedule(self, k: int, initial: bool = False) -> list[str]:
-        """Apply the scenario's membership events up to round k; return this agent's own."""
-        mine = []
+        """Apply the scenario's membership events up to round k; return this agent's own.
+
+        Lock-step only: in real-time the supervisor enacts the events (signals, commands) and
+        liveliness tells who is there.
+        """
+        mine: list[str] = []
+        if self.sc.run.clock != "lock-step":
+            return mine
         while self.ti < len(self.schedule) and self.schedule[self.ti].k <= k:
             tr = self.schedule[self.ti]
             self.ti += 1
@@ -172,15 +183,27 @@ class Agent:
         return mine
 
     def live_nbrs(self) -> list[int]:
-        """Neighbours counted this round: scheduled live, linked, and (once seen) alive."""
+        """Neighbours that count this round.
+
+        lock-step: those the schedule says are live, less those that died unexpectedly (their
+        token vanished while they were due) — unless their estimate for this round is already
+        in hand. A due neighbour not yet seen (a rejoin starting up) is waited for.
+        real-time: those whose token is up (the supervisor enacts the events physically).
+        """
+        if self.partitioned:
+            return []
+        if self.sc.run.clock == "real-time":
+            return [j for j in self.all_nbrs if j in self.alive]
         live = self.mem.live
         if not live[self.i]:
             return []
-        return [j for j in self.all_nbrs if live[j] and j in self.alive]
+        k = self.k
+        return [j for j in self.all_nbrs
+                if live[j] and (j not in self.dead or k in self.est[j])]
 
     # ---------------------------------------------------------------- messages
     def on_estimate(self, key: str, payload: bytes, kind: str) -> None:
-        if kind != "put":
+        if kind != "put" or self.partitioned:
             return
         try:
             j1 = self.keys.agent_of(key)
@@ -246,6 +269,17 @@ class Agent:
         elif msg.cmd == "stop":
             self.stop_requested.set()
             self.started.set()
+        elif msg.cmd == "leave":
+            self.leave_requested = True
+        elif msg.cmd == "partition" and not self.partitioned:
+            self.partitioned = True  # cut the links: token withdrawn, estimates neither way
+            if self.token is not None:
+                self.token.close()
+                self.token = None
+            self.latest.clear()
+        elif msg.cmd == "heal" and self.partitioned:
+            self.partitioned = False
+            self.token = self.tr.declare_token(self.keys.alive_agent(self.cfg.agent))
         self.wake.set()
 
     def on_liveliness(self, key: str, alive: bool) -> None:
@@ -256,16 +290,22 @@ class Agent:
             j = parts.agent - 1
             if alive:
                 self.alive.add(j)
+                self.dead.discard(j)
             else:
                 self.alive.discard(j)
                 self.guard.forget(("est", j))
                 self.latest.pop(j, None)
+                if j in self.est and self.mem.live[j]:
+                    self.dead.add(j)  # gone while due: an unexpected death
+                    self.detail = f"neighbour {j + 1} lost at round {self.k}"
         elif key == self.keys.alive_injector():
             self.injector_alive = alive
         self.wake.set()
 
     # ---------------------------------------------------------------- publishing
     def publish_estimate(self, k: int, x: np.ndarray) -> None:
+        if self.partitioned:
+            return
         self.seq += 1
         self.tr.put(self.keys.est(self.cfg.agent),
                     wire.encode_estimate(self.cfg.agent, k, k * self.h, self.seq, x.tolist(),
@@ -367,7 +407,17 @@ class Agent:
         assert self.cfg.epoch is not None
         epoch, h = self.cfg.epoch, self.h
         age = self.sc.run.age_limit
+        if self.cfg.start_round is not None and self.cfg.start_round < 0:
+            # a rejoin in real-time begins at the tick that is due now, not where it left off
+            self.k = max(0, int(math.floor((time.time() - epoch) / h)) + 1)
         while self.k < self.K and not self.stop_requested.is_set():
+            if self.leave_requested:
+                await self._scheduled_exit(self.k, ["leave"])
+                return
+            if self.cfg.checkpoint_dir is not None and time.monotonic() - self.last_checkpoint > 0.5:
+                # so a crash or a freeze can rejoin "with its last state"
+                save_checkpoint(self.cfg.checkpoint_dir, self.cfg.agent, self.state, self.k)
+                self.last_checkpoint = time.monotonic()
             now = time.time()
             due = min(self.K - 1, int(math.floor((now - epoch) / h)))
             if due < self.k:
@@ -401,9 +451,28 @@ class Agent:
             await asyncio.sleep(max(0.0, epoch + self.k * h - time.time()))
 
     async def _scheduled_exit(self, k: int, kinds: list[str]) -> None:
-        """Leave at the scheduled round: checkpoint, say so, and exit (or wait to be killed)."""
+        """Leave at the scheduled round: checkpoint, say so, and exit (or wait to be killed).
+
+        In lock-step the agent first waits until every live neighbour has published round k:
+        then none of them still needs this agent's round k-1 estimate, and the leave takes
+        effect exactly at round k for everyone, as in the simulator.
+        """
         if self.cfg.checkpoint_dir is not None:
             save_checkpoint(self.cfg.checkpoint_dir, self.cfg.agent, self.state, k)
+        if self.sc.run.clock == "lock-step":
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline and not self.stop_requested.is_set():
+                waiting = [j for j in self.all_nbrs if self.mem.running[j] and j not in self.dead
+                           and self.guard.newest(("est", j)) is not None
+                           and self.guard.newest(("est", j))[1] < k]
+                if not waiting:
+                    break
+                self.wake.clear()
+                try:
+                    await asyncio.wait_for(self.wake.wait(), RESEND_AFTER)
+                except TimeoutError:
+                    if self.last_pub is not None:
+                        self.publish_estimate(*self.last_pub)
         self.flush_telemetry()
         self.detail = f"{kinds[0]} at round {k}"
         self.status = AgentStatus.STOPPED
@@ -424,7 +493,7 @@ class Agent:
         tr.subscribe(keys.cmd(a), self.on_command)
         tr.subscribe(keys.cmd_all(), self.on_command)
         tr.watch_liveliness(keys.alive_all(), self.on_liveliness)
-        tr.declare_token(keys.alive_agent(a))
+        self.token = tr.declare_token(keys.alive_agent(a))
         self.status = AgentStatus.READY
         self.publish_status()
         try:

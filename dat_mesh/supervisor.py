@@ -87,6 +87,11 @@ class Supervisor:
         self.wake = asyncio.Event()
         self.injector = {"alive": False, "status": {}, "lost": False, "lost_at": None}
         self.events_log: list[dict] = []
+        self.enacted: list[dict] = []  # membership events as the supervisor carried them out
+        self.retired: list[Child] = []  # earlier incarnations' processes
+        self.restarts: dict[int, int] = {}
+        self.frozen: set[int] = set()
+        self.pending_events = bool(sc.events)
         self.failures: list[dict] = []
         self.injections = resolve_injections(sc)
         self.router = None
@@ -171,6 +176,17 @@ class Supervisor:
         argv = [sys.executable, "-m", "injector", "--scenario", str(self.opts.scenario_path),
                 "--run", self.run_id, "--connect", self.endpoint, "--mode", self.opts.mode]
         return argv + self._common_args()
+
+    async def spawn_agent(self, a: int, extra: list[str] | None = None) -> Child:
+        logs = self.opts.out / "logs"
+        inc = self.views[a].incarnation if extra else 0
+        name = f"agent-{a}.log" if not extra else f"agent-{a}.{inc}.log"
+        c = await spawn(f"agent {a}", self._agent_argv(a, extra), logs / name)
+        old = self.children.get(f"agent {a}")
+        if old is not None:
+            self.retired.append(old)
+        self.children[f"agent {a}"] = c
+        return c
 
     async def spawn_all(self) -> None:
         logs = self.opts.out / "logs"
@@ -260,9 +276,123 @@ class Supervisor:
                          live=live, info={"clock": self.sc.run.clock, "endpoint": self.endpoint})
         self.tr.put(self.keys.meta("run"), wire.encode(meta))
 
+    # ------------------------------------------------------------ membership drills
+    async def enact_events(self) -> None:
+        """Carry out the scenario's events: at their round (lock-step) or time (real-time).
+
+        lock-step: agents apply the schedule themselves; a leaving agent exits on its own, a
+        crashing or freezing one pauses at its round and is then SIGKILLed / SIGSTOPped here,
+        and a rejoin starts a new incarnation at the rejoin round (with its checkpoint when
+        the state is preserved). real-time: leave = a command, crash = SIGKILL, freeze =
+        SIGSTOP, partition / heal = commands, rejoin = a new incarnation at the current tick.
+        """
+        h = self.sc.run.dt
+        for tr in schedule(self.sc):
+            if self.stop_event.is_set():
+                return
+            t_ev = tr.k * h
+            if self.sc.run.clock == "real-time":
+                assert self.epoch is not None
+                delay = self.epoch + t_ev - time.time()
+                if delay > 0:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self.stop_event.wait(), delay)
+                    if self.stop_event.is_set():
+                        return
+            agents = [int(a) + 1 for a in tr.agents]
+            await asyncio.gather(*(self._enact(tr.kind, a, tr.k, tr.state) for a in agents))
+            self.enacted.append({"t": t_ev, "round": tr.k, "kind": tr.kind, "agents": agents,
+                                 "state": tr.state, "t_enacted": self.now()})
+            log.info("%s of %s at t = %.3f s (enacted at %.3f s)", tr.kind, agents, t_ev,
+                     self.now())
+
+    async def _wait_paused(self, a: int, k: int, timeout: float = 120.0) -> None:
+        """lock-step: until agent a reports it stopped at its scheduled round k."""
+        v = self.views[a]
+        deadline = time.monotonic() + timeout
+        while not (v.state == "stopped" and f"round {k}" in v.status.get("detail", "")):
+            if self.stop_event.is_set() or time.monotonic() > deadline:
+                return
+            self.wake.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.wake.wait(), 0.1)
+
+    async def _enact(self, kind: str, a: int, k: int, state: str) -> None:
+        child = self.children.get(f"agent {a}")
+        lock = self.sc.run.clock == "lock-step"
+        if kind in ("leave", "crash", "freeze") and child is not None:
+            child.expected_exit = True
+            if lock:
+                await self._wait_paused(a, k)
+            if kind == "leave" and not lock:
+                self.send("leave", a)
+            elif kind == "crash":
+                child.signal(signal.SIGKILL)
+            elif kind == "freeze":
+                child.signal(signal.SIGSTOP)
+                self.frozen.add(a)
+        elif kind == "rejoin":
+            if child is not None and child.returncode is None:
+                # a frozen (or paused) predecessor gives way to the new incarnation
+                child.expected_exit = True
+                child.signal(signal.SIGKILL)
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(child.proc.wait(), 5.0)
+            self.frozen.discard(a)
+            await self._wait_token_gone(a)
+            v = self.views[a]
+            v.incarnation += 1
+            v.state = "unknown"
+            extra = ["--incarnation", str(v.incarnation),
+                     "--start-round", str(k if lock else -1)]
+            if self.epoch is not None:
+                extra += ["--epoch", repr(self.epoch)]
+            if state == "preserved":
+                extra.append("--resume")
+            if self.opts.spawn:
+                await self.spawn_agent(a, extra)
+        elif kind in ("partition", "heal") and not lock:
+            self.send(kind, a)
+
+    async def _wait_token_gone(self, a: int, timeout: float = 3.0) -> None:
+        deadline = time.monotonic() + timeout
+        while self.views[a].alive and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)
+
+    def detection_latencies(self) -> list[dict]:
+        """Per leave/crash/freeze: event time to the first round each live neighbour ran
+        without the agent (from telemetry ``nbrs``), and to its token's disappearance."""
+        out = []
+        topo = self.sc.topology()
+        for ev in self.enacted:
+            if ev["kind"] not in ("leave", "crash", "freeze", "partition"):
+                continue
+            for a in ev["agents"]:
+                item = {"agent": a, "kind": ev["kind"], "t": ev["t"], "neighbours": {}}
+                for b in (j + 1 for j in topo.neighbours(a - 1)):
+                    rows = self.views[b].rows
+                    ks = sorted(k for k in rows if rows[k]["t"] >= ev["t"] - 1e-9)
+                    hit = next((k for k in ks if a not in rows[k]["nbrs"]), None)
+                    if hit is not None:
+                        item["neighbours"][str(b)] = rows[hit]["t"] - ev["t"]
+                gone = [e["t"] for e in self.events_log
+                        if e["agent"] == a and e["event"] == "gone" and e["t"] >= ev["t"] - 0.5]
+                item["liveliness_s"] = (gone[0] - ev["t"]) if gone else None
+                lat = list(item["neighbours"].values())
+                item["max_neighbour_s"] = max(lat) if lat else None
+                out.append(item)
+        return out
+
     def done(self) -> bool:
-        return all(v.state == "stopped" or v.rounds >= self.sc.n_rounds
-                   for v in self.views.values())
+        if self.pending_events:
+            return False
+        def finished(a: int, v: AgentView) -> bool:
+            if v.state == "stopped" or v.rounds >= self.sc.n_rounds:
+                return True
+            c = self.children.get(f"agent {a}")
+            return c is not None and c.returncode is not None  # killed by a drill, or died
+
+        return all(finished(a, v) for a, v in self.views.items())
 
     def current_error(self) -> tuple[int, float]:
         """(round, max tracking error) at the newest round every running agent reported."""
@@ -368,7 +498,10 @@ class Supervisor:
                       supervisor_drops=self.drops.as_dict(), lateness=lateness,
                       telemetry_gaps=self.telemetry_gaps(), failures=self.failures,
                       injector={k: v for k, v in self.injector.items()},
-                      liveliness_events=self.events_log,
+                      liveliness_events=self.events_log, events=self.enacted,
+                      detection=self.detection_latencies(),
+                      injections=[{"kind": r.kind, "targets": [int(x) + 1 for x in r.targets],
+                                   "start": r.start, "stop": r.stop} for r in self.injections],
                       recorded_messages=self.rec.count if self.rec else 0)
         s["rounds"] = rounds_done
         s["rounds_per_second"] = rounds_done / wall if wall > 0 else None
@@ -403,8 +536,14 @@ class Supervisor:
                 await self.spawn_all()
             await self.wait_live()
             await self.start_clock()
-            with progress_bar(f"run {self.sc.name}", self.sc.n_rounds, opts.progress) as upd:
-                await self.monitor(upd)
+            drills = asyncio.ensure_future(self._drills())
+            try:
+                with progress_bar(f"run {self.sc.name}", self.sc.n_rounds, opts.progress) as upd:
+                    await self.monitor(upd)
+            finally:
+                drills.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await drills
             self.t_end = time.monotonic()
         finally:
             if self.t_start is not None:
@@ -417,6 +556,17 @@ class Supervisor:
         output.write_trajectory(opts.out / "trajectory.csv", rec, self.sc.offsets())
         return summary
 
+    async def _drills(self) -> None:
+        try:
+            await self.enact_events()
+        except Exception as e:  # noqa: BLE001 - reported in the summary, the run goes on
+            log.error("membership drill failed: %s", e)
+            self.failures.append({"role": "supervisor", "exit_code": None, "t": self.now(),
+                                  "stderr_tail": f"membership drill failed: {e}"})
+        finally:
+            self.pending_events = False
+            self.wake.set()
+
     def _interrupt(self) -> None:
         self.interrupted = True
         self.stop_event.set()
@@ -427,7 +577,7 @@ class Supervisor:
             if self.tr is not None and not self.tr.closed:
                 with contextlib.suppress(Exception):
                     self.send("stop")
-            kids = list(self.children.values())
+            kids = list(self.children.values()) + self.retired
             if kids:
                 deadline = time.monotonic() + 2.0
                 while any(c.returncode is None for c in kids) and time.monotonic() < deadline:
