@@ -29,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--incarnation", type=int, default=0, help="0 at launch, +1 per rejoin")
     p.add_argument("--start-round", type=int, help="rejoin: start at this round without 'start'")
     p.add_argument("--epoch", type=float, help="real-time: the run's start epoch (time.time())")
+    p.add_argument("--start-at", type=float,
+                   help="real-time rejoin: set up now, join at this run time [s]")
     p.add_argument("--checkpoint-dir", help="where leave writes / rejoin reads the state")
     p.add_argument("--resume", action="store_true", help="rejoin with the checkpointed state")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -53,7 +55,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         lease = a.lease_ms or sc.network.lease_ms
         zcfg = agent_config(a.connect, a.mode, lease, override=a.zenoh_config)
         cfg = AgentConfig(agent=a.id, run=a.run, scenario=sc, incarnation=a.incarnation,
-                          start_round=a.start_round, epoch=a.epoch,
+                          start_round=a.start_round, epoch=a.epoch, start_at=a.start_at,
                           checkpoint_dir=Path(a.checkpoint_dir) if a.checkpoint_dir else None,
                           resume=a.resume)
         coro = amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop))

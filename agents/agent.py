@@ -71,6 +71,7 @@ class AgentConfig:
     checkpoint_dir: Path | None = None
     resume: bool = False  # rejoin with the checkpointed state ("preserved")
     finish_timeout: float = 30.0  # after the horizon, wait this long for "stop"
+    start_at: float | None = None  # real-time rejoin: join at this run time [s], set up before
 
 
 @dataclass
@@ -493,6 +494,8 @@ class Agent:
         tr.subscribe(keys.cmd(a), self.on_command)
         tr.subscribe(keys.cmd_all(), self.on_command)
         tr.watch_liveliness(keys.alive_all(), self.on_liveliness)
+        if self.cfg.start_at is not None:
+            await self._join_at(self.cfg.start_at)
         self.token = tr.declare_token(keys.alive_agent(a))
         self.status = AgentStatus.READY
         self.publish_status()
@@ -532,6 +535,25 @@ class Agent:
         finally:
             self.flush_telemetry()
             self.publish_status()
+
+    async def _join_at(self, t_join: float) -> None:
+        """Pre-spawned rejoin: everything is set up; wait for the instant, and for the
+        predecessor's token to be gone, before declaring ours and starting at that tick."""
+        assert self.cfg.epoch is not None
+        delay = self.cfg.epoch + t_join - time.time()
+        if delay > 0:
+            try:
+                await asyncio.wait_for(self.stop_requested.wait(), delay)
+            except TimeoutError:
+                pass
+        deadline = time.monotonic() + 3.0
+        while self.i in self.alive and time.monotonic() < deadline:
+            self.wake.clear()
+            try:
+                await asyncio.wait_for(self.wake.wait(), 0.01)
+            except TimeoutError:
+                pass
+        self.cfg.start_round = -1  # the tick due now
 
     async def _serve_until_stop(self) -> None:
         """After the horizon, keep the last estimate available for slower neighbours."""

@@ -72,7 +72,9 @@ def phase_table(summary: dict) -> Table | None:
     for ph in phases:
         comps = " | ".join(",".join(map(str, c)) for c in ph["components"])
         t.add_row(fmt(ph["start"]), fmt(ph["end"]), ",".join(map(str, ph["live"])), comps,
-                  fmt(ph["settling_time"]), fmt(ph["tail_max_error"]), ph["verdict"])
+                  fmt(ph["settling_time"]),
+                  " | ".join(fmt(e) for e in ph.get("component_errors") or [ph["tail_max_error"]]),
+                  ph["verdict"] + (" (graph split)" if ph.get("split") else ""))
     return t
 
 

@@ -50,6 +50,7 @@ class Phase:
     tail_max_error: float
     component_errors: list[float]
     verdict: str
+    split: bool = False  # the live graph is disconnected: each component judged on its own
 
     def to_dict(self) -> dict:
         return self.__dict__.copy()
@@ -107,7 +108,7 @@ def judge(sc: Scenario, t: np.ndarray, err: np.ndarray, live: np.ndarray,
         phases.append(Phase(p0, p1, [i + 1 for i in np.flatnonzero(live[sel][-1])],
                             [[i + 1 for i in c] for c in comps],
                             None if st is None else st - p0 if st >= p0 else 0.0,
-                            perr, cerr, "track" if ok else "fail").to_dict())
+                            perr, cerr, "track" if ok else "fail", len(comps) > 1).to_dict())
     disconnected = any(len(c) > 1 for _, c in components)
     return {
         "tail_window": [a, b],

@@ -30,6 +30,16 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+class RestartSection(_Model):
+    """What the supervisor does when an agent dies unexpectedly (dora-rs restart_policy, ROS
+    launch respawn): ``never``, or ``on-failure`` up to ``max_restarts`` times, waiting
+    ``backoff`` seconds (doubling each time) and restarting with the last checkpoint."""
+
+    policy: Literal["never", "on-failure"] = "never"
+    max_restarts: int = Field(3, ge=0)
+    backoff: NonNeg = 0.5
+
+
 class RunSection(_Model):
     clock: Literal["lock-step", "real-time"] = "lock-step"
     dt: PosFloat = Field(0.001, description="Euler step h in seconds (Remark 10)")
@@ -37,6 +47,14 @@ class RunSection(_Model):
     seed: int = 1
     record_every: int = Field(1, ge=1, description="record one round in this many")
     age_limit: PosFloat = Field(0.05, description="real-time: oldest neighbour estimate used, s")
+    restart: RestartSection = RestartSection()
+
+    @model_validator(mode="after")
+    def _restart_needs_realtime(self) -> RunSection:
+        if self.restart.policy != "never" and self.clock != "real-time":
+            raise ValueError("run.restart.policy 'on-failure' needs clock 'real-time' (a "
+                             "lock-step round cannot wait for a process that may never return)")
+        return self
 
 
 class NetworkSection(_Model):

@@ -35,11 +35,13 @@ from dat_mesh.procs import Child, spawn, stop_all
 from dat_mesh.recorder import Recorder
 from dat_mesh.runs import summarize
 from dat_mesh.scenario import Scenario, load_scenario, with_overrides
-from dat_mesh.simulator import Membership, Record, apply_transition, schedule
+from dat_mesh.simulator import Membership, Record, Transition, apply_transition, schedule
 from dat_mesh.transport import ZenohTransport, open_router
 from dat_mesh.zconf import agent_config
 
 log = logging.getLogger("dat_mesh.supervisor")
+
+PRESPAWN_S = 4.0  # real-time rejoins start their process this long before the instant
 
 
 @dataclass
@@ -91,6 +93,8 @@ class Supervisor:
         self.retired: list[Child] = []  # earlier incarnations' processes
         self.restarts: dict[int, int] = {}
         self.frozen: set[int] = set()
+        self._bg: list[asyncio.Future] = []
+        self.prespawned: dict[int, tuple[int, Child]] = {}
         self.pending_events = bool(sc.events)
         self.failures: list[dict] = []
         self.injections = resolve_injections(sc)
@@ -219,6 +223,35 @@ class Supervisor:
             if c.role == "injector" and not self.injector["lost"]:
                 self.injector["lost"] = True
                 self.injector["lost_at"] = self.now()
+            if c.role.startswith("agent") and not self.stop_event.is_set():
+                self._maybe_restart(int(c.role.split()[1]))
+
+    def _maybe_restart(self, a: int) -> None:
+        pol = self.sc.run.restart
+        n = self.restarts.get(a, 0)
+        if pol.policy != "on-failure" or n >= pol.max_restarts or not self.opts.spawn:
+            return
+        self.restarts[a] = n + 1
+        delay = pol.backoff * (2 ** n)
+
+        async def later() -> None:
+            await asyncio.sleep(delay)
+            if self.stop_event.is_set():
+                return
+            await self._wait_token_gone(a)
+            v = self.views[a]
+            v.incarnation += 1
+            v.state = "unknown"
+            extra = ["--incarnation", str(v.incarnation), "--start-round", "-1", "--resume"]
+            if self.epoch is not None:
+                extra += ["--epoch", repr(self.epoch)]
+            await self.spawn_agent(a, extra)
+            self.enacted.append({"t": self.now(), "round": None, "kind": "restart",
+                                 "agents": [a], "state": "preserved", "t_enacted": self.now(),
+                                 "attempt": n + 1})
+            log.warning("restarted agent %d (attempt %d of %d)", a, n + 1, pol.max_restarts)
+
+        self._bg.append(asyncio.ensure_future(later()))
 
     # ------------------------------------------------------------ phases
     async def wait_live(self) -> None:
@@ -287,11 +320,19 @@ class Supervisor:
         SIGSTOP, partition / heal = commands, rejoin = a new incarnation at the current tick.
         """
         h = self.sc.run.dt
-        for tr in schedule(self.sc):
+        rt = self.sc.run.clock == "real-time"
+        actions: list[tuple[float, int, str, object]] = []
+        for i, tr in enumerate(schedule(self.sc)):
+            actions.append((tr.k * h, i, "event", tr))
+            if rt and tr.kind == "rejoin":
+                # start the new process early, so the rejoin happens at its instant and not
+                # after a Python start-up; it joins by itself at that instant
+                actions.append((max(0.0, tr.k * h - PRESPAWN_S), i, "prespawn", tr))
+        actions.sort(key=lambda a: (a[0], a[1], a[2] != "prespawn"))
+        for t_ev, _, what, tr in actions:
             if self.stop_event.is_set():
                 return
-            t_ev = tr.k * h
-            if self.sc.run.clock == "real-time":
+            if rt:
                 assert self.epoch is not None
                 delay = self.epoch + t_ev - time.time()
                 if delay > 0:
@@ -299,12 +340,30 @@ class Supervisor:
                         await asyncio.wait_for(self.stop_event.wait(), delay)
                     if self.stop_event.is_set():
                         return
+            assert isinstance(tr, Transition)
             agents = [int(a) + 1 for a in tr.agents]
+            if what == "prespawn":
+                for a in agents:
+                    await self._prespawn(a, tr)
+                continue
             await asyncio.gather(*(self._enact(tr.kind, a, tr.k, tr.state) for a in agents))
             self.enacted.append({"t": t_ev, "round": tr.k, "kind": tr.kind, "agents": agents,
                                  "state": tr.state, "t_enacted": self.now()})
             log.info("%s of %s at t = %.3f s (enacted at %.3f s)", tr.kind, agents, t_ev,
                      self.now())
+
+    async def _prespawn(self, a: int, tr: Transition) -> None:
+        if not self.opts.spawn:
+            return
+        v = self.views[a]
+        inc = v.incarnation + 1
+        extra = ["--incarnation", str(inc), "--start-at", repr(tr.k * self.sc.run.dt),
+                 "--epoch", repr(self.epoch)]
+        if tr.state == "preserved":
+            extra.append("--resume")
+        c = await spawn(f"agent {a}", self._agent_argv(a, extra),
+                        self.opts.out / "logs" / f"agent-{a}.{inc}.log")
+        self.prespawned[a] = (inc, c)
 
     async def _wait_paused(self, a: int, k: int, timeout: float = 120.0) -> None:
         """lock-step: until agent a reports it stopped at its scheduled round k."""
@@ -331,6 +390,18 @@ class Supervisor:
             elif kind == "freeze":
                 child.signal(signal.SIGSTOP)
                 self.frozen.add(a)
+        elif kind == "rejoin" and a in self.prespawned:
+            inc, new = self.prespawned.pop(a)
+            if child is not None and child.returncode is None:
+                child.expected_exit = True  # a frozen predecessor gives way
+                child.signal(signal.SIGKILL)
+            self.frozen.discard(a)
+            if child is not None:
+                self.retired.append(child)
+            v = self.views[a]
+            v.incarnation = inc
+            v.state = "unknown"
+            self.children[f"agent {a}"] = new
         elif kind == "rejoin":
             if child is not None and child.returncode is None:
                 # a frozen (or paused) predecessor gives way to the new incarnation
@@ -390,6 +461,8 @@ class Supervisor:
             if v.state == "stopped" or v.rounds >= self.sc.n_rounds:
                 return True
             c = self.children.get(f"agent {a}")
+            if any(not f.done() for f in self._bg):
+                return False  # a restart is on its way
             return c is not None and c.returncode is not None  # killed by a drill, or died
 
         return all(finished(a, v) for a, v in self.views.items())
@@ -573,11 +646,14 @@ class Supervisor:
 
     async def _shutdown(self) -> None:
         """Stop agents (command, then signals), close the recording, the session, the router."""
+        for f in self._bg:
+            f.cancel()
         try:
             if self.tr is not None and not self.tr.closed:
                 with contextlib.suppress(Exception):
                     self.send("stop")
-            kids = list(self.children.values()) + self.retired
+            kids = (list(self.children.values()) + self.retired
+                    + [c for _, c in self.prespawned.values()])
             if kids:
                 deadline = time.monotonic() + 2.0
                 while any(c.returncode is None for c in kids) and time.monotonic() < deadline:

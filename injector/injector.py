@@ -31,6 +31,7 @@ from dat_mesh.transport import Transport
 log = logging.getLogger("dat_mesh.injector")
 
 WINDOW = 64  # lock-step rounds sent ahead of each target
+VALID_FOR = 0.25  # real-time: a sample older than this expires at the agent (applies zero) [s]
 
 
 @dataclass
@@ -38,7 +39,7 @@ class InjectorConfig:
     run: str
     scenario: Scenario
     period: float | None = None  # real-time sample period [s]; default the scenario's h
-    valid_for: float | None = None  # real-time validity of a sample [s]; default 5 periods
+    valid_for: float | None = None  # real-time validity of a sample [s]; default VALID_FOR
     only: list[int] | None = None  # 1-based agents to serve (default: every target in the plan)
     duration: float | None = None  # stop after this long (ad hoc injection)
 
@@ -134,7 +135,7 @@ class Injector:
         await self.started.wait()
         assert self.epoch is not None
         period = self.cfg.period or self.h
-        valid = self.cfg.valid_for or 5 * period
+        valid = self.cfg.valid_for or max(VALID_FOR, 5 * period)
         n = 0
         end = self.sc.run.duration if self.cfg.duration is None else time.time() - self.epoch + \
             self.cfg.duration
