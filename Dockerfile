@@ -1,0 +1,31 @@
+# The dat-mesh image: the supervisor (`dat-mesh`), the agent (`dat-mesh-agent`) and the
+# injector (`dat-mesh-injector`), one image for every role of docker-compose.yml.
+#
+#   docker build -t dat-mesh .
+#   docker run --rm dat-mesh simulate /scenarios/fig4_ad_dat.toml --out /tmp/run
+FROM python:3.11-slim
+
+ENV PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+WORKDIR /src
+# Only what the package needs, so the layer is not rebuilt by unrelated changes. README.m[d]:
+# a wildcard, so the build does not fail where there is no README (setuptools only warns then).
+COPY pyproject.toml README.m[d] ./
+COPY dat_mesh ./dat_mesh
+COPY agents ./agents
+COPY injector ./injector
+RUN pip install . && rm -rf /src/build
+
+# The scenarios ship in the image too; docker-compose.yml mounts ./scenarios over them.
+COPY scenarios /scenarios
+
+# Unprivileged user; /results is created here so a fresh named volume inherits its owner.
+RUN useradd --create-home --uid 10001 dat && mkdir -p /results && chown dat:dat /results
+USER dat
+WORKDIR /home/dat
+
+ENTRYPOINT ["dat-mesh"]
+CMD ["--help"]
