@@ -45,7 +45,7 @@ from dat_mesh.transport import Transport
 log = logging.getLogger("dat_mesh.agent")
 
 #: Re-send the current estimate when a lock-step round has waited this long [s].
-RESEND_AFTER = 0.02
+RESEND_AFTER = 0.008
 #: Telemetry rows per message (lock-step) and the longest a row waits to be sent [s].
 TEL_BATCH = 200
 TEL_MAX_AGE = 0.05
@@ -130,6 +130,7 @@ class Agent:
         self.token = None
         self.injector_alive = False
         self.wake = asyncio.Event()
+        self._waiter: asyncio.Future | None = None
         self.started = asyncio.Event()
         self.stop_requested = asyncio.Event()
         self.tel_rows: list[dict] = []
@@ -227,7 +228,7 @@ class Agent:
                 self.est[j][msg.k] = x
         else:
             self.latest[j] = (msg.t, x)
-        self.wake.set()
+        self._wake()
 
     def on_control(self, key: str, payload: bytes, kind: str) -> None:
         if kind != "put":
@@ -252,7 +253,7 @@ class Agent:
                 return
             self.ctrl_latest = (time.monotonic(), msg.valid_for, d)
         self.msgs["ctrl_in"] += 1
-        self.wake.set()
+        self._wake()
 
     def on_command(self, key: str, payload: bytes, kind: str) -> None:
         if kind != "put":
@@ -281,7 +282,7 @@ class Agent:
         elif msg.cmd == "heal" and self.partitioned:
             self.partitioned = False
             self.token = self.tr.declare_token(self.keys.alive_agent(self.cfg.agent))
-        self.wake.set()
+        self._wake()
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         parts = self.keys.parse(key)
@@ -301,7 +302,7 @@ class Agent:
                     self.detail = f"neighbour {j + 1} lost at round {self.k}"
         elif key == self.keys.alive_injector():
             self.injector_alive = alive
-        self.wake.set()
+        self._wake()
 
     # ---------------------------------------------------------------- publishing
     def publish_estimate(self, k: int, x: np.ndarray) -> None:
@@ -337,11 +338,14 @@ class Agent:
         self.msgs["tel_out"] += 1
         self.tel_rows = []
 
-    def publish_status(self) -> None:
+    def publish_status(self, ctrl_wait: int | None = None) -> None:
         self.seq += 1
+        msgs = dict(self.msgs)
+        if ctrl_wait is not None:
+            msgs["ctrl_wait"] = ctrl_wait
         st = {"v": wire.VERSION, "sender": self.cfg.agent, "seq": self.seq, "t": self.k * self.h,
               "inc": self.cfg.incarnation, "state": _wire_state(self.status), "rounds": self.k,
-              "drops": self.drops.as_dict(), "msgs": dict(self.msgs),
+              "drops": self.drops.as_dict(), "msgs": msgs,
               "lateness": self.lateness.stats(), "detail": self.detail}
         self.tr.put(self.keys.status(self.cfg.agent), wire.encode(wire.Status.model_construct(**st)))
 
@@ -385,14 +389,13 @@ class Agent:
                     break
                 if self.stop_requested.is_set():
                     return
-                self.wake.clear()
-                try:
-                    await asyncio.wait_for(self.wake.wait(), RESEND_AFTER)
-                except TimeoutError:
-                    pass
+                await self._sleep_until_woken(RESEND_AFTER)
                 if time.monotonic() - last_send > RESEND_AFTER:
                     self.publish_estimate(k, x[0])  # a lost estimate must not stall the round
                     self.msgs["resent"] += 1
+                    if need_ctrl and k not in self.ctrl:
+                        self.flush_telemetry()
+                        self.publish_status(ctrl_wait=k)  # ask the injector again
                     last_send = time.monotonic()
             nbr_x = [self.est[j][k] for j in nbrs]
             d = self.ctrl.pop(k, None) if self.targeted else None
@@ -487,7 +490,7 @@ class Agent:
         tr, keys, a = self.tr, self.keys, self.cfg.agent
         tr.declare_publisher(keys.tel(a), block=True)
         tr.declare_publisher(keys.status(a), block=True)
-        tr.declare_publisher(keys.est(a))
+        tr.declare_publisher(keys.est(a), block=os.environ.get("DAT_MESH_BLOCK") == "1")
         for j in self.all_nbrs:
             tr.subscribe(keys.est(j + 1), self.on_estimate)
         tr.subscribe(keys.ctrl(a), self.on_control)
@@ -535,6 +538,24 @@ class Agent:
         finally:
             self.flush_telemetry()
             self.publish_status()
+
+    async def _sleep_until_woken(self, timeout: float) -> None:
+        """Wait for a message handler's wake-up or the timeout, without a task per wait."""
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        self._waiter = fut
+        handle = loop.call_later(timeout, _resolve, fut)
+        try:
+            await fut
+        finally:
+            handle.cancel()
+            self._waiter = None
+
+    def _wake(self) -> None:
+        w = self._waiter
+        if w is not None and not w.done():
+            w.set_result(None)
+        self.wake.set()
 
     async def _join_at(self, t_join: float) -> None:
         """Pre-spawned rejoin: everything is set up; wait for the instant, and for the
@@ -585,6 +606,11 @@ class Agent:
                 await asyncio.wait_for(self.wake.wait(), 0.1)
             except TimeoutError:
                 pass
+
+
+def _resolve(fut: asyncio.Future) -> None:
+    if not fut.done():
+        fut.set_result(None)
 
 
 def _wire_state(s: AgentStatus) -> str:

@@ -62,6 +62,84 @@ def bench_fig4() -> dict:
     return {"scenario": sc.name, "rounds": sc.n_rounds, "wall_s": wall, "recorded": True}
 
 
+def asyncio_sleep_lateness(h: float, seconds: float) -> dict:
+    """A bare asyncio loop on the same drift-free schedule as a real-time agent: the floor of
+    tick lateness that the machine and asyncio give before any zenoh or numpy work."""
+    import asyncio
+
+    import numpy as np
+
+    async def loop() -> list[float]:
+        t0 = time.time() + 0.05
+        late = []
+        k = 0
+        n = int(seconds / h)
+        while k < n:
+            delay = t0 + k * h - time.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            late.append(time.time() - (t0 + k * h))
+            k += 1
+        return late
+
+    a = np.asarray(asyncio.run(loop()))
+    return {"h": h, "ticks": int(a.size), "p50_ms": float(np.percentile(a, 50) * 1e3),
+            "p99_ms": float(np.percentile(a, 99) * 1e3), "max_ms": float(a.max() * 1e3)}
+
+
+def bench_lockstep(out: Path, *, seconds: float = 4.0, modes: tuple[str, ...] = ("peer", "client"),
+                   progress: bool = False) -> list[dict]:
+    """Lock-step rounds/s of the six-agent Fig. 4 run (the injector included), per zenoh mode,
+    each next to the one-way hop latency measured just before it in the same mode."""
+    from dat_mesh.netbench import measure_hop_latency
+    from dat_mesh.supervisor import RunOptions, run_networked
+
+    rows = []
+    for mode in modes:
+        hop = measure_hop_latency(mode, rate_hz=1000.0, duration_s=2.0)
+        s = run_networked(RunOptions(scenario_path=ROOT / "scenarios" / "fig4_ad_dat.toml",
+                                     out=out / f"lockstep-{mode}", mode=mode, progress=progress,
+                                     overrides={"run.duration": seconds}))
+        rps = s["rounds_per_second"] or 0.0
+        hop_s = hop.get("p50_ms", float("nan")) / 1e3
+        rss = [v for k, v in s["rss_mb"].items() if k.startswith("agent")]
+        rows.append({"mode": mode, "rounds": s["rounds"], "wall_s": s["wall_seconds"],
+                     "rounds_per_s": rps, "hop_p50_ms": hop.get("p50_ms"),
+                     "hop_p99_ms": hop.get("p99_ms"), "efficiency": rps * hop_s,
+                     "max_abs_diff_x": s["simulator"]["max_abs_diff_x"],
+                     "agent_rss_mb_max": max(rss) if rss else None,
+                     "resent": sum(m.get("resent", 0) for m in s["messages"].values())})
+    return rows
+
+
+def bench_realtime(out: Path, *, seconds: float = 5.0, periods: tuple[float, ...] = (0.001, 0.005),
+                   progress: bool = False) -> list[dict]:
+    """Six real-time agents (rt_dat_six) at period h: achieved tick rate and lateness, next to
+    a bare asyncio sleep loop at the same h measured just before."""
+    import numpy as np
+
+    from dat_mesh.supervisor import RunOptions, run_networked
+
+    rows = []
+    for h in periods:
+        bare = asyncio_sleep_lateness(h, min(seconds, 3.0))
+        s = run_networked(RunOptions(scenario_path=ROOT / "scenarios" / "rt_dat_six.toml",
+                                     out=out / f"realtime-{h:g}", progress=progress,
+                                     overrides={"run.duration": seconds, "run.dt": h}))
+        lat = [v for v in s["lateness"].values() if v]
+        p50 = float(np.median([v["p50"] for v in lat])) * 1e3 if lat else None
+        p99 = float(np.max([v["p99"] for v in lat])) * 1e3 if lat else None
+        ticks = float(np.mean([v["ticks"] for v in lat])) if lat else 0.0
+        catch = float(np.mean([v["catchup_steps"] for v in lat])) if lat else 0.0
+        rows.append({"h": h, "target_hz": 1 / h, "ticks_per_agent": ticks,
+                     "achieved_hz": ticks / seconds, "catchup_steps_per_agent": catch,
+                     "lateness_p50_ms": p50, "lateness_p99_ms_worst_agent": p99,
+                     "bare_asyncio_p50_ms": bare["p50_ms"], "bare_asyncio_p99_ms": bare["p99_ms"],
+                     "tail_max_error": s["tail_max_error"],
+                     "simulator_tail_max_error": s["simulator"]["tail_max_error"]})
+    return rows
+
+
 def threads_note() -> str:
     return ", ".join(f"{k}={os.environ.get(k, '-')}" for k in
                      ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENBLAS_CORETYPE"))

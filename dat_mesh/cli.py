@@ -148,6 +148,49 @@ def _overrides_params(items: list[str] | None) -> dict:
     return parse_set(items)
 
 
+def cmd_bench(a: argparse.Namespace) -> int:
+    import tempfile
+
+    from rich.table import Table
+
+    from dat_mesh import bench
+    from dat_mesh.console import console, fmt
+
+    which = a.which or ["sim", "lockstep", "realtime"]
+    results: dict = {}
+    out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="dat-mesh-bench-"))
+
+    def table(title: str, rows: list[dict]) -> None:
+        # one column per case, one row per figure: long names stay readable
+        t = Table(title=title)
+        t.add_column("")
+        for _ in rows:
+            t.add_column("", justify="right")
+        for key in rows[0]:
+            t.add_row(key, *(fmt(r.get(key)) for r in rows))
+        console.print(t)
+
+    if "sim" in which:
+        results["fig4"] = bench.bench_fig4()
+        table("reference simulator: Fig. 4 (30 s at h = 1 ms, recorded)", [results["fig4"]])
+        results["sim"] = bench.bench_simulator(tuple(a.sizes), budget_s=a.budget)
+        table("reference simulator: agent-steps/s (AD-DAT, random graph, mean degree ~4)",
+              results["sim"])
+    if "lockstep" in which:
+        results["lockstep"] = bench.bench_lockstep(out, seconds=a.seconds)
+        table("lock-step Fig. 4, six agents + injector (efficiency = rounds/s x hop p50)",
+              results["lockstep"])
+    if "realtime" in which:
+        results["realtime"] = bench.bench_realtime(out, seconds=a.seconds)
+        table("real-time, six agents (rt_dat_six) vs a bare asyncio loop", results["realtime"])
+    if a.json:
+        print(json.dumps(results, indent=2))
+    (out / "bench.json").parent.mkdir(parents=True, exist_ok=True)
+    (out / "bench.json").write_text(json.dumps(results, indent=2) + "\n")
+    console.print(f"wrote {out}/bench.json")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dat-mesh", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -208,6 +251,16 @@ def build_parser() -> argparse.ArgumentParser:
     ij.add_argument("--period", type=float, default=0.005, help="sample period [s]")
     ij.add_argument("--mode", choices=["peer", "client"], default="peer")
     ij.set_defaults(func=cmd_inject)
+
+    b = sub.add_parser("bench", help="benchmarks that print their figures")
+    b.add_argument("which", nargs="*", choices=["sim", "lockstep", "realtime"],
+                   help="which benchmarks (default all)")
+    b.add_argument("--sizes", type=int, nargs="+", default=[6, 1000, 100_000])
+    b.add_argument("--budget", type=float, default=2.0, help="seconds per simulator size")
+    b.add_argument("--seconds", type=float, default=4.0, help="simulated seconds per network run")
+    b.add_argument("--out", help="where the benchmark runs are written")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench)
 
     ro = sub.add_parser("router", help="run a zenoh router (for processes started by hand)")
     ro.add_argument("--port", type=int, default=7447)

@@ -11,9 +11,12 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 from dat_mesh.errors import GraphError
 
@@ -95,6 +98,8 @@ class Topology:
 
     def incidence_sparse(self) -> sp.csr_matrix:
         """B as a CSR matrix (N, E), for the vectorised simulator."""
+        import scipy.sparse as sp  # agent processes never need scipy: keep it out of them
+
         if "Bs" not in self._cache:
             e = self.n_edges
             rows = np.concatenate([self.edges[:, 0], self.edges[:, 1]])
@@ -130,13 +135,21 @@ class Topology:
         """Connected components (0-based, ascending) of the graph induced by ``live``."""
         live_mask = np.ones(self.n, bool) if live is None else np.asarray(live, bool)
         sub = self.induced(live_mask)
-        adj = sp.csr_matrix(
-            (np.ones(sub.n_edges), (sub.edges[:, 0], sub.edges[:, 1])), shape=(self.n, self.n)
-        )
-        _, labels = connected_components(adj, directed=False)
+        parent = list(range(self.n))  # union-find: no scipy in agent processes
+
+        def find(a: int) -> int:
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            return a
+
+        for a, b in sub.edges.tolist():
+            ra, rb = find(a), find(b)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
         comps: dict[int, list[int]] = {}
-        for i in np.flatnonzero(live_mask):
-            comps.setdefault(int(labels[i]), []).append(int(i))
+        for i in np.flatnonzero(live_mask).tolist():
+            comps.setdefault(find(i), []).append(i)
         return sorted(comps.values())
 
     def is_connected(self, live: np.ndarray | None = None) -> bool:

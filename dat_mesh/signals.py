@@ -15,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg as sla
 
 from dat_mesh.errors import DatMeshError
 
@@ -200,6 +199,8 @@ class Exosystem:
             for k in range(1, lam.shape[0]):
                 out = out + (cr[..., k] * er[..., k] - ci[..., k] * ei[..., k])
             return out
+        import scipy.linalg as sla  # only for a defective A
+
         out = np.empty((tau.shape[0],) + xi0.shape[:-1])
         for k, t in enumerate(tau):
             out[k] = (xi0 @ sla.expm(self.A * t).T @ self.C.T)[..., 0]

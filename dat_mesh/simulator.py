@@ -14,7 +14,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
 
 from dat_mesh import injection as inj
 from dat_mesh import laws
@@ -103,6 +102,8 @@ class Coupler:
     """
 
     def __init__(self, topo: Topology, live: np.ndarray, params: laws.LawParams):
+        import scipy.sparse as sp  # lazily: agent processes import this module, not scipy
+
         sub = topo.induced(live)
         e = sub.n_edges
         rows = np.concatenate([sub.edges[:, 0], sub.edges[:, 1]])
@@ -110,8 +111,8 @@ class Coupler:
         vals = np.concatenate([np.ones(e), -np.ones(e)])
         B = sp.csr_matrix((vals, (rows, cols)), shape=(topo.n, e))
         if topo.n <= DENSE_MAX:
-            self.B: np.ndarray | sp.csr_matrix = B.toarray()
-            self.BT: np.ndarray | sp.csr_matrix = np.ascontiguousarray(self.B.T)
+            self.B = B.toarray()
+            self.BT = np.ascontiguousarray(self.B.T)
         else:
             self.B, self.BT = B, B.T.tocsr()
         self.sigma = params.sigma

@@ -95,6 +95,8 @@ class Supervisor:
         self.frozen: set[int] = set()
         self._bg: list[asyncio.Future] = []
         self.prespawned: dict[int, tuple[int, Child]] = {}
+        self.rss_mb: dict[str, float] = {}
+        self.stopping = False
         self.pending_events = bool(sc.events)
         self.failures: list[dict] = []
         self.injections = resolve_injections(sc)
@@ -150,7 +152,7 @@ class Supervisor:
             self.events_log.append({"t": now, "agent": parts.agent,
                                     "event": "alive" if alive else "gone"})
         elif key == self.keys.alive_injector():
-            if self.injector["alive"] and not alive and not self.stop_event.is_set():
+            if self.injector["alive"] and not alive and not self.stopping:
                 self.injector["lost"] = True
                 self.injector["lost_at"] = now
                 log.warning("the injector left the run at t = %.3f s", now)
@@ -223,7 +225,7 @@ class Supervisor:
             if c.role == "injector" and not self.injector["lost"]:
                 self.injector["lost"] = True
                 self.injector["lost_at"] = self.now()
-            if c.role.startswith("agent") and not self.stop_event.is_set():
+            if c.role.startswith("agent") and not self.stopping:
                 self._maybe_restart(int(c.role.split()[1]))
 
     def _maybe_restart(self, a: int) -> None:
@@ -500,8 +502,22 @@ class Supervisor:
                    f"{len(self.views)} err {err:.3g}")
             if self.rec is not None:
                 self.rec.flush()
+            self.sample_memory()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.stop_event.wait(), 0.25)
+
+    def sample_memory(self) -> None:
+        """Peak resident memory per child process [MB] (psutil), sampled by the monitor."""
+        import psutil
+
+        for role, c in self.children.items():
+            if c.returncode is not None:
+                continue
+            try:
+                rss = psutil.Process(c.pid).memory_info().rss / 2**20
+            except psutil.Error:
+                continue
+            self.rss_mb[role] = max(self.rss_mb.get(role, 0.0), rss)
 
     # ------------------------------------------------------------ results
     def record(self) -> Record:
@@ -575,7 +591,8 @@ class Supervisor:
                       detection=self.detection_latencies(),
                       injections=[{"kind": r.kind, "targets": [int(x) + 1 for x in r.targets],
                                    "start": r.start, "stop": r.stop} for r in self.injections],
-                      recorded_messages=self.rec.count if self.rec else 0)
+                      recorded_messages=self.rec.count if self.rec else 0,
+                      rss_mb=self.rss_mb, restarts=self.restarts)
         s["rounds"] = rounds_done
         s["rounds_per_second"] = rounds_done / wall if wall > 0 else None
         return s
@@ -646,6 +663,7 @@ class Supervisor:
 
     async def _shutdown(self) -> None:
         """Stop agents (command, then signals), close the recording, the session, the router."""
+        self.stopping = True
         for f in self._bg:
             f.cancel()
         try:

@@ -4,9 +4,11 @@ agents' control channels ``ctrl/<i>``, as an adversary or the environment would.
 The signal values come from :mod:`dat_mesh.injection`, the same plan the reference simulator
 sums, so a lock-step drill stays equal to the simulator.
 
-- lock-step: the injector follows each target's estimates; when agent i publishes round k it
-  makes sure rounds k .. k + WINDOW - 1 are on their way (a re-sent estimate means the agent is
-  still waiting: the round's control value is sent again).
+- lock-step: the injector keeps WINDOW rounds of control values in flight ahead of each
+  target, sent when the target's token appears and topped up as its telemetry shows progress;
+  a target stalled on a missing value says so in its status and the value is sent again. The
+  injector is off the per-round path: it receives one message per telemetry batch, not per
+  round.
 - real-time: it streams timestamped samples at its own period; each is valid for
   ``valid_for`` seconds, so a dead feed expires at the agent instead of holding its last value.
 """
@@ -30,7 +32,8 @@ from dat_mesh.transport import Transport
 
 log = logging.getLogger("dat_mesh.injector")
 
-WINDOW = 64  # lock-step rounds sent ahead of each target
+WINDOW = 1024  # lock-step rounds sent ahead of each target (refilled at half)
+RESEND = 64  # rounds re-sent when an agent says it waits for a control value
 VALID_FOR = 0.25  # real-time: a sample older than this expires at the agent (applies zero) [s]
 
 
@@ -59,7 +62,6 @@ class Injector:
             targets = [a for a in targets if a + 1 in cfg.only] or [a - 1 for a in cfg.only]
         self.targets = targets  # 0-based
         self.sent_upto = {a: 0 for a in targets}  # lock-step: rounds [0, sent_upto) sent
-        self.last_est = {a: -1 for a in targets}
         self.cache: dict[int, tuple[int, np.ndarray]] = {}  # agent -> (k0, values (W, p))
         self.seq = 0
         self.sent = 0
@@ -83,31 +85,61 @@ class Injector:
         self.tr.put(self.keys.ctrl(a + 1), wire.encode(msg))
         self.sent += 1
 
-    def on_estimate(self, key: str, payload: bytes, kind: str) -> None:
-        if kind != "put":
-            return
-        try:
-            msg = wire.decode_estimate(payload, key_agent=self.keys.agent_of(key), dim=self.p)
-        except WireError as e:
-            self.drops.drop_error(e, key)
-            return
-        a = msg.sender - 1
-        if a not in self.sent_upto or self.sc.run.clock != "lock-step":
-            return
-        k = msg.k
-        if k <= self.last_est[a] and k < self.sent_upto[a]:
-            self.send(a, k, k * self.h, self.values(a, k, k + 1)[0], 1.0)  # the agent waits: resend
-        self.last_est[a] = max(self.last_est[a], k)
+    # lock-step pacing: telemetry tells how far each target got, a status naming the round it
+    # waits for asks for a re-send, a token appearing asks for the first window
+    def top_up(self, a: int, k: int) -> None:
+        """Make sure rounds up to k + WINDOW of agent a are sent (in one evaluation)."""
         lo = max(self.sent_upto[a], k)
-        if lo - k < WINDOW // 2:  # refill half a window at a time: one evaluation per batch
-            hi = min(self.K, k + WINDOW)
-        else:
-            hi = lo
+        if lo - k >= WINDOW // 2:
+            return
+        hi = min(self.K, k + WINDOW)
         if hi > lo:
             vals = self.values(a, lo, hi)
             for j, kk in enumerate(range(lo, hi)):
                 self.send(a, kk, kk * self.h, vals[j], 1.0)
             self.sent_upto[a] = hi
+
+    def resend(self, a: int, k: int) -> None:
+        hi = min(self.K, k + RESEND, self.sent_upto[a])
+        if hi > k:
+            vals = self.values(a, k, hi)
+            for j, kk in enumerate(range(k, hi)):
+                self.send(a, kk, kk * self.h, vals[j], 1.0)
+        self.top_up(a, k)
+
+    def on_telemetry(self, key: str, payload: bytes, kind: str) -> None:
+        if kind != "put" or self.sc.run.clock != "lock-step":
+            return
+        try:
+            msg = wire.decode_telemetry(payload, key_agent=self.keys.agent_of(key), dim=self.p)
+        except WireError as e:
+            self.drops.drop_error(e, key)
+            return
+        a = msg.sender - 1
+        if a in self.sent_upto:
+            self.top_up(a, msg.rows[-1].k + 1)
+
+    def on_status(self, key: str, payload: bytes, kind: str) -> None:
+        if kind != "put" or self.sc.run.clock != "lock-step":
+            return
+        try:
+            msg = wire.decode_status(payload, key_agent=self.keys.agent_of(key))
+        except WireError as e:
+            self.drops.drop_error(e, key)
+            return
+        if msg.sender == "injector":
+            return
+        a = int(msg.sender) - 1
+        wait = msg.msgs.get("ctrl_wait")
+        if a in self.sent_upto and wait is not None:
+            self.resend(a, int(wait))
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        a1 = self.keys.agent_of(key)
+        if alive and a1 is not None and a1 - 1 in self.sent_upto and self.sc.run.clock == "lock-step":
+            a = a1 - 1
+            k0 = self.sent_upto[a] - WINDOW if self.sent_upto[a] else 0
+            self.resend(a, max(0, k0))
 
     def on_command(self, key: str, payload: bytes, kind: str) -> None:
         try:
@@ -155,8 +187,11 @@ class Injector:
     async def run(self) -> int:
         tr, keys = self.tr, self.keys
         for a in self.targets:
-            tr.declare_publisher(keys.ctrl(a + 1))
-            tr.subscribe(keys.est(a + 1), self.on_estimate)
+            # bursts of a window must not be dropped locally: BLOCK
+            tr.declare_publisher(keys.ctrl(a + 1), block=True)
+            tr.subscribe(keys.tel(a + 1), self.on_telemetry)
+            tr.subscribe(keys.status(a + 1), self.on_status)
+        tr.watch_liveliness(keys.alive_agents(), self.on_liveliness)
         tr.declare_publisher(keys.status_injector(), block=True)
         tr.subscribe(keys.cmd_all(), self.on_command)
         tr.declare_token(keys.alive_injector())
