@@ -115,7 +115,8 @@ class Agent:
         self.drops = wire.DropCounter(f"agent {cfg.agent}")
         self.guard = wire.SequenceGuard()
         self.msgs = {"est_out": 0, "est_in": 0, "ctrl_in": 0, "tel_out": 0, "resent": 0}
-        self.seq = 0
+        self.seq = 0  # status messages
+        self.est_seq = 0  # estimates: a gap in the recording means a lost estimate
         self.tel_seq = 0
         self.k = cfg.start_round or 0
         self.state = self._initial_state()
@@ -308,9 +309,9 @@ class Agent:
     def publish_estimate(self, k: int, x: np.ndarray) -> None:
         if self.partitioned:
             return
-        self.seq += 1
+        self.est_seq += 1
         self.tr.put(self.keys.est(self.cfg.agent),
-                    wire.encode_estimate(self.cfg.agent, k, k * self.h, self.seq, x.tolist(),
+                    wire.encode_estimate(self.cfg.agent, k, k * self.h, self.est_seq, x.tolist(),
                                          self.cfg.incarnation))
         self.msgs["est_out"] += 1
 
@@ -490,7 +491,8 @@ class Agent:
         tr, keys, a = self.tr, self.keys, self.cfg.agent
         tr.declare_publisher(keys.tel(a), block=True)
         tr.declare_publisher(keys.status(a), block=True)
-        tr.declare_publisher(keys.est(a), block=os.environ.get("DAT_MESH_BLOCK") == "1")
+        # BLOCK: no estimate is dropped locally (the recording must show none lost)
+        tr.declare_publisher(keys.est(a), block=True)
         for j in self.all_nbrs:
             tr.subscribe(keys.est(j + 1), self.on_estimate)
         tr.subscribe(keys.ctrl(a), self.on_control)

@@ -43,7 +43,19 @@ def cmd_simulate(a: argparse.Namespace) -> int:
         if pt is not None:
             con.console.print(pt)
         con.console.print(f"wrote {out}/summary.json and {out}/trajectory.csv")
+    _auto_report(out, a)
     return 0 if summary["verdict"] == "pass" or not a.check else 1
+
+
+def _auto_report(out: Path, a: argparse.Namespace) -> None:
+    if getattr(a, "no_report", False):
+        return
+    from dat_mesh import console as con
+    from dat_mesh.report import render_report
+
+    res = render_report(out)
+    if not getattr(a, "json", False):
+        con.console.print(f"report: {res.html}")
 
 
 def cmd_gains(a: argparse.Namespace) -> int:
@@ -81,7 +93,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     out = Path(a.out) if a.out else _default_out(sc.name)
     opts = RunOptions(scenario_path=path, out=out, router=a.router, mode=a.mode,
                       spawn=not a.attach, run_id=a.run_id, zenoh_config=a.zenoh_config,
-                      progress=not a.quiet, overrides=_overrides(a))
+                      progress=not a.quiet, overrides=_overrides(a), live_timeout=a.live_timeout)
     summary = run_networked(opts)
     if a.json:
         print(json.dumps(json.loads((out / "summary.json").read_text()), indent=2))
@@ -92,6 +104,7 @@ def cmd_run(a: argparse.Namespace) -> int:
             con.console.print(pt)
         con.console.print(con.network_table(summary))
         con.console.print(f"wrote {out}/summary.json, trajectory.csv and recording.mcap")
+    _auto_report(out, a)
     if summary.get("interrupted"):
         return 130
     return 0 if summary["verdict"] == "pass" or not a.check else 1
@@ -191,6 +204,20 @@ def cmd_bench(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_recover(a: argparse.Namespace) -> int:
+    from dat_mesh.recorder import recover
+
+    src = Path(a.recording)
+    if src.is_dir():
+        src = src / "recording.mcap"
+    if not src.exists():
+        raise DatMeshError(f"{src}: no such recording")
+    dst = Path(a.out) if a.out else src.with_suffix(".recovered.mcap")
+    n = recover(src, dst)
+    print(f"recovered {n} messages from {src} into {dst}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dat-mesh", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -203,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--check", action="store_true", help="exit 1 if the verdict is not pass")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="scenario override")
+    s.add_argument("--no-report", action="store_true", help="skip the PNG/HTML report")
     s.set_defaults(func=cmd_simulate)
 
     r = sub.add_parser("run", help="run a scenario as networked processes over Zenoh")
@@ -221,6 +249,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true")
     r.add_argument("--quiet", action="store_true")
     r.add_argument("--check", action="store_true", help="exit 1 if the verdict is not pass")
+    r.add_argument("--no-report", action="store_true", help="skip the PNG/HTML report")
+    r.add_argument("--live-timeout", type=float, default=30.0,
+                   help="seconds to wait for every process to be live (default 30)")
     r.set_defaults(func=cmd_run)
 
     d = sub.add_parser("drill", help="drills: `drill attack` = baseline DAT vs the robust law")
@@ -261,6 +292,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", help="where the benchmark runs are written")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
+
+    rc = sub.add_parser("recover", help="make a cut-short recording.mcap readable again")
+    rc.add_argument("recording", help="a recording.mcap or the run directory holding one")
+    rc.add_argument("--out", help="default: recording.recovered.mcap beside it")
+    rc.set_defaults(func=cmd_recover)
 
     ro = sub.add_parser("router", help="run a zenoh router (for processes started by hand)")
     ro.add_argument("--port", type=int, default=7447)

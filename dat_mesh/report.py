@@ -800,6 +800,11 @@ def render_report(run_dir: Path | str, *, formats: Sequence[str] = ("png",),
     and ``formation_error`` with pos columns in two dimensions."""
     t0 = time.perf_counter()
     fm = _formats(formats)
+    run_dir = Path(run_dir)
+    if not (run_dir / "trajectory.csv").exists() and (run_dir / "recording.mcap").exists():
+        from dat_mesh.supervisor import rebuild_from_recording
+
+        rebuild_from_recording(run_dir)  # a networked run cut short: work from its recording
     run = load_run(run_dir)
     out = Path(out_dir) if out_dir is not None else run.path / "report"
     out.mkdir(parents=True, exist_ok=True)

@@ -308,7 +308,8 @@ class Supervisor:
         meta = wire.Meta(seq=1, t=self.now(), run=self.run_id, scenario=self.scenario_text,
                          start=self.epoch or time.time(),
                          edges=[tuple(e) for e in self.sc.topology().edges_one_based()],
-                         live=live, info={"clock": self.sc.run.clock, "endpoint": self.endpoint})
+                         live=live, info={"clock": self.sc.run.clock, "endpoint": self.endpoint,
+                                          "overrides": json.dumps(self.opts.overrides)})
         self.tr.put(self.keys.meta("run"), wire.encode(meta))
 
     # ------------------------------------------------------------ membership drills
@@ -709,6 +710,52 @@ def reference_comparison(sc: Scenario, rec: Record) -> dict:
             dd = np.abs(a[:k] - b[:k]).max(axis=-1)[both[:k]]
             out[f"max_abs_diff_{name}"] = float(dd.max()) if dd.size else None
     return out
+
+
+def rebuild_from_recording(run_dir: Path) -> dict:
+    """Write ``summary.json`` and ``trajectory.csv`` of a run from its ``recording.mcap`` alone
+    (e.g. after the supervisor was SIGKILLed): the scenario comes from the recorded run
+    metadata, the trajectory from the recorded telemetry. A cut-short recording is recovered
+    first. Returns the summary (mode "recording")."""
+    from dat_mesh.recorder import iter_messages, recover
+    from dat_mesh.scenario import loads_scenario
+
+    rec_path = run_dir / "recording.mcap"
+    if not rec_path.exists():
+        raise RuntimeFailure(f"{run_dir} has no recording.mcap")
+    try:
+        msgs = list(iter_messages(rec_path))
+    except Exception:  # noqa: BLE001 - no summary section: the file was cut short
+        fixed = run_dir / "recording.recovered.mcap"
+        recover(rec_path, fixed)
+        msgs = list(iter_messages(fixed))
+    meta = None
+    for topic, _, payload in msgs:
+        if "/meta/" in topic:
+            meta = wire.decode_meta(payload)
+    if meta is None:
+        raise RuntimeFailure(f"{rec_path} holds no run metadata (meta/run)")
+    sc = loads_scenario(meta.scenario, source=f"{rec_path} (meta/run)")
+    ov = meta.info.get("overrides")
+    overrides = json.loads(ov) if isinstance(ov, str) and ov else {}
+    if overrides:
+        sc = with_overrides(sc, **overrides)
+    opts = RunOptions(scenario_path=run_dir / "scenario.toml", out=run_dir, spawn=False,
+                      run_id=meta.run, overrides=overrides)
+    sup = Supervisor(sc, opts, meta.scenario)
+    for topic, _, payload in msgs:
+        if topic.endswith("#delete"):
+            continue
+        sup.on_sample(topic, payload, "put")
+    rec = sup.record()
+    times = [t for _, t, _ in msgs]
+    wall = (max(times) - min(times)) / 1e9 if times else 0.0
+    summary = sup.summary(rec, wall)
+    summary["mode"] = "recording"
+    summary["recorded_messages"] = len(msgs)
+    output.write_summary(run_dir / "summary.json", summary)
+    output.write_trajectory(run_dir / "trajectory.csv", rec, sc.offsets())
+    return summary
 
 
 def run_networked(opts: RunOptions) -> dict:

@@ -131,7 +131,7 @@ class Telemetry(_Msg):
     rows: Annotated[list[TelemetryRow], Field(min_length=1)]
 
 
-CommandName = Literal["start", "stop", "leave", "rejoin", "pause", "resume"]
+CommandName = Literal["start", "stop", "leave", "rejoin", "pause", "resume", "partition", "heal"]
 
 
 class Command(_Msg):

@@ -16,7 +16,8 @@ from tests.conftest import ROOT, SCENARIOS
 
 
 def cli_argv(*args: str) -> list[str]:
-    return [sys.executable, "-m", "dat_mesh.cli", *args]
+    extra = ["--no-report"] if args and args[0] in ("run", "simulate") else []
+    return [sys.executable, "-m", "dat_mesh.cli", *args, *extra]
 
 
 class ProcessWatch:

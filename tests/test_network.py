@@ -120,10 +120,10 @@ def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path, watch):
 
 
 def test_malformed_estimates_are_dropped_and_counted(tmp_path, watch):
+    import zenoh
+
     from dat_mesh.transport import open_router
     from dat_mesh.zconf import agent_config
-
-    import zenoh
 
     router = open_router()
     run_id = "malformed"

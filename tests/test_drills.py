@@ -1,0 +1,286 @@
+"""Attack and membership drills with real processes on a real Zenoh router (loopback)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import psutil
+import pytest
+
+from dat_mesh.output import read_trajectory
+from dat_mesh.recorder import iter_messages, recover
+from dat_mesh.signals import eq49
+from tests.conftest import ROOT
+from tests.netutil import ProcessWatch, cli_argv, run_cli, scenario_path, summary
+
+pytestmark = [pytest.mark.network, pytest.mark.timeout(400)]
+
+
+@pytest.fixture
+def watch():
+    w = ProcessWatch()
+    yield w
+    left = w.leftovers()
+    w.kill_leftovers()
+    assert not left, f"processes left behind: {left}"
+
+
+def started(proc: subprocess.Popen, out: Path, watch: ProcessWatch, n_children: int,
+            min_bytes: int = 100_000, timeout: float = 90) -> list[psutil.Process]:
+    """Wait until a `dat-mesh run` has its children and its recording is growing."""
+    me = psutil.Process(proc.pid)
+    deadline = time.monotonic() + timeout
+    kids: list[psutil.Process] = []
+    while time.monotonic() < deadline and proc.poll() is None:
+        kids = me.children(recursive=True)
+        watch.scan()
+        rec = out / "recording.mcap"
+        if len(kids) >= n_children and rec.exists() and rec.stat().st_size > min_bytes:
+            return kids
+        time.sleep(0.1)
+    raise AssertionError(f"the run did not get going (children: {len(kids)})")
+
+
+# ------------------------------------------------------------------ attacks (issue: injector)
+
+
+def test_drill_fig3_vs_fig4_networked(tmp_path, watch):
+    out = tmp_path / "drill"
+    r = run_cli("drill", "attack", scenario_path("fig4_ad_dat"), "--duration", "6",
+                "--set", "expect.tail=[4.0, 6.0]", "--out", str(out), "--quiet", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    d = json.loads((out / "drill.json").read_text())
+    print(f"\nfig3 (DAT) tail {d['baseline']['tail_max_error']:.3f}, "
+          f"fig4 (AD-DAT) tail {d['robust']['tail_max_error']:.4f}")
+    assert d["baseline"]["tail_max_error"] > 1.0  # Fig. 3: fails
+    assert d["robust"]["tail_max_error"] < 0.06  # Fig. 4: tracks
+    assert d["robust_tracks_where_baseline_fails"]
+    # Fig. 5 from the networked run: |d-hat - d| < 1e-3 after 5 s, d being eq. 49 as injected
+    tr = read_trajectory(Path(d["robust"]["dir"]) / "trajectory.csv")
+    after = tr["t"] >= 5.0
+    np.testing.assert_allclose(tr["d_0"][after], eq49(tr["t"][after]), atol=1e-12)
+    assert np.abs(tr["dhat_0"][after] - tr["d_0"][after]).max() < 1e-3
+    for run in ("baseline", "robust"):
+        s = summary(Path(d[run]["dir"]))
+        assert s["simulator"]["max_abs_diff_x"] <= 1e-9
+
+
+def test_drill_fig7_vs_fig8_networked(tmp_path, watch):
+    out = tmp_path / "drill"
+    r = run_cli("drill", "attack", scenario_path("fig8_aa_dat"), "--duration", "10",
+                "--set", "expect.tail=[8.0, 10.0]", "--out", str(out), "--quiet", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    d = json.loads((out / "drill.json").read_text())
+    print(f"\nfig7 (DAT) tail {d['baseline']['tail_max_error']:.3f}, "
+          f"fig8 (AA-DAT) tail {d['robust']['tail_max_error']:.4f}")
+    assert d["baseline"]["tail_max_error"] > 2.0  # Fig. 7: fails
+    assert d["robust"]["tail_max_error"] < 0.06  # Fig. 8: tracks
+    # Fig. 9 from the networked run: the ESO errors decay below 1e-2
+    tr = read_trajectory(Path(d["robust"]["dir"]) / "trajectory.csv")
+    late = tr["t"] >= 8.0
+    assert np.abs(tr["xhat_0"] - tr["x_0"])[late].max() < 1e-2
+    assert np.abs(tr["deltahat_0"] - tr["d_0"])[late].max() < 1e-2
+
+
+def test_injection_reaches_only_its_targets(tmp_path, watch):
+    out = tmp_path / "targets"
+    r = run_cli("run", scenario_path("fig8_aa_dat"), "--duration", "0.5", "--out", str(out),
+                "--quiet", "--set",
+                'injections=[{"kind": "bias", "targets": [2, 5], "value": 1.5, "start": 0.1}]',
+                watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    ctrl = {}
+    for topic, _, payload in iter_messages(out / "recording.mcap"):
+        if "/ctrl/" in topic:
+            m = msgpack.unpackb(payload)
+            ctrl.setdefault(int(topic.rsplit("/", 1)[1]), []).append(m)
+    assert set(ctrl) == {2, 5}, f"control channels used: {sorted(ctrl)}"
+    assert all(m["target"] == a for a, ms in ctrl.items() for m in ms)
+    assert {m["d"][0] for m in ctrl[2]} == {0.0, 1.5}  # zero before start, the bias after
+    tr = read_trajectory(out / "trajectory.csv")
+    hit = np.isin(tr["agent"], [2, 5])
+    assert np.all(tr["d_0"][~hit] == 0.0) and np.abs(tr["d_0"][hit]).max() == 1.5
+    assert s["simulator"]["max_abs_diff_x"] <= 1e-9
+
+
+def test_injector_killed_mid_run_the_run_goes_on(tmp_path, watch):
+    out = tmp_path / "kill-inj"
+    proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--duration", "4",
+                                     "--out", str(out), "--quiet"), cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        kids = started(proc, out, watch, 7)
+        inj = [k for k in kids if "injector" in " ".join(k.cmdline())]
+        assert len(inj) == 1
+        inj[0].send_signal(signal.SIGKILL)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-3000:]
+    assert "injector" in err  # the supervisor said so
+    s = summary(out)
+    assert s["injector"]["lost"] is True and s["injector"]["lost_at"] is not None
+    assert any(f["role"] == "injector" for f in s["failures"])
+    assert s["rounds"] == 4000  # the agents went on to the horizon
+    assert not s["interrupted"]
+
+
+# ------------------------------------------------------------------ membership
+
+
+def test_lockstep_fig6_leave_rejoin_equals_simulator(tmp_path, watch):
+    out = tmp_path / "fig6"
+    r = run_cli("run", scenario_path("fig6_leave_rejoin"), "--set", "run.dt=0.002",
+                "--duration", "18", "--out", str(out), "--quiet", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert s["simulator"]["max_abs_diff_x"] <= 1e-9 and s["simulator"]["max_abs_diff_z"] <= 1e-9
+    assert s["simulator"]["compared_rows"] > 9000 * 5
+    kinds = [e["kind"] for e in s["events"]]
+    assert kinds == ["leave", "rejoin"]
+    assert [p["live"] for p in s["phases"]] == [[1, 2, 3, 4, 5, 6], [1, 2, 3, 4, 5],
+                                                [1, 2, 3, 4, 5, 6]]
+    # nothing recorded from live agents is lost: sequence numbers without gaps
+    seqs: dict[tuple[str, int], list[int]] = {}
+    for topic, _, payload in iter_messages(out / "recording.mcap"):
+        kind = topic.split("/")[2]
+        if kind in ("tel", "est") and not topic.endswith("#delete"):
+            m = msgpack.unpackb(payload)
+            seqs.setdefault((topic, m["inc"]), []).append(m["seq"])
+    assert len(seqs) >= 12 + 2  # six agents' est and tel, plus agent 6's second incarnation
+    for (topic, inc), ss in seqs.items():
+        ss.sort()
+        assert ss == list(range(ss[0], ss[0] + len(ss))), f"gap in {topic} (inc {inc})"
+
+
+def test_hub_leaving_splits_the_graph_and_the_verdict_says_so(tmp_path, watch):
+    out = tmp_path / "hub"
+    r = run_cli("run", scenario_path("hub_leave"), "--out", str(out), "--quiet", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert s["disconnected"] is True
+    split = s["phases"][1]
+    assert split["split"] and split["components"] == [[1, 2, 3], [5, 6]]
+    assert len(split["component_errors"]) == 2 and all(e < 1.0 for e in split["component_errors"])
+    assert s["simulator"]["max_abs_diff_x"] <= 1e-9
+
+
+def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
+    out = tmp_path / "crash"
+    r = run_cli("run", scenario_path("fig6_crash_rt"), "--out", str(out), "--quiet", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    det = s["detection"]
+    print("\ndetection:", json.dumps(det), "phases:",
+          [(p["start"], p["tail_max_error"], p["verdict"]) for p in s["phases"]])
+    assert [e["kind"] for e in s["events"]] == ["crash", "rejoin"]
+    assert det[0]["agent"] == 6 and set(det[0]["neighbours"]) == {"4", "5"}
+    assert det[0]["max_neighbour_s"] < 0.1  # the survivors' neighbour sets changed within 100 ms
+    assert det[0]["liveliness_s"] is not None and det[0]["liveliness_s"] < 0.1
+    assert [p["live"] for p in s["phases"]][1] == [1, 2, 3, 4, 5]
+    assert all(p["verdict"] == "track" for p in s["phases"]), s["phases"]
+    assert s["verdict"] == "pass"
+    tr = read_trajectory(out / "trajectory.csv")
+    six = tr["agent"] == 6
+    assert tr["running"][six & (tr["t"] > 16.0)].all()  # the new incarnation is there
+
+
+def test_freeze_detected_through_the_lease(tmp_path, watch):
+    out = tmp_path / "freeze"
+    r = run_cli("run", scenario_path("freeze_drill"), "--out", str(out), "--quiet", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    det = s["detection"][0]
+    print("\nfreeze detection:", det)
+    assert det["kind"] == "freeze" and det["agent"] == 3
+    assert det["liveliness_s"] is not None and det["liveliness_s"] <= 1.2  # lease 1000 ms
+    assert det["max_neighbour_s"] <= 1.2
+    assert s["phases"][2]["verdict"] == "track"
+
+
+def test_restart_policy_brings_a_dead_agent_back(tmp_path, watch):
+    out = tmp_path / "restart"
+    proc = subprocess.Popen(cli_argv("run", scenario_path("rt_dat_six"), "--out", str(out),
+                                     "--quiet", "--set", 'run.restart.policy="on-failure"',
+                                     "--set", "run.restart.backoff=0.2"),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        kids = started(proc, out, watch, 6)
+        victim = [k for k in kids if "--id 2 " in " ".join(k.cmdline()) + " "]
+        assert victim
+        time.sleep(1.0)
+        victim[0].send_signal(signal.SIGKILL)
+        _, err = proc.communicate(timeout=200)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-3000:]
+    s = summary(out)
+    assert s["restarts"] == {"2": 1}
+    assert any(f["role"] == "agent 2" and f["exit_code"] == -9 for f in s["failures"])
+    assert any(e["kind"] == "restart" for e in s["events"])
+    tr = read_trajectory(out / "trajectory.csv")
+    assert tr["running"][(tr["agent"] == 2) & (tr["t"] > 7.0)].all()
+
+
+def test_supervisor_sigkill_leaves_a_recoverable_recording(tmp_path, watch):
+    out = tmp_path / "sk"
+    proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--out", str(out),
+                                     "--quiet"), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        kids = started(proc, out, watch, 7, min_bytes=300_000)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+        _, alive = psutil.wait_procs(kids, timeout=10)
+        assert not alive, f"children outlived the supervisor: {[p.pid for p in alive]}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+    rec = out / "recording.mcap"
+    n = recover(rec, tmp_path / "recovered.mcap")  # the file was cut short: no summary section
+    assert n > 1000
+    assert sum(1 for _ in iter_messages(tmp_path / "recovered.mcap")) == n
+
+
+# ------------------------------------------------------------------ formation (Section V-C)
+
+
+@pytest.mark.parametrize("name", ["fig11_formation_ad_dat", "fig13_formation_aa_dat"])
+def test_formation_networked(tmp_path, watch, name):
+    out = tmp_path / name
+    r = run_cli("run", scenario_path(name), "--set", "run.dt=0.002", "--duration", "10",
+                "--set", "expect.tail=[8.0, 10.0]", "--out", str(out), "--quiet", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert s["tail_max_error"] < 0.1 and s["verdict"] == "pass"
+    assert s["simulator"]["max_abs_diff_x"] <= 1e-9
+    tr = read_trajectory(out / "trajectory.csv")
+    late = tr["t"] >= 8.0
+    # UAV positions p_i = x_i + b_i sit on the rectangle around the UGV centroid
+    for k in (0, 1):
+        assert np.abs(tr[f"pos_{k}"] - tr[f"x_{k}"]).max() == 4.0
+        assert np.abs(tr[f"x_{k}"][late] - tr[f"target_{k}"][late]).max() < 0.1
+
+
+def test_lockstep_partition_equals_simulator(tmp_path, watch):
+    out = tmp_path / "part"
+    r = run_cli("run", scenario_path("partition_drill"), "--out", str(out), "--quiet",
+                watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert s["simulator"]["max_abs_diff_x"] <= 1e-9
+    assert s["phases"][1]["live"] == [2, 3, 4, 5, 6]
+    tr = read_trajectory(out / "trajectory.csv")
+    cut = (tr["t"] > 2.1) & (tr["t"] < 4.9)
+    one = tr["agent"] == 1
+    assert tr["running"][one & cut].all() and not tr["live"][one & cut].any()
