@@ -27,7 +27,6 @@ import enum
 import logging
 import math
 import os
-import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -644,12 +643,6 @@ def load_checkpoint(d: Path, agent: int) -> laws.LawState | None:
 
 # -------------------------------------------------------------------- process entry
 async def amain(cfg: AgentConfig, make_transport) -> int:
-    loop = asyncio.get_running_loop()
-    tr = make_transport(loop)
-    agent = Agent(cfg, tr)
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, agent.stop_requested.set)
-    try:
-        return await agent.run()
-    finally:
-        tr.close()
+    from dat_mesh.procs import serve
+
+    return await serve(make_transport, lambda tr: Agent(cfg, tr), "stop_requested")

@@ -35,6 +35,13 @@ def cmd_simulate(a: argparse.Namespace) -> int:
     out = Path(a.out) if a.out else _default_out(sc.name)
     with con.progress_bar(f"simulate {sc.name}", sc.n_rounds, not a.quiet) as upd:
         summary, _ = simulate_to_dir(sc, out, progress=lambda k, n: upd(k, n))
+    _print_summary(out, a, summary, "summary.json and trajectory.csv")
+    return 0 if summary["verdict"] == "pass" or not a.check else 1
+
+
+def _print_summary(out: Path, a: argparse.Namespace, summary: dict, wrote: str) -> None:
+    from dat_mesh import console as con
+
     if a.json:
         print(json.dumps(json.loads((out / "summary.json").read_text()), indent=2))
     else:
@@ -42,9 +49,10 @@ def cmd_simulate(a: argparse.Namespace) -> int:
         pt = con.phase_table(summary)
         if pt is not None:
             con.console.print(pt)
-        con.console.print(f"wrote {out}/summary.json and {out}/trajectory.csv")
+        if summary["mode"] == "run":
+            con.console.print(con.network_table(summary))
+        con.console.print(f"wrote {wrote} in {out}")
     _auto_report(out, a)
-    return 0 if summary["verdict"] == "pass" or not a.check else 1
 
 
 def _auto_report(out: Path, a: argparse.Namespace) -> None:
@@ -83,7 +91,6 @@ def _overrides(a: argparse.Namespace) -> dict:
 
 
 def cmd_run(a: argparse.Namespace) -> int:
-    from dat_mesh import console as con
     from dat_mesh.supervisor import RunOptions, run_networked
 
     path = Path(a.scenario)
@@ -95,16 +102,7 @@ def cmd_run(a: argparse.Namespace) -> int:
                       spawn=not a.attach, run_id=a.run_id, zenoh_config=a.zenoh_config,
                       progress=not a.quiet, overrides=_overrides(a), live_timeout=a.live_timeout)
     summary = run_networked(opts)
-    if a.json:
-        print(json.dumps(json.loads((out / "summary.json").read_text()), indent=2))
-    else:
-        con.console.print(con.verdict_table(summary))
-        pt = con.phase_table(summary)
-        if pt is not None:
-            con.console.print(pt)
-        con.console.print(con.network_table(summary))
-        con.console.print(f"wrote {out}/summary.json, trajectory.csv and recording.mcap")
-    _auto_report(out, a)
+    _print_summary(out, a, summary, "summary.json, trajectory.csv and recording.mcap")
     if summary.get("interrupted"):
         return 130
     return 0 if summary["verdict"] == "pass" or not a.check else 1

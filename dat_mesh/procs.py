@@ -93,3 +93,19 @@ async def stop_all(children: list[Child], grace: float = 3.0) -> None:
         for c in live:
             c.signal(signal.SIGKILL)
         await asyncio.gather(*(c.proc.wait() for c in live), return_exceptions=True)
+
+
+async def serve(make_transport, build, stop_attr: str) -> int:
+    """The body of an agent or injector process: open the transport on this loop, build the
+    role object, route SIGTERM/SIGINT to its stop event, run it, and close the session in
+    ``finally`` (a session left open keeps the process alive)."""
+    loop = asyncio.get_running_loop()
+    tr = make_transport(loop)
+    try:
+        obj = build(tr)
+        stop = getattr(obj, stop_attr)
+        for s in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(s, stop.set)
+        return await obj.run()
+    finally:
+        tr.close()

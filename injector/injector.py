@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import signal
 import time
 from dataclasses import dataclass
 
@@ -214,12 +213,6 @@ class Injector:
 
 
 async def amain(cfg: InjectorConfig, make_transport) -> int:
-    loop = asyncio.get_running_loop()
-    tr = make_transport(loop)
-    injector = Injector(cfg, tr)
-    for s in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(s, injector.stop.set)
-    try:
-        return await injector.run()
-    finally:
-        tr.close()
+    from dat_mesh.procs import serve
+
+    return await serve(make_transport, lambda tr: Injector(cfg, tr), "stop")

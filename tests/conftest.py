@@ -18,3 +18,15 @@ def scenario(name: str, **overrides: object) -> Scenario:
 @pytest.fixture
 def scen():
     return scenario
+
+
+@pytest.fixture
+def watch():
+    """Every descendant process a test starts must be gone at its end (checked by PID)."""
+    from tests.netutil import ProcessWatch
+
+    w = ProcessWatch()
+    yield w
+    left = w.leftovers()
+    w.kill_leftovers()
+    assert not left, f"processes left behind: {left}"

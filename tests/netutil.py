@@ -79,3 +79,19 @@ def summary(out: Path) -> dict:
 
 def scenario_path(name: str) -> str:
     return str(SCENARIOS / f"{name}.toml")
+
+
+def recorded_topics(path: Path) -> set[str]:
+    """Channels in a recording that is still being written (reads what is complete so far)."""
+    from mcap.records import Channel
+    from mcap.stream_reader import StreamReader
+
+    topics: set[str] = set()
+    try:
+        with path.open("rb") as f:
+            for rec in StreamReader(f).records:
+                if isinstance(rec, Channel):
+                    topics.add(rec.topic)
+    except Exception:  # noqa: BLE001 - the tail is incomplete while the run goes on
+        pass
+    return topics

@@ -17,18 +17,10 @@ from dat_mesh.output import read_trajectory
 from dat_mesh.recorder import iter_messages, recover
 from dat_mesh.signals import eq49
 from tests.conftest import ROOT
-from tests.netutil import ProcessWatch, cli_argv, run_cli, scenario_path, summary
+from tests.netutil import ProcessWatch, cli_argv, recorded_topics, run_cli, scenario_path, summary
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(400)]
 
-
-@pytest.fixture
-def watch():
-    w = ProcessWatch()
-    yield w
-    left = w.leftovers()
-    w.kill_leftovers()
-    assert not left, f"processes left behind: {left}"
 
 
 def started(proc: subprocess.Popen, out: Path, watch: ProcessWatch, n_children: int,
@@ -41,8 +33,9 @@ def started(proc: subprocess.Popen, out: Path, watch: ProcessWatch, n_children: 
         kids = me.children(recursive=True)
         watch.scan()
         rec = out / "recording.mcap"
-        if len(kids) >= n_children and rec.exists() and rec.stat().st_size > min_bytes:
-            return kids
+        if len(kids) >= n_children and rec.exists() and rec.stat().st_size > min_bytes and \
+                any("/tel/" in t for t in recorded_topics(rec)):
+            return kids  # telemetry is flowing: the clock has started
         time.sleep(0.1)
     raise AssertionError(f"the run did not get going (children: {len(kids)})")
 
@@ -117,7 +110,7 @@ def test_injector_killed_mid_run_the_run_goes_on(tmp_path, watch):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         kids = started(proc, out, watch, 7)
-        inj = [k for k in kids if "injector" in " ".join(k.cmdline())]
+        inj = [k for k in kids if k.cmdline()[1:3] == ["-m", "injector"]]
         assert len(inj) == 1
         inj[0].send_signal(signal.SIGKILL)
         _, err = proc.communicate(timeout=300)
@@ -214,7 +207,8 @@ def test_restart_policy_brings_a_dead_agent_back(tmp_path, watch):
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         kids = started(proc, out, watch, 6)
-        victim = [k for k in kids if "--id 2 " in " ".join(k.cmdline()) + " "]
+        victim = [k for k in kids if k.cmdline()[1:3] == ["-m", "agents"] and "--id" in k.cmdline()
+                  and k.cmdline()[k.cmdline().index("--id") + 1] == "2"]
         assert victim
         time.sleep(1.0)
         victim[0].send_signal(signal.SIGKILL)
@@ -268,7 +262,7 @@ def test_formation_networked(tmp_path, watch, name):
     late = tr["t"] >= 8.0
     # UAV positions p_i = x_i + b_i sit on the rectangle around the UGV centroid
     for k in (0, 1):
-        assert np.abs(tr[f"pos_{k}"] - tr[f"x_{k}"]).max() == 4.0
+        np.testing.assert_allclose(np.abs(tr[f"pos_{k}"] - tr[f"x_{k}"]), 4.0, atol=1e-12)
         assert np.abs(tr[f"x_{k}"][late] - tr[f"target_{k}"][late]).max() < 0.1
 
 

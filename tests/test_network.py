@@ -16,18 +16,10 @@ from dat_mesh.output import read_trajectory
 from dat_mesh.recorder import iter_messages
 from dat_mesh.runs import simulate_to_dir
 from tests.conftest import ROOT, scenario
-from tests.netutil import ProcessWatch, cli_argv, run_cli, scenario_path, summary
+from tests.netutil import cli_argv, run_cli, scenario_path, summary
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(300)]
 
-
-@pytest.fixture
-def watch():
-    w = ProcessWatch()
-    yield w
-    left = w.leftovers()
-    w.kill_leftovers()
-    assert not left, f"processes left behind: {left}"
 
 
 def assert_equal_to_simulator(out, name, duration, tmp_path, cols=("x_0", "z_0")):
