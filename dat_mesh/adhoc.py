@@ -31,7 +31,7 @@ def inject_adhoc(*, scenario: Path, run_id: str, router: str, agents: list[int],
     sc = with_overrides(sc, **{"injections": [spec], "run.clock": "real-time",
                                "run.duration": max(horizon, sc.run.dt)})
     cfg = InjectorConfig(run=run_id, scenario=sc, period=period, valid_for=5 * period,
-                         only=sorted(agents))
+                         only=sorted(agents), duration=duration, token=False)
 
     async def main() -> int:
         import signal

@@ -151,6 +151,8 @@ class Supervisor:
             self.views[parts.agent].alive = alive
             self.events_log.append({"t": now, "agent": parts.agent,
                                     "event": "alive" if alive else "gone"})
+            if self.t_start is not None and not self.stopping:
+                self.publish_meta()
         elif key == self.keys.alive_injector():
             if self.injector["alive"] and not alive and not self.stopping:
                 self.injector["lost"] = True
@@ -303,13 +305,20 @@ class Supervisor:
                 await asyncio.wait_for(self.wake.wait(), 0.2)
 
     def publish_meta(self) -> None:
-        assert self.tr is not None
+        """The run descriptor; re-published on every membership change with the topology
+        induced by the live agents (Fig. 2(b))."""
+        if self.tr is None or self.tr.closed:
+            return
         live = [a for a, v in self.views.items() if v.alive]
-        meta = wire.Meta(seq=1, t=self.now(), run=self.run_id, scenario=self.scenario_text,
-                         start=self.epoch or time.time(),
-                         edges=[tuple(e) for e in self.sc.topology().edges_one_based()],
-                         live=live, info={"clock": self.sc.run.clock, "endpoint": self.endpoint,
-                                          "overrides": json.dumps(self.opts.overrides)})
+        mask = np.zeros(self.sc.network.agents, bool)
+        mask[[a - 1 for a in live]] = True
+        edges = self.sc.topology().induced(mask).edges_one_based() if live else []
+        self._meta_seq = getattr(self, "_meta_seq", 0) + 1
+        meta = wire.Meta(seq=self._meta_seq, t=self.now(), run=self.run_id,
+                         scenario=self.scenario_text, start=self.epoch or time.time(),
+                         edges=[tuple(e) for e in edges], live=live,
+                         info={"clock": self.sc.run.clock, "endpoint": self.endpoint,
+                               "overrides": json.dumps(self.opts.overrides)})
         self.tr.put(self.keys.meta("run"), wire.encode(meta))
 
     # ------------------------------------------------------------ membership drills

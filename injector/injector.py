@@ -44,6 +44,7 @@ class InjectorConfig:
     valid_for: float | None = None  # real-time validity of a sample [s]; default VALID_FOR
     only: list[int] | None = None  # 1-based agents to serve (default: every target in the plan)
     duration: float | None = None  # stop after this long (ad hoc injection)
+    token: bool = True  # the run's injector takes part in liveliness; an ad hoc one does not
 
 
 class Injector:
@@ -193,7 +194,8 @@ class Injector:
         tr.watch_liveliness(keys.alive_agents(), self.on_liveliness)
         tr.declare_publisher(keys.status_injector(), block=True)
         tr.subscribe(keys.cmd_all(), self.on_command)
-        tr.declare_token(keys.alive_injector())
+        if self.cfg.token:
+            tr.declare_token(keys.alive_injector())
         self.publish_status("running")
         try:
             if self.sc.run.clock == "real-time":

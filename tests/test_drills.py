@@ -278,3 +278,30 @@ def test_lockstep_partition_equals_simulator(tmp_path, watch):
     cut = (tr["t"] > 2.1) & (tr["t"] < 4.9)
     one = tr["agent"] == 1
     assert tr["running"][one & cut].all() and not tr["live"][one & cut].any()
+
+
+def test_inject_attaches_to_a_live_realtime_run(tmp_path, watch):
+    from dat_mesh.transport import open_router
+
+    router = open_router()
+    out = tmp_path / "adhoc"
+    proc = subprocess.Popen(cli_argv("run", scenario_path("rt_dat_six"), "--out", str(out),
+                                     "--quiet", "--router", router.endpoint, "--run-id", "adhoc"),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        started(proc, out, watch, 6)
+        r = run_cli("inject", scenario_path("rt_dat_six"), "--run-id", "adhoc", "--router",
+                    router.endpoint, "--agents", "2", "--kind", "bias", "--param", "value=2.0",
+                    "--duration", "2.0", watch=watch)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert "control samples" in r.stdout
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        router.close()
+    assert proc.returncode == 0, err[-3000:]
+    tr = read_trajectory(out / "trajectory.csv")
+    two = tr["agent"] == 2
+    assert (tr["d_0"][two] == 2.0).sum() > 100  # agent 2 applied the bias for a while
+    assert np.all(tr["d_0"][~two] == 0.0)  # and nobody else got anything
