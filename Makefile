@@ -1,4 +1,5 @@
-# Two targets a newcomer needs: `make demo` (set up, run the flagship drill) and `make test`.
+# Two targets a newcomer needs: `make demo` (set up, run the flagship drill: Fig. 4 as
+# networked processes) and `make test`.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -16,7 +17,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/dat-mesh simulate $(DEMO) --out runs/demo
+	$(BIN)/dat-mesh run $(DEMO) --out runs/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -p no:cacheprovider
