@@ -41,8 +41,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
-    if os.environ.get("DAT_MESH_SWITCH"):
-        sys.setswitchinterval(float(os.environ["DAT_MESH_SWITCH"]))
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
                         format=f"agent {a.id} %(levelname)s %(message)s")
     try:

@@ -44,7 +44,7 @@ from dat_mesh.transport import Transport
 log = logging.getLogger("dat_mesh.agent")
 
 #: Re-send the current estimate when a lock-step round has waited this long [s].
-RESEND_AFTER = 0.008
+RESEND_AFTER = 0.005  # measured: 5 ms beats 8 and 30 ms; a stalled round costs less than a wait
 #: Telemetry rows per message (lock-step) and the longest a row waits to be sent [s].
 TEL_BATCH = 200
 TEL_MAX_AGE = 0.05

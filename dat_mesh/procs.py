@@ -95,12 +95,23 @@ async def stop_all(children: list[Child], grace: float = 3.0) -> None:
         await asyncio.gather(*(c.proc.wait() for c in live), return_exceptions=True)
 
 
+def quiet_gc() -> None:
+    """Long-lived processes of a run: move what start-up allocated out of the collector's
+    way and collect young objects less often, so that no round waits on a full collection."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 20, 100)
+
+
 async def serve(make_transport, build, stop_attr: str) -> int:
     """The body of an agent or injector process: open the transport on this loop, build the
     role object, route SIGTERM/SIGINT to its stop event, run it, and close the session in
     ``finally`` (a session left open keeps the process alive)."""
     loop = asyncio.get_running_loop()
     tr = make_transport(loop)
+    quiet_gc()
     try:
         obj = build(tr)
         stop = getattr(obj, stop_attr)

@@ -627,6 +627,9 @@ class Supervisor:
                 agent_config(self.endpoint, opts.mode, self.sc.network.lease_ms,
                              override=opts.zenoh_config), loop)
             self.rec = Recorder(opts.out / "recording.mcap")
+            from dat_mesh.procs import quiet_gc
+
+            quiet_gc()
             self.tr.declare_publisher(self.keys.cmd_all(), block=True)
             self.tr.subscribe(self.keys.everything(), self.on_sample)
             self.tr.watch_liveliness(self.keys.alive_all(), self.on_liveliness)
