@@ -265,8 +265,7 @@ class Agent:
             return
         if msg.cmd == "start":
             if self.cfg.epoch is None:
-                ep = msg.args.get("epoch")
-                self.cfg.epoch = float(ep) if isinstance(ep, int | float) else time.time()
+                self.cfg.epoch = wire.start_epoch(msg)
             self.started.set()
         elif msg.cmd == "stop":
             self.stop_requested.set()

@@ -167,7 +167,11 @@ def cmd_bench(a: argparse.Namespace) -> int:
     from dat_mesh import bench
     from dat_mesh.console import console, fmt
 
-    which = a.which or ["sim", "lockstep", "realtime"]
+    known = ["sim", "lockstep", "realtime"]
+    bad = [w for w in a.which if w not in known]
+    if bad:
+        raise DatMeshError(f"bench: unknown benchmark {bad[0]!r}; expected one of {known}")
+    which = a.which or known
     results: dict = {}
     out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="dat-mesh-bench-"))
 
@@ -282,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     ij.set_defaults(func=cmd_inject)
 
     b = sub.add_parser("bench", help="benchmarks that print their figures")
-    b.add_argument("which", nargs="*", choices=["sim", "lockstep", "realtime"],
+    b.add_argument("which", nargs="*", metavar="{sim,lockstep,realtime}",
                    help="which benchmarks (default all)")
     b.add_argument("--sizes", type=int, nargs="+", default=[6, 1000, 100_000])
     b.add_argument("--budget", type=float, default=2.0, help="seconds per simulator size")

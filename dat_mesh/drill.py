@@ -7,7 +7,8 @@ from pathlib import Path
 from rich.table import Table
 
 from dat_mesh.console import console, fmt
-from dat_mesh.scenario import Scenario, load_scenario, with_overrides
+from dat_mesh.errors import ScenarioError
+from dat_mesh.scenario import load_scenario, with_overrides
 
 
 def attack_drill(path: Path, out: Path, *, networked: bool, overrides: dict,
@@ -17,13 +18,10 @@ def attack_drill(path: Path, out: Path, *, networked: bool, overrides: dict,
     if overrides:
         base = with_overrides(base, **overrides)
     if base.law.kind == "dat":
-        raise_msg = "the scenario's law is already the baseline 'dat': give an AD-DAT or AA-DAT one"
-        from dat_mesh.errors import ScenarioError
-
-        raise ScenarioError("law.kind", base.law.kind, raise_msg, str(path))
+        raise ScenarioError("law.kind", base.law.kind,
+                            "a robust law ('ad-dat' or 'aa-dat'): 'dat' is the baseline itself",
+                            str(path))
     if not base.injections:
-        from dat_mesh.errors import ScenarioError
-
         raise ScenarioError("injections", [], "at least one [[injections]] table to drill against",
                             str(path))
     results = {}
@@ -66,5 +64,3 @@ def drill_table(res: dict) -> Table:
 def print_drill(res: dict) -> None:
     console.print(drill_table(res))
 
-
-__all__ = ["attack_drill", "print_drill", "Scenario"]

@@ -97,6 +97,8 @@ class Supervisor:
         self.prespawned: dict[int, tuple[int, Child]] = {}
         self.rss_mb: dict[str, float] = {}
         self.stopping = False
+        self._cmd_seq = 0
+        self._meta_seq = 0
         self.pending_events = bool(sc.events)
         self.failures: list[dict] = []
         self.injections = resolve_injections(sc)
@@ -266,7 +268,7 @@ class Supervisor:
             if not missing and not need_inj:
                 return
             self.check_children()
-            dead = [f for f in self.failures]
+            dead = list(self.failures)
             if dead or time.monotonic() > deadline or self.stop_event.is_set():
                 what = ", ".join(map(str, missing)) or "-"
                 tails = "\n".join(f"--- {f['role']} exit {f['exit_code']}:\n{f['stderr_tail']}"
@@ -283,7 +285,7 @@ class Supervisor:
     def send(self, cmd: str, target: int | None = None, **args: object) -> None:
         assert self.tr is not None
         key = self.keys.cmd_all() if target is None else self.keys.cmd(target)
-        self._cmd_seq = getattr(self, "_cmd_seq", 0) + 1
+        self._cmd_seq += 1
         msg = wire.Command(seq=self._cmd_seq, t=self.now(), cmd=cmd, args=args)  # type: ignore[arg-type]
         self.tr.put(key, wire.encode(msg))
 
@@ -313,7 +315,7 @@ class Supervisor:
         mask = np.zeros(self.sc.network.agents, bool)
         mask[[a - 1 for a in live]] = True
         edges = self.sc.topology().induced(mask).edges_one_based() if live else []
-        self._meta_seq = getattr(self, "_meta_seq", 0) + 1
+        self._meta_seq += 1
         meta = wire.Meta(seq=self._meta_seq, t=self.now(), run=self.run_id,
                          scenario=self.scenario_text, start=self.epoch or time.time(),
                          edges=[tuple(e) for e in edges], live=live,

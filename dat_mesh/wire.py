@@ -176,6 +176,14 @@ class Status(_Msg):
     detail: str = ""
 
 
+def start_epoch(cmd: Command) -> float:
+    """The run's start epoch carried by a ``start`` command (now, if it carries none)."""
+    import time
+
+    ep = cmd.args.get("epoch")
+    return float(ep) if isinstance(ep, int | float) else time.time()
+
+
 Message = Estimate | Control | Telemetry | Command | Meta | Status
 
 #: Message model per key kind (see dat_mesh.keys).

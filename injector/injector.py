@@ -148,8 +148,7 @@ class Injector:
             self.drops.drop_error(e, key)
             return
         if msg.cmd == "start":
-            ep = msg.args.get("epoch")
-            self.epoch = float(ep) if isinstance(ep, int | float) else time.time()
+            self.epoch = wire.start_epoch(msg)
             self.started.set()
         elif msg.cmd == "stop":
             self.stop.set()

@@ -46,3 +46,14 @@ def test_gains_json_states_the_papers_two_facts(tmp_path):
     g = json.loads(r.stdout)
     assert g["lmi26"]["scenario_betas"]["feasible"]
     assert g["lmi26"]["scenario_betas"]["margin"] < 0
+
+
+def test_bench_sim_prints_its_figures(tmp_path):
+    r = run_cli("bench", "sim", "--sizes", "6", "200", "--budget", "0.2", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "bench.json").read_text())
+    assert [row["n"] for row in res["sim"]] == [6, 200]
+    assert all(row["agent_steps_per_s"] > 0 for row in res["sim"])
+    assert "agent-steps/s" in r.stdout
+    r = run_cli("bench", "nope")
+    assert r.returncode == 2 and "unknown benchmark 'nope'" in r.stderr
