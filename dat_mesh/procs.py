@@ -65,6 +65,12 @@ class Child:
         return f"<Child {self.role} pid={self.pid} {'running' if rc is None else f'exit {rc}'}>"
 
 
+#: Environment of every child unless the user set these: glibc's per-thread malloc arenas
+#: (zenoh runs several threads) grow resident memory; with two arenas the injector stayed
+#: at 67-86 MB instead of 124-186 MB, agents at 69-97 MB, rounds per second unchanged.
+CHILD_ENV = {"MALLOC_ARENA_MAX": "2"}
+
+
 async def spawn(role: str, argv: list[str], log_path: Path, env: dict | None = None) -> Child:
     log_path.parent.mkdir(parents=True, exist_ok=True)
     logf = log_path.open("ab")
@@ -72,7 +78,7 @@ async def spawn(role: str, argv: list[str], log_path: Path, env: dict | None = N
         proc = await asyncio.create_subprocess_exec(
             *argv, stdin=asyncio.subprocess.DEVNULL, stdout=logf, stderr=logf,
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
-            env={**os.environ, **(env or {})})
+            env={**CHILD_ENV, **os.environ, **(env or {})})
     finally:
         logf.close()
     return Child(role, proc, log_path)

@@ -305,3 +305,21 @@ def test_inject_attaches_to_a_live_realtime_run(tmp_path, watch):
     two = tr["agent"] == 2
     assert (tr["d_0"][two] == 2.0).sum() > 100  # agent 2 applied the bias for a while
     assert np.all(tr["d_0"][~two] == 0.0)  # and nobody else got anything
+
+
+def test_realtime_partition_cuts_and_heals_links(tmp_path, watch):
+    out = tmp_path / "rtpart"
+    r = run_cli("run", scenario_path("partition_drill"), "--out", str(out), "--quiet",
+                "--clock", "real-time", "--set", "run.dt=0.005", "--set", 'law.switch="tanh"',
+                "--set", "law.width=0.05", "--set", "expect.error_bound=1.0", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert [e["kind"] for e in s["events"]] == ["partition", "heal"]
+    rows = read_trajectory(out / "trajectory.csv")
+    cut = (rows["t"] > 2.3) & (rows["t"] < 4.8)
+    one = rows["agent"] == 1
+    assert rows["running"][one & cut].all()  # the process lives on, alone
+    det = s["detection"][0]
+    assert det["kind"] == "partition" and det["max_neighbour_s"] < 0.2, det
+    assert det["liveliness_s"] is not None and det["liveliness_s"] < 0.2
+    assert s["phases"][2]["verdict"] == "track"
