@@ -19,7 +19,10 @@ from dat_mesh.errors import DatMeshError
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dat-mesh-agent", description="one DAT agent process")
-    p.add_argument("--scenario", required=True, help="scenario TOML file")
+    p.add_argument("--scenario", help="scenario TOML file (default: read it from the run "
+                   "metadata the supervisor publishes)")
+    p.add_argument("--meta-timeout", type=float, default=60.0,
+                   help="without --scenario: seconds to wait for the run metadata")
     p.add_argument("--id", type=int, required=True, help="agent id, 1-based")
     p.add_argument("--run", required=True, help="run id: the key-expression prefix dat/<run>")
     p.add_argument("--connect", required=True, help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
@@ -49,16 +52,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         from dat_mesh.transport import ZenohTransport
         from dat_mesh.zconf import agent_config
 
-        sc = load_scenario(a.scenario)
-        if a.set:
-            sc = with_overrides(sc, **parse_set(a.set))
-        lease = a.lease_ms or sc.network.lease_ms
+        sc = None
+        if a.scenario:
+            sc = load_scenario(a.scenario)
+            if a.set:
+                sc = with_overrides(sc, **parse_set(a.set))
+        lease = a.lease_ms or (sc.network.lease_ms if sc is not None else 1000)
         zcfg = agent_config(a.connect, a.mode, lease, override=a.zenoh_config)
         cfg = AgentConfig(agent=a.id, run=a.run, scenario=sc, incarnation=a.incarnation,
                           start_round=a.start_round, epoch=a.epoch, start_at=a.start_at,
                           checkpoint_dir=Path(a.checkpoint_dir) if a.checkpoint_dir else None,
                           resume=a.resume)
-        coro = amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop))
+        coro = amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop), a.meta_timeout)
         prof_dir = os.environ.get("DAT_MESH_PROFILE")
         if prof_dir:  # performance work: one cProfile dump per agent process
             import cProfile

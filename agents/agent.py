@@ -63,7 +63,7 @@ class AgentStatus(enum.Enum):
 class AgentConfig:
     agent: int  # 1-based
     run: str
-    scenario: Scenario
+    scenario: Scenario | None  # None: read it from the run metadata
     incarnation: int = 0
     start_round: int | None = None  # rejoin: begin here without waiting for "start"
     epoch: float | None = None  # real-time: the run's start epoch (time.time())
@@ -93,6 +93,7 @@ class Agent:
     """The agent's state machine; :meth:`run` drives it until the horizon or a stop."""
 
     def __init__(self, cfg: AgentConfig, transport: Transport):
+        assert cfg.scenario is not None
         sc = cfg.scenario
         self.cfg = cfg
         self.sc = sc
@@ -641,7 +642,45 @@ def load_checkpoint(d: Path, agent: int) -> laws.LawState | None:
 
 
 # -------------------------------------------------------------------- process entry
-async def amain(cfg: AgentConfig, make_transport) -> int:
+async def scenario_from_meta(tr: Transport, run: str, timeout: float) -> Scenario:
+    """The scenario of a run as its supervisor publishes it on ``meta/run`` (with the
+    supervisor's overrides), for an agent started without a scenario file."""
+    import json
+
+    from dat_mesh.scenario import loads_scenario, with_overrides
+
+    loop = asyncio.get_running_loop()
+    got: asyncio.Future = loop.create_future()
+    drops = wire.DropCounter("meta")
+
+    def on_meta(key: str, payload: bytes, kind: str) -> None:
+        if kind != "put" or got.done():
+            return
+        try:
+            got.set_result(wire.decode_meta(payload))
+        except WireError as e:
+            drops.drop_error(e, key)
+
+    sub = tr.subscribe(RunKeys(run).meta("run"), on_meta)
+    try:
+        meta = await asyncio.wait_for(got, timeout)
+    except TimeoutError:
+        raise RuntimeFailure(f"no run metadata on dat/{run}/meta/run within {timeout:g} s: is "
+                             "the supervisor of this run up? (or give --scenario)") from None
+    finally:
+        sub.close()
+    sc = loads_scenario(meta.scenario, source=f"dat/{run}/meta/run")
+    ov = meta.info.get("overrides")
+    overrides = json.loads(ov) if isinstance(ov, str) and ov else {}
+    return with_overrides(sc, **overrides) if overrides else sc
+
+
+async def amain(cfg: AgentConfig, make_transport, meta_timeout: float = 60.0) -> int:
     from dat_mesh.procs import serve
 
-    return await serve(make_transport, lambda tr: Agent(cfg, tr), "stop_requested")
+    async def build(tr: Transport) -> Agent:
+        if cfg.scenario is None:
+            cfg.scenario = await scenario_from_meta(tr, cfg.run, meta_timeout)
+        return Agent(cfg, tr)
+
+    return await serve(make_transport, build, "stop_requested")

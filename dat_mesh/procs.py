@@ -117,9 +117,11 @@ async def serve(make_transport, build, stop_attr: str) -> int:
     ``finally`` (a session left open keeps the process alive)."""
     loop = asyncio.get_running_loop()
     tr = make_transport(loop)
-    quiet_gc()
     try:
         obj = build(tr)
+        if asyncio.iscoroutine(obj):
+            obj = await obj  # e.g. an agent that first reads its scenario from the run metadata
+        quiet_gc()
         stop = getattr(obj, stop_attr)
         for s in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(s, stop.set)

@@ -262,7 +262,11 @@ class Supervisor:
     # ------------------------------------------------------------ phases
     async def wait_live(self) -> None:
         deadline = time.monotonic() + self.opts.live_timeout
+        last_meta = 0.0
         while True:
+            if time.monotonic() - last_meta > 0.5:
+                self.publish_meta()  # agents started without a scenario file read it from here
+                last_meta = time.monotonic()
             missing = [a for a, v in self.views.items() if not (v.alive and v.state != "unknown")]
             need_inj = bool(self.injections) and not self.injector["alive"]
             if not missing and not need_inj:

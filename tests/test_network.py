@@ -163,3 +163,50 @@ def test_bad_scenario_spawns_nothing(tmp_path, watch):
     assert r.returncode == 2 and "law.kind" in r.stderr and "Traceback" not in r.stderr
     assert not watch.seen or all("dat_mesh.cli" in c for c in watch.seen.values())
     assert os.path.exists(tmp_path / "o") is False
+
+
+def test_agents_started_by_hand_read_the_scenario_from_the_run_metadata(tmp_path, watch):
+    """The by-hand topology: a router, agents given only --id/--run/--connect, the injector,
+    and a supervisor attaching to them; the result still equals the simulator."""
+    import sys
+
+    from dat_mesh.transport import open_router
+
+    router = open_router()
+    run_id = "byhand"
+    procs = []
+    try:
+        out = tmp_path / "hand"
+        sup = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--attach",
+                                        "--router", router.endpoint, "--run-id", run_id,
+                                        "--duration", "1.0", "--out", str(out), "--quiet",
+                                        "--live-timeout", "90"),
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)
+        procs.append(sup)
+        for a in range(1, 7):
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "agents", "--id", str(a), "--run", run_id, "--connect",
+                 router.endpoint], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "injector", "--scenario", scenario_path("fig4_ad_dat"),
+             "--set", "run.duration=1.0", "--run", run_id, "--connect", router.endpoint],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+        watch.scan()
+        _, err = sup.communicate(timeout=200)
+        assert sup.returncode == 0, err[-3000:]
+        for p in procs[1:]:
+            p.wait(timeout=30)  # the supervisor's stop ends them
+            assert p.returncode == 0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        router.close()
+    s = summary(out)
+    assert s["simulator"]["max_abs_diff_x"] <= 1e-9
+    assert s["rounds"] == 1000
