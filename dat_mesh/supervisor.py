@@ -92,7 +92,6 @@ class Supervisor:
         self.enacted: list[dict] = []  # membership events as the supervisor carried them out
         self.retired: list[Child] = []  # earlier incarnations' processes
         self.restarts: dict[int, int] = {}
-        self.frozen: set[int] = set()
         self._bg: list[asyncio.Future] = []
         self.prespawned: dict[int, tuple[int, Child]] = {}
         self.rss_mb: dict[str, float] = {}
@@ -407,13 +406,11 @@ class Supervisor:
                 child.signal(signal.SIGKILL)
             elif kind == "freeze":
                 child.signal(signal.SIGSTOP)
-                self.frozen.add(a)
         elif kind == "rejoin" and a in self.prespawned:
             inc, new = self.prespawned.pop(a)
             if child is not None and child.returncode is None:
                 child.expected_exit = True  # a frozen predecessor gives way
                 child.signal(signal.SIGKILL)
-            self.frozen.discard(a)
             if child is not None:
                 self.retired.append(child)
             v = self.views[a]
@@ -427,7 +424,6 @@ class Supervisor:
                 child.signal(signal.SIGKILL)
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(child.proc.wait(), 5.0)
-            self.frozen.discard(a)
             await self._wait_token_gone(a)
             v = self.views[a]
             v.incarnation += 1
