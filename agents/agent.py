@@ -130,8 +130,7 @@ class Agent:
         self.partitioned = False  # links cut (a partition drill): no estimates in or out
         self.token = None
         self.injector_alive = False
-        self.wake = asyncio.Event()
-        self._waiter: asyncio.Future | None = None
+        self._waiter: asyncio.Future | None = None  # what message handlers wake
         self.started = asyncio.Event()
         self.stop_requested = asyncio.Event()
         self.tel_rows: list[dict] = []
@@ -465,18 +464,16 @@ class Agent:
             save_checkpoint(self.cfg.checkpoint_dir, self.cfg.agent, self.state, k)
         if self.sc.run.clock == "lock-step":
             deadline = time.monotonic() + 30.0
+            last_send = time.monotonic()
             while time.monotonic() < deadline and not self.stop_requested.is_set():
-                waiting = [j for j in self.all_nbrs if self.mem.running[j] and j not in self.dead
-                           and self.guard.newest(("est", j)) is not None
-                           and self.guard.newest(("est", j))[1] < k]
-                if not waiting:
+                newest = {j: self.guard.newest(("est", j)) for j in self.all_nbrs}
+                if not any(self.mem.running[j] and j not in self.dead and n is not None
+                           and n[1] < k for j, n in newest.items()):
                     break
-                self.wake.clear()
-                try:
-                    await asyncio.wait_for(self.wake.wait(), RESEND_AFTER)
-                except TimeoutError:
-                    if self.last_pub is not None:
-                        self.publish_estimate(*self.last_pub)
+                await self._sleep_until_woken(RESEND_AFTER)
+                if time.monotonic() - last_send > RESEND_AFTER and self.last_pub is not None:
+                    self.publish_estimate(*self.last_pub)  # they may still need our last round
+                    last_send = time.monotonic()
         self.flush_telemetry()
         self.detail = f"{kinds[0]} at round {k}"
         self.status = AgentStatus.STOPPED
@@ -556,7 +553,6 @@ class Agent:
         w = self._waiter
         if w is not None and not w.done():
             w.set_result(None)
-        self.wake.set()
 
     async def _join_at(self, t_join: float) -> None:
         """Pre-spawned rejoin: everything is set up; wait for the instant, and for the
@@ -570,11 +566,7 @@ class Agent:
                 pass
         deadline = time.monotonic() + 3.0
         while self.i in self.alive and time.monotonic() < deadline:
-            self.wake.clear()
-            try:
-                await asyncio.wait_for(self.wake.wait(), 0.01)
-            except TimeoutError:
-                pass
+            await self._sleep_until_woken(0.01)
         self.cfg.start_round = -1  # the tick due now
 
     async def _serve_until_stop(self) -> None:
@@ -602,11 +594,7 @@ class Agent:
                 if need_inj:
                     what += (" and " if what else "") + "the injector"
                 raise RuntimeFailure(f"agent {self.cfg.agent}: {what} not live after {timeout:g} s")
-            self.wake.clear()
-            try:
-                await asyncio.wait_for(self.wake.wait(), 0.1)
-            except TimeoutError:
-                pass
+            await self._sleep_until_woken(0.1)
 
 
 def _resolve(fut: asyncio.Future) -> None:

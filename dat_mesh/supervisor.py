@@ -162,6 +162,12 @@ class Supervisor:
             self.injector["alive"] = alive
         self.wake.set()
 
+    async def _nap(self, timeout: float) -> None:
+        """Until a message or liveliness change wakes the supervisor, or ``timeout``."""
+        self.wake.clear()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self.wake.wait(), timeout)
+
     def now(self) -> float:
         """Run time [s]: since the start epoch, or 0 before the start."""
         return 0.0 if self.epoch is None else time.time() - self.epoch
@@ -281,9 +287,7 @@ class Supervisor:
                 raise RuntimeFailure(
                     f"agents not live after {self.opts.live_timeout:g} s: {what}"
                     + (" and the injector" if need_inj else "") + (f"\n{tails}" if tails else ""))
-            self.wake.clear()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.wake.wait(), 0.1)
+            await self._nap(0.1)
 
     def send(self, cmd: str, target: int | None = None, **args: object) -> None:
         assert self.tr is not None
@@ -305,9 +309,7 @@ class Supervisor:
             if time.monotonic() > deadline:
                 slow = [a for a, v in self.views.items() if v.state not in ("running", "stopped")]
                 raise RuntimeFailure(f"agents {slow} did not start within 10 s")
-            self.wake.clear()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.wake.wait(), 0.2)
+            await self._nap(0.2)
 
     def publish_meta(self) -> None:
         """The run descriptor; re-published on every membership change with the topology
@@ -389,9 +391,7 @@ class Supervisor:
         while not (v.state == "stopped" and f"round {k}" in v.status.get("detail", "")):
             if self.stop_event.is_set() or time.monotonic() > deadline:
                 return
-            self.wake.clear()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.wake.wait(), 0.1)
+            await self._nap(0.1)
 
     async def _enact(self, kind: str, a: int, k: int, state: str) -> None:
         child = self.children.get(f"agent {a}")

@@ -142,6 +142,8 @@ class Injector:
             self.resend(a, max(0, k0))
 
     def on_command(self, key: str, payload: bytes, kind: str) -> None:
+        if kind != "put":
+            return
         try:
             msg = wire.decode_command(payload)
         except WireError as e:

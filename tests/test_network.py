@@ -52,7 +52,7 @@ def test_lockstep_equals_simulator(tmp_path, watch, name, cols):
     assert all(g == 0 for g in s["telemetry_gaps"].values())
     assert_equal_to_simulator(out, name, 1.5, tmp_path, cols)
     # the injector ran as its own process and every agent counted its messages
-    assert any(c.startswith("python") or "injector" in c for c in watch.seen.values())
+    assert any(" -m injector" in c for c in watch.seen.values())
     assert all(m["est_out"] >= 1500 for m in s["messages"].values())
     # every message went to the recording, readable with the mcap library
     topics = {t for t, _, _ in iter_messages(out / "recording.mcap")}
