@@ -38,6 +38,7 @@ from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.injection import resolve as resolve_injections
 from dat_mesh.keys import RunKeys
 from dat_mesh.scenario import Scenario
+from dat_mesh.signals import PhiClock
 from dat_mesh.simulator import Membership, apply_transition, initial_z, rejoin_z, schedule
 from dat_mesh.transport import Transport
 
@@ -106,7 +107,7 @@ class Agent:
         self.h = sc.run.dt
         self.K = sc.n_rounds
         self.params = sc.law_params()
-        self.bank = sc.reference_bank().subset([self.i])
+        self.phi_clock = PhiClock(sc.reference_bank().subset([self.i]), self.h)
         self.topo = sc.topology()
         self.all_nbrs = self.topo.neighbours(self.i)  # 0-based, ascending
         self.schedule = schedule(sc)
@@ -352,7 +353,7 @@ class Agent:
     def _step(self, k: int, x: np.ndarray, phi: np.ndarray, nbr_x: list[np.ndarray],
               d: np.ndarray, nbrs: list[int]) -> None:
         p = self.params
-        S = laws.coupling_from_neighbours(x[0], nbr_x, p.sigma, p.width)[None]
+        S = laws.coupling_from_neighbours(x[0], nbr_x, p.sw, p.width, self.i, nbrs)[None]
         pre = self.state
         new, out = laws.step(p, pre, S, d[None], self.h)
         if not new.is_finite():
@@ -365,8 +366,7 @@ class Agent:
 
     def x_now(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(x_i, phi_i) at t_k with x = z + phi (eq. 5b), each of shape (1, p)."""
-        phi = self.bank.value(k * self.h)
-        return self.state.z + phi, phi
+        return self.phi_clock.x_phi(k, self.state.z)
 
     # ---------------------------------------------------------------- clocks
     async def run_lockstep(self) -> None:

@@ -160,6 +160,15 @@ class Topology:
         keep = live[self.edges[:, 0]] & live[self.edges[:, 1]]
         return Topology(n=self.n, edges=self.edges[keep])
 
+    def sorted_edges(self, live: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(a, b) of the edges induced by ``live``, a < b, in (a, b) order (kernels.couple_edges).
+
+        int32: half the memory traffic of the coupling loop at large N."""
+        e = self.edges if live is None else self.induced(live).edges
+        e = np.sort(e, axis=1)
+        e = e[np.lexsort((e[:, 1], e[:, 0]))]
+        return np.ascontiguousarray(e[:, 0], np.int32), np.ascontiguousarray(e[:, 1], np.int32)
+
     def induced_lambda2(self, live: np.ndarray) -> float:
         """lambda_2 of the Laplacian restricted to the live agents."""
         live = np.asarray(live, bool)
@@ -178,8 +187,8 @@ def random_sparse_graph(n: int, mean_degree: float, seed: int) -> Topology:
     rng = np.random.default_rng(seed)
     ring = np.stack([np.arange(n), (np.arange(n) + 1) % n], axis=1)
     extra = max(0, int(round(n * mean_degree / 2)) - n)
-    a = rng.integers(0, n, size=extra * 2)
-    b = rng.integers(0, n, size=extra * 2)
+    a = rng.integers(0, n, size=extra)
+    b = rng.integers(0, n, size=extra)
     chords = np.stack([a, b], axis=1)
     allE = np.concatenate([ring, chords])
     allE = allE[allE[:, 0] != allE[:, 1]]

@@ -114,12 +114,24 @@ def resolve(sc: Scenario) -> list[ResolvedInjection]:
     return out
 
 
-def dense(plan: list[ResolvedInjection], t: np.ndarray, n: int, p: int) -> np.ndarray:
-    """Sum of every injection at times t: (T, N, p); the simulator's d(t) or delta(t)."""
+def dense(plan: list[ResolvedInjection], t: np.ndarray, n: int, p: int,
+          out: np.ndarray | None = None) -> np.ndarray:
+    """Sum of every injection at times t: (T, N, p); the simulator's d(t) or delta(t).
+
+    ``out``, if given, is a buffer of at least T rows that is filled and returned (its first
+    T rows): the simulator reuses one instead of allocating per chunk.
+    """
     t = np.asarray(t, float)
-    out = np.zeros((t.shape[0], n, p))
+    if out is None:
+        out = np.zeros((t.shape[0], n, p))
+    else:
+        out = out[: t.shape[0]]
+        out.fill(0.0)
     for inj in plan:
-        out[:, inj.targets, :] += np.broadcast_to(inj.values(t), (t.shape[0], inj.targets.size, p))
+        tg = inj.targets
+        # a run of consecutive ids (often all agents) as a slice: fancy indexing costs ~10x
+        sel = slice(int(tg[0]), int(tg[-1]) + 1) if tg.size and tg[-1] - tg[0] + 1 == tg.size else tg
+        out[:, sel, :] += np.broadcast_to(inj.values(t), (t.shape[0], tg.size, p))
     return out
 
 

@@ -9,43 +9,28 @@ and the additive control-channel input d_i (eq. 6b, 24b; zero when nothing is in
 Arrays: z, S, d, phi are (n, p); the AD-DAT observer state w is (n, p, s) with one exosystem
 copy per dimension (the formation case extends eq. 49 "to a two-dimensional vector").
 
-Products with the small observer matrices are written as explicit sums over s so that the
-same element sees the same floating-point operations whatever n is: this is what lets a
-lock-step networked run reproduce the simulator to round-off.
+The arithmetic itself lives in :mod:`dat_mesh.kernels` as loops with a fixed operation order
+per element: this module runs them as plain Python (one agent, or tests), the simulator runs the
+same functions compiled, and the two agree bit for bit, which is what lets a lock-step networked
+run reproduce the simulator exactly.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 
+from dat_mesh import kernels
 from dat_mesh.errors import DatMeshError
 
 # ----------------------------------------------------------------------------- switching
 
-
-def _sign(v: np.ndarray, width: float) -> np.ndarray:
-    return np.sign(v)
+SWITCHES = kernels.SWITCH_CODES  # name -> code; the arithmetic is in kernels.couple_rows
 
 
-def _tanh(v: np.ndarray, width: float) -> np.ndarray:
-    return np.tanh(v / width)
-
-
-def _sat(v: np.ndarray, width: float) -> np.ndarray:
-    return np.clip(v / width, -1.0, 1.0)
-
-
-SWITCHES: dict[str, Callable[[np.ndarray, float], np.ndarray]] = {
-    "sign": _sign,  # eq. 5c as written
-    "tanh": _tanh,  # Remark 11: a smooth sigmoid of width `width`
-    "sat": _sat,  # boundary-layer saturation of width `width`
-}
-
-
-def switch(name: str) -> Callable[[np.ndarray, float], np.ndarray]:
+def switch(name: str) -> int:
     try:
         return SWITCHES[name]
     except KeyError:
@@ -54,18 +39,29 @@ def switch(name: str) -> Callable[[np.ndarray, float], np.ndarray]:
         ) from None
 
 
-def coupling_from_neighbours(
-    x_self: np.ndarray, x_nbrs: list[np.ndarray], sigma: Callable, width: float
-) -> np.ndarray:
-    """S_i for one agent: sum over neighbours (in the given, ascending-id order) of sigma.
+def coupling_from_neighbours(x_self: np.ndarray, x_nbrs: list[np.ndarray], sw: int,
+                             width: float, self_id: int = 0,
+                             nbr_ids: list[int] | None = None) -> np.ndarray:
+    """S_i for one agent: the sum over its neighbours of sigma(x_i - x_j), (p,).
 
-    x_self is (p,), each neighbour estimate (p,). Accumulates from 0.0 left to right, the same
-    order the simulator's CSR product uses for ascending neighbour ids.
+    x_self is (p,), each neighbour estimate (p,), neighbours in ascending id order; with their
+    ids given (``self_id``, ``nbr_ids``) the agent's edges run through the simulator's kernel in
+    the simulator's order, so the sum has the simulator's bits.
     """
-    acc = np.zeros_like(x_self)
-    for xj in x_nbrs:
-        acc = acc + sigma(x_self - xj, width)
-    return acc
+    m = len(x_nbrs)
+    ids = list(range(1, m + 1)) if nbr_ids is None else list(nbr_ids)
+    xs = np.empty((m + 1, x_self.shape[0]))
+    xs[0] = x_self
+    for q, xj in enumerate(x_nbrs):
+        xs[q + 1] = xj
+    # edges (min, max) in lexicographic order: lower neighbours first, then the higher ones
+    lo = [q + 1 for q in range(m) if ids[q] < self_id]
+    hi = [q + 1 for q in range(m) if ids[q] >= self_id]
+    ea = np.array(lo + [0] * len(hi), np.int64)
+    eb = np.array([0] * len(lo) + hi, np.int64)
+    S = np.empty_like(xs)
+    kernels.PLAIN.couple_edges(xs, ea, eb, sw, width, S)
+    return S[0]
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -87,17 +83,31 @@ class LawParams:
     K: np.ndarray | None = None  # (s,)
     beta1: float = 0.0
     beta2: float = 0.0
-    sigma: Callable = field(init=False, repr=False, compare=False)
+    sw: int = field(init=False, repr=False, compare=False)  # kernels.SWITCH_CODES
     AKC: np.ndarray | None = field(init=False, repr=False, compare=False)
+    _kargs: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.kind not in LAWS:
             raise DatMeshError(f"law must be one of {list(LAWS)}, got {self.kind!r}")
-        object.__setattr__(self, "sigma", switch(self.switch))
+        object.__setattr__(self, "sw", switch(self.switch))
         akc = None
         if self.A is not None and self.C is not None and self.K is not None:
             akc = self.A - np.outer(self.K, self.C[0])
         object.__setattr__(self, "AKC", akc)
+        object.__setattr__(self, "_kargs", self._kernel_args())
+
+    def kernel_args(self) -> tuple:
+        """(law, alpha, gamma, K, C, AKC, beta1, beta2) as kernels.advance_rows takes them."""
+        return self._kargs
+
+    def _kernel_args(self) -> tuple:
+        obs = self.kind == "ad-dat"  # K, C, A - KC matter to AD-DAT alone
+        K = np.ascontiguousarray(self.K, float) if obs else np.zeros(0)
+        C = np.ascontiguousarray(self.C[0], float) if obs else np.zeros(0)
+        AKC = np.ascontiguousarray(self.AKC, float) if obs else np.zeros((0, 0))
+        return (kernels.LAW_CODES[self.kind], float(self.alpha), float(self.gamma), K, C, AKC,
+                float(self.beta1), float(self.beta2))
 
     @property
     def s(self) -> int:
@@ -166,27 +176,16 @@ class StepOut:
     est: np.ndarray | None  # d-hat (AD-DAT) or delta-hat (AA-DAT); None for DAT
 
 
-def _mv(M: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """(M v) over the last axis of v, as explicit sums in a fixed order (see module doc)."""
-    r, s = M.shape
-    out = np.empty(v.shape[:-1] + (r,))
-    for a in range(r):
-        acc = M[a, 0] * v[..., 0]
-        for b in range(1, s):
-            acc = acc + M[a, b] * v[..., b]
-        out[..., a] = acc
-    return out
-
-
-def observer_estimate(params: LawParams, state: LawState) -> np.ndarray | None:
-    """d-hat = C (K z + w) (eq. 8b, 8c) or delta-hat (eq. 25c's state), (n, p)."""
-    if params.kind == "ad-dat":
-        assert params.K is not None and params.C is not None and state.w is not None
-        xi_hat = params.K * state.z[..., None] + state.w
-        return _mv(params.C, xi_hat)[..., 0]
-    if params.kind == "aa-dat":
-        return state.deltahat
-    return None
+def work_arrays(params: LawParams, state: LawState) -> SimpleNamespace:
+    """The arrays kernels.advance_rows updates in place, with empty stand-ins for unused observers."""
+    n, p = state.z.shape
+    return SimpleNamespace(
+        z=state.z,
+        w=state.w if state.w is not None else np.zeros((n, p, 0)),
+        zhat=state.zhat if state.zhat is not None else np.zeros((n, p)),
+        dh=state.deltahat if state.deltahat is not None else np.zeros((n, p)),
+        xi_hat=np.zeros(max(1, params.s)),
+    )
 
 
 def step(
@@ -195,25 +194,17 @@ def step(
     """One forward-Euler step of size h of DAT (eq. 5), AD-DAT (eq. 6, 8) or AA-DAT (eq. 24, 25).
 
     S is the coupling sum (n, p), d the control-channel input (n, p). Returns the state at
-    t_{k+1} and the control u_k applied at t_k (before d is added).
+    t_{k+1} and the control u_k applied at t_k (before d is added). The arithmetic is the law
+    part of :func:`dat_mesh.kernels.advance_rows`, run as plain Python; the simulator runs it
+    compiled.
     """
-    z = state.z
-    g = params.gamma
-    est = observer_estimate(params, state)
-    u = -params.alpha * S if est is None else -params.alpha * S - est
-    z_next = z + h * (-g * z + u + d)
-    if params.kind == "ad-dat":
-        K, AKC = params.K, params.AKC
-        assert K is not None and AKC is not None and state.w is not None
-        xi_hat = K * z[..., None] + state.w
-        # eq. 8a: w' = (A - K C)(K z + w) - K(-gamma z + u)
-        w_dot = _mv(AKC, xi_hat) - K * (-g * z + u)[..., None]
-        return replace(state, z=z_next, w=state.w + h * w_dot), StepOut(u, est)
-    if params.kind == "aa-dat":
-        assert state.zhat is not None and state.deltahat is not None
-        innov = state.zhat - z  # = x-hat - x (eq. 25b, 24c: phi cancels)
-        zhat_dot = -g * state.zhat + u + state.deltahat - params.beta1 * innov  # eq. 25a
-        dh_dot = -params.beta2 * innov  # eq. 25c
-        new = LawState(z_next, None, state.zhat + h * zhat_dot, state.deltahat + h * dh_dot)
-        return new, StepOut(u, est)
-    return replace(state, z=z_next), StepOut(u, est)
+    new = LawState(*(None if a is None else a.copy() for a in state.arrays()))
+    wk = work_arrays(params, new)
+    n, p = new.z.shape
+    u = np.empty((n, p))
+    est = np.empty((n, p))
+    kernels.PLAIN.advance_rows(True, *params.kernel_args(), h, np.ones(n, bool), wk.z, wk.w,
+                               wk.zhat, wk.dh, np.ascontiguousarray(S, float),
+                               np.ascontiguousarray(d, float), u, est, wk.xi_hat, True,
+                               *kernels.idle_phi(n, p))
+    return new, StepOut(u, None if params.kind == "dat" else est)

@@ -65,6 +65,65 @@ class ReferenceBank:
         return s
 
 
+class PhiClock:
+    """phi(t_k) round by round, as both the simulator and an agent evaluate it.
+
+    The arithmetic is the reference part of :func:`dat_mesh.kernels.advance_rows` (exact sin
+    at every 256th round, angle-addition rotation in between): sequential rounds cost a few
+    multiplications per sinusoid instead of a libm sin, and any round reached out of order
+    gives the same bits.
+    ``kern`` is :data:`dat_mesh.kernels.PLAIN` or the compiled kernels.
+    """
+
+    def __init__(self, bank: ReferenceBank, h: float, kern=None):
+        from dat_mesh import kernels
+
+        self.kern = kern or kernels.PLAIN
+        self.h = float(h)
+        self.bank = bank
+        self.sh = np.empty_like(bank.omega)
+        self.ch = np.empty_like(bank.omega)
+        self.kern.rotor_constants(bank.omega, self.h, self.sh, self.ch)
+        self.rs = np.zeros_like(bank.omega)
+        self.rc = np.zeros_like(bank.omega)
+        self.has_poly = bool(bank.poly.any())
+        self.last: int | None = None
+        self.phi_last = np.zeros((bank.n, bank.dim))
+
+    def into(self, k: int, z: np.ndarray, phi: np.ndarray, x: np.ndarray) -> None:
+        """Write phi at round k into phi (N, p) and x = z + phi into x."""
+        if k == self.last:  # the same round again (a real-time agent publishes, then steps)
+            phi[...] = self.phi_last
+            np.add(z, phi, out=x)  # the kernel's z + phi, the same operation
+            return
+        fresh = self.last is None or k != self.last + 1
+        self.kern.advance_rows(*self.idle_law(z), True, int(k), fresh, *self.rotor(), phi, x)
+        self.last = int(k)
+        self.phi_last = phi.copy()
+
+    def rotor(self) -> tuple:
+        """advance_rows' reference arguments from amp through rc."""
+        b = self.bank
+        return (b.amp, b.omega, b.phase, b.poly, self.has_poly, self.sh, self.ch, self.rs,
+                self.rc)
+
+    def idle_law(self, z: np.ndarray) -> tuple:
+        from dat_mesh import kernels
+
+        return kernels.idle_law(z, self.h)
+
+    def __call__(self, k: int, z: np.ndarray | None = None) -> np.ndarray:
+        """phi at round k, a new (N, p) array (``z`` only to form x, see :meth:`x_phi`)."""
+        return self.x_phi(k, np.zeros((self.bank.n, self.bank.dim)) if z is None else z)[1]
+
+    def x_phi(self, k: int, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x, phi) at round k for internal states z (N, p): new arrays."""
+        phi = np.empty((self.bank.n, self.bank.dim))
+        x = np.empty_like(phi)
+        self.into(k, np.ascontiguousarray(z, float), phi, x)
+        return x, phi
+
+
 def _polyval(coef: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Horner evaluation of ascending coefficients (N, p, D+1) at t (scalar or (T,))."""
     tt = t[..., None, None]

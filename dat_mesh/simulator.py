@@ -1,7 +1,8 @@
 """The in-process reference simulator: the oracle of every networked test.
 
-Vectorised over N agents with the sparse incidence matrix: S = B sigma(B^T x) over the live
-edges, then one call of :func:`dat_mesh.laws.step` for all agents. Deterministic for a seed.
+Over N agents edge by edge over the live graph (the compact form B sigma(B^T x), eq. 12c) with
+the compiled kernels of
+:mod:`dat_mesh.kernels`, the same arithmetic an agent process runs. Deterministic for a seed.
 Membership events take effect at round ``round(t / h)``: an agent that leaves, crashes or
 freezes stops integrating and drops out of its neighbours' sums from that round on; a rejoin
 brings it back with its preserved state or a fresh random one; a partition cuts its links but
@@ -18,7 +19,6 @@ import numpy as np
 from dat_mesh import injection as inj
 from dat_mesh import laws
 from dat_mesh.errors import DatMeshError
-from dat_mesh.graph import Topology
 from dat_mesh.scenario import Scenario
 
 
@@ -91,37 +91,6 @@ def rejoin_z(sc: Scenario, agent: int, incarnation: int) -> np.ndarray:
                          sc.init.high)
 
 
-DENSE_MAX = 64  # below this many agents a dense B is faster than a sparse one
-
-
-class Coupler:
-    """S = B sigma(B^T x) over the live edges, (N, p) (the compact form eq. 12c).
-
-    B and B^T are built once per membership change. Row i of the CSR product sums agent i's
-    live neighbours in ascending id order, the order an agent process uses.
-    """
-
-    def __init__(self, topo: Topology, live: np.ndarray, params: laws.LawParams):
-        import scipy.sparse as sp  # lazily: agent processes import this module, not scipy
-
-        sub = topo.induced(live)
-        e = sub.n_edges
-        rows = np.concatenate([sub.edges[:, 0], sub.edges[:, 1]])
-        cols = np.concatenate([np.arange(e), np.arange(e)])
-        vals = np.concatenate([np.ones(e), -np.ones(e)])
-        B = sp.csr_matrix((vals, (rows, cols)), shape=(topo.n, e))
-        if topo.n <= DENSE_MAX:
-            self.B = B.toarray()
-            self.BT = np.ascontiguousarray(self.B.T)
-        else:
-            self.B, self.BT = B, B.T.tocsr()
-        self.sigma = params.sigma
-        self.width = params.width
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        return self.B @ self.sigma(self.BT @ x, self.width)
-
-
 @dataclass
 class Record:
     """Recorded rounds: arrays of shape (R,) for t and round, (R, N, p) for states."""
@@ -166,22 +135,32 @@ def simulate(
 ) -> Record:
     """Run the scenario in-process. ``progress(k, n_rounds)`` is called now and then.
 
-    ``timings``, if given, receives ``setup_s`` and ``loop_s`` (the stepping alone).
+    Each round: the law for every agent with the coupling sums and inputs of round k, then
+    phi, x = z + phi and the coupling sums of round k+1 (:mod:`dat_mesh.kernels`, compiled,
+    in place; phi by :class:`~dat_mesh.signals.PhiClock`'s rotation). ``timings``, if
+    given, receives ``setup_s`` and ``loop_s`` (the stepping, with the kernels' first-call
+    compile or load from numba's cache).
     """
     import time
 
+    from dat_mesh import kernels
+    from dat_mesh.signals import PhiClock
+
     t_setup = time.perf_counter()
+    kc = kernels.compiled()
     n, p, h = sc.network.agents, sc.signals.dim, sc.run.dt
     K = sc.n_rounds
     every = record_every or sc.run.record_every
     topo = sc.topology()
     params = sc.law_params()
-    bank = sc.reference_bank()
+    kargs = params.kernel_args()
+    sw, width = params.sw, float(params.width)
+    phi_clock = PhiClock(sc.reference_bank(), h, kc)
     plan = inj.resolve(sc)
     trans = schedule(sc)
-    state = laws.initial_state(params, initial_z(sc, bank))
+    st = laws.work_arrays(params, laws.initial_state(params, initial_z(sc)))
     mem = Membership(np.ones(n, bool), np.ones(n, bool), np.zeros(n, int))
-    couple = Coupler(topo, mem.live, params)
+    ea, eb = topo.sorted_edges(mem.live)
 
     R = (K + every - 1) // every if record else 0
     rec_k = np.arange(0, K, every)[:R]
@@ -197,17 +176,23 @@ def simulate(
     RUN = np.empty((R, n), bool)
     comps: list[tuple[int, list[list[int]]]] = [(0, topo.components(mem.live))]
 
+    phi = np.empty((n, p))
+    x = np.empty((n, p))
+    S = np.empty((n, p))
+    u = np.empty((n, p))
+    est = np.empty((n, p))
+    rot = phi_clock.rotor()
     chunk = max(1, min(K, 2_000_000 // max(1, n * p)))
+    d_buf = np.zeros((chunk, n, p))
     t_loop = time.perf_counter()
     ti = 0
     r = 0
-    frozen_state = state
+    # round 0's phi, x and S; each round then ends with the next round's
+    phi_clock.into(0, st.z, phi, x)
+    kc.couple_edges(x, ea, eb, sw, width, S)
     for k0 in range(0, K, chunk):
         k1 = min(K, k0 + chunk)
-        ks = np.arange(k0, k1)
-        tt = ks * h
-        phis = bank.value(tt)
-        ds = inj.dense(plan, tt, n, p)
+        ds = inj.dense(plan, np.arange(k0, k1) * h, n, p, out=d_buf)
         for j, k in enumerate(range(k0, k1)):
             changed = False
             while ti < len(trans) and trans[ti].k <= k:
@@ -220,29 +205,32 @@ def simulate(
                     if tr.state == "fresh" and back.size:
                         fresh = np.stack([rejoin_z(sc, int(a), int(mem.incarnation[a]))
                                           for a in back])
-                        state = state.put(back, laws.initial_state(params, fresh))
+                        new = laws.work_arrays(params, laws.initial_state(params, fresh))
+                        for name in ("z", "w", "zhat", "dh"):
+                            getattr(st, name)[back] = getattr(new, name)
+                        x[back] = st.z[back] + phi[back]
                 changed = True
             if changed:
-                couple = Coupler(topo, mem.live, params)
+                ea, eb = topo.sorted_edges(mem.live)
+                kc.couple_edges(x, ea, eb, sw, width, S)
                 comps.append((k, topo.components(mem.live)))
-            x = state.z + phis[j]
-            S = couple(x)
-            frozen_state = state
-            state, out = laws.step(params, state, S, ds[j], h)
-            stopped = ~mem.running
-            if stopped.any():
-                idx = np.flatnonzero(stopped)
-                state = state.put(idx, frozen_state.take(idx))
-            if record and k % every == 0 and r < R:
-                X[r], Z[r], PHI[r], U[r], D[r] = x, frozen_state.z, phis[j], out.u, ds[j]
-                if EST is not None:
-                    EST[r] = out.est
+            rec = record and k % every == 0 and r < R
+            if rec:
+                X[r], Z[r], PHI[r], D[r] = x, st.z, phi, ds[j]
                 if XH is not None:
-                    XH[r] = frozen_state.zhat + phis[j]
+                    XH[r] = st.zhat + phi
                 LIVE[r] = mem.live
                 RUN[r] = mem.running
+            # the law at t_k, then phi and x at t_{k+1} in the same pass; then S of round k+1
+            kc.advance_rows(True, *kargs, h, mem.running, st.z, st.w, st.zhat, st.dh, S, ds[j],
+                            u, est, st.xi_hat, rec, True, k + 1, False, *rot, phi, x)
+            kc.couple_edges(x, ea, eb, sw, width, S)
+            if rec:
+                U[r] = u
+                if EST is not None:
+                    EST[r] = est
                 r += 1
-        if not state.is_finite():
+        if not all(np.isfinite(a).all() for a in (st.z, st.w, st.zhat, st.dh)):
             raise DatMeshError(f"state became non-finite before round {k1}: step h={h} too "
                                "large for the gains?")
         if progress is not None:

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from dat_mesh import laws
+from dat_mesh.graph import random_sparse_graph
 from dat_mesh.simulator import simulate
 from tests.conftest import scenario
 
@@ -69,24 +70,58 @@ def test_one_agent_and_n_agents_take_identical_steps(kind):
         st = new
 
 
-@pytest.mark.parametrize("sw, width", [("sign", 0.0), ("tanh", 0.1)])
-@pytest.mark.parametrize("dense_max", [64, 0])
-def test_coupling_from_neighbours_matches_incidence_product(monkeypatch, sw, width, dense_max):
-    from dat_mesh import simulator
+@pytest.mark.parametrize("sw, width", [("sign", 0.0), ("tanh", 0.1), ("sat", 0.5)])
+def test_one_agents_coupling_equals_the_simulators_compiled_rows(sw, width):
+    """An agent's plain-Python sum over its neighbours and the simulator's compiled sum over the
+    edges are the same bits (tanh included: same order, libm on both sides)."""
+    from dat_mesh import kernels
 
-    monkeypatch.setattr(simulator, "DENSE_MAX", dense_max)
-    sc = scenario("fig4_ad_dat")
-    topo = sc.topology()
-    p = laws.LawParams("dat", 1.0, 1.0, switch=sw, width=width)
-    x = np.random.default_rng(2).normal(size=(6, 1))
-    S = simulator.Coupler(topo, np.ones(6, bool), p)(x)
-    for i in range(6):
-        mine = laws.coupling_from_neighbours(x[i], [x[j] for j in topo.neighbours(i)], p.sigma,
-                                             p.width)
-        if sw == "sign":
-            assert np.array_equal(mine, S[i])  # sums of +-1: exact in any order
-        else:
-            np.testing.assert_allclose(mine, S[i], rtol=0, atol=1e-14)
+    topo = random_sparse_graph(200, 4.0, 3)
+    code = laws.switch(sw)
+    x = np.random.default_rng(2).normal(size=(200, 2))
+    ea, eb = topo.sorted_edges()
+    S = np.empty_like(x)
+    kernels.compiled().couple_edges(x, ea, eb, code, width, S)
+    for i in range(200):
+        nb = topo.neighbours(i)
+        mine = laws.coupling_from_neighbours(x[i], [x[j] for j in nb], code, width, i, nb)
+        assert np.array_equal(mine, S[i])
+    # and the direct row sum (what eq. 5c says) agrees: exactly for sign, to round-off else
+    for i in range(200):
+        direct = sum(laws.coupling_from_neighbours(x[i], [x[j]], code, width) for j in
+                     topo.neighbours(i))
+        np.testing.assert_allclose(direct, S[i], rtol=0, atol=0 if sw == "sign" else 1e-14)
+
+
+@pytest.mark.parametrize("kind", ["dat", "ad-dat", "aa-dat"])
+def test_compiled_law_equals_plain_law_bitwise(kind):
+    from dat_mesh import kernels
+
+    A = np.array([[0.0, 2.0], [-2.0, 0.0]])
+    p = laws.LawParams(kind, 8.5, 0.75, A=A, C=np.array([[5.0, 0.0]]), K=np.array([18.5, 18.5]),
+                       beta1=1.5, beta2=2.5)
+    rng = np.random.default_rng(4)
+    st = laws.initial_state(p, rng.uniform(-1, 1, (50, 2)))
+    wk = laws.work_arrays(p, laws.LawState(*(None if a is None else a.copy()
+                                              for a in st.arrays())))
+    u, est = np.empty((50, 2)), np.empty((50, 2))
+    running = np.ones(50, bool)
+    running[7] = False  # a stopped agent keeps its state
+    for _ in range(300):
+        S = rng.normal(size=(50, 2))
+        d = rng.normal(size=(50, 2))
+        plain, out = laws.step(p, st, S, d, 1e-3)
+        kernels.compiled().advance_rows(True, *p.kernel_args(), 1e-3, running, wk.z, wk.w,
+                                        wk.zhat, wk.dh, S, d, u, est, wk.xi_hat, True,
+                                        *kernels.idle_phi(50, 2))
+        keep = plain.put(np.array([7]), st.take(np.array([7])))
+        assert np.array_equal(wk.z, keep.z)
+        if kind == "ad-dat":
+            assert np.array_equal(wk.w, keep.w)
+        if kind == "aa-dat":
+            assert np.array_equal(wk.zhat, keep.zhat) and np.array_equal(wk.dh, keep.deltahat)
+        assert np.array_equal(u, out.u)
+        st = keep
 
 
 def test_unknown_switch_lists_the_valid_ones():

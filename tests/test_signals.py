@@ -87,3 +87,25 @@ def test_targets_random_subset_is_seeded():
     a = resolve(sc)[0].targets
     b = resolve(sc)[0].targets
     assert a.size == 2 and np.array_equal(a, b)
+
+
+def test_phi_clock_tracks_the_exact_references_and_is_a_function_of_the_round():
+    """Rotation between exact anchors stays within a few ulps of sin, and a round reached out
+    of order (an agent joining late) has the same bits as the sequential one."""
+    from dat_mesh import kernels
+    from dat_mesh.signals import PhiClock
+
+    for name in ("fig4_ad_dat", "fig11_formation_ad_dat"):
+        sc = scenario(name)
+        bank, h = sc.reference_bank(), sc.run.dt
+        seq = PhiClock(bank, h, kernels.compiled())
+        ks = np.arange(0, 3000)
+        got = np.stack([seq(k) for k in ks])
+        np.testing.assert_allclose(got, bank.value(ks * h), rtol=0, atol=1e-12)
+        late = PhiClock(bank.subset([1]), h)  # plain Python, one agent
+        for k in (0, 1, 255, 256, 257, 1000, 1001, 2999):
+            assert np.array_equal(late(k)[0], got[k, 1])
+        for k in range(1500, 1800):  # sequential again from there
+            assert np.array_equal(late(k)[0], got[k, 1])
+        for k in (1799, 1799, 1800, 1800):  # asked twice: the same bits, no re-anchoring
+            assert np.array_equal(late(k)[0], got[k, 1])
