@@ -99,7 +99,12 @@ def _base(override: str | Path | None) -> zenoh.Config:
 def _lease(lease_ms: int) -> dict[str, Any]:
     if type(lease_ms) is not int or lease_ms < 10:
         raise ScenarioError("lease_ms", lease_ms, "an integer number of milliseconds >= 10")
-    return {"transport/link/tx/lease": lease_ms, "transport/link/tx/keep_alive": KEEP_ALIVE}
+    return {"transport/link/tx/lease": lease_ms, "transport/link/tx/keep_alive": KEEP_ALIVE,
+            # zenoh's implicit shared-memory optimisation maps a 16 MB pool per process and
+            # copies large payloads (telemetry batches) into it: +16 MB resident per agent
+            # for no gain on messages this small (measured: 69-70 MB per agent without it,
+            # 85-98 MB for those that had touched it)
+            "transport/shared_memory/enabled": False}
 
 
 def router_settings(port: int, host: str = "127.0.0.1", lease_ms: int = DEFAULT_LEASE_MS) -> dict[str, Any]:
