@@ -44,8 +44,11 @@ from dat_mesh.transport import Transport
 
 log = logging.getLogger("dat_mesh.agent")
 
-#: Re-send the current estimate when a lock-step round has waited this long [s].
+#: Re-send the current estimate when a lock-step round has waited this long [s], then after
+#: twice as long each time up to RESEND_MAX: a lost sample costs ~5 ms, and a machine that is
+#: merely slow is not flooded with re-sends (a fixed 5 ms re-sent 3x per round under load).
 RESEND_AFTER = 0.005  # measured: 5 ms beats 8 and 30 ms; a stalled round costs less than a wait
+RESEND_MAX = 0.08
 #: Telemetry rows per message (lock-step) and the longest a row waits to be sent [s].
 TEL_BATCH = 200
 TEL_MAX_AGE = 0.05
@@ -380,6 +383,7 @@ class Agent:
             self.publish_estimate(k, x[0])
             self.last_pub = (k, x[0])
             last_send = time.monotonic()
+            gap = RESEND_AFTER
             while True:
                 nbrs = self.live_nbrs()
                 ready = all(k in self.est[j] for j in nbrs)
@@ -388,14 +392,15 @@ class Agent:
                     break
                 if self.stop_requested.is_set():
                     return
-                await self._sleep_until_woken(RESEND_AFTER)
-                if time.monotonic() - last_send > RESEND_AFTER:
+                await self._sleep_until_woken(gap)
+                if time.monotonic() - last_send > gap:
                     self.publish_estimate(k, x[0])  # a lost estimate must not stall the round
                     self.msgs["resent"] += 1
                     if need_ctrl and k not in self.ctrl:
                         self.flush_telemetry()
                         self.publish_status(ctrl_wait=k)  # ask the injector again
                     last_send = time.monotonic()
+                    gap = min(2 * gap, RESEND_MAX)
             nbr_x = [self.est[j][k] for j in nbrs]
             d = self.ctrl.pop(k, None) if self.targeted else None
             self._step(k, x, phi, nbr_x, np.zeros(self.p) if d is None else d, nbrs)

@@ -90,13 +90,19 @@ def asyncio_sleep_lateness(h: float, seconds: float) -> dict:
 def bench_lockstep(out: Path, *, seconds: float = 4.0, modes: tuple[str, ...] = ("peer", "client"),
                    progress: bool = False) -> list[dict]:
     """Lock-step rounds/s of the six-agent Fig. 4 run (the injector included), per zenoh mode,
-    each next to the one-way hop latency measured just before it in the same mode."""
-    from dat_mesh.netbench import measure_hop_latency
+    each next to what was measured just before it in the same mode: the one-way hop latency,
+    and the bare lock-step exchange on the same graph with zenoh-python alone (threads) and
+    with the agents' asyncio hand-off and codec (no law, checks, telemetry or recording)."""
+    from dat_mesh.netbench import measure_hop_latency, measure_lockstep_floor
     from dat_mesh.supervisor import RunOptions, run_networked
 
+    edges = [tuple(e) for e in load_scenario(ROOT / "scenarios" / "fig4_ad_dat.toml")
+             .topology().edges_one_based()]
     rows = []
     for mode in modes:
         hop = measure_hop_latency(mode, rate_hz=1000.0, duration_s=2.0)
+        raw = measure_lockstep_floor(edges, mode, rounds=3000, raw=True)
+        bare = measure_lockstep_floor(edges, mode, rounds=3000)
         s = run_networked(RunOptions(scenario_path=ROOT / "scenarios" / "fig4_ad_dat.toml",
                                      out=out / f"lockstep-{mode}", mode=mode, progress=progress,
                                      overrides={"run.duration": seconds}))
@@ -104,7 +110,12 @@ def bench_lockstep(out: Path, *, seconds: float = 4.0, modes: tuple[str, ...] = 
         hop_s = hop.get("p50_ms", float("nan")) / 1e3
         rss = [v for k, v in s["rss_mb"].items() if k.startswith("agent")]
         rows.append({"mode": mode, "rounds": s["rounds"], "wall_s": s["wall_seconds"],
-                     "rounds_per_s": rps, "hop_p50_ms": hop.get("p50_ms"),
+                     "rounds_per_s": rps,
+                     "bare_zenoh_rounds_per_s": raw["rounds_per_s"],
+                     "bare_zenoh_cpu_ms_per_round": raw["cpu_ms_per_round"],
+                     "bare_asyncio_rounds_per_s": bare["rounds_per_s"],
+                     "bare_asyncio_cpu_ms_per_round": bare["cpu_ms_per_round"],
+                     "hop_p50_ms": hop.get("p50_ms"),
                      "hop_p99_ms": hop.get("p99_ms"), "efficiency": rps * hop_s,
                      "max_abs_diff_x": s["simulator"]["max_abs_diff_x"],
                      "agent_rss_mb_max": max(rss) if rss else None,

@@ -71,11 +71,26 @@ async def _worker(cfg: dict[str, Any]) -> dict[str, Any]:
             if expect and received >= expect:
                 done.set()
 
+        # lock-step: round -> estimates of that round received from the neighbours
+        nbrs: list[int] = cfg.get("nbrs", [])
+        got: dict[int, set[int]] = {}
+        waiting: list[asyncio.Future[None]] = []
+
+        def on_round(_k: str, payload: bytes, _kind: str) -> None:
+            m = decode_estimate(payload, dim=p)
+            have = got.setdefault(m.k, set())
+            have.add(m.sender)
+            if waiting and not waiting[0].done() and len(have) >= len(nbrs):
+                waiting[0].set_result(None)
+
         t.subscribe(f"bench/{run}/go", on_go)
         if role in ("mesh", "sub", "sink"):
             t.subscribe(f"bench/{run}/est/*", on_est)
+        if role == "lockstep":
+            for j in nbrs:
+                t.subscribe(f"bench/{run}/est/{j}", on_round)
         key = f"bench/{run}/est/{me}"
-        if role in ("mesh", "pub", "flood"):
+        if role in ("mesh", "pub", "flood", "lockstep"):
             t.declare_publisher(key, block=cfg.get("block", False))
         t.declare_token(f"bench/{run}/ready/{me}")
         start = await asyncio.wait_for(go, cfg["timeout_s"])
@@ -96,6 +111,26 @@ async def _worker(cfg: dict[str, Any]) -> dict[str, Any]:
                     await asyncio.sleep(delay)
                 elif sent % 64 == 0:
                     await asyncio.sleep(0)  # behind schedule: still let the loop breathe
+        elif role == "lockstep":
+            # the bare exchange of a lock-step agent: publish round k, wait for the round-k
+            # estimates of every neighbour, next round; no law, no checks, no telemetry
+            # (re-sent after 5 ms without progress, as an agent does: a lost sample would stall)
+            for k in range(cfg["rounds"]):
+                msg = encode_estimate(me, k, time.monotonic(), k, x)
+                t.put(key, msg)
+                sent += 1
+                while len(got.get(k, ())) < len(nbrs):
+                    # the agent's wait: a future the handler resolves, or a timer after 5 ms
+                    fut = loop.create_future()
+                    waiting[:] = [fut]
+                    timer = loop.call_later(0.005, lambda f=fut: f.done() or f.set_result(None))
+                    await fut
+                    timer.cancel()
+                    if len(got.get(k, ())) < len(nbrs):
+                        t.put(key, msg)
+                got.pop(k - 1, None)
+            await asyncio.sleep(0.2)  # the last round stays available to slower neighbours
+            first, last = start, time.monotonic()
         elif role == "flood":
             for i in range(expect):
                 t.put(key, encode_estimate(me, i, time.monotonic(), i, x))
@@ -127,9 +162,63 @@ async def _worker(cfg: dict[str, Any]) -> dict[str, Any]:
         t.close()
 
 
+def _raw_lockstep_worker(cfg: dict[str, Any]) -> dict[str, Any]:
+    """The lock-step exchange on zenoh-python alone: no asyncio, no codec. Subscriber
+    callbacks count the neighbours' rounds under a lock; the main thread waits on a condition
+    and publishes the next round. The floor of zenoh-python itself on this machine."""
+    import struct
+    import threading
+
+    import zenoh
+
+    me, run, nbrs = cfg["id"], cfg["run"], cfg["nbrs"]
+    got: dict[int, set[int]] = {}
+    cond = threading.Condition()
+    go: list[float] = []
+    session = zenoh.open(agent_config(cfg["endpoint"], cfg["mode"]))
+    try:
+        def on_est(sample: zenoh.Sample) -> None:
+            sender, k = struct.unpack("<ii", sample.payload.to_bytes())
+            with cond:
+                got.setdefault(k, set()).add(sender)
+                cond.notify()
+
+        def on_go(sample: zenoh.Sample) -> None:
+            with cond:
+                go.append(float(sample.payload.to_bytes().decode()))
+                cond.notify()
+
+        subs = [session.declare_subscriber(f"bench/{run}/est/{j}", on_est) for j in nbrs]
+        subs.append(session.declare_subscriber(f"bench/{run}/go", on_go))
+        pub = session.declare_publisher(f"bench/{run}/est/{me}")
+        token = session.liveliness().declare_token(f"bench/{run}/ready/{me}")
+        with cond:
+            if not cond.wait_for(lambda: go, cfg["timeout_s"]):
+                raise RuntimeFailure("no go signal")
+        time.sleep(max(0.0, go[0] - time.monotonic()))
+        cpu0 = time.process_time()
+        t0 = time.monotonic()
+        for k in range(cfg["rounds"]):
+            msg = struct.pack("<ii", me, k)
+            pub.put(msg)
+            with cond:
+                while len(got.get(k, ())) < len(nbrs):
+                    if not cond.wait(0.005):
+                        pub.put(msg)  # re-sent after 5 ms, as an agent does
+                got.pop(k - 1, None)
+        t1 = time.monotonic()
+        time.sleep(0.2)  # the last round stays available to slower neighbours
+        token.undeclare()
+        del subs
+        return {"id": me, "sent": cfg["rounds"], "received": 0, "lat_us": [],
+                "span_s": t1 - t0, "cpu_s": time.process_time() - cpu0}
+    finally:
+        session.close()
+
+
 def _worker_main(arg: str) -> None:
     cfg = json.loads(arg)
-    out = asyncio.run(_worker(cfg))
+    out = _raw_lockstep_worker(cfg) if cfg["role"] == "lockstep-raw" else asyncio.run(_worker(cfg))
     sys.stdout.write(json.dumps(out) + "\n")
     sys.stdout.flush()
 
@@ -238,6 +327,44 @@ def measure_hop_latency(
         **_stats(sub["lat_us"], warm),
         **_cpu([pub, sub]),
         "method": "one-way, shared CLOCK_MONOTONIC, to the handler on the asyncio loop",
+    }
+
+
+def measure_lockstep_floor(
+    edges: list[tuple[int, int]],
+    mode: str = "peer",
+    *,
+    rounds: int = 3000,
+    direct: bool = False,
+    raw: bool = False,
+    timeout_s: float = 120.0,
+) -> dict[str, Any]:
+    """The bare lock-step exchange on a graph (1-based edges), one process per node: publish
+    round k, wait for every neighbour's round k, go on. The same transport and codec as an
+    agent but no law, checks, telemetry, injector or recording: the rounds/s this machine's
+    processes and zenoh allow before any of the runtime's own work. ``raw``: zenoh-python
+    alone, threads and a condition instead of asyncio, 8-byte payloads."""
+    n = max(max(e) for e in edges)
+    nb: dict[int, list[int]] = {i: [] for i in range(1, n + 1)}
+    for a, b in edges:
+        nb[a].append(b)
+        nb[b].append(a)
+    role = "lockstep-raw" if raw else "lockstep"
+    res = _run_workers([{"id": i, "role": role, "mode": mode, "direct": direct,
+                         "rounds": rounds, "nbrs": sorted(nb[i])} for i in range(1, n + 1)],
+                       timeout_s)
+    wall = max(r["span_s"] for r in res)
+    cpu = _cpu(res)
+    return {
+        "case": f"bare lock-step, {n} processes" + (", zenoh-python alone" if raw else ""),
+        "mode": mode,
+        "direct": direct,
+        "rounds": rounds,
+        "wall_s": round(wall, 3),
+        "rounds_per_s": round(rounds / wall, 1) if wall > 0 else None,
+        "cpu_ms_per_round": round(1e3 * (cpu["cpu_workers_s"] + cpu["cpu_router_s"]) / rounds,
+                                  3),
+        **cpu,
     }
 
 

@@ -482,3 +482,17 @@ def test_hop_latency_measurement_runs() -> None:
     r = measure_hop_latency("peer", rate_hz=200.0, duration_s=0.5, warmup_s=0.1, timeout_s=45)
     assert r["sent"] > 0 and r["received"] == r["sent"]
     assert 0 < r["p50_ms"] <= r["p99_ms"]
+
+
+@pytest.mark.network
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("raw", [True, False])
+def test_bare_lockstep_floor_completes_every_round(raw: bool) -> None:
+    """The floor benchmark's processes finish all their rounds on a small graph (each waits
+    for its neighbours every round, so a lost or misrouted sample would stall it)."""
+    from dat_mesh.netbench import measure_lockstep_floor
+
+    r = measure_lockstep_floor([(1, 2), (2, 3), (1, 3)], "peer", rounds=200, raw=raw,
+                               timeout_s=60)
+    assert r["rounds"] == 200 and r["wall_s"] > 0 and r["rounds_per_s"] > 0
+    assert r["cpu_workers_s"] > 0
