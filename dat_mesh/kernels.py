@@ -41,18 +41,20 @@ def sigma(v, sw, width):
     return min(max(v / width, -1.0), 1.0)
 
 
-def couple_edges(x, ea, eb, sw, width, S):
+def couple_edges(x, ea, eb, sw, width, S, zero=True):
     """S_i = sum_{j in N_i} sigma(x_i - x_j), the sum in eq. 5c, 6d and 24d, edge by edge.
 
     Edge e = (ea[e], eb[e]) with ea < eb adds sigma(x_a - x_b) to S_a and subtracts it from S_b
     (sigma is odd, and IEEE subtraction is exactly antisymmetric, so that is S_b's own term).
     With the edges sorted by (ea, eb), every row receives its terms in ascending neighbour
-    order, so one agent summing over its own neighbours gets the same bits. x, S are (n, p).
+    order, so one agent summing over its own neighbours gets the same bits. x, S are (n, p);
+    ``zero`` false: S is already zero (advance_rows cleared it as it read it).
     """
     p = x.shape[1]
     xf, Sf = x.reshape(-1), S.reshape(-1)
-    for q in range(Sf.shape[0]):
-        Sf[q] = 0.0
+    if zero:
+        for q in range(Sf.shape[0]):
+            Sf[q] = 0.0
     for e in range(ea.shape[0]):
         a = ea[e] * p
         b = eb[e] * p
@@ -64,7 +66,8 @@ def couple_edges(x, ea, eb, sw, width, S):
 
 def advance_rows(do_law, law, alpha, gamma, K, C, AKC, beta1, beta2, h, running,
                  z, w, zhat, dh, S, d, u, est, xi_hat, want_out,
-                 do_phi, rnd, fresh, amp, omega, phase, poly, has_poly, sh, ch, rs, rc, phi, x):
+                 do_phi, rnd, fresh, amp, omega, phase, poly, has_poly, sh, ch, rs, rc, phi, x,
+                 clear_S=False):
     """Per element (agent, dimension): the law's forward-Euler step at t_k, then phi and x at
     round ``rnd``. One pass over memory, which is what bounds a round at large N.
 
@@ -87,6 +90,9 @@ def advance_rows(do_law, law, alpha, gamma, K, C, AKC, beta1, beta2, h, running,
     ``fresh`` (they do not hold round rnd - 1), they are recomputed exactly at the anchor and
     rotated forward, so phi is a pure function of the round however it is reached: an agent
     that joins late gets the simulator's bits. ``has_poly`` false skips an all-zero polynomial.
+    phi is written only if ``want_out`` or not ``do_law`` (x always).
+
+    ``clear_S``: zero S once read, for the next round's :func:`couple_edges` (saves a pass).
     """
     n, p = z.shape
     s = K.shape[0]
@@ -122,6 +128,8 @@ def advance_rows(do_law, law, alpha, gamma, K, C, AKC, beta1, beta2, h, running,
                 elif law == 2:
                     e = dhf[q]
                 ui = -alpha * Sf[q] - e
+                if clear_S:
+                    Sf[q] = 0.0
                 if want_out:
                     uf[q] = ui
                     ef[q] = e
@@ -167,7 +175,8 @@ def advance_rows(do_law, law, alpha, gamma, K, C, AKC, beta1, beta2, h, running,
                     for j in range(deg - 2, -1, -1):
                         pv = pv * t + cof[q, j]
                 ph = val + pv
-                phf[q] = ph
+                if want_out or not do_law:
+                    phf[q] = ph
                 xf[q] = zi + ph
 
 

@@ -187,6 +187,7 @@ def simulate(
     t_loop = time.perf_counter()
     ti = 0
     r = 0
+    fixup = False
     # round 0's phi, x and S; each round then ends with the next round's
     phi_clock.into(0, st.z, phi, x)
     kc.couple_edges(x, ea, eb, sw, width, S)
@@ -208,8 +209,12 @@ def simulate(
                         new = laws.work_arrays(params, laws.initial_state(params, fresh))
                         for name in ("z", "w", "zhat", "dh"):
                             getattr(st, name)[back] = getattr(new, name)
-                        x[back] = st.z[back] + phi[back]
+                        fixup = True
                 changed = True
+            if fixup:  # fresh states: x again, with phi of this round (not kept unrecorded)
+                phi_clock.last = None
+                phi_clock.into(k, st.z, phi, x)
+                fixup = False
             if changed:
                 ea, eb = topo.sorted_edges(mem.live)
                 kc.couple_edges(x, ea, eb, sw, width, S)
@@ -222,9 +227,11 @@ def simulate(
                 LIVE[r] = mem.live
                 RUN[r] = mem.running
             # the law at t_k, then phi and x at t_{k+1} in the same pass; then S of round k+1
+            # u, est of this round and phi of the next are written only when recorded
+            out = rec or (record and (k + 1) % every == 0)
             kc.advance_rows(True, *kargs, h, mem.running, st.z, st.w, st.zhat, st.dh, S, ds[j],
-                            u, est, st.xi_hat, rec, True, k + 1, False, *rot, phi, x)
-            kc.couple_edges(x, ea, eb, sw, width, S)
+                            u, est, st.xi_hat, out, True, k + 1, False, *rot, phi, x, True)
+            kc.couple_edges(x, ea, eb, sw, width, S, False)  # S was cleared as it was read
             if rec:
                 U[r] = u
                 if EST is not None:

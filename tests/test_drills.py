@@ -129,6 +129,22 @@ def test_injector_killed_mid_run_the_run_goes_on(tmp_path, watch):
 # ------------------------------------------------------------------ membership
 
 
+def test_lockstep_fresh_rejoin_equals_simulator(tmp_path, watch):
+    """A rejoin with a fresh random state (a new incarnation, drawn by the agent process and by
+    the simulator independently) still gives the simulator's bits in lock-step."""
+    out = tmp_path / "fresh"
+    events = ('events=[{"t": 1.0, "kind": "leave", "agents": [6]}, '
+              '{"t": 2.0, "kind": "rejoin", "agents": [6], "state": "fresh"}]')
+    r = run_cli("run", scenario_path("fig6_leave_rejoin"), "--duration", "3", "--set", events,
+                "--out", str(out), "--quiet", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert [(e["kind"], e["state"]) for e in s["events"]] == [("leave", "preserved"),
+                                                              ("rejoin", "fresh")]
+    assert s["simulator"]["max_abs_diff_x"] <= 1e-9 and s["simulator"]["max_abs_diff_z"] <= 1e-9
+    assert s["simulator"]["compared_rows"] > 2500 * 5
+
+
 def test_lockstep_fig6_leave_rejoin_equals_simulator(tmp_path, watch):
     out = tmp_path / "fig6"
     r = run_cli("run", scenario_path("fig6_leave_rejoin"), "--set", "run.dt=0.002",
