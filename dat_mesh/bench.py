@@ -37,20 +37,31 @@ def large_scenario(n: int, steps: int, law: str = "ad-dat", seed: int = 7) -> Sc
 
 
 def bench_simulator(sizes: tuple[int, ...] = (6, 1000, 100_000), law: str = "ad-dat",
-                    budget_s: float = 3.0) -> list[dict]:
-    """Agent-steps per second per N (no recording), the step count adapted to a time budget."""
+                    budget_s: float = 3.0, repeats: int = 3) -> list[dict]:
+    """Agent-steps per second per N (no recording), the step count adapted to a time budget
+    split over ``repeats`` timed runs: the best of them (what the code can do; a shared
+    machine only ever slows a run down) and their median (what a busy moment gives)."""
+    import statistics
+
+    simulate(large_scenario(6, 10, law), record=False)  # the kernels' compile or cache load
     rows = []
     for n in sizes:
         probe_steps = 20 if n >= 10_000 else 200
         sc = large_scenario(n, probe_steps, law)
         tm: dict = {}
         simulate(sc, record=False, timings=tm)
-        steps = max(probe_steps, int(budget_s / max(tm["loop_s"] / probe_steps, 1e-9)))
+        per_run = budget_s / max(1, repeats)
+        steps = max(probe_steps, int(per_run / max(tm["loop_s"] / probe_steps, 1e-9)))
         sc = large_scenario(n, steps, law)
-        simulate(sc, record=False, timings=tm)
-        wall = tm["loop_s"]
-        rows.append({"n": n, "law": law, "steps": steps, "setup_s": tm["setup_s"], "loop_s": wall,
-                     "agent_steps_per_s": n * steps / wall, "steps_per_s": steps / wall})
+        walls = []
+        for _ in range(max(1, repeats)):
+            simulate(sc, record=False, timings=tm)
+            walls.append(tm["loop_s"])
+        best, med = min(walls), statistics.median(walls)
+        rows.append({"n": n, "law": law, "steps": steps, "repeats": len(walls),
+                     "setup_s": tm["setup_s"], "loop_s_best": best,
+                     "agent_steps_per_s": n * steps / best,
+                     "agent_steps_per_s_median": n * steps / med, "steps_per_s": steps / best})
     return rows
 
 
