@@ -113,6 +113,7 @@ class Agent:
         self.phi_clock = PhiClock(sc.reference_bank().subset([self.i]), self.h)
         self.topo = sc.topology()
         self.all_nbrs = self.topo.neighbours(self.i)  # 0-based, ascending
+        self.est_keys = {self.keys.est(j + 1): j + 1 for j in self.all_nbrs}
         self.schedule = schedule(sc)
         self.targeted = any(self.i in inj.targets for inj in resolve_injections(sc))
         self.status = AgentStatus.STARTING
@@ -212,7 +213,9 @@ class Agent:
         if kind != "put" or self.partitioned:
             return
         try:
-            j1 = self.keys.agent_of(key)
+            j1 = self.est_keys.get(key)  # the subscribed keys; anything else is parsed
+            if j1 is None:
+                j1 = self.keys.agent_of(key)
             msg = wire.decode_estimate(payload, key_agent=j1, dim=self.p)
         except WireError as e:
             self.drops.drop_error(e, key)

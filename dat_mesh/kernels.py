@@ -18,6 +18,7 @@ them: numba indexes 1-D arrays much faster); nothing allocates in the loops.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from types import SimpleNamespace
 
 import numpy as np
@@ -192,18 +193,26 @@ def idle_law(z, h):
     """advance_rows' law arguments (do_law through want_out) for a pass that only evaluates
     phi and x for the states z (n, p) on the time grid of step h."""
     n, p = z.shape
+    head, tail = _idle_law_parts(n, p, float(h))
+    return head + (z,) + tail
+
+
+@lru_cache(maxsize=16)
+def _idle_law_parts(n, p, h):
+    # never written by a pass with do_law false, so one set serves every call
     zeros = np.zeros((n, p))
-    return (False, 0, 0.0, 0.0, np.zeros(0), np.zeros(0), np.zeros((0, 0)), 0.0, 0.0, float(h),
-            np.ones(n, np.bool_), z, np.zeros((n, p, 0)), zeros, zeros, zeros, zeros, zeros,
-            zeros, np.zeros(1), False)
+    return ((False, 0, 0.0, 0.0, np.zeros(0), np.zeros(0), np.zeros((0, 0)), 0.0, 0.0, h,
+             np.ones(n, np.bool_)),
+            (np.zeros((n, p, 0)), zeros, zeros, zeros, zeros, zeros, zeros, np.zeros(1), False))
 
 
+@lru_cache(maxsize=16)
 def idle_phi(n, p):
-    """advance_rows' reference arguments (do_phi through x) for a pass that only steps the law."""
-    scratch = np.zeros((n, p))
+    """advance_rows' reference arguments (do_phi through x) for a pass that only steps the law
+    (never written by such a pass, so one set serves every call)."""
     none = np.zeros((n, p, 0))
     return (False, 0, False, none, none, none, np.zeros((n, p, 1)), False, none, none, none,
-            none, scratch, np.zeros((n, p)))
+            none, np.zeros((n, p)), np.zeros((n, p)))
 
 
 # ----------------------------------------------------------------------------- two ways

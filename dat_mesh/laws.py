@@ -18,6 +18,7 @@ run reproduce the simulator exactly.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from types import SimpleNamespace
 
 import numpy as np
@@ -49,19 +50,24 @@ def coupling_from_neighbours(x_self: np.ndarray, x_nbrs: list[np.ndarray], sw: i
     the simulator's order, so the sum has the simulator's bits.
     """
     m = len(x_nbrs)
-    ids = list(range(1, m + 1)) if nbr_ids is None else list(nbr_ids)
+    ids = tuple(range(1, m + 1)) if nbr_ids is None else tuple(nbr_ids)
     xs = np.empty((m + 1, x_self.shape[0]))
     xs[0] = x_self
     for q, xj in enumerate(x_nbrs):
         xs[q + 1] = xj
-    # edges (min, max) in lexicographic order: lower neighbours first, then the higher ones
-    lo = [q + 1 for q in range(m) if ids[q] < self_id]
-    hi = [q + 1 for q in range(m) if ids[q] >= self_id]
-    ea = np.array(lo + [0] * len(hi), np.int64)
-    eb = np.array([0] * len(lo) + hi, np.int64)
+    ea, eb = _local_edges(self_id, ids)
     S = np.empty_like(xs)
     kernels.PLAIN.couple_edges(xs, ea, eb, sw, width, S)
     return S[0]
+
+
+@lru_cache(maxsize=256)
+def _local_edges(self_id: int, ids: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """One agent's edges over local rows (0 = itself, q + 1 = neighbour q) in the simulator's
+    (min, max) lexicographic order: the lower neighbours first, then the higher ones."""
+    lo = [q + 1 for q, j in enumerate(ids) if j < self_id]
+    hi = [q + 1 for q, j in enumerate(ids) if j >= self_id]
+    return (np.array(lo + [0] * len(hi), np.int64), np.array([0] * len(lo) + hi, np.int64))
 
 
 # ----------------------------------------------------------------------------- parameters
