@@ -225,8 +225,8 @@ _compiled: SimpleNamespace | None = None
 
 
 def compiled() -> SimpleNamespace:
-    """The same drivers compiled by numba, the element functions inlined into them (cached on
-    disk after the first compile).
+    """The same kernels compiled by numba, sigma inlined into them (cached on disk after the
+    first compile).
 
     Imported lazily: agent processes run the plain versions and never load numba or LLVM.
     """

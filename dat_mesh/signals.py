@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dat_mesh import kernels
 from dat_mesh.errors import DatMeshError
 
 
@@ -71,13 +72,10 @@ class PhiClock:
     The arithmetic is the reference part of :func:`dat_mesh.kernels.advance_rows` (exact sin
     at every 256th round, angle-addition rotation in between): sequential rounds cost a few
     multiplications per sinusoid instead of a libm sin, and any round reached out of order
-    gives the same bits.
-    ``kern`` is :data:`dat_mesh.kernels.PLAIN` or the compiled kernels.
+    gives the same bits. ``kern`` is :data:`dat_mesh.kernels.PLAIN` or the compiled kernels.
     """
 
     def __init__(self, bank: ReferenceBank, h: float, kern=None):
-        from dat_mesh import kernels
-
         self.kern = kern or kernels.PLAIN
         self.h = float(h)
         self.bank = bank
@@ -97,7 +95,8 @@ class PhiClock:
             np.add(z, phi, out=x)  # the kernel's z + phi, the same operation
             return
         fresh = self.last is None or k != self.last + 1
-        self.kern.advance_rows(*self.idle_law(z), True, int(k), fresh, *self.rotor(), phi, x)
+        self.kern.advance_rows(*kernels.idle_law(z, self.h), True, int(k), fresh, *self.rotor(),
+                               phi, x)
         self.last = int(k)
         self.phi_last = phi.copy()
 
@@ -106,11 +105,6 @@ class PhiClock:
         b = self.bank
         return (b.amp, b.omega, b.phase, b.poly, self.has_poly, self.sh, self.ch, self.rs,
                 self.rc)
-
-    def idle_law(self, z: np.ndarray) -> tuple:
-        from dat_mesh import kernels
-
-        return kernels.idle_law(z, self.h)
 
     def __call__(self, k: int, z: np.ndarray | None = None) -> np.ndarray:
         """phi at round k, a new (N, p) array (``z`` only to form x, see :meth:`x_phi`)."""

@@ -1,8 +1,8 @@
 """The in-process reference simulator: the oracle of every networked test.
 
-Over N agents edge by edge over the live graph (the compact form B sigma(B^T x), eq. 12c) with
-the compiled kernels of
-:mod:`dat_mesh.kernels`, the same arithmetic an agent process runs. Deterministic for a seed.
+All N agents at once with the compiled kernels of :mod:`dat_mesh.kernels` (the coupling edge
+by edge over the live graph: the compact form B sigma(B^T x), eq. 12c), the same arithmetic
+an agent process runs as plain Python. Deterministic for a seed.
 Membership events take effect at round ``round(t / h)``: an agent that leaves, crashes or
 freezes stops integrating and drops out of its neighbours' sums from that round on; a rejoin
 brings it back with its preserved state or a fresh random one; a partition cuts its links but
