@@ -133,3 +133,15 @@ def test_fresh_state_is_a_pure_function_of_seed_agent_incarnation():
     a = laws.fresh_z0(1, 6, 1, 2, 0.0, 1.0)
     assert np.array_equal(a, laws.fresh_z0(1, 6, 1, 2, 0.0, 1.0))
     assert not np.array_equal(a, laws.fresh_z0(1, 6, 2, 2, 0.0, 1.0))
+
+
+def test_agent_and_injector_processes_do_not_load_numba():
+    """They run the kernels as plain Python: numba and LLVM would add ~40 MB to each process."""
+    import subprocess
+    import sys
+
+    code = ("import sys, agents.agent, injector.injector; "
+            "print(sorted(m for m in ('numba', 'llvmlite', 'scipy') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
