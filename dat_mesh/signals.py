@@ -106,9 +106,9 @@ class PhiClock:
         return (b.amp, b.omega, b.phase, b.poly, self.has_poly, self.sh, self.ch, self.rs,
                 self.rc)
 
-    def __call__(self, k: int, z: np.ndarray | None = None) -> np.ndarray:
-        """phi at round k, a new (N, p) array (``z`` only to form x, see :meth:`x_phi`)."""
-        return self.x_phi(k, np.zeros((self.bank.n, self.bank.dim)) if z is None else z)[1]
+    def __call__(self, k: int) -> np.ndarray:
+        """phi at round k, a new (N, p) array."""
+        return self.x_phi(k, np.zeros((self.bank.n, self.bank.dim)))[1]
 
     def x_phi(self, k: int, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(x, phi) at round k for internal states z (N, p): new arrays."""
