@@ -522,7 +522,8 @@ def build_parser() -> argparse.ArgumentParser:
     di = dsub.add_parser("intrude", help="network-level attacks (spoofed estimates, replay, "
                          "forged commands and telemetry, flood, fuzz) against the secure "
                          "runtime and --insecure, side by side")
-    di.add_argument("scenario", help="a lock-step scenario (e.g. scenarios/fig4_ad_dat.toml)")
+    di.add_argument("scenario", help="a scenario (e.g. scenarios/fig4_ad_dat.toml; lock-step "
+                    "or, with --set run.clock=\"real-time\", real time)")
     di.add_argument("--out", help="drill directory (default runs/intrude-<name>-<time>)")
     di.add_argument("--duration", type=float, default=3.0,
                     help="simulated seconds of each run (default 3)")
@@ -532,7 +533,8 @@ def build_parser() -> argparse.ArgumentParser:
     di.add_argument("--json", action="store_true", help="print the result as JSON")
     di.add_argument("--quiet", action="store_true", help="no progress bars")
     di.add_argument("--check", action="store_true",
-                    help="exit 1 unless the secure run held (equal to the simulator)")
+                    help="exit 1 unless the secure run held (lock-step: equal to the "
+                    "simulator; real time: passing, as the unattacked warm-up)")
     di.set_defaults(func=cmd_intrude)
 
     ij = sub.add_parser("inject", help="inject into named agents of a live real-time run")

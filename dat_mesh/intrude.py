@@ -12,8 +12,13 @@ from a run that reused it):
    insider's replays of agent 3's samples pass the access control and fail authentication);
 3. ``insecure``: the same attacks (credentials are moot), replaying the warm-up's recording.
 
-The table gives, per run: the effect (verdict, |x - x_sim|, rounds reached, why the verdict
-is what it is), what the rogues sent per family and whether they could connect at all, what
+What "held" means depends on the clock. Lock-step: the secure run equals the simulator to the
+bit and reaches its horizon. Real time (where no two runs have the same bits): the secure run
+reaches its horizon and passes, as the unattacked warm-up does, with no hostile message
+applied.
+
+The table gives, per run: the effect (verdict, tail error, |x - x_sim|, rounds reached, why
+the verdict is what it is), what the rogues sent per family and whether they could connect at all, what
 the agents and the supervisor dropped, by reason, and what the supervisor detected.
 """
 
@@ -45,9 +50,11 @@ def _rogue(role: str, *extra: str, families: tuple[str, ...] = FAMILIES) -> tupl
 
 def intrude_drill(path: Path, out: Path, *, duration: float, overrides: dict,
                   progress: bool = True, mode: AgentMode = "peer") -> dict:
+    from dat_mesh.scenario import load_scenario, with_overrides
     from dat_mesh.supervisor import RunOptions, run_networked
 
     base = {**overrides, "run.duration": duration}
+    clock = with_overrides(load_scenario(path), **base).run.clock
     warm = out / "warm-up"
     plans = [
         # an eavesdropper holding the warm-up's agent 1 identity sees its neighbours' (2, 3)
@@ -62,16 +69,26 @@ def intrude_drill(path: Path, out: Path, *, duration: float, overrides: dict,
         ("insecure", out / "insecure", True, [
             _rogue("outsider", "--replay-from", str(warm / "recording.mcap"))], base),
     ]
-    results: dict = {"scenario": path.stem, "runs": {}}
+    results: dict = {"scenario": path.stem, "clock": clock, "runs": {}}
     for label, d, insecure, rogues, ov in plans:
         s = run_networked(RunOptions(scenario_path=path, out=d, overrides=ov, progress=progress,
                                      mode=mode, run_id=RUN_ID, insecure=insecure,
                                      companions=rogues))
         results["runs"][label] = _digest(s, d, [r for r, _ in rogues])
     sec, ins = results["runs"]["secure"], results["runs"]["insecure"]
-    results["secure_held"] = sec["verdict"] == "pass" and (sec["max_abs_diff_x"] or 0.0) == 0.0
+    results["secure_held"] = held(sec, clock)
     results["insecure_hurt"] = ins["verdict"] != "pass"
     return results
+
+
+def held(run: dict, clock: str) -> bool:
+    """Whether a run under attack held: it reached its horizon, passed, and no hostile message
+    reached the agents; in lock-step it also equals the simulator to the bit."""
+    ok = (run["verdict"] == "pass" and run["rounds"] == run["horizon"]
+          and not any(d["applied"] for d in run["detected"]))
+    if clock == "lock-step":
+        ok = ok and (run["max_abs_diff_x"] or 0.0) == 0.0
+    return ok
 
 
 def _digest(s: dict, d: Path, rogues: list[str]) -> dict:
@@ -85,6 +102,7 @@ def _digest(s: dict, d: Path, rogues: list[str]) -> dict:
         reports[r] = json.loads(p.read_text()) if p.exists() else {"connected": False,
                                                                     "error": "no report"}
     return {"dir": str(d), "verdict": s["verdict"], "reasons": s.get("verdict_reasons", []),
+            "tail_max_error": s.get("tail_max_error"), "error_bound": s.get("error_bound"),
             "max_abs_diff_x": s["simulator"].get("max_abs_diff_x"), "rounds": s.get("rounds"),
             "horizon": round(s["duration"] / s["dt"]), "security": s.get("security", {}),
             "agent_drops": drops, "supervisor_drops": s.get("supervisor_drops", {}),
@@ -114,6 +132,10 @@ def intrude_table(res: dict) -> Table:
         """verdict"""
         color = "green" if r["verdict"] == "pass" else "red"
         return f"[{color}]{r['verdict']}"
+
+    def tail(r: dict) -> str:
+        """tail error (bound)"""
+        return f"{fmt(r.get('tail_max_error'))} ({fmt(r.get('error_bound'))})"
 
     def diff(r: dict) -> str:
         """max |x - x_sim|"""
@@ -150,9 +172,11 @@ def intrude_table(res: dict) -> Table:
         applied = sum(i["count"] for i in r["detected"] if i["applied"])
         return f"{n} hostile messages ({applied} reached the agents)"
 
-    for f in (verdict, diff, rounds, why, connected, sent, dropped, sup, detected):
+    for f in (verdict, tail, diff, rounds, why, connected, sent, dropped, sup, detected):
         both(f)
-    t.caption = ("the secure run equals the simulator; the insecure one does not"
+    rt = res.get("clock") == "real-time"
+    t.caption = (("the secure run passes as the unattacked warm-up did; the insecure one does not"
+                  if rt else "the secure run equals the simulator; the insecure one does not")
                  if res["secure_held"] and res["insecure_hurt"] else
                  "[red]the secure run was hurt" if not res["secure_held"] else
                  "the attacks did not hurt even the insecure run")

@@ -48,6 +48,34 @@ def test_intrude_drill_secure_holds_and_insecure_shows_the_damage(tmp_path, watc
     assert set(ins["rogues"]["outsider"]["sent"]) == set(FAMILIES)
 
 
+# real time as in tests/test_netfault.py: a step a loaded machine keeps, a smooth switch, and a
+# bound that judges the network rather than the scheduler of a shared machine
+RT = ["--set", 'run.clock="real-time"', "--set", "run.dt=0.005", "--set", 'law.switch="tanh"',
+      "--set", "law.width=0.05", "--set", "expect.error_bound=1.0",
+      "--set", "expect.tail=[2.0, 3.0]"]
+
+
+def test_intrude_drill_in_real_time_secure_passes_as_without_the_attack(tmp_path, watch):
+    """The same attack families against a real-time run: the secure run reaches its horizon
+    and passes, as the unattacked warm-up does, nothing hostile reached the agents; the
+    insecure run is stopped early by a forged command and fails."""
+    out = tmp_path / "intrude-rt"
+    r = run_cli("drill", "intrude", scenario_path("fig4_ad_dat"), "--duration", "3", *RT,
+                "--out", str(out), "--quiet", "--json", "--check", watch=watch, timeout=400)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "intrude.json").read_text())
+    assert res["clock"] == "real-time" and res["secure_held"], res
+    warm, sec, ins = (res["runs"][k] for k in ("warm-up", "secure", "insecure"))
+    print(f"\ntail error: warm-up {warm['tail_max_error']:.3f}, secure {sec['tail_max_error']:.3f},"
+          f" insecure {ins['tail_max_error']:.3f} (bound {sec['error_bound']})")
+    assert warm["verdict"] == sec["verdict"] == "pass", (warm["reasons"], sec["reasons"])
+    assert sec["rounds"] == sec["horizon"]
+    assert set(sec["rogues"]["insider"]["sent"]) == set(FAMILIES)
+    assert sec["agent_drops"].get("auth", 0) > 0 and sec["agent_drops"].get("undecodable", 0) > 0
+    assert not any(d["applied"] for d in sec["detected"]), sec["detected"]
+    assert ins["verdict"] == "fail" and any("did not send" in x for x in ins["reasons"]), ins
+
+
 def _expected_reason(payload: bytes, agent: int, dim: int) -> str | None:
     try:
         wire.decode_estimate(payload, key_agent=agent, dim=dim)
