@@ -368,7 +368,7 @@ class Agent:
         if parts.kind == "alive" and parts.agent is not None:
             j = parts.agent - 1
             if self.core is not None:  # lock-step: the core keeps alive, dead and the guard
-                self.core.on_token(j, alive)
+                self.core.on_token(j, alive, time.monotonic())
                 self.detail = self.core.detail or self.detail
             elif alive:
                 self.alive.add(j)

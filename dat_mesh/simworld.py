@@ -233,7 +233,7 @@ class World:
         self._all_nodes.append(nd)
         self.nodes[i] = nd
         for j in self.tokens:  # liveliness tells a new subscriber who is there
-            core.on_token(j, True)
+            core.on_token(j, True, self.now)
         core.on_injector_token(True)
         self._token(i, True, 0.0, nd)
 
@@ -260,7 +260,7 @@ class World:
     def _tell_token(self, nd: Node, i: int, up: bool) -> None:
         if nd.gone or nd.frozen:
             return
-        nd.core.on_token(i, up)
+        nd.core.on_token(i, up, self.now)
         self._poll(nd)
 
     def _maybe_start(self, _i: int) -> None:

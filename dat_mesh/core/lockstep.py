@@ -45,6 +45,11 @@ CTRL_AHEAD = 2048
 HISTORY = 4096
 #: A leaving agent waits at most this long for its neighbours to reach its round [s].
 EXIT_WAIT = 30.0
+#: A due neighbour's liveliness token gone this long counts as its death [s]; a shorter
+#: absence is waited out. Measured on shared 2-core VMs: the whole machine pauses for
+#: 1-1.7 s at once, past the 1 s lease, and the links come back by themselves; counting that
+#: as a death dropped a live neighbour's coupling term and left the simulator for good.
+DEATH_GRACE = 5.0
 #: Past the horizon, the last estimate is re-sent this often until the run stops [s].
 SERVE_EVERY = 0.1
 INFINITY = float("inf")
@@ -185,6 +190,7 @@ class LockstepCore:
         self.ctrl: dict[int, np.ndarray] = {}
         self.alive: set[int] = set()
         self.dead: set[int] = set()
+        self.gone: dict[int, float] = {}  # due neighbours whose token vanished, and when
         self.injector_alive = False
         self.msgs = {"est_in": 0, "ctrl_in": 0, "resent": 0}  # a driver counts what it sends
         self.detail = ""
@@ -318,17 +324,28 @@ class LockstepCore:
         self.msgs["ctrl_in"] += 1
         return True
 
-    def on_token(self, j: int, alive: bool) -> None:
-        """Agent j's (0-based) liveliness token appeared or vanished."""
+    def on_token(self, j: int, alive: bool, now: float) -> None:
+        """Agent j's (0-based) liveliness token appeared or vanished at time ``now``. A due
+        neighbour gone for :data:`DEATH_GRACE` died unexpectedly (see :meth:`_bury`)."""
         if alive:
             self.alive.add(j)
             self.dead.discard(j)
+            self.gone.pop(j, None)
             return
         self.alive.discard(j)
         self.guard.forget(("est", j))
         if j in self.est and self.mem.live[j] and self._heard_due(j):
-            self.dead.add(j)  # gone while due: an unexpected death
-            self.detail = f"neighbour {j + 1} lost at round {self.k}"
+            self.gone.setdefault(j, now)
+
+    def _bury(self, now: float) -> None:
+        """Neighbours gone for the grace while still due are dead: rounds go on without
+        them (an unexpected death, which no simulator run has)."""
+        for j, since in list(self.gone.items()):
+            if now - since >= DEATH_GRACE:
+                del self.gone[j]
+                if self.mem.live[j] and j not in self.alive:
+                    self.dead.add(j)
+                    self.detail = f"neighbour {j + 1} lost at round {self.k}"
 
     def _heard_due(self, j: int) -> bool:
         """Whether a vanished token of j can be its due incarnation's: we hold estimates of
@@ -348,6 +365,8 @@ class LockstepCore:
         out: list[Action] = [Publish(k, self.history[k], resend=True) for k in sorted(self.owed)
                              if k in self.history]
         self.owed.clear()
+        if self.gone:
+            self._bury(now)
         if not self.begun:
             self.begun = True
             self._begin_round(now, out)
@@ -362,6 +381,8 @@ class LockstepCore:
             self._serve(now, out)
         if self.phase is Phase.FINISHED:
             self.deadline = INFINITY
+        elif self.gone:
+            self.deadline = min(self.deadline, min(self.gone.values()) + DEATH_GRACE)
         return out
 
     def _begin_round(self, now: float, out: list[Action]) -> None:
