@@ -25,16 +25,17 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from dat_mesh import output
 from dat_mesh.errors import DatMeshError
 from dat_mesh.metrics import phase_outcome, summary_outcome
+
+if TYPE_CHECKING:  # matplotlib is loaded when a figure is drawn: every CLI call imports this
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 MAX_POINTS = 5000
 """Points per plotted line after decimation (min/max per bucket keeps the envelope)."""
@@ -390,6 +391,9 @@ def agent_colors(n: int) -> list[Any]:
 
 def new_figure(nrows: int = 1, ncols: int = 1, *, size: tuple[float, float] = (8.0, 4.2),
             sharex: bool = True) -> tuple[Figure, np.ndarray]:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=size, layout="constrained")
     FigureCanvasAgg(fig)  # the explicit Agg canvas: headless, no pyplot state
     axes = fig.subplots(nrows, ncols, sharex=sharex, squeeze=False)
