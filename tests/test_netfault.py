@@ -24,6 +24,7 @@ from tests.netutil import run_cli, summary
 
 #: real-time drills on a loaded 2-core machine: the law with a smooth switch and a coarser
 #: step, as tests/test_drills.py runs the application-level partition in real time
+LONGER = ["--duration", "10", "--set", "expect.tail=[9.0, 10.0]"]
 RT = ["--set", "run.dt=0.005", "--set", 'law.switch="tanh"', "--set", "law.width=0.05",
       "--set", "expect.error_bound=1.0"]
 
@@ -195,10 +196,14 @@ percent = 10
 def test_packet_partition_gives_the_application_level_verdicts(tmp_path, watch):
     """scenarios/partition_drill.toml run the ordinary way (agent 1's links cut by command)
     against the same drill with agent 1's host cut off on the switch (netsplit, TCP answered
-    with resets) and healed: the same phases, the same verdicts."""
+    with resets) and healed: the same phases, the same verdicts.
+
+    The horizon is 10 s, not the scenario's 8: re-established links under load take seconds
+    (zenoh's reconnect backoff), and a phase that ended 3 s after the heal judged agent 1's
+    reconnection rather than its tracking (seen once under load: [track, track, fail])."""
     _needs_netns()
     app = _run_rt(SCENARIOS / "partition_drill.toml", tmp_path / "app", "--clock", "real-time",
-                  *RT, watch=watch)
+                  *RT, *LONGER, watch=watch)
     path = _scenario(tmp_path, "partition_drill", "netsplit_drill", """
 [[events]]
 t = 2.0
@@ -211,9 +216,10 @@ t = 5.0
 kind = "netheal"
 agents = [1]
 """, clock="real-time")
-    net = _run_rt(path, tmp_path / "net", "--netns", *RT, watch=watch)
-    print("application-level:", [(p["start"], p["live"], p["verdict"]) for p in app["phases"]])
-    print("packet-level:     ", [(p["start"], p["live"], p["verdict"]) for p in net["phases"]])
+    net = _run_rt(path, tmp_path / "net", "--netns", *RT, *LONGER, watch=watch)
+    for name, run in (("application-level", app), ("packet-level", net)):
+        print(f"{name:18}", [(p["start"], p["live"], p["verdict"], round(p["tail_max_error"], 3))
+                             for p in run["phases"]])
     print("detection:", json.dumps(net["detection"]))
     assert [e["kind"] for e in net["events"]] == ["netsplit", "netheal"]
     assert [(p["start"], p["end"]) for p in net["phases"]] == \
