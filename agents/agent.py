@@ -379,7 +379,7 @@ class Agent:
         elif key == self.keys.alive_injector():
             self.injector_alive = alive
             if self.core is not None:
-                self.core.on_injector_token(alive)
+                self.core.on_injector_token(alive, time.monotonic())
         self._wake()
 
     # ---------------------------------------------------------------- publishing

@@ -234,7 +234,7 @@ class World:
         self.nodes[i] = nd
         for j in self.tokens:  # liveliness tells a new subscriber who is there
             core.on_token(j, True, self.now)
-        core.on_injector_token(True)
+        core.on_injector_token(True, self.now)
         self._token(i, True, 0.0, nd)
 
     def _token(self, i: int, up: bool, delay: float, nd: Node) -> None:

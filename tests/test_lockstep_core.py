@@ -15,7 +15,7 @@ def _core(agent: int = 4) -> LockstepCore:
     core = LockstepCore(sc, agent, 0, laws.initial_state(sc.law_params(), z0))
     for j in core.all_nbrs:
         core.on_token(j, True, 0.0)
-    core.on_injector_token(True)
+    core.on_injector_token(True, 0.0)
     return core
 
 
@@ -48,3 +48,18 @@ def test_a_token_gone_for_the_grace_is_a_death_and_rounds_go_on_without_it():
     core.on_control(0, core.state.z[0] * 0.0)
     done = [a for a in core.poll(1.0 + DEATH_GRACE) if isinstance(a, StepDone)]
     assert done and done[0].k == 0 and j not in done[0].nbrs
+
+
+def test_an_injector_pause_is_waited_out_and_its_death_is_not():
+    """Agent 2 is a target of Fig. 4's injector: its round waits for the control value while
+    the injector's token is away for less than the grace, and goes on without it after."""
+    core = _core(agent=2)
+    assert core.targeted
+    core.poll(0.0)
+    for seq, j in enumerate(core.all_nbrs, start=1):
+        core.on_estimate(Estimate(sender=j + 1, k=0, t=0.0, seq=seq, inc=0, x=[0.0]))
+    core.on_injector_token(False, 1.0)
+    assert not [a for a in core.poll(1.0 + DEATH_GRACE / 2) if isinstance(a, StepDone)]
+    assert core.deadline <= 1.0 + DEATH_GRACE
+    done = [a for a in core.poll(1.0 + DEATH_GRACE) if isinstance(a, StepDone)]
+    assert done and done[0].k == 0 and not done[0].d.any()

@@ -49,7 +49,7 @@ EXIT_WAIT = 30.0
 #: absence is waited out. Measured on shared 2-core VMs: the whole machine pauses for
 #: 1-1.7 s at once, past the 1 s lease, and the links come back by themselves; counting that
 #: as a death dropped a live neighbour's coupling term and left the simulator for good.
-DEATH_GRACE = 5.0
+DEATH_GRACE = 10.0
 #: Past the horizon, the last estimate is re-sent this often until the run stops [s].
 SERVE_EVERY = 0.1
 INFINITY = float("inf")
@@ -192,6 +192,7 @@ class LockstepCore:
         self.dead: set[int] = set()
         self.gone: dict[int, float] = {}  # due neighbours whose token vanished, and when
         self.injector_alive = False
+        self.injector_gone: float | None = None  # when its token vanished, within the grace
         self.msgs = {"est_in": 0, "ctrl_in": 0, "resent": 0}  # a driver counts what it sends
         self.detail = ""
         self.last_pub: tuple[int, np.ndarray] | None = None
@@ -339,7 +340,9 @@ class LockstepCore:
 
     def _bury(self, now: float) -> None:
         """Neighbours gone for the grace while still due are dead: rounds go on without
-        them (an unexpected death, which no simulator run has)."""
+        them (an unexpected death, which no simulator run has); so does an injector."""
+        if self.injector_gone is not None and now - self.injector_gone >= DEATH_GRACE:
+            self.injector_gone = None
         for j, since in list(self.gone.items()):
             if now - since >= DEATH_GRACE:
                 del self.gone[j]
@@ -354,7 +357,13 @@ class LockstepCore:
         dying (which a stalled round would name)."""
         return self.est_inc.get(j, 0) >= int(self.mem.incarnation[j])
 
-    def on_injector_token(self, alive: bool) -> None:
+    def on_injector_token(self, alive: bool, now: float) -> None:
+        """The injector's token appeared or vanished at ``now``: its control values are
+        awaited until it has been gone for :data:`DEATH_GRACE` (a pause is not a death)."""
+        if alive:
+            self.injector_gone = None
+        elif self.injector_alive:
+            self.injector_gone = now
         self.injector_alive = alive
 
     # ------------------------------------------------------------ the engine
@@ -365,7 +374,7 @@ class LockstepCore:
         out: list[Action] = [Publish(k, self.history[k], resend=True) for k in sorted(self.owed)
                              if k in self.history]
         self.owed.clear()
-        if self.gone:
+        if self.gone or self.injector_gone is not None:
             self._bury(now)
         if not self.begun:
             self.begun = True
@@ -381,8 +390,10 @@ class LockstepCore:
             self._serve(now, out)
         if self.phase is Phase.FINISHED:
             self.deadline = INFINITY
-        elif self.gone:
-            self.deadline = min(self.deadline, min(self.gone.values()) + DEATH_GRACE)
+        else:
+            gone = [*self.gone.values(), *([] if self.injector_gone is None else [self.injector_gone])]
+            if gone:
+                self.deadline = min(self.deadline, min(gone) + DEATH_GRACE)
         return out
 
     def _begin_round(self, now: float, out: list[Action]) -> None:
@@ -410,7 +421,7 @@ class LockstepCore:
         self._back = Backoff(now, now)
 
     def _need_ctrl(self) -> bool:
-        return self.targeted and self.injector_alive
+        return self.targeted and (self.injector_alive or self.injector_gone is not None)
 
     def _try_step(self, now: float, out: list[Action]) -> bool:
         """Step round k when its inputs are in hand; False when it must wait."""
