@@ -60,7 +60,7 @@ log = logging.getLogger("dat_mesh.agent")
 #: lock-step re-sends (RESEND_AFTER doubling to RESEND_MAX) and windows (EST_AHEAD,
 #: CTRL_AHEAD): see dat_mesh.core.lockstep, where the decisions are made.
 #: Telemetry rows per message (lock-step) and the longest a row waits to be sent [s].
-TEL_BATCH = 200
+TEL_BATCH = wire.TEL_BATCH
 TEL_MAX_AGE = 0.05
 #: Bounded windows: what one message can make an agent store or believe.
 #: real-time: estimates and control values for ticks further than this from ours [s].
@@ -185,6 +185,9 @@ class Agent:
         self.tel_first = 0.0
         self.lateness = Lateness()
         self.detail = ""
+        # what the supervisor's decisions read, typed (``detail`` is for people)
+        self.halt: tuple[wire.HaltCause, int] | None = None  # why and at which round it stopped
+        self.equivocators: set[int] = set()  # neighbours (1-based) caught equivocating
         self.last_pub: tuple[int, np.ndarray] | None = None
         self.leave_requested = False
         self.last_checkpoint = 0.0
@@ -235,8 +238,11 @@ class Agent:
             self.drops.drop_error(e, key)
             return
         if self.core is not None:  # lock-step: the core's windows, guard and equivocation
+            seen = self.drops.count("equivocation")
             if self.core.on_estimate(msg, key) or self.core.owed:
                 self._wake()
+            if self.drops.count("equivocation") > seen:  # the sender (authenticated) is named
+                self.equivocators.add(msg.sender)
             return
         # real-time: the window by our own tick, the guard, equivocation, age by arrival
         j = msg.sender - 1
@@ -259,6 +265,7 @@ class Agent:
         prev = got[1] if got is not None and got[2] == msg.k else None
         if prev is not None and self.est_inc.get(j) == msg.inc and not np.array_equal(prev, x):
             self.drops.drop("equivocation", f"agent {msg.sender} round {msg.k}", key)
+            self.equivocators.add(msg.sender)
             return
         self.msgs["est_in"] += 1
         self.est_inc[j] = msg.inc
@@ -316,6 +323,7 @@ class Agent:
         elif msg.cmd == "stop":
             if self.k < self.K and self.status is AgentStatus.RUNNING:
                 self.detail = f"stopped by command at round {self.k} of {self.K}"
+                self.halt = ("command", self.k)
             self.stop_requested.set()
             self.started.set()
         elif msg.cmd == "leave":
@@ -422,13 +430,13 @@ class Agent:
     def publish_status(self, ctrl_wait: int | None = None) -> None:
         self.seq += 1
         msgs = dict(self.msgs)
-        if ctrl_wait is not None:
-            msgs["ctrl_wait"] = ctrl_wait
         st = wire.Status.model_construct(
             v=wire.VERSION, sender=self.cfg.agent, seq=self.seq, t=self.k * self.h,
             inc=self.cfg.incarnation, state=_wire_state(self.status), rounds=self.k,
             drops=self.drops.as_dict(), msgs=msgs, lateness=self.lateness.stats(),
-            detail=self.detail[:2000])
+            detail=self.detail[:2000], halt=None if self.halt is None else self.halt[0],
+            halt_round=None if self.halt is None else self.halt[1],
+            equivocators=sorted(self.equivocators)[:wire.MAX_SUSPECTS], ctrl_wait=ctrl_wait)
         key = self.keys.status(self.cfg.agent)
         self.tr.put(key, self.auth.seal(key, wire.encode(st)))
 
@@ -547,6 +555,7 @@ class Agent:
             save_checkpoint(self.cfg.checkpoint_dir, self.cfg.agent, self.state, k)
         self.flush_telemetry()
         self.detail = f"{kinds[0]} at round {k}"
+        self.halt = (cast("wire.HaltCause", kinds[0]), k)
         self.status = AgentStatus.STOPPED
         self.publish_status()
         if "leave" not in kinds:

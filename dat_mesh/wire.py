@@ -217,6 +217,12 @@ class Meta(_Msg):
 
 
 AgentState = Literal["starting", "running", "stopped", "failed"]
+#: Why an agent stopped before the end of its run, as a typed field (never read from
+#: ``detail``): ``command`` (a stop before the horizon), or its scheduled ``leave`` /
+#: ``crash`` / ``freeze`` (lock-step: it pauses at that round for the supervisor's signal).
+HaltCause = Literal["command", "leave", "crash", "freeze"]
+#: Most senders one status names as equivocating (the status unpack limit on arrays).
+MAX_SUSPECTS: Final = 64
 
 
 class Status(_Msg):
@@ -231,7 +237,13 @@ class Status(_Msg):
     drops: dict[str, int] = Field(default_factory=dict)
     msgs: dict[str, int] = Field(default_factory=dict)  # e.g. {"est_out": .., "est_in": ..}
     lateness: dict[str, float] = Field(default_factory=dict)  # tick lateness stats [s]
-    detail: str = ""
+    detail: str = ""  # for people: decisions read the typed fields below
+    halt: HaltCause | None = None  # why it stopped early (None: it did not, or not yet)
+    halt_round: Round | None = None  # the round it stopped at
+    ctrl_wait: Round | None = None  # lock-step: it waits for this round's control value
+    #: neighbours that sent this agent two different estimates for one round (equivocation)
+    equivocators: Annotated[list[AgentId], Field(max_length=MAX_SUSPECTS)] = Field(
+        default_factory=list)
 
 
 def start_epoch(cmd: Command) -> float:
@@ -292,7 +304,10 @@ def encode_estimate(sender: int, k: int, t: float, seq: int, x: Any, inc: int = 
 # --- decoding: limits ----------------------------------------------------------------------------
 #: Longest vector accepted when the caller does not say the run's dimension ``dim``.
 MAX_DIM: Final = 1024
-#: Most rows in one Telemetry batch: 5x the agents' batch (agents.agent.TEL_BATCH = 200).
+#: Telemetry rows an agent sends per message in lock-step (the supervisor's bound on how far
+#: an agent's rows can run ahead counts two batches in flight).
+TEL_BATCH: Final = 200
+#: Most rows in one Telemetry batch: 5x the agents' batch.
 TEL_MAX_ROWS: Final = 1024
 #: Longest bin / ext value: no field is binary, so these only need to reach ``schema``.
 MAX_BIN: Final = 64
@@ -805,7 +820,8 @@ def decode_meta(payload: bytes, *, key_agent: int | None = None, dim: int | None
 def decode_status(payload: bytes, *, key_agent: int | None = None, dim: int | None = None) -> Status:
     """Decode a :class:`Status` received on ``status/<key_agent>`` (or ``status/injector``).
 
-    No precheck: Status holds no list, and its maps are at most 64 entries long.
+    No precheck: its one list (``equivocators``) and its maps are at most 64 entries long
+    (the unpack limits), so pydantic's errors stay few.
     """
     m: Status = _validate(Status, _load("status", payload))
     _check_key("sender", m.sender, key_agent)
