@@ -2,7 +2,9 @@
 agents' control channels ``ctrl/<i>``, as an adversary or the environment would.
 
 The signal values come from :mod:`dat_mesh.injection`, the same plan the reference simulator
-sums, so a lock-step drill stays equal to the simulator.
+sums, so a lock-step drill stays equal to the simulator. What to send when is decided by
+:class:`dat_mesh.core.pacing.PacingCore` (no I/O), the code the simulated world runs too;
+this process is its zenoh driver.
 
 - lock-step: the injector keeps WINDOW rounds of control values in flight ahead of each
   target, sent when the target's token appears and topped up as its telemetry shows progress;
@@ -22,9 +24,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dat_mesh import injection as inj
 from dat_mesh import wire
 from dat_mesh.auth import INSECURE, SUPERVISOR, Keyring, agent_identity
+from dat_mesh.core.pacing import RESEND, WINDOW, PacingCore, Send, next_period
 from dat_mesh.errors import WireError
 from dat_mesh.keys import RunKeys
 from dat_mesh.scenario import Scenario
@@ -32,8 +34,8 @@ from dat_mesh.transport import Transport
 
 log = logging.getLogger("dat_mesh.injector")
 
-WINDOW = 1024  # lock-step rounds sent ahead of each target (refilled at half)
-RESEND = 64  # rounds re-sent when an agent says it waits for a control value
+__all__ = ["RESEND", "WINDOW", "Injector", "InjectorConfig", "amain"]
+
 VALID_FOR = 0.25  # real-time: a sample older than this expires at the agent (applies zero) [s]
 START_SKEW = 30.0  # a start epoch further than this from our clock is refused [s]
 
@@ -56,16 +58,10 @@ class Injector:
         self.sc = cfg.scenario
         self.tr = tr
         self.keys = RunKeys(cfg.run)
-        self.plan = inj.resolve(self.sc)
+        self.pacing = PacingCore(self.sc, only=cfg.only)
         self.p = self.sc.signals.dim
         self.h = self.sc.run.dt
-        self.K = self.sc.n_rounds
-        targets = sorted({int(a) for r in self.plan for a in r.targets})
-        if cfg.only is not None:
-            targets = [a for a in targets if a + 1 in cfg.only] or [a - 1 for a in cfg.only]
-        self.targets = targets  # 0-based
-        self.sent_upto = {a: 0 for a in targets}  # lock-step: rounds [0, sent_upto) sent
-        self.cache: dict[int, tuple[int, np.ndarray]] = {}  # agent -> (k0, values (W, p))
+        self.targets = self.pacing.targets  # 0-based
         self.seq = 0
         self.sent = 0
         self.drops = wire.DropCounter("injector")
@@ -78,10 +74,6 @@ class Injector:
     def __repr__(self) -> str:
         return f"<Injector targets={[a + 1 for a in self.targets]} sent={self.sent}>"
 
-    def values(self, a: int, k0: int, k1: int) -> np.ndarray:
-        """Control input of agent a (0-based) for rounds k0..k1-1: (k1 - k0, p)."""
-        return inj.for_agent(self.plan, a, np.arange(k0, k1) * self.h, self.p)
-
     def send(self, a: int, k: int, t: float, d: np.ndarray, valid_for: float) -> None:
         self.seq += 1
         msg = wire.Control.model_construct(v=wire.VERSION, sender="injector", target=a + 1, k=k,
@@ -91,28 +83,13 @@ class Injector:
         self.tr.put(key, self.auth.seal(key, wire.encode(msg)))
         self.sent += 1
 
+    def send_rounds(self, sends: list[Send]) -> None:
+        """lock-step: the pacing core's values, each for its round (valid 1 s: moot there)."""
+        for a, k, d in sends:
+            self.send(a, k, k * self.h, d, 1.0)
+
     # lock-step pacing: telemetry tells how far each target got, a status naming the round it
     # waits for asks for a re-send, a token appearing asks for the first window
-    def top_up(self, a: int, k: int) -> None:
-        """Make sure rounds up to k + WINDOW of agent a are sent (in one evaluation)."""
-        lo = max(self.sent_upto[a], k)
-        if lo - k >= WINDOW // 2:
-            return
-        hi = min(self.K, k + WINDOW)
-        if hi > lo:
-            vals = self.values(a, lo, hi)
-            for j, kk in enumerate(range(lo, hi)):
-                self.send(a, kk, kk * self.h, vals[j], 1.0)
-            self.sent_upto[a] = hi
-
-    def resend(self, a: int, k: int) -> None:
-        hi = min(self.K, k + RESEND, self.sent_upto[a])
-        if hi > k:
-            vals = self.values(a, k, hi)
-            for j, kk in enumerate(range(k, hi)):
-                self.send(a, kk, kk * self.h, vals[j], 1.0)
-        self.top_up(a, k)
-
     def on_telemetry(self, key: str, payload: bytes, kind: str) -> None:
         if kind != "put" or self.sc.run.clock != "lock-step":
             return
@@ -122,9 +99,7 @@ class Injector:
         except WireError as e:
             self.drops.drop_error(e, key)
             return
-        a = msg.sender - 1
-        if a in self.sent_upto:
-            self.top_up(a, msg.rows[-1].k + 1)
+        self.send_rounds(self.pacing.on_progress(msg.sender - 1, msg.rows[-1].k + 1))
 
     def on_status(self, key: str, payload: bytes, kind: str) -> None:
         if kind != "put" or self.sc.run.clock != "lock-step":
@@ -134,19 +109,13 @@ class Injector:
         except WireError as e:
             self.drops.drop_error(e, key)
             return
-        if msg.sender == "injector":
-            return
-        a = int(msg.sender) - 1
-        wait = msg.msgs.get("ctrl_wait")
-        if a in self.sent_upto and wait is not None:
-            self.resend(a, int(wait))
+        if msg.sender != "injector" and msg.ctrl_wait is not None:
+            self.send_rounds(self.pacing.resend(msg.sender - 1, msg.ctrl_wait))
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         a1 = self.keys.agent_of(key)
-        if alive and a1 is not None and a1 - 1 in self.sent_upto and self.sc.run.clock == "lock-step":
-            a = a1 - 1
-            k0 = self.sent_upto[a] - WINDOW if self.sent_upto[a] else 0
-            self.resend(a, max(0, k0))
+        if alive and a1 is not None and self.sc.run.clock == "lock-step":
+            self.send_rounds(self.pacing.on_token(a1 - 1))
 
     def on_command(self, key: str, payload: bytes, kind: str) -> None:
         if kind != "put":
@@ -196,10 +165,9 @@ class Injector:
             t = time.time() - self.epoch
             if t > end:
                 return
-            tt = np.array([max(t, 0.0)])
-            for a in self.targets:
-                self.send(a, int(t / self.h), t, inj.for_agent(self.plan, a, tt, self.p)[0], valid)
-            n = max(n + 1, int(t / period) + 1)  # skip missed periods rather than burst
+            for a, k, d in self.pacing.samples(t):
+                self.send(a, k, t, d, valid)
+            n = next_period(n, t, period)
 
     async def run(self) -> int:
         tr, keys = self.tr, self.keys

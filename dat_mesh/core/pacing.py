@@ -1,10 +1,12 @@
-"""The injector's lock-step pacing, with no I/O: which control values to send when.
+"""The injector's pacing, with no I/O: which control values to send when.
 
-The same rules as :class:`injector.injector.Injector`: WINDOW rounds in flight ahead of each
-target, sent when its token appears and topped up (in one evaluation) as its telemetry shows
-progress; a target that says it waits for round k gets RESEND rounds from k again. Each
-method returns the values to send as ``(agent, k, d)`` (0-based agent); a driver encodes
-and publishes them.
+Lock-step: WINDOW rounds in flight ahead of each target, sent when its token appears and
+topped up (in one evaluation) as its telemetry shows progress; a target that says it waits
+for round k gets RESEND rounds from k again. Real-time: one sample per target per period on
+the drift-free schedule epoch + n period, missed periods skipped rather than burst. Each
+method returns the values to send as ``(agent, k, d)`` (0-based agent); a driver (the
+injector process :class:`injector.injector.Injector`, the simulated world) encodes and
+publishes them.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ class PacingCore:
     """Control values of the scenario's injection plan, paced by the targets' progress."""
 
     sc: Scenario
+    #: 1-based agents to serve (an ad hoc injection); None: every target of the plan
+    only: list[int] | None = None
     sent_upto: dict[int, int] = field(init=False)  # rounds [0, sent_upto) sent, per target
 
     def __post_init__(self) -> None:
@@ -34,7 +38,10 @@ class PacingCore:
         self.p = self.sc.signals.dim
         self.h = self.sc.run.dt
         self.K = self.sc.n_rounds
-        self.targets = sorted({int(a) for r in self.plan for a in r.targets})
+        targets = sorted({int(a) for r in self.plan for a in r.targets})
+        if self.only is not None:
+            targets = [a for a in targets if a + 1 in self.only] or [a - 1 for a in self.only]
+        self.targets = targets  # 0-based
         self.sent_upto = {a: 0 for a in self.targets}
 
     def values(self, a: int, k0: int, k1: int) -> np.ndarray:
@@ -76,3 +83,16 @@ class PacingCore:
             return []
         k0 = self.sent_upto[a] - WINDOW if self.sent_upto[a] else 0
         return self.resend(a, max(0, k0))
+
+    # ------------------------------------------------------------ real time
+    def samples(self, t: float) -> list[Send]:
+        """Real-time: every target's control value at run time t (its tick int(t / h))."""
+        tt = np.array([max(t, 0.0)])
+        return [(a, int(t / self.h), inj.for_agent(self.plan, a, tt, self.p)[0])
+                for a in self.targets]
+
+
+def next_period(n: int, t: float, period: float) -> int:
+    """Real-time: the period to send next after period n was sent at run time t: n + 1, or
+    the first one still to come when the sender was late (skipped, not burst)."""
+    return max(n + 1, int(t / period) + 1)
