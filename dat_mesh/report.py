@@ -879,7 +879,7 @@ def render_report(run_dir: Path | str, *, formats: Sequence[str] = ("png",),
     fm = _formats(formats)
     run_dir = Path(run_dir)
     if not (run_dir / "trajectory.csv").exists() and (run_dir / "recording.mcap").exists():
-        from dat_mesh.supervisor import rebuild_from_recording
+        from dat_mesh.results import rebuild_from_recording
 
         rebuild_from_recording(run_dir)  # a networked run cut short: work from its recording
     run = load_run(run_dir)

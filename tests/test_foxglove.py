@@ -25,8 +25,8 @@ from dat_mesh.bench import recorder_stream
 from dat_mesh.cli import main
 from dat_mesh.output import read_trajectory
 from dat_mesh.recorder import Recorder, iter_messages
+from dat_mesh.results import rebuild_from_recording
 from dat_mesh.scenario import load_scenario
-from dat_mesh.supervisor import rebuild_from_recording
 from tests.conftest import ROOT, SCENARIOS
 from tests.netutil import cli_argv, recorded_topics, run_cli, scenario_path, summary
 
@@ -312,9 +312,9 @@ def test_live_view_streams_the_error_channel_during_a_run(tmp_path, watch):
 
 def test_last_complete_round_follows_the_schedule():
     """A scheduled leave does not end the complete rounds; an agent that stopped reporting does."""
+    from dat_mesh.results import last_complete_round, truncate_record
     from dat_mesh.scenario import with_overrides
     from dat_mesh.simulator import Record
-    from dat_mesh.supervisor import last_complete_round, truncate_record
 
     sc = load_scenario(SCENARIOS / "fig6_leave_rejoin.toml")
     h = sc.run.dt

@@ -251,12 +251,11 @@ def test_supervisor_refuses_telemetry_beyond_the_runs_progress_and_forged_stops(
                                                  rounds=0, drops={}, msgs={}, lateness={}, detail=""))
     sup.on_sample(K.status(3), st, "put")
 
-    class Running:  # a spawned process that runs on
-        returncode = None
-        expected_exit = False
+    from dat_mesh.core.supervisor import Role
 
-    sup.children = {f"agent {a}": Running() for a in range(1, 7)}  # type: ignore[misc]
-    sup.pending_events = False
+    for a in range(1, 7):  # spawned processes that run on
+        sup.core.on_spawn(Role.of_agent(a), 1000 + a)
+    sup.core.pending_events = False
     assert not sup.done()
     sup.on_sample(K.cmd_all(), _cmd("stop", 99), "put")  # nobody here sent it
     forged = [i for i in sup.intrusions if i["reason"] == "forged"]
