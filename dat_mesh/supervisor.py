@@ -160,10 +160,12 @@ class Supervisor:
             if self.rec is not None:
                 self.rec.record(key, payload, kind)
             return
+        seen = self.core.statuses
         opened = self.core.on_sample(key, payload, time.time())
         if opened is not None and self.rec is not None:
             self.rec.record(key, opened, kind)
-        self.wake.set()
+        if self.core.statuses != seen:
+            self.wake.set()  # what the phases wait for (states, pauses) comes by status
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         if self.rec is not None:

@@ -250,6 +250,7 @@ class SupervisorCore:
         self.procs: dict[Role, Proc] = {}
         self.rss_mb: dict[str, float] = {}
         self.rss_trace: dict[str, list[float]] = {}
+        self.statuses = 0  # statuses believed: a driver waiting on an agent's state wakes on them
         self._cmd_seq = 0
         self._meta_seq = 0
         self._sent_cmds: set[int] = set()
@@ -304,6 +305,7 @@ class SupervisorCore:
             v.lateness_trace.append((self.run_time(now), msg.lateness["p99_recent"]))
         v.incarnation = msg.inc
         v.rounds = max(v.rounds, msg.rounds)
+        self.statuses += 1
 
     def _on_telemetry(self, msg: wire.Telemetry, key: str, now: float) -> None:
         """Telemetry rows; a batch for rounds the run cannot have reached yet is refused."""
