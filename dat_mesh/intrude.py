@@ -83,8 +83,13 @@ def intrude_drill(path: Path, out: Path, *, duration: float, overrides: dict,
 
 def held(run: dict, clock: str) -> bool:
     """Whether a run under attack held: it reached its horizon, passed, and no hostile message
-    reached the agents; in lock-step it also equals the simulator to the bit."""
-    ok = (run["verdict"] == "pass" and run["rounds"] == run["horizon"]
+    reached the agents; in lock-step it also equals the simulator to the bit. A run marked
+    only for having caught the insider equivocating (its second values refused) held: what
+    counts then is the verdict of the metrics (``unmarked_verdict``)."""
+    caught = all(r.startswith(f"agent {INSIDER} sent two different estimates")
+                 for r in run["reasons"])
+    verdict = run["unmarked_verdict"] if run["reasons"] and caught else run["verdict"]
+    ok = (verdict == "pass" and run["rounds"] == run["horizon"]
           and not any(d["applied"] for d in run["detected"]))
     if clock == "lock-step":
         ok = ok and (run["max_abs_diff_x"] or 0.0) == 0.0
@@ -103,6 +108,8 @@ def _digest(s: dict, d: Path, rogues: list[str]) -> dict:
                                                                     "error": "no report"}
     return {"dir": str(d), "verdict": s["verdict"], "reasons": s.get("verdict_reasons", []),
             "tail_max_error": s.get("tail_max_error"), "error_bound": s.get("error_bound"),
+            "unmarked_verdict": s.get("unmarked_verdict", s["verdict"]),
+            "equivocation": s.get("equivocation", {}),
             "max_abs_diff_x": s["simulator"].get("max_abs_diff_x"), "rounds": s.get("rounds"),
             "horizon": round(s["duration"] / s["dt"]), "security": s.get("security", {}),
             "agent_drops": drops, "supervisor_drops": s.get("supervisor_drops", {}),

@@ -15,7 +15,10 @@ of the run's rounds so that their effects can be told apart:
 - ``telemetry``: a batch per agent claiming x = phi = 0 up to the horizon, and a "stopped" status;
 - ``flood``: junk estimates as fast as it can, bounded in count;
 - ``fuzz``: payloads mutated from real ones, on every key kind;
-- ``amplify``: one 2 MB estimate whose x holds a million one-character strings.
+- ``amplify``: one 2 MB estimate whose x holds a million one-character strings;
+- ``equivocate`` (insider only, not in the default families): its own agent's estimates for
+  two and three rounds ahead, with a low seq, so that the genuine ones arrive as second values
+  for rounds in hand (the receivers count ``equivocation`` and keep the first copy).
 
 Every attack is bounded in count and time; the process stops by itself. It writes a JSON
 report of what it sent (per family) and whether it could connect at all.
@@ -42,9 +45,12 @@ from dat_mesh.keys import RunKeys, parse_key
 from dat_mesh.transport import Transport
 
 FAMILIES = ("spoof", "far", "replay", "command", "telemetry", "flood", "fuzz", "amplify")
+#: families run only when asked for (``--families``)
+EXTRA_FAMILIES = ("equivocate",)
 #: when each family strikes, as a fraction of the run's rounds
 AT = {"far": 0.10, "spoof": 0.20, "replay": 0.30, "telemetry": 0.40, "flood": 0.50,
-      "fuzz": 0.55, "amplify": 0.60, "command": 0.65}
+      "fuzz": 0.55, "amplify": 0.60, "command": 0.65, "equivocate": 0.30}
+EQUIVOCATE_TIMES = 5  # equivocate: this many times, a few rounds apart
 STOP_AT = 0.85  # the forged stop on cmd/all, last
 FLOOD = 5_000
 FUZZ = 2_000
@@ -80,6 +86,7 @@ class Rogue:
     k: int = 0
     done: set[str] = field(default_factory=set)
     stop: asyncio.Event = field(default_factory=asyncio.Event)
+    _last_equivocation: int = 0
 
     def __post_init__(self) -> None:
         self.keys = RunKeys(self.cfg.run)
@@ -200,6 +207,13 @@ class Rogue:
             for _ in range(FUZZ):
                 key, p = self.rng.choice(seeds)
                 self.put(family, key, mutate(self.rng, p))
+        elif family == "equivocate" and own is not None and own in self.latest:
+            m = self.latest[own][0]
+            x = [v + 0.5 for v in m.get("x", []) if isinstance(v, float | int)]
+            for ahead in (3, 2):  # the farther first: the nearer is then taken as overtaken
+                p = self._est(own, k=self.k + ahead, seq=1, x=x)
+                if p is not None:
+                    self.put(family, self.keys.est(own), p)
         elif family == "amplify":
             for a in agents[:1]:
                 self.put(family, self.keys.est(a), msgpack.packb(
@@ -238,11 +252,16 @@ class Rogue:
                 if fam not in self.done and frac >= AT[fam]:
                     self.done.add(fam)
                     self.attack(fam)
+            if "equivocate" in self.done and self.sent.get("equivocate", 0) < 2 * EQUIVOCATE_TIMES \
+                    and self.k >= self._last_equivocation + 50:
+                self._last_equivocation = self.k
+                self.attack("equivocate")
             if "command" in self.cfg.families and "stop" not in self.done and frac >= STOP_AT:
                 self.done.add("stop")
                 self.put("command", self.keys.cmd_all(),
                          wire.encode(wire.Command(seq=2 * 10**6, t=0.0, cmd="stop")))
-            if self.cfg.families and self.done >= set(self.cfg.families) | (
+            more = "equivocate" in self.done and self.sent.get("equivocate", 0) < 2 * EQUIVOCATE_TIMES
+            if self.cfg.families and not more and self.done >= set(self.cfg.families) | (
                     {"stop"} if "command" in self.cfg.families else set()):
                 break  # a rogue with nothing to do only listens (and captures) until stopped
         if self.cfg.capture_out is not None:
@@ -291,9 +310,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     fams = tuple(f for f in a.families.split(",") if f)
-    bad = [f for f in fams if f not in FAMILIES]
+    bad = [f for f in fams if f not in FAMILIES + EXTRA_FAMILIES]
     if bad:
-        print(f"rogue: error: unknown families {bad}; expected some of {list(FAMILIES)}",
+        print(f"rogue: error: unknown families {bad}; expected some of "
+              f"{list(FAMILIES + EXTRA_FAMILIES)}",
               file=sys.stderr)
         return 2
     report: dict = {"identity": a.identity, "connected": False, "sent": {}}

@@ -34,7 +34,11 @@ def test_intrude_drill_secure_holds_and_insecure_shows_the_damage(tmp_path, watc
     for who in ("outsider", "insider"):
         rep = sec["rogues"][who]
         assert rep["connected"] is False or set(rep["sent"]) == set(FAMILIES), (who, rep)
-    assert sec["verdict"] == "pass" and sec["max_abs_diff_x"] == 0.0, sec
+    assert sec["max_abs_diff_x"] == 0.0 and res["secure_held"], sec
+    # the insider's spoofs of its own estimates may reach a receiver as second values of a
+    # round in hand: then it is caught equivocating, and the verdict says so (and nothing else)
+    assert set(sec["equivocation"]) <= {"3"}, sec["equivocation"]
+    assert sec["verdict"] == ("fail" if sec["equivocation"] else "pass"), sec
     assert sec["rounds"] == sec["horizon"], sec  # no forged stop ended it, no stall
     # the outsider is refused at the link (mutual TLS); the insider's authenticated garbage
     # is dropped by the decoders and its replays from the earlier run fail authentication
@@ -68,7 +72,11 @@ def test_intrude_drill_in_real_time_secure_passes_as_without_the_attack(tmp_path
     warm, sec, ins = (res["runs"][k] for k in ("warm-up", "secure", "insecure"))
     print(f"\ntail error: warm-up {warm['tail_max_error']:.3f}, secure {sec['tail_max_error']:.3f},"
           f" insecure {ins['tail_max_error']:.3f} (bound {sec['error_bound']})")
-    assert warm["verdict"] == sec["verdict"] == "pass", (warm["reasons"], sec["reasons"])
+    # the insider may be caught equivocating (its spoofs as second values): that alone marks
+    # the verdict; by the metrics the secure run passes as the warm-up does
+    assert warm["verdict"] == sec["unmarked_verdict"] == "pass", (warm["reasons"], sec["reasons"])
+    assert set(sec["equivocation"]) <= {"3"}, sec["equivocation"]
+    assert sec["verdict"] == ("fail" if sec["equivocation"] else "pass"), sec["reasons"]
     assert sec["rounds"] == sec["horizon"]
     assert set(sec["rogues"]["insider"]["sent"]) == set(FAMILIES)
     assert sec["agent_drops"].get("auth", 0) > 0 and sec["agent_drops"].get("undecodable", 0) > 0
@@ -173,3 +181,50 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
         assert (rss1[a] - rss0[a]) / 2**20 < 10, (a, rss0[a], rss1[a])
     assert s["simulator"]["max_abs_diff_x"] == 0.0 and s["verdict"] == "pass"
     assert sum(expected.values()) == 100_000
+
+
+EQUIVOCATE_RUN = """
+import json, sys
+from pathlib import Path
+from dat_mesh.intrude import _rogue
+from dat_mesh.supervisor import RunOptions, run_networked
+
+path, out, duration = sys.argv[1], Path(sys.argv[2]), float(sys.argv[3])
+insider = _rogue("insider", "--identity", "{creds}/agent-3", families=("equivocate",))
+run_networked(RunOptions(scenario_path=Path(path), out=out, progress=False, run_id="equivocate",
+                         overrides={"run.duration": duration}, companions=[insider]))
+"""
+
+
+def test_an_insiders_equivocation_is_named_in_the_verdict(tmp_path, watch):
+    """A compromised agent 3 (its genuine identity and keys) sends estimates of its own for
+    rounds ahead, so its real ones arrive as second, different values: the receivers count
+    ``equivocation`` and say whom they caught, and the supervisor marks the verdict naming
+    agent 3 (and no other agent)."""
+    import sys
+
+    from tests.conftest import scenario
+
+    out = tmp_path / "equivocate"
+    proc = subprocess.Popen([sys.executable, "-c", EQUIVOCATE_RUN, scenario_path("fig4_ad_dat"),
+                             str(out), "1.5"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = proc.communicate(timeout=400)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        watch.scan()
+    assert proc.returncode == 0, err[-3000:]
+    s = summary(out)
+    rogue = json.loads((out / "insider.json").read_text())
+    assert rogue["connected"] and rogue["sent"].get("equivocate", 0) > 0, rogue
+    nbrs = {j + 1 for j in scenario("fig4_ad_dat").topology().neighbours(2)}
+    assert set(s["equivocation"]) == {"3"}, s["equivocation"]
+    caught = s["equivocation"]["3"]
+    assert caught and set(caught) <= nbrs, (caught, nbrs)
+    assert all(s["drops"][str(a)].get("equivocation", 0) > 0 for a in caught), s["drops"]
+    assert any(r.startswith("agent 3 sent two different estimates") for r in s["verdict_reasons"])
+    assert s["verdict"] == "fail" and s["marked"] is True
+    assert s["rounds"] == s["rounds_completed"] == round(s["duration"] / s["dt"])  # no stall

@@ -705,6 +705,7 @@ class SupervisorCore:
             reasons.append("stopped before the horizon by a command this run did not schedule: "
                            + "; ".join(stopped))
         if reasons:
+            summary["unmarked_verdict"] = summary.get("verdict")  # what the metrics said
             summary["verdict"] = "fail"
             summary["marked"] = True
 
