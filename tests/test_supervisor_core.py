@@ -309,15 +309,20 @@ def test_drill_plan_and_what_each_event_means_in_lock_step_and_real_time() -> No
 # ------------------------------------------------------------------------- the verdict
 def test_an_equivocating_sender_named_by_its_receivers_marks_the_verdict() -> None:
     c = live_core(fig4())
-    for a, seq in ((1, 2), (2, 2)):
-        c.on_sample(c.keys.status(a), status(a, seq=seq, equivocators=[3],
+    for a in (1, 4):  # agent 3's neighbours in Fig. 4
+        c.on_sample(c.keys.status(a), status(a, seq=2, equivocators=[3],
                                              drops={"equivocation": 4}), T0)
-    assert c.equivocation() == {3: [1, 2]}
+    assert c.equivocation() == {3: [1, 4]}
+    # no estimate of a non-neighbour is taken, so no one else can be accused (agent 1's
+    # neighbours are 2 and 3; agent 2 is no neighbour of 3)
+    c.on_sample(c.keys.status(1), status(1, seq=3, equivocators=[3, 6]), T0)
+    c.on_sample(c.keys.status(2), status(2, seq=3, equivocators=[3]), T0)
+    assert c.equivocation() == {3: [1, 4]}
     summary = {"simulator": {"max_abs_diff_x": 0.0}, "verdict": "pass"}
     c.judge_integrity(summary, {"mode": "mtls-acl"})
-    assert summary["equivocation"] == {"3": [1, 2]}
+    assert summary["equivocation"] == {"3": [1, 4]}
     (reason,) = summary["verdict_reasons"]
-    assert reason.startswith("agent 3 sent two different estimates") and "[1, 2]" in reason
+    assert reason.startswith("agent 3 sent two different estimates") and "[1, 4]" in reason
     assert summary["verdict"] == "fail" and summary["marked"]
 
 

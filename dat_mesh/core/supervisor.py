@@ -236,6 +236,8 @@ class SupervisorCore:
         self.injections = resolve_injections(sc)
         self.drops = wire.DropCounter("supervisor")
         self.partitioned_agents = {a for ev in sc.events if ev.kind == "partition" for a in ev.agents}
+        topo = sc.topology()
+        self.neighbours = {a: {j + 1 for j in topo.neighbours(a - 1)} for a in self.views}
         self.epoch: float | None = None
         self.started = False  # the start command went out
         self.stopping = False
@@ -300,7 +302,8 @@ class SupervisorCore:
         v.status = msg.model_dump()
         v.state = msg.state
         v.halt, v.halt_round = msg.halt, msg.halt_round
-        v.equivocators.update(msg.equivocators)
+        # a receiver takes estimates from its neighbours only: it can accuse no one else
+        v.equivocators.update(s for s in msg.equivocators if s in self.neighbours[msg.sender])
         if "p99_recent" in msg.lateness and len(v.lateness_trace) < 100_000:
             v.lateness_trace.append((self.run_time(now), msg.lateness["p99_recent"]))
         v.incarnation = msg.inc
