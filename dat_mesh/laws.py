@@ -20,7 +20,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -71,9 +70,39 @@ def _local_edges(self_id: int, ids: tuple[int, ...]) -> tuple[np.ndarray, np.nda
     return (np.array(lo + [0] * len(hi), np.int64), np.array([0] * len(lo) + hi, np.int64))
 
 
-# ----------------------------------------------------------------------------- parameters
+# ----------------------------------------------------------------------------- the laws
 
-LAWS = ("dat", "ad-dat", "aa-dat")
+
+@dataclass(frozen=True)
+class Law:
+    """One law of the registry: its name, equations, the kernels' code and its observer."""
+
+    name: str
+    title: str
+    equations: str
+    code: int  # kernels.DAT, AD_DAT, AA_DAT
+    observer: str | None  # "dobc" (eq. 8), "eso" (eq. 25) or none
+    needs: str | None  # the scenario table the observer's gains come from
+
+
+LAWS: dict[str, Law] = {law.name: law for law in (
+    Law("dat", "DAT", "eq. 5", kernels.DAT, None, None),
+    Law("ad-dat", "AD-DAT", "eq. 6 and the disturbance observer eq. 8", kernels.AD_DAT, "dobc",
+        "law.observer"),
+    Law("aa-dat", "AA-DAT", "eq. 24 and the extended state observer eq. 25", kernels.AA_DAT,
+        "eso", "law.eso"),
+)}
+
+
+def lookup(name: str) -> Law:
+    """The registered law called ``name``; an unknown name lists the valid ones."""
+    try:
+        return LAWS[name]
+    except KeyError:
+        raise DatMeshError(f"law must be one of {list(LAWS)}, got {name!r}") from None
+
+
+# ----------------------------------------------------------------------------- parameters
 
 
 @dataclass(frozen=True)
@@ -90,34 +119,30 @@ class LawParams:
     K: np.ndarray | None = None  # (s,)
     beta1: float = 0.0
     beta2: float = 0.0
+    law: Law = field(init=False, repr=False, compare=False)
     sw: int = field(init=False, repr=False, compare=False)  # kernels.SWITCH_CODES
     AKC: np.ndarray | None = field(init=False, repr=False, compare=False)
-    _kargs: tuple = field(init=False, repr=False, compare=False)
+    gains: kernels.Gains = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        if self.kind not in LAWS:
-            raise DatMeshError(f"law must be one of {list(LAWS)}, got {self.kind!r}")
+        object.__setattr__(self, "law", lookup(self.kind))
         object.__setattr__(self, "sw", switch(self.switch))
         akc = None
         if self.A is not None and self.C is not None and self.K is not None:
             akc = self.A - np.outer(self.K, self.C[0])
         object.__setattr__(self, "AKC", akc)
-        object.__setattr__(self, "_kargs", self._kernel_args())
+        object.__setattr__(self, "gains", self._gains())
 
-    def kernel_args(self) -> tuple:
-        """(law, alpha, gamma, K, C, AKC, beta1, beta2) as kernels.advance_rows takes them."""
-        return self._kargs
-
-    def _kernel_args(self) -> tuple:
-        if self.kind == "ad-dat":  # K, C, A - KC matter to AD-DAT alone
+    def _gains(self) -> kernels.Gains:
+        if self.law.observer == "dobc":  # K, C, A - KC matter to the disturbance observer alone
             assert self.K is not None and self.C is not None and self.AKC is not None
             K = np.ascontiguousarray(self.K, np.float64)
             C = np.ascontiguousarray(self.C[0], np.float64)
             AKC = np.ascontiguousarray(self.AKC, np.float64)
         else:
             K, C, AKC = np.zeros(0), np.zeros(0), np.zeros((0, 0))
-        return (kernels.LAW_CODES[self.kind], float(self.alpha), float(self.gamma), K, C, AKC,
-                float(self.beta1), float(self.beta2))
+        return kernels.Gains(float(self.alpha), float(self.gamma), K, C, AKC, float(self.beta1),
+                             float(self.beta2))
 
     @property
     def s(self) -> int:
@@ -161,9 +186,9 @@ class LawState:
 def initial_state(params: LawParams, z0: np.ndarray) -> LawState:
     """Observers start at rest: w = 0 (so xi-hat(0) = K z(0)), z-hat = 0, delta-hat = 0."""
     n, p = z0.shape
-    if params.kind == "ad-dat":
+    if params.law.observer == "dobc":
         return LawState(z=z0.copy(), w=np.zeros((n, p, params.s)))
-    if params.kind == "aa-dat":
+    if params.law.observer == "eso":
         return LawState(z=z0.copy(), zhat=np.zeros((n, p)), deltahat=np.zeros((n, p)))
     return LawState(z=z0.copy())
 
@@ -189,15 +214,15 @@ class StepOut:
     est: np.ndarray | None  # d-hat (AD-DAT) or delta-hat (AA-DAT); None for DAT
 
 
-def work_arrays(params: LawParams, state: LawState) -> SimpleNamespace:
-    """The arrays kernels.advance_rows updates in place, with empty stand-ins for unused observers."""
+def work_arrays(params: LawParams, state: LawState) -> kernels.LawArrays:
+    """The arrays the kernels update in place (the state's own), with empty or zero stand-ins
+    for the observers the law does not have."""
     n, p = state.z.shape
-    return SimpleNamespace(
-        z=state.z,
-        w=state.w if state.w is not None else np.zeros((n, p, 0)),
-        zhat=state.zhat if state.zhat is not None else np.zeros((n, p)),
-        dh=state.deltahat if state.deltahat is not None else np.zeros((n, p)),
-        xi_hat=np.zeros(max(1, params.s)),
+    return kernels.LawArrays(
+        state.z,
+        state.w if state.w is not None else np.zeros((n, p, 0)),
+        state.zhat if state.zhat is not None else np.zeros((n, p)),
+        state.deltahat if state.deltahat is not None else np.zeros((n, p)),
     )
 
 
@@ -207,17 +232,24 @@ def step(
     """One forward-Euler step of size h of DAT (eq. 5), AD-DAT (eq. 6, 8) or AA-DAT (eq. 24, 25).
 
     S is the coupling sum (n, p), d the control-channel input (n, p). Returns the state at
-    t_{k+1} and the control u_k applied at t_k (before d is added). The arithmetic is the law
-    part of :func:`dat_mesh.kernels.advance_rows`, run as plain Python; the simulator runs it
-    compiled.
+    t_{k+1} and the control u_k applied at t_k (before d is added). The arithmetic is
+    :func:`dat_mesh.kernels.step_rows` (the law of ``params.kind`` from :data:`LAWS`), run as
+    plain Python; the simulator runs it compiled.
     """
     new = state.map(np.copy)
-    wk = work_arrays(params, new)
     n, p = new.z.shape
     u = np.empty((n, p))
     est = np.empty((n, p))
-    kernels.PLAIN.advance_rows(True, *params.kernel_args(), h, np.ones(n, bool), wk.z, wk.w,
-                               wk.zhat, wk.dh, np.ascontiguousarray(S, float),
-                               np.ascontiguousarray(d, float), u, est, wk.xi_hat, True,
-                               *kernels.idle_phi(n, p))
-    return new, StepOut(u, None if params.kind == "dat" else est)
+    io = kernels.RoundIO(np.ascontiguousarray(S, float), np.ascontiguousarray(d, float), u, est)
+    kernels.PLAIN.step_rows(params.law.code, params.gains, work_arrays(params, new), io,
+                            _all_running(n), h, True, _scratch(params.s))
+    return new, StepOut(u, None if params.law.observer is None else est)
+
+
+@lru_cache(maxsize=64)
+def _all_running(n: int) -> np.ndarray:
+    return np.ones(n, np.bool_)  # read only
+
+
+def _scratch(s: int) -> np.ndarray:
+    return np.zeros(max(1, s))  # xi-hat of one element: written, so one per call

@@ -69,22 +69,23 @@ class ReferenceBank:
 class PhiClock:
     """phi(t_k) round by round, as both the simulator and an agent evaluate it.
 
-    The arithmetic is the reference part of :func:`dat_mesh.kernels.advance_rows` (exact sin
-    at every 256th round, angle-addition rotation in between): sequential rounds cost a few
-    multiplications per sinusoid instead of a libm sin, and any round reached out of order
-    gives the same bits. ``kern`` is :data:`dat_mesh.kernels.PLAIN` or the compiled kernels.
+    The arithmetic is :func:`dat_mesh.kernels.phi_rows` (exact sin at every 256th round,
+    angle-addition rotation in between): sequential rounds cost a few multiplications per
+    sinusoid instead of a libm sin, and any round reached out of order gives the same bits.
+    ``kern`` is :data:`dat_mesh.kernels.PLAIN` or the compiled kernels.
     """
 
     def __init__(self, bank: ReferenceBank, h: float, kern=None):
         self.kern = kern or kernels.PLAIN
         self.h = float(h)
         self.bank = bank
-        self.sh = np.empty_like(bank.omega)
-        self.ch = np.empty_like(bank.omega)
-        self.kern.rotor_constants(bank.omega, self.h, self.sh, self.ch)
-        self.rs = np.zeros_like(bank.omega)
-        self.rc = np.zeros_like(bank.omega)
-        self.has_poly = bool(bank.poly.any())
+        sh = np.empty_like(bank.omega)
+        ch = np.empty_like(bank.omega)
+        self.kern.rotor_constants(bank.omega, self.h, sh, ch)
+        # the rotation's running values (rs, rc) live in it, so it is this clock's own
+        self._rotor = kernels.Rotor(bank.amp, bank.omega, bank.phase, bank.poly,
+                                    bool(bank.poly.any()), sh, ch, np.zeros_like(bank.omega),
+                                    np.zeros_like(bank.omega))
         self.last: int | None = None
         self.phi_last = np.zeros((bank.n, bank.dim))
 
@@ -95,16 +96,14 @@ class PhiClock:
             np.add(z, phi, out=x)  # the kernel's z + phi, the same operation
             return
         fresh = self.last is None or k != self.last + 1
-        self.kern.advance_rows(*kernels.idle_law(z, self.h), True, int(k), fresh, *self.rotor(),
-                               phi, x)
+        self.kern.phi_rows(self._rotor, int(k), fresh, self.h, z, kernels.Frame(phi, x))
         self.last = int(k)
         self.phi_last = phi.copy()
 
-    def rotor(self) -> tuple:
-        """advance_rows' reference arguments from amp through rc."""
-        b = self.bank
-        return (b.amp, b.omega, b.phase, b.poly, self.has_poly, self.sh, self.ch, self.rs,
-                self.rc)
+    def rotor(self) -> kernels.Rotor:
+        """The arrays of the rotation, for a kernel pass that advances this clock itself
+        (:func:`dat_mesh.kernels.advance_rows`)."""
+        return self._rotor
 
     def __call__(self, k: int) -> np.ndarray:
         """phi at round k, a new (N, p) array."""

@@ -89,7 +89,7 @@ def simulate(
     every = record_every or sc.run.record_every
     topo = sc.topology()
     params = sc.law_params()
-    kargs = params.kernel_args()
+    law, gains = params.law, params.gains  # the registry's law (laws.LAWS) and its gains
     sw, width = params.sw, float(params.width)
     phi_clock = PhiClock(sc.reference_bank(), h, kc)
     plan = inj.resolve(sc)
@@ -106,8 +106,8 @@ def simulate(
     PHI = np.empty(shp)
     U = np.empty(shp)
     D = np.empty(shp)
-    EST = np.empty(shp) if params.kind != "dat" else None
-    XH = np.empty(shp) if params.kind == "aa-dat" else None
+    EST = np.empty(shp) if law.observer is not None else None
+    XH = np.empty(shp) if law.observer == "eso" else None
     LIVE = np.empty((R, n), bool)
     RUN = np.empty((R, n), bool)
     comps: list[tuple[int, list[list[int]]]] = [(0, topo.components(mem.live))]
@@ -117,7 +117,9 @@ def simulate(
     S = np.empty((n, p))
     u = np.empty((n, p))
     est = np.empty((n, p))
+    xi = np.zeros(max(1, params.s))
     rot = phi_clock.rotor()
+    frame = kernels.Frame(phi, x)
     chunk = max(1, min(K, 2_000_000 // max(1, n * p)))
     d_buf = np.zeros((chunk, n, p))
     t_loop = time.perf_counter()
@@ -127,6 +129,11 @@ def simulate(
     # round 0's phi, x and S; each round then ends with the next round's
     phi_clock.into(0, st.z, phi, x)
     kc.couple_edges(x, ea, eb, sw, width, S)
+    # the two per-round kernels bound to their argument types once (see kernels.bind)
+    couple = kernels.bind(kc.couple_edges, x, ea, eb, sw, width, S, False)
+    advance = kernels.bind(kc.advance_rows, law.code, gains, st,
+                           kernels.RoundIO(S, d_buf[0], u, est), mem.running, h, True, xi, rot, 1,
+                           False, frame)
     for k0 in range(0, K, chunk):
         k1 = min(K, k0 + chunk)
         ds = inj.dense(plan, np.arange(k0, k1) * h, n, p, out=d_buf)
@@ -153,7 +160,7 @@ def simulate(
                 fixup = False
             if changed:
                 ea, eb = topo.sorted_edges(mem.live)
-                kc.couple_edges(x, ea, eb, sw, width, S)
+                couple(x, ea, eb, sw, width, S, True)
                 comps.append((k, topo.components(mem.live)))
             rec = record and k % every == 0 and r < R
             if rec:
@@ -165,9 +172,9 @@ def simulate(
             # the law at t_k, then phi and x at t_{k+1} in the same pass; then S of round k+1
             # u, est of this round and phi of the next are written only when recorded
             out = rec or (record and (k + 1) % every == 0)
-            kc.advance_rows(True, *kargs, h, mem.running, st.z, st.w, st.zhat, st.dh, S, ds[j],
-                            u, est, st.xi_hat, out, True, k + 1, False, *rot, phi, x, True)
-            kc.couple_edges(x, ea, eb, sw, width, S, False)  # S was cleared as it was read
+            advance(law.code, gains, st, kernels.RoundIO(S, ds[j], u, est), mem.running, h, out, xi,
+                    rot, k + 1, False, frame)
+            couple(x, ea, eb, sw, width, S, False)  # S was cleared as it was read
             if rec:
                 U[r] = u
                 if EST is not None:

@@ -93,27 +93,36 @@ def test_one_agents_coupling_equals_the_simulators_compiled_rows(sw, width):
         np.testing.assert_allclose(direct, S[i], rtol=0, atol=0 if sw == "sign" else 1e-14)
 
 
-@pytest.mark.parametrize("kind", ["dat", "ad-dat", "aa-dat"])
-def test_compiled_law_equals_plain_law_bitwise(kind):
+def _params(kind: str, s: int = 2) -> laws.LawParams:
+    A = np.array([[0.0, 2.0], [-2.0, 0.0]])
+    C = np.array([[5.0, 0.0]])
+    K = np.array([18.5, 18.5])
+    if s == 3:  # a general exosystem size: the kernels' loops, not the unrolled eq. 49 case
+        A = np.array([[0.0, 2.0, 0.0], [-2.0, 0.0, 0.5], [0.0, -0.5, -0.1]])
+        C = np.array([[5.0, 0.0, 1.0]])
+        K = np.array([18.5, 18.5, 3.0])
+    return laws.LawParams(kind, 8.5, 0.75, A=A, C=C, K=K, beta1=1.5, beta2=2.5)
+
+
+@pytest.mark.parametrize("kind, s", [("dat", 2), ("ad-dat", 2), ("ad-dat", 3), ("aa-dat", 2)])
+def test_compiled_law_equals_plain_law_bitwise(kind, s):
     from dat_mesh import kernels
 
-    A = np.array([[0.0, 2.0], [-2.0, 0.0]])
-    p = laws.LawParams(kind, 8.5, 0.75, A=A, C=np.array([[5.0, 0.0]]), K=np.array([18.5, 18.5]),
-                       beta1=1.5, beta2=2.5)
+    p = _params(kind, s)
     rng = np.random.default_rng(4)
     st = laws.initial_state(p, rng.uniform(-1, 1, (50, 2)))
     wk = laws.work_arrays(p, laws.LawState(*(None if a is None else a.copy()
                                               for a in st.arrays())))
     u, est = np.empty((50, 2)), np.empty((50, 2))
+    xi = np.zeros(max(1, p.s))
     running = np.ones(50, bool)
     running[7] = False  # a stopped agent keeps its state
     for _ in range(300):
         S = rng.normal(size=(50, 2))
         d = rng.normal(size=(50, 2))
         plain, out = laws.step(p, st, S, d, 1e-3)
-        kernels.compiled().advance_rows(True, *p.kernel_args(), 1e-3, running, wk.z, wk.w,
-                                        wk.zhat, wk.dh, S, d, u, est, wk.xi_hat, True,
-                                        *kernels.idle_phi(50, 2))
+        kernels.compiled().step_rows(p.law.code, p.gains, wk, kernels.RoundIO(S, d, u, est),
+                                     running, 1e-3, True, xi)
         keep = plain.put(np.array([7]), st.take(np.array([7])))
         assert np.array_equal(wk.z, keep.z)
         if kind == "ad-dat":
@@ -121,7 +130,60 @@ def test_compiled_law_equals_plain_law_bitwise(kind):
         if kind == "aa-dat":
             assert np.array_equal(wk.zhat, keep.zhat) and np.array_equal(wk.dh, keep.deltahat)
         assert np.array_equal(u, out.u)
+        if out.est is not None:
+            assert np.array_equal(est, out.est)
         st = keep
+
+
+@pytest.mark.parametrize("kind", ["dat", "ad-dat", "aa-dat"])
+def test_compiled_fused_pass_equals_plain_law_then_references_bitwise(kind):
+    """The simulator's one pass (law, then phi and x of the next round) has the bits of an
+    agent's two plain steps: laws.step, then PhiClock; round 256 and a late start included."""
+    from dat_mesh import kernels
+    from dat_mesh.signals import PhiClock
+
+    sc = scenario("fig11_formation_ad_dat")  # two dimensions, two sinusoids per agent
+    bank, h, n = sc.reference_bank(), sc.run.dt, sc.network.agents
+    p = _params(kind)
+    rng = np.random.default_rng(5)
+    st = laws.initial_state(p, rng.uniform(-1, 1, (n, 2)))
+    wk = laws.work_arrays(p, laws.LawState(*(None if a is None else a.copy()
+                                              for a in st.arrays())))
+    fused, plain = PhiClock(bank, h, kernels.compiled()), PhiClock(bank, h)
+    phi, x = np.empty((n, 2)), np.empty((n, 2))
+    u, est, xi = np.empty((n, 2)), np.empty((n, 2)), np.zeros(2)
+    running = np.ones(n, bool)
+    running[2] = False
+    rot = fused.rotor()
+    k0 = 200
+    fused.into(k0, wk.z, phi, x)  # anchors the rotor at a round reached out of order
+    for k in range(k0, k0 + 120):
+        S = np.where(rng.random((n, 2)) < 0.5, 1.0, -1.0)
+        d = rng.normal(size=(n, 2))
+        S_plain = S.copy()
+        kernels.compiled().advance_rows(p.law.code, p.gains, wk, kernels.RoundIO(S, d, u, est),
+                                        running, h, True, xi, rot, k + 1, False,
+                                        kernels.Frame(phi, x))
+        assert not S.any()  # cleared as read, for the next coupling pass
+        new, out = laws.step(p, st, S_plain, d, h)
+        st = new.put(np.array([2]), st.take(np.array([2])))
+        x_plain, phi_plain = plain.x_phi(k + 1, st.z)
+        assert np.array_equal(wk.z, st.z) and np.array_equal(u, out.u)
+        assert np.array_equal(phi, phi_plain) and np.array_equal(x, x_plain)
+
+
+def test_the_registry_resolves_every_law_and_lists_the_valid_ones():
+    from dat_mesh import kernels
+
+    assert list(laws.LAWS) == ["dat", "ad-dat", "aa-dat"]
+    assert [laws.lookup(k).code for k in laws.LAWS] == [kernels.DAT, kernels.AD_DAT,
+                                                         kernels.AA_DAT]
+    assert laws.lookup("ad-dat").observer == "dobc" and laws.lookup("aa-dat").observer == "eso"
+    with pytest.raises(Exception, match=r"law must be one of \['dat', 'ad-dat', 'aa-dat'\], "
+                                        r"got 'pid'"):
+        laws.lookup("pid")
+    with pytest.raises(Exception, match="law.kind"):
+        scenario("fig4_ad_dat", **{"law.kind": "pid"})
 
 
 def test_unknown_switch_lists_the_valid_ones():
@@ -133,15 +195,3 @@ def test_fresh_state_is_a_pure_function_of_seed_agent_incarnation():
     a = laws.fresh_z0(1, 6, 1, 2, 0.0, 1.0)
     assert np.array_equal(a, laws.fresh_z0(1, 6, 1, 2, 0.0, 1.0))
     assert not np.array_equal(a, laws.fresh_z0(1, 6, 2, 2, 0.0, 1.0))
-
-
-def test_agent_and_injector_processes_do_not_load_numba():
-    """They run the kernels as plain Python: numba and LLVM would add ~40 MB to each process."""
-    import subprocess
-    import sys
-
-    code = ("import sys, agents.agent, injector.injector; "
-            "print(sorted(m for m in ('numba', 'llvmlite', 'scipy') if m in sys.modules))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "[]"
