@@ -82,16 +82,17 @@ def _record_warnings(out: Path, sc: Scenario, summary: dict, before: list[str]) 
 
 def _print_summary(out: Path, a: argparse.Namespace, summary: dict, wrote: str) -> None:
     from dat_mesh import console as con
+    from dat_mesh import tables
 
     if a.json:
         print(json.dumps(json.loads((out / "summary.json").read_text()), indent=2))
     else:
-        con.console.print(con.verdict_table(summary))
-        pt = con.phase_table(summary)
+        con.console.print(tables.verdict_table(summary))
+        pt = tables.phase_table(summary)
         if pt is not None:
             con.console.print(pt)
         if summary["mode"] == "run":
-            con.console.print(con.network_table(summary))
+            con.console.print(tables.network_table(summary))
         con.console.print(f"wrote {wrote} in {out}")
     _auto_report(out, a)
 

@@ -409,6 +409,7 @@ def test_titles_and_captions_are_not_wrapped_at_80_columns(monkeypatch):
     from rich.text import Text
 
     from dat_mesh import console as con
+    from dat_mesh import tables
     from dat_mesh.drill import drill_table
 
     narrow = Console(width=80, file=io.StringIO(), record=True)
@@ -419,7 +420,7 @@ def test_titles_and_captions_are_not_wrapped_at_80_columns(monkeypatch):
     drill = {"scenario": "fig8_aa_dat", "mode": "simulate", "baseline": run,
              "robust": {**run, "law": "aa-dat", "converged": True},
              "robust_tracks_where_baseline_fails": True}
-    for table in (con.verdict_table(s), con.phase_table(s), con.network_table(s),
+    for table in (tables.verdict_table(s), tables.phase_table(s), tables.network_table(s),
                   drill_table(drill)):
         narrow.print(table)
         lines = [x.strip() for x in narrow.export_text().splitlines()]
