@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dat_mesh import injection as inj
-from dat_mesh import laws
+from dat_mesh import kernels, laws
 from dat_mesh.errors import DatMeshError
 from dat_mesh.membership import Membership, Transition, apply_transition, initial_z, rejoin_z, schedule
 from dat_mesh.scenario import Scenario
@@ -79,7 +79,6 @@ def simulate(
     """
     import time
 
-    from dat_mesh import kernels
     from dat_mesh.signals import PhiClock
 
     t_setup = time.perf_counter()
@@ -144,15 +143,7 @@ def simulate(
                 ti += 1
                 old = mem
                 mem = apply_transition(mem, tr)
-                if tr.kind == "rejoin":
-                    back = tr.agents[~old.running[tr.agents]]
-                    if tr.state == "fresh" and back.size:
-                        fresh = np.stack([rejoin_z(sc, int(a), int(mem.incarnation[a]))
-                                          for a in back])
-                        new = laws.work_arrays(params, laws.initial_state(params, fresh))
-                        for name in ("z", "w", "zhat", "dh"):
-                            getattr(st, name)[back] = getattr(new, name)
-                        fixup = True
+                fixup = _fresh_rejoin(sc, params, st, old, mem, tr) or fixup
                 changed = True
             if fixup:  # fresh states: x again, with phi of this round (not kept unrecorded)
                 phi_clock.last = None
@@ -189,3 +180,19 @@ def simulate(
         timings["setup_s"] = t_loop - t_setup
         timings["loop_s"] = time.perf_counter() - t_loop
     return Record(rec_k, rec_k * h, X, Z, PHI, U, D, EST, XH, LIVE, RUN, comps)
+
+
+def _fresh_rejoin(sc: Scenario, params: laws.LawParams, st: kernels.LawArrays, old: Membership,
+                  mem: Membership, tr: Transition) -> bool:
+    """A rejoin "with a fresh state": the returning agents' states (z and the observers) drawn
+    anew for their new incarnation, in place in st. True if any was."""
+    if tr.kind != "rejoin" or tr.state != "fresh":
+        return False
+    back = tr.agents[~old.running[tr.agents]]
+    if not back.size:
+        return False
+    fresh = np.stack([rejoin_z(sc, int(a), int(mem.incarnation[a])) for a in back])
+    new = laws.work_arrays(params, laws.initial_state(params, fresh))
+    for name in ("z", "w", "zhat", "dh"):
+        getattr(st, name)[back] = getattr(new, name)
+    return True
