@@ -20,7 +20,7 @@ ORDER = ("base", "core", "net", "results", "runtime", "tools")  # lowest first
 # module (or package: its submodules too) -> layer
 LAYERS = {
     # base: imported by every layer, importing none
-    "dat_mesh": "base",  # the package: its version
+    "dat_mesh": "base",  # the package itself (its version), not its modules
     "dat_mesh.errors": "base",
     "dat_mesh.console": "base",  # the terminal, a leaf
     # core: the mathematics and the decisions, no I/O
@@ -35,6 +35,7 @@ LAYERS = {
     "dat_mesh.metrics": "core",
     "dat_mesh.checks": "core",
     "dat_mesh.keys": "core",
+    "dat_mesh.auth": "core",  # seal and open are pure functions of bytes and keys
     "dat_mesh.wire": "core",
     "dat_mesh.simulator": "core",
     "dat_mesh.core": "core",
@@ -44,13 +45,14 @@ LAYERS = {
     "dat_mesh.transport": "net",
     "dat_mesh.zconf": "net",
     "dat_mesh.security": "net",
-    "dat_mesh.auth": "net",
     "dat_mesh.meta": "net",
     "dat_mesh.netns": "net",
     # results: a run directory in, summaries, figures and tables out
     "dat_mesh.output": "results",
     "dat_mesh.runs": "results",
     "dat_mesh.derived": "results",
+    "dat_mesh.recorder": "results",  # the run's recording: written by the runtime, read here
+    "dat_mesh.results": "results",
     "dat_mesh.report": "results",
     "dat_mesh.compare": "results",
     "dat_mesh.tables": "results",
@@ -60,7 +62,6 @@ LAYERS = {
     "injector": "runtime",
     "dat_mesh.supervisor": "runtime",
     "dat_mesh.procs": "runtime",
-    "dat_mesh.recorder": "runtime",
     "dat_mesh.live": "runtime",
     "dat_mesh.rogue": "runtime",
     "dat_mesh.adhoc": "runtime",
@@ -72,12 +73,10 @@ LAYERS = {
     "dat_mesh.intrude": "tools",
 }
 
-# Imports that run back up, known and being removed. Delete an entry with its import.
-ALLOWED_UPWARD = {
-    # the report rebuilds a run from its recording through a whole Supervisor; that rebuild
-    # is moving below the runtime
-    ("dat_mesh.report", "dat_mesh.supervisor"),
-}
+# Imports that run back up, known and being removed: (importer, imported). Delete an entry
+# with its import (the test fails on an entry that no longer exists). Empty: the last one,
+# the report rebuilding a run through a whole Supervisor, went with dat_mesh/results.py.
+ALLOWED_UPWARD: set[tuple[str, str]] = set()
 
 
 def modules() -> dict[str, Path]:
@@ -90,8 +89,11 @@ def modules() -> dict[str, Path]:
 
 
 def layer_of(mod: str) -> str | None:
+    """The module's layer, or its package's (``dat_mesh`` itself names no modules' layer)."""
+    if mod == "dat_mesh":
+        return LAYERS[mod]
     parts = mod.split(".")
-    for k in range(len(parts), 0, -1):
+    for k in range(len(parts), 1 if parts[0] == "dat_mesh" else 0, -1):
         layer = LAYERS.get(".".join(parts[:k]))
         if layer is not None:
             return layer
@@ -152,6 +154,7 @@ def test_the_check_sees_imports_inside_functions(tmp_path):
     found = imports("dat_mesh.metrics", f, {"dat_mesh.supervisor", "agents.agent"})
     assert found == [("dat_mesh.supervisor", 2), ("agents.agent", 3)]
     assert layer_of("dat_mesh.core.anything_new") == "core"
+    assert layer_of("dat_mesh.anything_new") is None  # must be given a layer
 
 
 def test_agent_and_injector_processes_do_not_load_numba_or_scipy():
