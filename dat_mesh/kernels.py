@@ -22,7 +22,7 @@ at large N a round is bound by memory traffic, not arithmetic). Compiled, the el
 are inlined into the drivers (``inline="always"``), so a pass is the same machine loop as one
 written by hand. They take scalars, not arrays, for a measured reason: numba counts references
 to every array passed to a function, two atomic operations per array per call, which made a
-per-element call with array arguments 20 to 30 times slower than the loop itself. The arrays
+per-element call with array arguments over 20 times slower than the loop itself. The arrays
 stay in the drivers, which load and store; the few elements that take arrays (an exosystem of
 size s != 2, a polynomial reference) run only when a scenario has one.
 
