@@ -77,6 +77,32 @@ def summary(out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
+def starved(s: dict, limit: float) -> float | None:
+    """The worst agent's p99 tick lateness [s] when it exceeds ``limit``, else None: a
+    real-time run whose ticks were that late used neighbour estimates past their age limit,
+    and its verdicts judge the machine's scheduler, not the runtime."""
+    worst = max((lat.get("p99", 0.0) for lat in s.get("lateness", {}).values()), default=0.0)
+    return worst if worst > limit else None
+
+
+def run_realtime(*args: str, out: Path, watch: ProcessWatch | None, limit: float = 0.05,
+                 attempts: int = 2, timeout: float = 400) -> dict:
+    """``dat-mesh run ... --out OUT-i`` of a real-time scenario, once more when the machine
+    starved it (see :func:`starved`; measured on shared 2-core VMs under load 18: p99
+    lateness 0.3-0.6 s, every phase failing). The last attempt counts, whatever it is."""
+    for i in range(attempts):
+        d = out.with_name(f"{out.name}-{i}")
+        r = run_cli("run", *args, "--out", str(d), "--quiet", watch=watch, timeout=timeout)
+        assert r.returncode == 0, r.stderr[-3000:]
+        s = summary(d)
+        s["_dir"] = str(d)
+        late = starved(s, limit)
+        if late is None:
+            break
+        print(f"attempt {i + 1} starved (p99 tick lateness {late:.2f} s)")
+    return s
+
+
 def scenario_path(name: str) -> str:
     return str(SCENARIOS / f"{name}.toml")
 

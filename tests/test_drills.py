@@ -17,7 +17,15 @@ from dat_mesh.output import read_trajectory
 from dat_mesh.recorder import iter_messages, recover
 from dat_mesh.signals import eq49
 from tests.conftest import ROOT
-from tests.netutil import ProcessWatch, cli_argv, recorded_topics, run_cli, scenario_path, summary
+from tests.netutil import (
+    ProcessWatch,
+    cli_argv,
+    recorded_topics,
+    run_cli,
+    run_realtime,
+    scenario_path,
+    summary,
+)
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(400)]
 
@@ -189,10 +197,8 @@ def test_hub_leaving_splits_the_graph_and_the_verdict_says_so(tmp_path, watch):
 
 
 def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
-    out = tmp_path / "crash"
-    r = run_cli("run", scenario_path("fig6_crash_rt"), "--out", str(out), "--quiet", watch=watch)
-    assert r.returncode == 0, r.stderr[-3000:]
-    s = summary(out)
+    s = run_realtime(scenario_path("fig6_crash_rt"), out=tmp_path / "crash", watch=watch)
+    out = Path(s["_dir"])
     det = s["detection"]
     print("\ndetection:", json.dumps(det), "phases:",
           [(p["start"], p["tail_max_error"], p["verdict"]) for p in s["phases"]])
@@ -211,10 +217,7 @@ def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
 
 
 def test_freeze_detected_through_the_lease(tmp_path, watch):
-    out = tmp_path / "freeze"
-    r = run_cli("run", scenario_path("freeze_drill"), "--out", str(out), "--quiet", watch=watch)
-    assert r.returncode == 0, r.stderr[-3000:]
-    s = summary(out)
+    s = run_realtime(scenario_path("freeze_drill"), out=tmp_path / "freeze", watch=watch)
     det = s["detection"][0]
     print("\nfreeze detection:", det)
     assert det["kind"] == "freeze" and det["agent"] == 3

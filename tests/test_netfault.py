@@ -20,7 +20,7 @@ from dat_mesh.errors import ScenarioError
 from dat_mesh.netns import ip, why_not
 from dat_mesh.scenario import loads_scenario
 from tests.conftest import SCENARIOS
-from tests.netutil import run_cli, summary
+from tests.netutil import run_cli, run_realtime, summary
 
 #: real-time drills on a loaded 2-core machine: the law with a smooth switch and a coarser
 #: step, as tests/test_drills.py runs the application-level partition in real time
@@ -60,20 +60,11 @@ def _run(path: Path, out: Path, *extra: str, watch) -> dict:
     return s
 
 
-def _late(s: dict) -> float:
-    """The worst tick lateness of any agent [s]: a real-time run on a starved machine."""
-    return max((lat.get("max", 0.0) for lat in s["lateness"].values()), default=0.0)
-
-
-def _run_rt(path: Path, out: Path, *extra: str, watch, attempts: int = 2) -> dict:
-    """A real-time run, once more if the machine starved it (an agent more than 0.5 s late:
-    measured on this shared VM, every agent, cut off or not, 0.9-1.7 s late at once): its
-    verdicts would say nothing about the network. The last attempt counts whatever it is."""
-    for i in range(attempts):
-        s = _run(path, out.with_name(f"{out.name}-{i}"), *extra, watch=watch)
-        if _late(s) < 0.5:
-            break
-        print(f"{path.stem}: attempt {i + 1} starved (an agent {_late(s):.2f} s late)")
+def _run_rt(path: Path, out: Path, *extra: str, watch) -> dict:
+    """A real-time run, once more if the machine starved it (tests/netutil.run_realtime)."""
+    t0 = time.monotonic()
+    s = run_realtime(str(path), *extra, out=out, watch=watch)
+    print(f"\n{path.stem}: {time.monotonic() - t0:.0f} s wall, {s['rounds']} rounds")
     return s
 
 
