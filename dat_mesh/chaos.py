@@ -26,13 +26,14 @@ import logging
 import math
 import random
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from dat_mesh import metrics, simulator
-from dat_mesh.core.lockstep import Knobs
+from dat_mesh.core.lockstep import Knobs, Memo
 from dat_mesh.scenario import Scenario, with_overrides
 from dat_mesh.simworld import Fault, Net, Outcome, World
 
@@ -178,12 +179,14 @@ def _reference(sc: Scenario) -> simulator.Record:
     return rec
 
 
-def run_one(base: Scenario, sched: Schedule, knobs: Knobs | None = None) -> RunResult:
-    """Run ``sched`` on the shortened scenario ``base``; check every invariant."""
+def run_one(base: Scenario, sched: Schedule, knobs: Knobs | None = None,
+            memo: Memo | None = None) -> RunResult:
+    """Run ``sched`` on the shortened scenario ``base``; check every invariant. ``memo``:
+    the arithmetic already done by earlier schedules of the campaign (see Memo)."""
     sc = with_members(base, sched.members)
     t = time.perf_counter()
     out = World(sc, sched.seed, net=Net(), faults=sched.faults, knobs=knobs,
-                max_time=bound(sc)).run()
+                max_time=bound(sc), memo=memo).run()
     wall = time.perf_counter() - t
     rec = _reference(sc)
     return RunResult(sched.seed, check(sc, rec, out), wall, out.t_end, sc.n_rounds,
@@ -228,7 +231,8 @@ def _verdicts(sc: Scenario, rec: simulator.Record) -> list[str]:
 
 
 # ------------------------------------------------------------------------- shrinking
-def shrink(base: Scenario, sched: Schedule, knobs: Knobs | None = None) -> Schedule:
+def shrink(base: Scenario, sched: Schedule, knobs: Knobs | None = None,
+           memo: Memo | None = None) -> Schedule:
     """The fewest faults that still fail (greedy: drop one, keep it dropped if still failing)."""
     items = sched.items()
     changed = True
@@ -236,7 +240,7 @@ def shrink(base: Scenario, sched: Schedule, knobs: Knobs | None = None) -> Sched
         changed = False
         for it in list(items):
             trial = [x for x in items if x != it]
-            if run_one(base, sched.keep(trial), knobs).failed:
+            if run_one(base, sched.keep(trial), knobs, memo).failed:
                 items = trial
                 changed = True
     return sched.keep(items)
@@ -281,14 +285,17 @@ class Campaign:
 
 
 def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Knobs | None = None,
-             progress=None, max_failures: int = 3, cli_extra: str = "") -> Campaign:
-    """Run ``n`` schedules (seeds seed .. seed + n - 1); shrink up to ``max_failures``."""
+             progress=None, max_failures: int = 3, cli_extra: str = "",
+             jobs: int = 1) -> Campaign:
+    """Run ``n`` schedules (seeds seed .. seed + n - 1); shrink up to ``max_failures``.
+
+    ``jobs`` > 1 runs the schedules in that many worker processes (each schedule is a pure
+    function of its seed, so the result is the same; only the wall time differs)."""
     logging.getLogger("dat_mesh").setLevel(logging.ERROR)  # drops are counted, not logged
     c = Campaign(path)
+    memo = Memo(base)
     t0 = time.perf_counter()
-    for s in range(seed, seed + n):
-        sched = draw(base, s)
-        r = run_one(base, sched, knobs)
+    for s, r in _results(base, range(seed, seed + n), knobs, memo, jobs):
         c.schedules += 1
         c.virtual += r.t_virtual
         c.slowest = max(c.slowest, (r.wall, s))
@@ -298,8 +305,9 @@ def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Knobs | Non
             else:
                 c.passed[inv] += 1
         if r.failed and len(c.failures) < max_failures:
-            small = shrink(base, sched, knobs)
-            again = run_one(base, small, knobs).failed or r.failed
+            sched = draw(base, s)
+            small = shrink(base, sched, knobs, memo)
+            again = run_one(base, small, knobs, memo).failed or r.failed
             c.failures.append({
                 "seed": s, "invariants": again, "faults": small.describe(),
                 "replay": f"dat-mesh chaos {path} --replay {s} --keep {keep_arg(sched, small)}"
@@ -308,6 +316,40 @@ def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Knobs | Non
             progress(c.schedules, n, info=f"{len(c.failures)} failing")
     c.wall = time.perf_counter() - t0
     return c
+
+
+CHUNK = 10  # schedules a worker runs per task
+
+
+def _results(base: Scenario, seeds: range, knobs: Knobs | None, memo: Memo,
+             jobs: int) -> Iterator[tuple[int, RunResult]]:
+    """(seed, result) in seed order, computed here or by ``jobs`` worker processes."""
+    if jobs <= 1:
+        for s in seeds:
+            yield s, run_one(base, draw(base, s), knobs, memo)
+        return
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    chunks = [seeds[i:i + CHUNK] for i in range(0, len(seeds), CHUNK)]
+    # spawn: a fresh interpreter per worker, nothing inherited from the caller's threads
+    with cf.ProcessPoolExecutor(jobs, mp.get_context("spawn")) as ex:
+        futs = [ex.submit(_run_chunk, base, list(ch), knobs) for ch in chunks]
+        for fut in futs:
+            yield from fut.result()
+
+
+_WORKER_MEMO: dict[str, Memo] = {}
+
+
+def _run_chunk(base: Scenario, seeds: list[int],
+               knobs: Knobs | None) -> list[tuple[int, RunResult]]:
+    """A worker's share: its own memo, kept across the chunks it is given."""
+    logging.getLogger("dat_mesh").setLevel(logging.ERROR)
+    memo = _WORKER_MEMO.get(base.name)
+    if memo is None or not memo.fits(base):
+        memo = _WORKER_MEMO[base.name] = Memo(base)
+    return [(s, run_one(base, draw(base, s), knobs, memo)) for s in seeds]
 
 
 def replay(base: Scenario, seed: int, keep: str | None, knobs: Knobs | None = None) -> RunResult:

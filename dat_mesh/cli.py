@@ -118,7 +118,9 @@ def cmd_chaos(a: argparse.Namespace) -> int:
     from dat_mesh.scenario import load_scenario
 
     base = chaos.shorten(load_scenario(a.scenario), a.duration)
-    knobs = Knobs(resend="resend" not in (a.disable or []))
+    off = set(a.disable or [])
+    knobs = Knobs(resend="resend" not in off, answer_limit="answer-limit" not in off,
+                  answer_next="answer-next" not in off)
     extra = (f" --duration {a.duration:g}" if a.duration != chaos.DURATION else "") + "".join(
         f" --disable {d}" for d in (a.disable or []))
     if a.replay is not None:
@@ -137,7 +139,7 @@ def cmd_chaos(a: argparse.Namespace) -> int:
         return 1 if r.failed else 0
     with con.progress_bar(f"chaos {base.name}", a.schedules, not a.json) as upd:
         c = chaos.campaign(base, a.scenario, a.schedules, a.seed, knobs=knobs, progress=upd,
-                           cli_extra=extra)
+                           cli_extra=extra, jobs=a.jobs)
     if a.json:
         print(json.dumps(c.to_dict(), indent=2))
     else:
@@ -610,7 +612,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run time of the shortened scenario, s (its events scaled into it)")
     ch.add_argument("--replay", type=int, metavar="SEED", help="run exactly one schedule")
     ch.add_argument("--keep", help="with --replay: only these faults (as a failure prints)")
-    ch.add_argument("--disable", action="append", choices=["resend"],
+    ch.add_argument("--jobs", type=int, default=1,
+                    help="worker processes (default 1; the results do not depend on it)")
+    ch.add_argument("--disable", action="append",
+                    choices=["resend", "answer-limit", "answer-next"],
                     help=argparse.SUPPRESS)  # break the core on purpose: the campaign's own test
     ch.add_argument("--json", action="store_true", help="print the results as JSON")
     ch.set_defaults(func=cmd_chaos)

@@ -31,7 +31,9 @@ import math
 import random
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
+import msgpack
 import numpy as np
 
 from dat_mesh import laws, wire
@@ -43,6 +45,7 @@ from dat_mesh.core.lockstep import (
     Failed,
     Knobs,
     LockstepCore,
+    Memo,
     Phase,
     Publish,
     Stalled,
@@ -53,6 +56,36 @@ from dat_mesh.errors import WireError
 from dat_mesh.membership import Transition, initial_z, rejoin_z, schedule
 from dat_mesh.scenario import Scenario
 
+
+class _Drops(wire.DropCounter):
+    """A receiver's drop counter that keeps its total (checked after every message)."""
+
+    __slots__ = ("n",)
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name)
+        self.n = 0
+
+    def drop(self, reason: str, detail: str = "", key: str | None = None) -> None:
+        self.n += 1
+        super().drop(reason, detail, key)
+
+
+class _Parcel:
+    """One published payload on its way to every neighbour: decoded once, by the first
+    receiver, with the receivers' own decoder (the same bytes decode to the same message
+    everywhere, so the others take that result)."""
+
+    __slots__ = ("msg", "payload")
+
+    def __init__(self, payload: bytes) -> None:
+        self.payload = payload
+        self.msg: wire.Estimate | None = None
+
+
+_CTRL_PACK = msgpack.Packer(use_bin_type=True)
+
+_ENDS = (Phase.SERVING, Phase.FINISHED)
 INJ = -1  # the injector's node id on the network (agents are 0..N-1)
 ROGUE = -2
 TEL_BATCH = 200  # as the agents batch telemetry
@@ -143,12 +176,14 @@ class World:
     """A lock-step run of ``sc`` under ``faults`` on network ``net``, seeded by ``seed``."""
 
     def __init__(self, sc: Scenario, seed: int, *, net: Net = Net(), faults: tuple[Fault, ...] = (),
-                 knobs: Knobs | None = None, max_time: float | None = None):
+                 knobs: Knobs | None = None, max_time: float | None = None,
+                 memo: Memo | None = None):
         self.sc = sc
         self.rng = random.Random(seed)
         self.net = net
         self.faults = faults
         self.knobs = knobs or Knobs()
+        self.memo = memo
         self.n, self.p, self.K, self.h = sc.network.agents, sc.signals.dim, sc.n_rounds, sc.run.dt
         self.max_time = max_time if max_time is not None else 10.0 + 0.1 * self.K * self.h * 1000
         self.max_events = 200 * self.K * self.n  # a clean run takes about 7 per agent a round
@@ -167,6 +202,8 @@ class World:
         self.ctrl_seq = 0
         self.captured: list[tuple[int, bytes]] = []  # the rogue's tap: (sender, payload)
         self.out = Outcome(np.full((self.K, self.n, self.p), np.nan), False, 0.0)
+        self.rows: list[tuple[int, int, np.ndarray, np.ndarray]] = []  # (k, agent, x, z)
+        self._active: tuple[float, list[Fault]] = (-1.0, [])
         self.lost = wire.DropCounter("network")
         self._all_nodes: list[Node] = []  # every incarnation, for the drop counts
         self.rejoins_pending = 0
@@ -199,9 +236,10 @@ class World:
                 self.out.livelock = (f"{self.out.events} events by t = {t:.4f} s (virtual): "
                                      "messages without progress")
                 break
-            if self.settled and (self._finished() or self.out.stalled or self.out.failed):
-                break
-            self.settled = False
+            if self.settled:  # a core reached its end: is the run over?
+                if self._finished() or self.out.stalled or self.out.failed:
+                    break
+                self.settled = False
         return self._outcome()
 
     def _finished(self) -> bool:
@@ -215,6 +253,15 @@ class World:
     def _outcome(self) -> Outcome:
         o = self.out
         o.t_end = self.now
+        if self.rows:
+            k = np.fromiter((r[0] for r in self.rows), int, len(self.rows))
+            i = np.fromiter((r[1] for r in self.rows), int, len(self.rows))
+            x = np.stack([r[2] for r in self.rows])
+            z = np.stack([r[3] for r in self.rows])
+            o.nonfinite = int((~(np.isfinite(x).all(axis=1) & np.isfinite(z).all(axis=1))).sum())
+            cell = k * self.n + i
+            o.duplicates = len(cell) - len(np.unique(cell))
+            o.x[k, i] = x
         o.done = not o.stalled and not o.failed and all(
             nd.gone or nd.frozen or nd.core.k >= self.K for nd in self.nodes.values())
         counts: dict[str, int] = {}
@@ -227,8 +274,8 @@ class World:
 
     # ------------------------------------------------------------ processes
     def _spawn(self, i: int, inc: int, k0: int, state: laws.LawState) -> None:
-        core = LockstepCore(self.sc, i + 1, inc, state, k0, drops=wire.DropCounter(f"agent {i + 1}"),
-                            knobs=self.knobs)
+        core = LockstepCore(self.sc, i + 1, inc, state, k0, drops=_Drops(f"agent {i + 1}"),
+                            knobs=self.knobs, memo=self.memo)
         nd = Node(core, inc)
         self._all_nodes.append(nd)
         self.nodes[i] = nd
@@ -280,13 +327,17 @@ class World:
             nd.started = True
         for act in core.poll(self.now):
             self._act(nd, act)
-        self.settled = True  # a core moved: is the run over?
-        if core.deadline != math.inf and not nd.gone and core.deadline != nd.timer_at:
+        if nd.gone or nd.frozen or core.phase in _ENDS:
+            self.settled = True
+        # one pending timer per node, the earliest: a deadline that moved later is met by a
+        # poll at the earlier time, which does nothing but set the timer again (each round
+        # moves the deadline, and a timer event per round was a sixth of all events)
+        if core.deadline < nd.timer_at and not nd.gone:
             nd.timer_at = core.deadline
             self.at(core.deadline, self._timer, nd, core.deadline)
 
     def _timer(self, nd: Node, when: float) -> None:
-        if nd.timer_at == when:  # a later poll may have moved the timer
+        if nd.timer_at == when:  # an earlier one may have taken its place
             nd.timer_at = math.inf
             self._poll(nd)
 
@@ -300,8 +351,9 @@ class World:
             self.captured.append((i, payload))
             if len(self.captured) > 512:
                 del self.captured[:256]
+            parcel = _Parcel(payload)
             for j in self.nbrs[i]:
-                self._send(i, j, self._deliver_est, (j, i, payload))
+                self._send(i, j, self._deliver_est, (j, i, parcel))
         elif isinstance(act, StepDone):
             self._row(nd, act)
         elif isinstance(act, CtrlWait):
@@ -318,12 +370,7 @@ class World:
             self._flush(nd)
 
     def _row(self, nd: Node, act: StepDone) -> None:
-        i = nd.core.i
-        if not np.isfinite(act.x).all() or not np.isfinite(nd.core.state.z).all():
-            self.out.nonfinite += 1
-        if not math.isnan(self.out.x[act.k, i, 0]):
-            self.out.duplicates += 1
-        self.out.x[act.k, i] = act.x
+        self.rows.append((act.k, nd.core.i, act.x, act.z))  # checked at the end, at once
         if nd.tel_rows == 0:
             nd.tel_first = self.now
         nd.tel_rows += 1
@@ -383,19 +430,14 @@ class World:
         self._spawn(i, inc, tr.k, state)
 
     # ------------------------------------------------------------ the network
-    def _latency(self, a: int, b: int) -> float:
-        base = self.base.get((a, b))
-        if base is None:
-            base = self.base[(a, b)] = self.rng.uniform(self.net.lat_lo, self.net.lat_hi)
-        return base + self.rng.expovariate(1.0 / self.net.jitter)
-
     def _send(self, a: int, b: int, fn: Callable[..., None], args: tuple) -> None:
-        """One message from node a to node b, through the link's faults."""
+        """One message from node a to node b, through the link's faults. (A probability of
+        zero draws nothing: most links are clean most of the time.)"""
         net, now, rng = self.net, self.now, self.rng
         loss, dup, reorder, extra = net.loss, net.dup, net.reorder, 0.0
-        for f in self.faults:
-            if not f.active(now):
-                continue
+        if self._active[0] != now:
+            self._active = (now, [f for f in self.faults if f.active(now)])
+        for f in self._active[1]:
             if f.kind == "partition" and ((a in f.group) != (b in f.group)):
                 self.lost.drop("partition")
                 return
@@ -403,15 +445,19 @@ class World:
                 loss, dup, reorder = max(loss, f.loss), max(dup, f.dup), max(reorder, f.reorder)
             elif f.kind == "spike" and f.a in (a, b):
                 extra += f.amount
-        if rng.random() < loss:
+        if loss and rng.random() < loss:
             self.lost.drop("loss")
             return
-        copies = 2 if rng.random() < dup else 1
-        for _ in range(copies):
-            d = self._latency(a, b) + extra
-            if rng.random() < reorder:
+        base = self.base.get((a, b))
+        if base is None:
+            base = self.base[(a, b)] = rng.uniform(net.lat_lo, net.lat_hi)
+        jitter, rand = net.jitter, rng.random
+        for _ in range(2 if dup and rand() < dup else 1):
+            d = base - math.log(1.0 - rand()) * jitter + extra  # random.expovariate, inlined
+            if reorder and rng.random() < reorder:
                 d += rng.uniform(0.0, net.reorder_delay)
-            self.at(now + d, fn, *args)
+            self.tick += 1
+            heapq.heappush(self.heap, (now + d, self.tick, fn, args))
 
     def _node(self, i: int) -> Node | None:
         nd = self.nodes.get(i)
@@ -420,33 +466,36 @@ class World:
             return None
         return nd
 
-    def _deliver_est(self, j: int, sender: int, payload: bytes) -> None:
+    def _deliver_est(self, j: int, sender: int, parcel: _Parcel) -> None:
         """Agent j receives an estimate on key est/<sender+1>: decode, then the core."""
         nd = self._node(j)
         if nd is None:
             return
         self.out.delivered += 1
         core = nd.core
-        before = core.drops.total
-        try:
-            msg = wire.decode_estimate(payload, key_agent=sender + 1, dim=self.p)
-        except WireError as e:
-            core.drops.drop_error(e)
-            ok = False
-        else:
-            ok = core.on_estimate(msg)
-        if not ok and core.drops.total != before + 1:
+        drops = cast(_Drops, core.drops)
+        before = drops.n
+        msg = parcel.msg
+        if msg is None:
+            try:
+                msg = parcel.msg = wire.decode_estimate(parcel.payload, key_agent=sender + 1,
+                                                        dim=self.p)
+            except WireError as e:
+                drops.drop_error(e)
+        ok = msg is not None and core.on_estimate(msg)
+        if not ok and drops.n != before + 1:
             self.out.uncounted += 1
-        if ok or core.owed:
+        if core.owed or (ok and msg is not None and _may_act(core, msg.k)):
             self._poll(nd)
 
     def _sends(self, sends: list[Send]) -> None:
         for a, k, d in sends:
             self.ctrl_seq += 1
-            msg = wire.Control.model_construct(v=wire.VERSION, sender="injector", target=a + 1, k=k,
-                                               t=k * self.h, seq=self.ctrl_seq, d=d.tolist(),
-                                               valid_for=1.0, active=True)
-            self._send(INJ, a, self._deliver_ctrl, (a, wire.encode(msg)))
+            # the map wire.encode(Control(...)) packs, without building a model each time
+            payload = _CTRL_PACK.pack({"v": wire.VERSION, "sender": "injector", "target": a + 1,
+                                       "k": k, "t": k * self.h, "seq": self.ctrl_seq,
+                                       "d": d.tolist(), "valid_for": 1.0, "active": True})
+            self._send(INJ, a, self._deliver_ctrl, (a, payload))
 
     def _deliver_ctrl(self, a: int, payload: bytes) -> None:
         nd = self._node(a)
@@ -454,7 +503,8 @@ class World:
             return
         self.out.delivered += 1
         core = nd.core
-        before = core.drops.total
+        drops = cast(_Drops, core.drops)
+        before = drops.n
         try:
             msg = wire.decode_control(payload, key_agent=a + 1, dim=self.p)
         except WireError as e:
@@ -467,9 +517,9 @@ class World:
             else:
                 d = np.asarray(msg.d, float) if msg.active else np.zeros(self.p)
                 ok = core.on_control(msg.k, d)
-        if not ok and core.drops.total != before + 1:
+        if not ok and drops.n != before + 1:
             self.out.uncounted += 1
-        if ok:
+        if ok and _may_act(core, msg.k):
             self._poll(nd)
 
     def _progress(self, a: int, k_next: int) -> None:
@@ -488,7 +538,7 @@ class World:
             j = self.rng.choice(self.nbrs[f.a])
             payload = self._hostile(victim, j)
             if payload is not None:
-                self._send(ROGUE, f.a, self._deliver_est, (f.a, j, payload))
+                self._send(ROGUE, f.a, self._deliver_est, (f.a, j, _Parcel(payload)))
         self.at(self.now + self.rng.expovariate(max(f.amount, 1.0)), self._rogue, f)
 
     def _hostile(self, victim: Node, j: int) -> bytes | None:
@@ -518,6 +568,13 @@ class World:
         if kind == 6:  # an absurd sequence number
             return wire.encode_estimate(j + 1, m.k, m.t, m.seq + 2**40, m.x, m.inc)
         return wire.encode_estimate(j + 1, m.k, m.t, m.seq, m.x, m.inc + 10**6)
+
+
+def _may_act(core: LockstepCore, k: int) -> bool:
+    """Whether an input of round k can let ``core`` act: a waiting round completes only
+    with its own round's inputs (most arrive ahead: a window of control values, a faster
+    neighbour's next round), while a leaver waits for its neighbours' newer rounds."""
+    return k == core.k or core.phase is not Phase.ROUND
 
 
 def run_world(sc: Scenario, seed: int = 0, **kw: object) -> Outcome:

@@ -10,7 +10,7 @@ import pytest
 
 from dat_mesh import chaos, simulator
 from dat_mesh.cli import main
-from dat_mesh.core.lockstep import Knobs
+from dat_mesh.core.lockstep import Knobs, Publish
 from dat_mesh.simworld import Fault, Net, World
 from tests.conftest import scenario
 
@@ -84,3 +84,61 @@ def test_chaos_catches_a_core_without_resends_and_replays_it(capsys):
     r = chaos.replay(base, seed, keep, Knobs(resend=False))
     assert "no_deadlock" in r.failed
     assert not chaos.replay(base, seed, keep).failed  # the same faults, the real core: fine
+
+
+# ------------------------------------------------------------------------- regressions
+def test_replay_459_of_fig6_leave_rejoin_passes():
+    """The schedule that livelocked: a partition of [5, 6] across agent 6's leave left 4 and
+    5 each without the other's round 40; their answers to each other's previous round echoed
+    and multiplied. Now every answer is rate-limited and the run finishes."""
+    base = chaos.shorten(scenario("fig6_leave_rejoin"))
+    r = chaos.replay(base, 459, None)
+    assert not r.failed, r.failed
+
+
+def test_unlimited_answers_livelock_on_schedule_459():
+    """The same schedule with the rate limit switched off still livelocks (so the test
+    above still covers the bug: if the world changes and this one fails, find another seed
+    with ``dat-mesh chaos scenarios/fig6_leave_rejoin.toml --disable answer-limit``)."""
+    base = chaos.shorten(scenario("fig6_leave_rejoin"))
+    sched = chaos.draw(base, 459)
+    sc = chaos.with_members(base, sched.members)
+    w = World(sc, 459, faults=sched.faults, knobs=Knobs(answer_limit=False),
+              max_time=chaos.bound(sc))
+    w.max_events = 20_000  # a clean run of this schedule takes about 7,000
+    out = w.run()
+    assert out.livelock, (out.done, out.events)
+
+
+class _PublishTimes(World):
+    """A world that notes when each agent first publishes each round."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.sent: dict[tuple[int, int], float] = {}
+
+    def _act(self, nd, act):
+        if isinstance(act, Publish):
+            self.sent.setdefault((nd.core.agent, act.k), self.now)
+        super()._act(nd, act)
+
+
+@pytest.mark.parametrize("answer_next", [True, False])
+def test_a_leaver_whose_neighbour_ran_ahead_still_leaves(answer_next):
+    """Agent 6 leaves at round 40. Its neighbour 5 no longer waits for it from round 40 on;
+    the link 5 -> 6 loses everything from the moment 5 publishes round 40 for 30 ms, in
+    which 5 runs ~30 rounds ahead. Agent 6 then sees only rounds beyond its window, and its
+    re-sends of round 39 were answered with round 39 alone: it never left, its rejoin never
+    came and agent 5 stalled at the rejoin round. Answering with rounds 39 and 40 fixes it."""
+    sc = chaos.shorten(scenario("fig6_leave_rejoin"))
+    clean = _PublishTimes(sc, 1)
+    assert clean.run().done
+    t0 = clean.sent[(5, 40)]
+    cut = (Fault("link", t0, t0 + 0.03, a=4, b=5, loss=1.0),)
+    out = World(sc, 1, faults=cut, knobs=Knobs(answer_next=answer_next),
+                max_time=chaos.bound(sc)).run()
+    if answer_next:
+        assert _equal(sc, out) <= 1e-9
+    else:
+        assert not out.done
+        assert any("waiting for agents [6]" in s for s in out.stalled), out.stalled

@@ -151,6 +151,69 @@ class Knobs:
     """Switches for deliberately broken engines (what a fault campaign must catch)."""
 
     resend: bool = True  # re-send a stalled round's estimate and ask for its control value
+    answer_limit: bool = True  # answer a neighbour's old round at most once per RESEND_AFTER
+    answer_next: bool = True  # answer a neighbour stuck at round m with our m + 1 as well
+
+
+class Memo:
+    """Results of the arithmetic of a round, keyed by all of its inputs, shared by the cores
+    of a fault campaign (the simulated world only; a process computes every round).
+
+    x_phi(k, z) and the law's step are pure functions of the agent, the round, the state,
+    the neighbours' estimates and ids and the control value (the kernels use IEEE-754
+    operations in a fixed order and phi is a pure function of the round), so a schedule
+    whose inputs match an earlier one's at a round gets the same bits by looking them up.
+    A protocol fault (a wrong round, a missing neighbour, another estimate) changes the key
+    and is computed afresh, so the comparison with the simulator still sees it. Every
+    ``check_every``-th hit is computed again and must match to the bit (a mismatch raises).
+    The states handed out are read-only, so no core can change another's.
+    """
+
+    def __init__(self, sc: Scenario, check_every: int = 64, max_entries: int = 200_000):
+        self.scope = _arith_scope(sc)
+        self.check_every = check_every
+        self.max_entries = max_entries
+        self.phis: dict[tuple[int, int], np.ndarray] = {}
+        self.steps: dict[tuple, tuple[laws.LawState, StepDone]] = {}
+        self.hits = 0
+        self.misses = 0
+        self.checked = 0
+
+    def fits(self, sc: Scenario) -> bool:
+        """Whether ``sc`` has this memo's arithmetic (law, references, step, seed)."""
+        return _arith_scope(sc) == self.scope
+
+    def _hit(self) -> bool:
+        """Count a hit; True when this one is to be computed again and compared."""
+        self.hits += 1
+        return self.check_every > 0 and self.hits % self.check_every == 0
+
+    def _room(self, table: dict) -> None:
+        if len(table) >= self.max_entries:
+            table.clear()
+
+
+def _arith_scope(sc: Scenario) -> str:
+    return "|".join((sc.law.model_dump_json(), sc.signals.model_dump_json(), repr(sc.run.dt),
+                     repr(sc.run.seed), repr(sc.network.agents)))
+
+
+def _frozen(*arrays: np.ndarray | None) -> None:
+    for a in arrays:
+        if a is not None:
+            a.flags.writeable = False
+
+
+def _same(a: object, b: object) -> bool:
+    """Bit-for-bit equality of two results (arrays, tuples of them, dataclasses)."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.shape == b.shape
+                and a.tobytes() == b.tobytes())
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, laws.LawState | StepDone) and isinstance(b, type(a)):
+        return all(_same(getattr(a, f), getattr(b, f)) for f in a.__dataclass_fields__)
+    return a == b
 
 
 @dataclass
@@ -170,9 +233,12 @@ class LockstepCore:
     drops: wire.DropCounter = field(default_factory=wire.DropCounter)
     guard: wire.SequenceGuard = field(default_factory=wire.SequenceGuard)
     knobs: Knobs = field(default_factory=Knobs)
+    memo: Memo | None = None  # the simulated world's shared results (see Memo)
 
     def __post_init__(self) -> None:
         sc = self.sc
+        if self.memo is not None and not self.memo.fits(sc):
+            raise ValueError("the memo was made for another scenario's arithmetic")
         self.i = self.agent - 1
         self.p = sc.signals.dim
         self.h = sc.run.dt
@@ -199,6 +265,7 @@ class LockstepCore:
         self.prev_pub: tuple[int, np.ndarray] | None = None  # round k-1, re-sent with round k
         self.history: dict[int, np.ndarray] = {}  # our last HISTORY published rounds
         self.owed: set[int] = set()  # rounds a neighbour behind us may still need from us
+        self.answered: dict[int, float] = {}  # round -> when we last answered it
         n = sc.network.agents
         self.mem = Membership(np.ones(n, bool), np.ones(n, bool), np.zeros(n, int))
         self.ti = 0
@@ -208,12 +275,14 @@ class LockstepCore:
         self._x: tuple[np.ndarray, np.ndarray] | None = None
         self._back = Backoff(0.0, 0.0)
         self._exit: tuple[int, tuple[str, ...], float] | None = None
+        self._sched_nbrs: list[int] = []
         self._advance_schedule(self.k, initial=True)
 
     # ------------------------------------------------------------ membership
     def _advance_schedule(self, k: int, initial: bool = False) -> list[str]:
         """Apply the scenario's membership events up to round k; return this agent's own."""
         mine: list[str] = []
+        ti0 = self.ti
         while self.ti < len(self.schedule) and self.schedule[self.ti].k <= k:
             tr = self.schedule[self.ti]
             self.ti += 1
@@ -224,17 +293,20 @@ class LockstepCore:
             # a rejoining process starts as live even though its rejoin event is this round
             self.mem.running[self.i] = True
             self.mem.linked[self.i] = True
+        if initial or self.ti != ti0:
+            live = self.mem.live.tolist()
+            self._sched_nbrs = [j for j in self.all_nbrs if live[j]] if live[self.i] else []
         return mine
 
     def live_nbrs(self) -> list[int]:
         """Neighbours that count this round: live by the schedule, less those that died
         unexpectedly (token gone while due) unless their estimate for this round is in hand.
-        A due neighbour not yet seen (a rejoin starting up) is waited for."""
-        live = self.mem.live
-        if not live[self.i]:
-            return []
+        A due neighbour not yet seen (a rejoin starting up) is waited for. (The list may be
+        the core's own: callers do not change it.)"""
+        if not self.dead:
+            return self._sched_nbrs
         k = self.k
-        return [j for j in self.all_nbrs if live[j] and (j not in self.dead or k in self.est[j])]
+        return [j for j in self._sched_nbrs if j not in self.dead or k in self.est[j]]
 
     def missing_peers(self) -> tuple[list[int], bool]:
         """Before round 0: live neighbours (1-based) whose token is not up yet, and whether
@@ -266,17 +338,17 @@ class LockstepCore:
         if reason is not None:
             self.drops.drop(reason, f"agent {msg.sender} round {msg.k}", key)
             return False
-        x = np.asarray(msg.x, float)
         # one value per round (re-sends repeat it): another value for a round in hand is
         # equivocation (someone else speaks with its keys); the first copy stands
         prev = self.est[j].get(msg.k)
-        if prev is not None and self.est_inc.get(j) == msg.inc and not np.array_equal(prev, x):
+        same_inc = self.est_inc.get(j) == msg.inc
+        if prev is not None and same_inc and prev.tolist() != list(msg.x):
             self.drops.drop("equivocation", f"agent {msg.sender} round {msg.k}", key)
             return False
         self.msgs["est_in"] += 1
         self.est_inc[j] = msg.inc
-        if msg.k >= self.k:
-            self.est[j][msg.k] = x
+        if msg.k >= self.k and (prev is None or not same_inc):  # a copy: the value in hand
+            self.est[j][msg.k] = np.array(msg.x, float)
         return True
 
     def _overtaken(self, j: int, msg: wire.Estimate) -> bool:
@@ -302,6 +374,7 @@ class LockstepCore:
             if first >= floor and len(h) <= HISTORY:
                 break
             del h[first]
+            self.answered.pop(first, None)
 
     def _stuck_at(self, j: int, k: int) -> bool:
         """Whether round k is j's newest: j re-sends the round it waits at. An older round
@@ -371,9 +444,8 @@ class LockstepCore:
         """Advance as far as the inputs in hand allow; the actions to carry out, in order.
 
         Sets :attr:`deadline`: call again at that time at the latest (or on any event)."""
-        out: list[Action] = [Publish(k, self.history[k], resend=True) for k in sorted(self.owed)
-                             if k in self.history]
-        self.owed.clear()
+        out: list[Action] = ([Publish(k, self.history[k], resend=True) for k in self._answers(now)]
+                             if self.owed else [])
         if self.gone or self.injector_gone is not None:
             self._bury(now)
         if not self.begun:
@@ -411,7 +483,7 @@ class LockstepCore:
             self._exit = (k, leaving, now + EXIT_WAIT)
             self._back = Backoff(now, now)
             return
-        self._x = self.phi_clock.x_phi(k, self.state.z)
+        self._x = self._x_phi(k)
         x0 = self._x[0][0]
         out.append(Publish(k, x0))
         self.prev_pub = self.last_pub
@@ -420,6 +492,34 @@ class LockstepCore:
         self._trim_history(k)
         self._back = Backoff(now, now)
 
+    def _answers(self, now: float) -> list[int]:
+        """The rounds to publish again for neighbours behind us, each request answered at
+        most once per RESEND_AFTER.
+
+        A neighbour whose newest round is m waits at m for our m, or leaves at m + 1 and
+        waits for a sign that we published m + 1 (then we no longer need its m): so both
+        are sent. (Only m: a leaver whose neighbours ran far ahead while their m + 1..m + 4
+        were lost saw only rounds beyond its window and never left, and its rejoin never
+        came.)
+
+        An answer is an old round again, and a receiver whose copy of our newer round was
+        lost cannot tell it from a neighbour waiting at that round: it answers in turn. Each
+        answer goes to every neighbour, so unlimited answers echo and multiply (a livelock:
+        two neighbours of a leaver, each having lost the other's round during a partition,
+        flooded the network with their previous round within a millisecond of virtual time).
+        A genuine waiter re-sends no faster than RESEND_AFTER, so it is still answered (at
+        worst one re-send later), while an echo runs at one message per RESEND_AFTER at most
+        and dies out as soon as either side hears the other's newer round."""
+        due: list[int] = []
+        for m in sorted(self.owed):
+            limit = RESEND_AFTER if self.knobs.answer_limit else 0.0
+            if m in self.history and now - self.answered.get(m, -INFINITY) >= limit:
+                self.answered[m] = now
+                rounds = (m, m + 1) if self.knobs.answer_next else (m,)
+                due += [r for r in rounds if r in self.history and r not in due]
+        self.owed.clear()
+        return due
+
     def _need_ctrl(self) -> bool:
         return self.targeted and (self.injector_alive or self.injector_gone is not None)
 
@@ -427,8 +527,10 @@ class LockstepCore:
         """Step round k when its inputs are in hand; False when it must wait."""
         k = self.k
         nbrs = self.live_nbrs()
-        if not all(k in self.est[j] for j in nbrs):
-            return False
+        est = self.est
+        for j in nbrs:
+            if k not in est[j]:
+                return False
         if self._need_ctrl() and k not in self.ctrl:
             return False
         assert self._x is not None
@@ -507,8 +609,57 @@ class LockstepCore:
         n = self.guard.newest(("est", j))
         return bool(self.mem.running[j]) and j not in self.dead and n is not None and n[1] < k
 
+    def _x_phi(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(x, phi) of round k, each (1, p): x = z + phi (eq. 5b). With a memo, phi (a pure
+        function of the agent and the round) is looked up and x is the kernel's z + phi."""
+        m = self.memo
+        if m is None:
+            return self.phi_clock.x_phi(k, self.state.z)
+        key = (self.i, k)
+        phi = m.phis.get(key)
+        if phi is None or m._hit():
+            x, fresh = self.phi_clock.x_phi(k, self.state.z)
+            if phi is not None:
+                m.checked += 1
+                if not _same((x, fresh), (self.state.z + phi, phi)):
+                    raise AssertionError(f"memo: x, phi of agent {self.agent} round {k} differ")
+            else:
+                m.misses += 1
+                m._room(m.phis)
+                _frozen(fresh)
+                m.phis[key] = fresh
+            return x, fresh
+        return self.state.z + phi, phi
+
     def _step(self, k: int, x: np.ndarray, phi: np.ndarray, nbr_x: list[np.ndarray],
               d: np.ndarray, nbrs: list[int]) -> StepDone | Failed:
+        """The law for round k (looked up when a memo holds it for the same inputs)."""
+        m = self.memo
+        if m is None:
+            return self._compute(k, x, phi, nbr_x, d, nbrs)
+        key = (self.i, k, tuple(nbrs), b"".join(a.tobytes() for a in self.state.arrays()
+                                                if a is not None),
+               b"".join(a.tobytes() for a in nbr_x), d.tobytes())
+        got = m.steps.get(key)
+        if got is not None and not m._hit():
+            self.state = got[0]
+            return got[1]
+        done = self._compute(k, x, phi, nbr_x, d, nbrs)
+        if isinstance(done, Failed):
+            return done
+        if got is not None:
+            m.checked += 1
+            if not _same((self.state, done), got):
+                raise AssertionError(f"memo: the step of agent {self.agent} round {k} differs")
+            return done
+        m.misses += 1
+        m._room(m.steps)
+        _frozen(*self.state.arrays())  # handed to later cores (what they step from)
+        m.steps[key] = (self.state, done)
+        return done
+
+    def _compute(self, k: int, x: np.ndarray, phi: np.ndarray, nbr_x: list[np.ndarray],
+                 d: np.ndarray, nbrs: list[int]) -> StepDone | Failed:
         """The law for round k: the simulator's coupling order and step, in plain Python."""
         p = self.params
         S = laws.coupling_from_neighbours(x[0], nbr_x, p.sw, p.width, self.i, nbrs)[None]
