@@ -142,3 +142,14 @@ def test_a_leaver_whose_neighbour_ran_ahead_still_leaves(answer_next):
     else:
         assert not out.done
         assert any("waiting for agents [6]" in s for s in out.stalled), out.stalled
+
+
+def test_late_copies_of_a_leaver_do_not_block_its_rejoin():
+    """Schedule 368 of fig6_leave_rejoin, shrunk: a delay spike at agent 4 across agent 6's
+    leave kept 6's last estimates in flight past its token's vanishing. Accepted after the
+    guard forgot 6, they made 6's rejoined incarnation a jump and round 100 stalled. The
+    core now refuses an incarnation the schedule has replaced once its token vanished."""
+    base = chaos.shorten(scenario("fig6_leave_rejoin"))
+    r = chaos.replay(base, 368, "f1")
+    assert not r.failed, r.failed
+    assert "jump" not in r.drops, r.drops

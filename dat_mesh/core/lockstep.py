@@ -257,6 +257,14 @@ class LockstepCore:
         self.alive: set[int] = set()
         self.dead: set[int] = set()
         self.gone: dict[int, float] = {}  # due neighbours whose token vanished, and when
+        # j -> the newest incarnation of j that is over: its token vanished and the schedule
+        # brings j back as a later one (the incarnations it rejoins as: last_inc)
+        self.over: dict[int, int] = {}
+        self.last_inc: dict[int, int] = {}
+        for tr in self.schedule:
+            if tr.kind == "rejoin":
+                for a in tr.agents:
+                    self.last_inc[int(a)] = self.last_inc.get(int(a), 0) + 1
         self.injector_alive = False
         self.injector_gone: float | None = None  # when its token vanished, within the grace
         self.msgs = {"est_in": 0, "ctrl_in": 0, "resent": 0}  # a driver counts what it sends
@@ -331,6 +339,13 @@ class LockstepCore:
         if not lo <= msg.k <= hi and msg.k not in self.join_rounds.get(j, ()):
             out = "stale" if msg.k < lo else "window"
             self.drops.drop(out, f"agent {msg.sender} round {msg.k} (at round {self.k})", key)
+            return False
+        if msg.inc <= self.over.get(j, -1):
+            # sent before j's token vanished and still in flight (a delay spike): accepted
+            # after the guard forgot j, it made the rejoined successor's incarnation a jump
+            # and the rejoin round stalled
+            self.drops.drop("stale", f"agent {msg.sender} round {msg.k}: incarnation "
+                            f"{msg.inc} is over", key)
             return False
         reason = self.guard.check(("est", j), msg.k, msg.seq, msg.inc)
         if reason == "stale" and self._overtaken(j, msg):
@@ -407,6 +422,9 @@ class LockstepCore:
             self.gone.pop(j, None)
             return
         self.alive.discard(j)
+        last = self.guard.newest(("est", j))
+        if last is not None and last[0] < self.last_inc.get(j, 0):
+            self.over[j] = max(self.over.get(j, -1), last[0])  # a rejoin is to follow
         self.guard.forget(("est", j))
         if j in self.est and self.mem.live[j] and self._heard_due(j):
             self.gone.setdefault(j, now)
