@@ -153,3 +153,11 @@ def test_late_copies_of_a_leaver_do_not_block_its_rejoin():
     r = chaos.replay(base, 368, "f1")
     assert not r.failed, r.failed
     assert "jump" not in r.drops, r.drops
+
+
+def test_chaos_in_worker_processes_gives_the_same_campaign():
+    base = chaos.shorten(scenario("fig4_ad_dat"), 0.05)
+    one = chaos.campaign(base, "fig4", 4, 10)
+    two = chaos.campaign(base, "fig4", 4, 10, jobs=2)
+    assert one.passed == two.passed and one.failures == two.failures
+    assert one.virtual == two.virtual
