@@ -7,6 +7,7 @@ from rich.table import Table
 
 from dat_mesh.console import fit, fmt
 from dat_mesh.metrics import phase_outcome, summary_outcome
+from dat_mesh.wire import EXPECTED_REASONS
 
 
 def verdict_table(summary: dict) -> Table:
@@ -56,7 +57,7 @@ def phase_table(summary: dict) -> Table | None:
 
 def network_table(summary: dict) -> Table:
     t = Table(title=f"network run {summary.get('run_id', '')}")
-    for c in ("agent", "est out", "est in", "resent", "drops", "tel gaps"):
+    for c in ("agent", "est out", "est in", "resent", "late", "drops", "tel gaps"):
         t.add_column(c, justify="right")
     msgs = summary.get("messages", {})
     drops = summary.get("drops", {})
@@ -64,8 +65,12 @@ def network_table(summary: dict) -> Table:
     for a in sorted(msgs, key=int):
         m = msgs[a]
         d = drops.get(a, {})
+        # late copies of rounds already past are what re-sends leave behind: apart from the rest
+        late = sum(v for k, v in d.items() if k in EXPECTED_REASONS)
         t.add_row(a, str(m.get("est_out", "-")), str(m.get("est_in", "-")), str(m.get("resent", "-")),
-                  ", ".join(f"{k}={v}" for k, v in d.items()) or "0", str(gaps.get(a, "-")))
+                  str(late), ", ".join(f"{k}={v}" for k, v in d.items()
+                                       if k not in EXPECTED_REASONS) or "0",
+                  str(gaps.get(a, "-")))
     rps = summary.get("rounds_per_second")
     ref = summary.get("simulator") or {}
     sim = (f"simulator: tail {fmt(ref.get('tail_max_error'))}, verdict {ref.get('verdict')}, "

@@ -98,15 +98,17 @@ DECODE_REASONS: Final[tuple[str, ...]] = (
     "oversize",
 )
 GUARD_REASONS: Final[tuple[str, ...]] = ("stale", "duplicate", "jump")
-#: Reasons of the receivers' own checks after decoding: ``auth`` (not sealed for us by the
-#: key's sender in this run, checked before decoding), ``window`` (a round or time the
-#: receiver cannot use: far ahead or far behind its own), ``not_target`` (a control value for an
-#: agent the scenario does not inject into), ``command`` (a command refused: unscheduled, or a
+#: Reasons of the receivers' own checks after decoding: ``auth`` (not sealed for us by the key's
+#: sender in this run, checked before decoding), ``late`` (an authenticated copy of a round the
+#: receiver is already past: re-sends crossing on the wire, expected in every run and shown apart
+#: from the drops that mean something, see :data:`EXPECTED_REASONS`), ``window`` (a round or time
+#: the receiver cannot use: far ahead or far behind its own), ``not_target`` (a control value for
+#: an agent the scenario does not inject into), ``command`` (a command refused: unscheduled, or a
 #: start epoch far from now), ``ahead`` (telemetry for rounds beyond what the run can have
-#: reached), ``equivocation`` (a second, different value for a round in hand: someone speaks
-#: with the sender's keys), ``not_neighbour``, ``not_agent``.
+#: reached), ``equivocation`` (a second, different value for a round in hand: someone speaks with
+#: the sender's keys), ``not_neighbour``, ``not_agent``.
 CHECK_REASONS: Final[tuple[str, ...]] = (
-    "auth", "window", "not_target", "command", "ahead", "equivocation", "not_neighbour",
+    "auth", "late", "window", "not_target", "command", "ahead", "equivocation", "not_neighbour",
     "not_agent")
 #: SequenceGuard bounds: an incarnation grows by at most INC_JUMP across one token loss; seq
 #: by at most SEQ_JUMP plus SEQ_PER_ROUND per round (re-sends of a stalled round included).
@@ -114,6 +116,8 @@ INC_JUMP: Final = 2
 SEQ_JUMP: Final = 10_000
 SEQ_PER_ROUND: Final = 1_000
 DROP_REASONS: Final[tuple[str, ...]] = DECODE_REASONS + GUARD_REASONS + CHECK_REASONS
+#: Drops every healthy run has (counted, never applied, but no sign of trouble).
+EXPECTED_REASONS: Final[frozenset[str]] = frozenset({"late"})
 
 # --- field types -------------------------------------------------------------------------------
 AgentId = Annotated[int, Field(ge=1)]
@@ -1102,6 +1106,7 @@ def hostile_decode_bench(
 __all__ = [
     "DECODE_REASONS",
     "DROP_REASONS",
+    "EXPECTED_REASONS",
     "GUARD_REASONS",
     "LIMITS",
     "MAX_DIM",

@@ -494,3 +494,22 @@ def test_error_warning_for_a_tail_without_a_finite_error_but_not_for_an_interrup
 ])
 def test_misspellings_in_nested_tables_and_at_the_top_get_a_suggestion(old, new, words):
     assert words in scenario_error(old, new)
+
+
+def test_network_table_shows_late_copies_apart_from_the_drops():
+    """Re-sends crossing on the wire leave late copies in every healthy run: their own column,
+    so that the drops column says something when it is not 0."""
+    import io
+
+    from rich.console import Console
+
+    from dat_mesh import tables
+
+    s = {"run_id": "r", "messages": {"1": {"est_out": 10, "est_in": 20, "resent": 2}},
+         "drops": {"1": {"late": 7, "auth": 3}}, "telemetry_gaps": {"1": 0}, "rounds": 10}
+    out = Console(width=120, file=io.StringIO(), record=True)
+    out.print(tables.network_table(s))
+    rows = [[c.strip() for c in line.strip().strip("│┃").split("│")]
+            for line in out.export_text().splitlines() if "│" in line]
+    row = next(r for r in rows if r[0] == "1")
+    assert row[4] == "7" and row[5] == "auth=3", row

@@ -337,7 +337,7 @@ class LockstepCore:
         # harmless
         lo, hi = self.k - 1, self.k + EST_AHEAD
         if not lo <= msg.k <= hi and msg.k not in self.join_rounds.get(j, ()):
-            out = "stale" if msg.k < lo else "window"
+            out = "late" if msg.k < lo else "window"
             self.drops.drop(out, f"agent {msg.sender} round {msg.k} (at round {self.k})", key)
             return False
         if msg.inc <= self.over.get(j, -1):
