@@ -161,12 +161,16 @@ def test_lockstep_fresh_rejoin_equals_simulator(tmp_path, watch):
 
 def test_lockstep_fig6_leave_rejoin_equals_simulator(tmp_path, watch):
     out = tmp_path / "fig6"
-    r = run_cli("run", scenario_path("fig6_leave_rejoin"), "--set", "run.dt=0.002",
-                "--duration", "18", "--out", str(out), "--quiet", watch=watch)
+    # h = 4 ms: equality with the simulator does not depend on h, and the sign law's
+    # chattering (alpha h) stays under a 0.25 bound (the simulator: 0.137, 0.128, 0.171)
+    r = run_cli("run", scenario_path("fig6_leave_rejoin"), "--set", "run.dt=0.004",
+                "--set", "expect.error_bound=0.25", "--duration", "18", "--out", str(out),
+                "--quiet", watch=watch)
     assert r.returncode == 0, r.stderr[-3000:]
     s = summary(out)
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9 and s["simulator"]["max_abs_diff_z"] <= 1e-9
-    assert s["simulator"]["compared_rows"] > 9000 * 5
+    assert s["simulator"]["compared_rows"] > 4500 * 5
+    assert [p["verdict"] for p in s["phases"]] == ["track"] * 3  # (the rejoin is in the tail)
     kinds = [e["kind"] for e in s["events"]]
     assert kinds == ["leave", "rejoin"]
     assert [p["live"] for p in s["phases"]] == [[1, 2, 3, 4, 5, 6], [1, 2, 3, 4, 5],
@@ -186,7 +190,8 @@ def test_lockstep_fig6_leave_rejoin_equals_simulator(tmp_path, watch):
 
 def test_hub_leaving_splits_the_graph_and_the_verdict_says_so(tmp_path, watch):
     out = tmp_path / "hub"
-    r = run_cli("run", scenario_path("hub_leave"), "--out", str(out), "--quiet", watch=watch)
+    r = run_cli("run", scenario_path("hub_leave"), "--set", "run.dt=0.004", "--out", str(out),
+                "--quiet", watch=watch)
     assert r.returncode == 0, r.stderr[-3000:]
     s = summary(out)
     assert s["disconnected"] is True
@@ -295,8 +300,9 @@ def test_formation_networked(tmp_path, watch, name):
 
 def test_lockstep_partition_equals_simulator(tmp_path, watch):
     out = tmp_path / "part"
-    r = run_cli("run", scenario_path("partition_drill"), "--out", str(out), "--quiet",
-                watch=watch)
+    # h = 4 ms (half the rounds); agent 1 alone keeps |z_1| under 0.33 (the simulator)
+    r = run_cli("run", scenario_path("partition_drill"), "--set", "run.dt=0.004",
+                "--set", "expect.error_bound=0.5", "--out", str(out), "--quiet", watch=watch)
     assert r.returncode == 0, r.stderr[-3000:]
     s = summary(out)
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9
