@@ -11,8 +11,12 @@ Clocks (chosen by the scenario):
   round-k control input, when an injector serves this agent) are in hand. Lost or late
   messages are covered by re-sending the current estimate when a round stalls; receivers keep
   the newest copy. The result equals the simulator's to round-off. The decisions are
-  :class:`dat_mesh.core.lockstep.LockstepCore`'s (no I/O): :meth:`Agent.run_lockstep` drives
-  it over zenoh with real timers, as the simulated world drives it in virtual time.
+  :class:`dat_mesh.core.lockstep.LockstepCore`'s (no I/O), driven where the messages arrive:
+  an estimate or control value is decoded, fed to the core and the core polled on zenoh's
+  delivery thread under one lock, so a round completes and the next estimate leaves without
+  waking the event loop; the loop keeps the timers (re-sends, the stall timeout), liveliness,
+  commands and status (:meth:`Agent.run_lockstep`). The simulated world drives the same core
+  in virtual time.
 - real-time: ticks at period h on the drift-free schedule epoch + k h; each tick uses the
   newest neighbour estimates younger than the age limit and integrates with the fixed step h,
   taking several steps when the loop was late.
@@ -25,12 +29,15 @@ dropped at once, and re-admitted when it comes back).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import enum
 import logging
 import math
 import os
+import threading
 import time
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, cast
@@ -191,6 +198,18 @@ class Agent:
         self.last_pub: tuple[int, np.ndarray] | None = None
         self.leave_requested = False
         self.last_checkpoint = 0.0
+        # lock-step fast path: the core is driven on the delivery threads and the loop under
+        # this lock; everything the core, the counters and the publishers touch is behind it.
+        # Not re-entrant on purpose: nothing under it takes it again. A delivery thread never
+        # waits for it: it leaves its decoded message in the inbox, and whoever holds the lock
+        # takes the inbox in before letting go (_combine)
+        self._lock = threading.Lock()
+        self._inbox: deque[tuple] = deque()
+        self._driving = False  # the delivery threads poll the core (run_lockstep is on)
+        self._end: ls.Action | None = None  # the action that ends the lock-step loop
+        self._armed = ls.INFINITY  # the deadline the loop's timer is set for
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop_thread: int | None = None
         # lock-step: the core holds the schedule, membership, windows and guard; real-time:
         # the supervisor enacts the events physically and liveliness tells who is there
         self.core: LockstepCore | None = None
@@ -235,14 +254,12 @@ class Agent:
                 j1 = self.keys.agent_of(key)
             msg = wire.decode_estimate(self.auth.open(key, payload), key_agent=j1, dim=self.p)
         except WireError as e:
-            self.drops.drop_error(e, key)
+            with self._locked():
+                self.drops.drop_error(e, key)
             return
         if self.core is not None:  # lock-step: the core's windows, guard and equivocation
-            seen = self.drops.count("equivocation")
-            if self.core.on_estimate(msg, key) or self.core.owed:
-                self._wake()
-            if self.drops.count("equivocation") > seen:  # the sender (authenticated) is named
-                self.equivocators.add(msg.sender)
+            with self._locked():
+                self._take_estimate(msg, key)
             return
         # real-time: the window by our own tick, the guard, equivocation, age by arrival
         j = msg.sender - 1
@@ -272,6 +289,78 @@ class Agent:
         self.latest[j] = (time.monotonic(), x, msg.k)  # age by arrival, on our clock
         self._wake()
 
+    # lock-step fast path: the delivery threads' handlers (decode and check first, unlocked)
+    def on_estimate_direct(self, key: str, payload: bytes, kind: str) -> None:
+        """A neighbour's estimate on zenoh's delivery thread: the same checks in the same
+        order as :meth:`on_estimate` (the tag before decoding), then into the core."""
+        if kind != "put" or self.partitioned:
+            return
+        try:
+            j1 = self.est_keys.get(key)
+            if j1 is None:
+                j1 = self.keys.agent_of(key)
+            msg = wire.decode_estimate(self.auth.open(key, payload), key_agent=j1, dim=self.p)
+        except WireError as e:
+            self._inbox.append((self._drop_error, e, key))
+        else:
+            self._inbox.append((self._take_estimate, msg, key))
+        self._combine()
+
+    def on_control_direct(self, key: str, payload: bytes, kind: str) -> None:
+        """A control value on zenoh's delivery thread, checked as :meth:`on_control` does."""
+        if kind != "put":
+            return
+        try:
+            msg = wire.decode_control(self.auth.open(key, payload), key_agent=self.cfg.agent,
+                                      dim=self.p)
+        except WireError as e:
+            self._inbox.append((self._drop_error, e, key))
+        else:
+            self._inbox.append((self._take_control, msg, key))
+        self._combine()
+
+    def _combine(self) -> None:
+        """Take the inbox in if the lock is free; else its holder does before letting go
+        (it checks again after releasing, so nothing is left behind)."""
+        inbox, lock = self._inbox, self._lock
+        while inbox:
+            if not lock.acquire(blocking=False):
+                return
+            try:
+                while inbox:
+                    fn, a, b = inbox.popleft()
+                    fn(a, b)
+            finally:
+                lock.release()
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        """The lock, and on release whatever the delivery threads left meanwhile."""
+        with self._lock:
+            yield
+        self._combine()
+
+    def _drop_error(self, e: WireError, key: str) -> None:
+        self.drops.drop_error(e, key)
+
+    def _take_estimate(self, msg: wire.Estimate, key: str) -> None:
+        assert self.core is not None
+        seen = self.drops.count("equivocation")
+        accepted = self.core.on_estimate(msg, key)
+        if self.drops.count("equivocation") > seen:  # the sender (authenticated) is named
+            self.equivocators.add(msg.sender)
+        if accepted or self.core.owed:
+            self._progress()
+
+    def _take_control(self, msg: wire.Control, key: str) -> None:
+        assert self.core is not None
+        if not self.injectable:
+            self.drops.drop("not_target", f"agent {self.cfg.agent} is no injection target", key)
+            return
+        d = np.asarray(msg.d, float) if msg.active else np.zeros(self.p)
+        if self.core.on_control(msg.k, d, key):
+            self._progress()
+
     def on_control(self, key: str, payload: bytes, kind: str) -> None:
         if kind != "put":
             return
@@ -279,29 +368,34 @@ class Agent:
             msg = wire.decode_control(self.auth.open(key, payload), key_agent=self.cfg.agent,
                                       dim=self.p)
         except WireError as e:
-            self.drops.drop_error(e, key)
+            with self._locked():
+                self.drops.drop_error(e, key)
+            return
+        if self.core is not None:  # lock-step: a round still to come, within the window
+            with self._locked():
+                self._take_control(msg, key)
             return
         if not self.injectable:
             self.drops.drop("not_target", f"agent {self.cfg.agent} is no injection target", key)
             return
         d = np.asarray(msg.d, float) if msg.active else np.zeros(self.p)
-        if self.core is not None:  # lock-step: a round still to come, within the window
-            if self.core.on_control(msg.k, d, key):
-                self._wake()
+        if abs(msg.k - self.k) > self.rt_window:
+            self.drops.drop("window", f"control round {msg.k} (at tick {self.k})", key)
             return
-        else:
-            if abs(msg.k - self.k) > self.rt_window:
-                self.drops.drop("window", f"control round {msg.k} (at tick {self.k})", key)
-                return
-            reason = self.guard.check("ctrl", msg.k, msg.seq)
-            if reason is not None:
-                self.drops.drop(reason, f"control round {msg.k}", key)
-                return
-            self.ctrl_latest = (time.monotonic(), min(msg.valid_for, CTRL_VALID_MAX), d)
+        reason = self.guard.check("ctrl", msg.k, msg.seq)
+        if reason is not None:
+            self.drops.drop(reason, f"control round {msg.k}", key)
+            return
+        self.ctrl_latest = (time.monotonic(), min(msg.valid_for, CTRL_VALID_MAX), d)
         self.msgs["ctrl_in"] += 1
         self._wake()
 
     def on_command(self, key: str, payload: bytes, kind: str) -> None:
+        with self._locked():  # the drop counters are shared with the delivery threads
+            self._on_command(key, payload, kind)
+        self._wake()
+
+    def _on_command(self, key: str, payload: bytes, kind: str) -> None:
         if kind != "put":
             return
         try:
@@ -337,7 +431,6 @@ class Agent:
         elif msg.cmd == "heal" and self.partitioned:
             self.partitioned = False
             self.token = self.tr.declare_token(self.keys.alive_agent(self.cfg.agent))
-        self._wake()
 
     def _refuse_command(self, msg: wire.Command) -> str | None:
         """Why a command (already authenticated) is not obeyed, or None.
@@ -370,6 +463,11 @@ class Agent:
         return f"no {msg.cmd} of agent {self.cfg.agent} is scheduled near t = {now}"
 
     def on_liveliness(self, key: str, alive: bool) -> None:
+        with self._locked():  # the core's membership books are shared with the delivery threads
+            self._on_liveliness(key, alive)
+            self._progress()  # a vanished neighbour may complete the round
+
+    def _on_liveliness(self, key: str, alive: bool) -> None:
         parts = self.keys.parse(key)
         if parts is None:
             return
@@ -388,10 +486,13 @@ class Agent:
             self.injector_alive = alive
             if self.core is not None:
                 self.core.on_injector_token(alive, time.monotonic())
-        self._wake()
 
     # ---------------------------------------------------------------- publishing
     def publish_estimate(self, k: int, x: np.ndarray) -> None:
+        with self._locked():
+            self._publish_estimate(k, x)
+
+    def _publish_estimate(self, k: int, x: np.ndarray) -> None:
         if self.partitioned:
             return
         self.est_seq += 1
@@ -412,9 +513,13 @@ class Agent:
             self.tel_first = time.monotonic()
         self.tel_rows.append(row)
         if len(self.tel_rows) >= TEL_BATCH or time.monotonic() - self.tel_first > TEL_MAX_AGE:
-            self.flush_telemetry()
+            self._flush_telemetry()  # lock-step: under the lock already
 
     def flush_telemetry(self) -> None:
+        with self._locked():
+            self._flush_telemetry()
+
+    def _flush_telemetry(self) -> None:
         if not self.tel_rows:
             return
         self.tel_seq += 1
@@ -428,6 +533,10 @@ class Agent:
         self.tel_rows = []
 
     def publish_status(self, ctrl_wait: int | None = None) -> None:
+        with self._locked():
+            self._publish_status(ctrl_wait)
+
+    def _publish_status(self, ctrl_wait: int | None = None) -> None:
         self.seq += 1
         msgs = dict(self.msgs)
         st = wire.Status.model_construct(
@@ -461,45 +570,94 @@ class Agent:
 
     # ---------------------------------------------------------------- clocks
     async def run_lockstep(self) -> None:
-        """Drive the lock-step core: its actions over zenoh, its deadline as the wake-up timer
-        (a message handler wakes the loop early)."""
+        """Drive the lock-step core. Rounds complete on the delivery threads (:meth:`_drive`,
+        called as the estimates and control values arrive); this loop polls the core at its
+        deadline (re-sends, the stall timeout), after a token change, and when a delivery
+        thread moved the deadline earlier or reached the end of the run."""
         core = self.core
         assert core is not None
-        while not self.stop_requested.is_set():
-            for act in core.poll(time.monotonic()):
-                if await self._lockstep_action(act):
+        self._loop = asyncio.get_running_loop()
+        self._loop_thread = threading.get_ident()
+        with self._locked():
+            self._end = None
+            self._driving = True
+        try:
+            while not self.stop_requested.is_set():
+                with self._locked():
+                    if self._driving:
+                        self._drive()
+                    end = self._end
+                    self._armed = core.deadline
+                    timeout = core.deadline - time.monotonic()
+                if end is not None:
+                    await self._lockstep_end(end)
                     return
-            self.k, self.state, self.last_pub = core.k, core.state, core.last_pub
-            await self._sleep_until_woken(max(0.0, core.deadline - time.monotonic()))
+                await self._sleep_until_woken(max(0.0, timeout))
+        finally:
+            with self._locked():
+                self._driving = False
 
-    async def _lockstep_action(self, act: ls.Action) -> bool:
-        """Carry out one action of the core; True when the lock-step loop is over."""
+    def _drive(self) -> None:
+        """Poll the core and carry out its actions, on whichever thread holds the lock (a
+        delivery thread as a message arrives, or the loop at a timer). An action that ends
+        the lock-step loop is left for the loop (:meth:`_lockstep_end`)."""
         core = self.core
         assert core is not None
-        if isinstance(act, ls.Publish):
-            self.publish_estimate(act.k, act.x)
-        elif isinstance(act, ls.StepDone):
-            self.k, self.state = act.k + 1, core.state
-            self.telemetry(act.k, act.x, act.z, act.phi, act.u, act.d, act.est, act.xhat,
-                           list(act.nbrs))
-            if self.k % 1000 == 0:
-                self.publish_status()
-                await asyncio.sleep(0)  # let the loop breathe in long runs
-        elif isinstance(act, ls.CtrlWait):
-            self.flush_telemetry()
-            self.publish_status(ctrl_wait=act.k)  # ask the injector again
-        elif isinstance(act, ls.Stalled | ls.Failed):
+        for act in core.poll(time.monotonic()):
+            if isinstance(act, ls.Publish):
+                self._publish_estimate(act.k, act.x)
+            elif isinstance(act, ls.StepDone):
+                self.k, self.state = act.k + 1, core.state
+                self.telemetry(act.k, act.x, act.z, act.phi, act.u, act.d, act.est, act.xhat,
+                               act.nbrs)
+                if self.k % 1000 == 0:
+                    self._publish_status()
+            elif isinstance(act, ls.CtrlWait):
+                self._flush_telemetry()
+                self._publish_status(ctrl_wait=act.k)  # ask the injector again
+            else:  # Stalled, Failed, Exit, Done
+                self._end = act
+                self._driving = False
+                break
+        self.k, self.state, self.last_pub = core.k, core.state, core.last_pub
+        if self._end is not None or core.deadline < self._armed:
+            self._armed = core.deadline  # the loop re-arms its timer (or ends) once
+            self._wake_loop()
+
+    def _progress(self) -> None:
+        """An input the core accepted: drive it (lock held), or wake a loop that waits."""
+        if self._driving:
+            self._drive()
+        elif self._loop is None or threading.get_ident() == self._loop_thread:
+            self._wake()
+
+    def _wake_loop(self) -> None:
+        """Wake the loop's wait from any thread; on the loop itself, the wait it is about to
+        begin (a lock release on the loop may run the inbox, which may move the deadline)."""
+        if self._loop is None:
+            self._wake()
+            return
+        try:
+            self._loop.call_soon_threadsafe(self._wake)
+        except RuntimeError:  # the loop is closed: the run is over
+            pass
+
+    async def _lockstep_end(self, act: ls.Action) -> None:
+        """The end of the lock-step loop: a stall or failure raises, a scheduled exit is
+        carried out, the horizon returns."""
+        core = self.core
+        assert core is not None
+        if isinstance(act, ls.Stalled | ls.Failed):
             self.detail = act.detail
             raise RuntimeFailure(act.detail if isinstance(act, ls.Failed)
                                  else f"agent {self.cfg.agent}: {act.detail}")
-        elif isinstance(act, ls.Exit):
-            self.k, self.state, self.last_pub = act.k, core.state, core.last_pub
+        if isinstance(act, ls.Exit):
+            with self._locked():
+                self.k, self.state, self.last_pub = act.k, core.state, core.last_pub
             await self._scheduled_exit(act.k, list(act.kinds))
-            return True
         elif isinstance(act, ls.Done):
-            self.k, self.last_pub = act.k, core.last_pub
-            return True
-        return False
+            with self._locked():
+                self.k, self.last_pub = act.k, core.last_pub
 
     async def run_realtime(self) -> None:
         assert self.cfg.epoch is not None
@@ -575,9 +733,15 @@ class Agent:
                                  + [SUPERVISOR])
         for key in (keys.tel(a), keys.status(a)):
             self.auth.set_recipients(key, [SUPERVISOR, INJECTOR])
-        for j in self.all_nbrs:
-            tr.subscribe(keys.est(j + 1), self.on_estimate)
-        tr.subscribe(keys.ctrl(a), self.on_control)
+        # lock-step: estimates and control values drive the core on the delivery threads
+        if self.core is not None:
+            for j in self.all_nbrs:
+                tr.subscribe_direct(keys.est(j + 1), self.on_estimate_direct)
+            tr.subscribe_direct(keys.ctrl(a), self.on_control_direct)
+        else:
+            for j in self.all_nbrs:
+                tr.subscribe(keys.est(j + 1), self.on_estimate)
+            tr.subscribe(keys.ctrl(a), self.on_control)
         tr.subscribe(keys.cmd(a), self.on_command)
         tr.subscribe(keys.cmd_all(), self.on_command)
         tr.watch_liveliness(keys.alive_all(), self.on_liveliness)
@@ -671,7 +835,8 @@ class Agent:
         deadline = time.monotonic() + timeout
         while True:
             assert self.core is not None
-            missing, need_inj = self.core.missing_peers()
+            with self._locked():
+                missing, need_inj = self.core.missing_peers()
             if not missing and not need_inj:
                 return
             if time.monotonic() > deadline:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import base64
 import json
 import logging
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -238,6 +239,36 @@ class Recorder:
                 self._w.finish()
             finally:
                 self._f.close()
+
+
+class Spool:
+    """Received samples held for the recorder, filled from a delivery thread, drained in
+    batches: the per-round messages of a lock-step run (an estimate per agent per round, and
+    the control values) are appended here by zenoh's thread at a cost of a list append, and
+    checked and recorded a batch at a time, with the time each one was received, instead of
+    waking the event loop for every one. Thread-safe: ``list.append`` is atomic and
+    :meth:`take` swaps the list out under a lock."""
+
+    __slots__ = ("_items", "_lock", "taken")
+
+    def __init__(self) -> None:
+        self._items: list[tuple[int, str, bytes]] = []
+        self._lock = threading.Lock()
+        self.taken = 0
+
+    def add(self, key: str, payload: bytes) -> None:
+        """Any thread: one received sample (a put), stamped now."""
+        self._items.append((time.time_ns(), key, payload))
+
+    def take(self) -> list[tuple[int, str, bytes]]:
+        """Everything held so far, oldest first: (receive time [ns], key, payload)."""
+        with self._lock:
+            items, self._items = self._items, []
+        self.taken += len(items)
+        return items
+
+    def __len__(self) -> int:
+        return len(self._items)
 
 
 def _raw(topic: str, encoding: str, kind: str, data: bytes) -> tuple[str, bytes] | None:

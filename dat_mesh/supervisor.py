@@ -36,7 +36,7 @@ from dat_mesh.core.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, Superviso
 from dat_mesh.errors import RuntimeFailure
 from dat_mesh.membership import Transition
 from dat_mesh.procs import Child, spawn, stop_all
-from dat_mesh.recorder import Recorder
+from dat_mesh.recorder import Recorder, Spool
 from dat_mesh.scenario import Scenario, load_scenario, with_overrides
 from dat_mesh.security import (
     DEFAULT_HOSTS,
@@ -55,6 +55,10 @@ if TYPE_CHECKING:
     from dat_mesh.netns import Hosts
 
 log = logging.getLogger("dat_mesh.supervisor")
+
+#: The spooled estimates and control values are recorded in a batch this often [s] (and at
+#: the end): a SIGKILLed supervisor loses at most that much of them.
+SPOOL_EVERY = 0.25
 
 
 NETNS_ROUTER_PORT = 7447  # --netns: free by construction, the hub namespace is new
@@ -119,6 +123,8 @@ class Supervisor:
         self.endpoint: str = ""
         self.tr: ZenohTransport | None = None
         self.rec: Recorder | None = None
+        self.spool = Spool()  # per-round messages, recorded in batches (_record_spooled)
+        self._spool_task: asyncio.Future | None = None
         self.live: LiveView | None = None  # while --live serves
         self.t_start: float | None = None
         self.t_end: float | None = None
@@ -155,15 +161,16 @@ class Supervisor:
         return self.core.run_time(time.time())
 
     # ------------------------------------------------------------ messages
-    def on_sample(self, key: str, payload: bytes, kind: str) -> None:
+    def on_sample(self, key: str, payload: bytes, kind: str, log_time: int | None = None) -> None:
         if kind != "put":
             if self.rec is not None:
-                self.rec.record(key, payload, kind)
+                self.rec.record(key, payload, kind, log_time)
             return
         seen = self.core.statuses
-        opened = self.core.on_sample(key, payload, time.time())
+        opened = self.core.on_sample(key, payload,
+                                     time.time() if log_time is None else log_time / 1e9)
         if opened is not None and self.rec is not None:
-            self.rec.record(key, opened, kind)
+            self.rec.record(key, opened, kind, log_time)
         if self.core.statuses != seen:
             self.wake.set()  # what the phases wait for (states, pauses) comes by status
 
@@ -577,13 +584,44 @@ class Supervisor:
         self.rec = Recorder(opts.out / "recording.mcap", live=self.live)
         quiet_gc()
         self.tr.declare_publisher(self.keys.cmd_all(), block=True)
-        self.tr.subscribe(self.keys.everything(), self.on_sample)
+        self._subscribe_everything()
         self.tr.watch_liveliness(self.keys.alive_all(), self.on_liveliness)
         self.tr.declare_token(self.keys.alive_supervisor())
         self.publish_meta()
         output.write_summary(opts.out / "run.json", {
             "run_id": self.run_id, "endpoint": self.endpoint, "pid": os.getpid(),
             "creds": str(self.creds.root) if self.creds else None})
+
+    # ------------------------------------------------------------ the recording path
+    def _subscribe_everything(self) -> None:
+        """Every message of the run reaches :meth:`on_sample`. Estimates and control values
+        (a dozen per lock-step round, nothing the supervisor acts on during the run) are
+        spooled on zenoh's thread, with their receive times, and go through it in a batch
+        every SPOOL_EVERY s (one loop wake-up, not one per burst); the rest (telemetry,
+        status, commands, meta, deletes) one by one on the loop, as they arrive."""
+        assert self.tr is not None
+        to_loop = self.tr.loop_handler(self.on_sample)
+        hot = (f"{self.keys.prefix}/est/", f"{self.keys.prefix}/ctrl/")
+        add = self.spool.add
+
+        def on_wire(key: str, payload: bytes, kind: str) -> None:  # zenoh's thread
+            if kind == "put" and key.startswith(hot):
+                add(key, payload)
+            else:
+                to_loop(key, payload, kind)  # type: ignore[arg-type]
+
+        self.tr.subscribe_direct(self.keys.everything(), on_wire)
+        self._spool_task = asyncio.ensure_future(self._record_spooled_every())
+
+    async def _record_spooled_every(self) -> None:
+        while True:
+            await asyncio.sleep(SPOOL_EVERY)
+            self._record_spooled()
+
+    def _record_spooled(self) -> None:
+        """Check and record what the spool holds (the same :meth:`on_sample` path)."""
+        for t_ns, key, payload in self.spool.take():
+            self.on_sample(key, payload, "put", t_ns)
 
     async def _watch(self) -> None:
         """The running phase: the drills beside the monitor, until the core says done."""
@@ -704,10 +742,15 @@ class Supervisor:
             # let the last telemetry in flight arrive before closing the recording
             await asyncio.sleep(0.1)
         finally:
+            if self._spool_task is not None:
+                self._spool_task.cancel()
             if self.tr is not None:
                 self.tr.close()
-            if self.rec is not None:
-                self.rec.close()
+            try:
+                self._record_spooled()  # the last batch: nothing arrives after the close
+            finally:
+                if self.rec is not None:
+                    self.rec.close()
             if self.live is not None:
                 self.live.close()
             if self.router is not None:

@@ -23,6 +23,13 @@ nothing was lost. BLOCK is not lossless either (zenoh closes a link whose queue 
 for 5 s). Use ``declare_publisher(key, block=True)`` where a lost sample stalls the run
 (lock-step estimates) or is rare and precious (commands, meta).
 
+Direct delivery. :meth:`Transport.subscribe_direct` skips the bridge: the handler runs on the
+delivery thread itself (zenoh's Python thread of that subscription; the in-memory twin's
+delivery thread), so a message can be acted on without waking the event loop. Such a handler
+must do its own locking; :meth:`Transport.loop_handler` gives it a thread-safe way to pass a
+sample on to the loop. The lock-step agent drives its round engine this way, and the
+supervisor spools the per-round estimates and control values for its recorder.
+
 Callbacks run on a Python thread per subscription (zenoh's default). ``direct=True`` runs
 them on zenoh's network thread instead: it was not faster per hop and delivered only
 24-31k msg/s (against 70-160k) with heavy loss in peer-mode floods, so it is off by default.
@@ -37,6 +44,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import queue
 import threading
 from abc import ABC, abstractmethod
 from collections import deque
@@ -188,6 +196,9 @@ class Transport(ABC):
     def _subscribe(self, sub: Subscription) -> None: ...
 
     @abstractmethod
+    def _subscribe_direct(self, sub: Subscription) -> None: ...
+
+    @abstractmethod
     def _watch(self, sub: Subscription) -> None: ...
 
     @abstractmethod
@@ -240,6 +251,29 @@ class Transport(ABC):
         self._subscribe(sub)
         self._subs.append(sub)
         return sub
+
+    def subscribe_direct(self, keyexpr: str, handler: Handler) -> Subscription:
+        """Call ``handler(key, payload, kind)`` for each matching sample on the delivery
+        thread, not on the event loop (no loop wake-up per sample). The handler must be
+        thread-safe; it must not block for long (it holds up that subscription's samples)."""
+        self._check_open()
+        sub = Subscription(keyexpr, handler)
+        self._subscribe_direct(sub)
+        self._subs.append(sub)
+        return sub
+
+    def loop_handler(self, handler: Handler) -> Handler:
+        """A function any thread may call to have ``handler(key, payload, kind)`` run on the
+        event loop (through the one-wake-up-per-burst bridge); call from a coroutine."""
+        bridge = self._bridge_for_caller()
+        sub = Subscription("(forwarded)", handler)
+        self._subs.append(sub)
+        push = bridge.push
+
+        def forward(key: str, payload: bytes, kind: SampleKind) -> None:
+            push(sub, key, payload, kind)
+
+        return forward
 
     def subscribe_queue(self, keyexpr: str, maxsize: int = 0) -> tuple[Subscription, asyncio.Queue[Received]]:
         """Subscribe into an asyncio queue of :class:`Received`; a full queue drops (logged)."""
@@ -439,6 +473,24 @@ class ZenohTransport(Transport):
             return zenoh.handlers.Callback(on_sample, indirect=False)
         return on_sample
 
+    def _subscribe_direct(self, sub: Subscription) -> None:
+        handler = sub.handler
+
+        def on_sample(sample: zenoh.Sample) -> None:  # zenoh's thread of this subscription
+            if not sub.active:
+                return
+            try:
+                handler(str(sample.key_expr), sample.payload.to_bytes(),
+                        "put" if sample.kind == _PUT else "delete")
+            except Exception:
+                log.exception("direct handler of %r failed", sub)
+
+        try:
+            zsub = self.session.declare_subscriber(sub.keyexpr, on_sample)
+        except zenoh.ZError as e:
+            raise _zenoh_error(f"cannot subscribe to {sub.keyexpr!r}", e) from e
+        sub._undeclare = zsub.undeclare
+
     def _subscribe(self, sub: Subscription) -> None:
         try:
             zsub = self.session.declare_subscriber(sub.keyexpr, self._callback(sub))
@@ -587,7 +639,11 @@ class MemoryBus:
         kind: SampleKind,
     ) -> None:
         for t, sub in pairs:
-            if sub.active and t._bridge is not None and self.matches(sub.keyexpr, key):
+            if not sub.active or not self.matches(sub.keyexpr, key):
+                continue
+            if sub in t._direct_subs:
+                t._direct.push(sub, key, payload, kind)
+            elif t._bridge is not None:
                 t._bridge.push(sub, key, payload, kind)
 
     def publish(self, key: str, payload: bytes) -> None:
@@ -631,6 +687,42 @@ class MemoryBus:
         return {k for k in keys if self.matches(keyexpr, k)}
 
 
+class _DeliveryThread:
+    """The in-memory twin of zenoh's subscriber thread: direct handlers run here, in order,
+    never on the publisher's thread (a handler that publishes must not re-enter another)."""
+
+    def __init__(self, name: str) -> None:
+        self._q: queue.SimpleQueue[tuple[Subscription, str, bytes, SampleKind] | None] = \
+            queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._name = name
+        self._start_lock = threading.Lock()
+
+    def push(self, sub: Subscription, key: str, payload: bytes, kind: SampleKind) -> None:
+        with self._start_lock:
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
+                self._thread.start()
+        self._q.put((sub, key, payload, kind))
+
+    def _run(self) -> None:
+        while (item := self._q.get()) is not None:
+            sub, key, payload, kind = item
+            if sub.active:
+                try:
+                    sub.handler(key, payload, kind)
+                except Exception:
+                    log.exception("direct handler of %r failed on %s", sub, key)
+
+    def close(self) -> None:
+        with self._start_lock:
+            t, self._thread = self._thread, None
+        if t is not None:
+            self._q.put(None)
+            if t is not threading.current_thread():
+                t.join(5.0)
+
+
 class MemoryTransport(Transport):
     """In-memory twin of :class:`ZenohTransport`: same interface, same delivery path."""
 
@@ -639,6 +731,8 @@ class MemoryTransport(Transport):
         self.bus = bus
         self._tokens: list[Token] = []
         self.publishers: dict[str, dict[str, Any]] = {}
+        self._direct = _DeliveryThread(f"memory-delivery-{id(self):x}")
+        self._direct_subs: set[Subscription] = set()
 
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"
@@ -661,6 +755,12 @@ class MemoryTransport(Transport):
 
     def _subscribe(self, sub: Subscription) -> None:
         self.bus.matches(sub.keyexpr, sub.keyexpr)
+        self.bus.add_sub(self, sub)
+        sub._undeclare = lambda: self.bus.remove(sub)
+
+    def _subscribe_direct(self, sub: Subscription) -> None:
+        self.bus.matches(sub.keyexpr, sub.keyexpr)
+        self._direct_subs.add(sub)
         self.bus.add_sub(self, sub)
         sub._undeclare = lambda: self.bus.remove(sub)
 
@@ -687,3 +787,4 @@ class MemoryTransport(Transport):
         self._tokens.clear()
         for sub in self._subs:
             sub.close()
+        self._direct.close()
