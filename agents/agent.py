@@ -11,8 +11,8 @@ Clocks (chosen by the scenario):
   round-k control input, when an injector serves this agent) are in hand. Lost or late
   messages are covered by re-sending the current estimate when a round stalls; receivers keep
   the newest copy. The result equals the simulator's to round-off. The decisions are
-  :class:`dat_mesh.core.lockstep.LockstepCore`'s (no I/O), driven where the messages arrive:
-  an estimate or control value is decoded, fed to the core and the core polled on zenoh's
+  :class:`dat_mesh.core.lockstep.LockstepCore`'s (no I/O), driven where the estimates
+  arrive: a neighbour's estimate is decoded, fed to the core and the core polled on zenoh's
   delivery thread under one lock, so a round completes and the next estimate leaves without
   waking the event loop; the loop keeps the timers (re-sends, the stall timeout), liveliness,
   commands and status (:meth:`Agent.run_lockstep`). The simulated world drives the same core
@@ -289,7 +289,7 @@ class Agent:
         self.latest[j] = (time.monotonic(), x, msg.k)  # age by arrival, on our clock
         self._wake()
 
-    # lock-step fast path: the delivery threads' handlers (decode and check first, unlocked)
+    # lock-step fast path: the delivery thread's handler (decode and check first, unlocked)
     def on_estimate_direct(self, key: str, payload: bytes, kind: str) -> None:
         """A neighbour's estimate on zenoh's delivery thread: the same checks in the same
         order as :meth:`on_estimate` (the tag before decoding), then into the core."""
@@ -304,19 +304,6 @@ class Agent:
             self._inbox.append((self._drop_error, e, key))
         else:
             self._inbox.append((self._take_estimate, msg, key))
-        self._combine()
-
-    def on_control_direct(self, key: str, payload: bytes, kind: str) -> None:
-        """A control value on zenoh's delivery thread, checked as :meth:`on_control` does."""
-        if kind != "put":
-            return
-        try:
-            msg = wire.decode_control(self.auth.open(key, payload), key_agent=self.cfg.agent,
-                                      dim=self.p)
-        except WireError as e:
-            self._inbox.append((self._drop_error, e, key))
-        else:
-            self._inbox.append((self._take_control, msg, key))
         self._combine()
 
     def _combine(self) -> None:
@@ -734,14 +721,17 @@ class Agent:
         for key in (keys.tel(a), keys.status(a)):
             self.auth.set_recipients(key, [SUPERVISOR, INJECTOR])
         # lock-step: estimates and control values drive the core on the delivery threads
-        if self.core is not None:
-            for j in self.all_nbrs:
+        # lock-step: a neighbour's estimate drives the core on its delivery thread. Control
+        # values stay on the loop: they come in bursts of a window (hundreds at once) and
+        # well ahead of their rounds, and zenoh stops reading a link whose delivery thread
+        # falls behind (a callback held up for 3 s here lost 97 % of a burst and the
+        # sender's token); an estimate is one message per neighbour per round
+        for j in self.all_nbrs:
+            if self.core is not None:
                 tr.subscribe_direct(keys.est(j + 1), self.on_estimate_direct)
-            tr.subscribe_direct(keys.ctrl(a), self.on_control_direct)
-        else:
-            for j in self.all_nbrs:
+            else:
                 tr.subscribe(keys.est(j + 1), self.on_estimate)
-            tr.subscribe(keys.ctrl(a), self.on_control)
+        tr.subscribe(keys.ctrl(a), self.on_control)
         tr.subscribe(keys.cmd(a), self.on_command)
         tr.subscribe(keys.cmd_all(), self.on_command)
         tr.watch_liveliness(keys.alive_all(), self.on_liveliness)

@@ -105,35 +105,52 @@ def asyncio_sleep_lateness(h: float, seconds: float) -> dict:
 
 def bench_lockstep(out: Path, *, seconds: float = 4.0, modes: tuple[AgentMode, ...] = ("peer", "client"),
                    progress: bool = False) -> list[dict]:
-    """Lock-step rounds/s of the six-agent Fig. 4 run (the injector included), per zenoh mode,
-    each next to what was measured just before it in the same mode: the one-way hop latency,
-    and the bare lock-step exchange on the same graph with zenoh-python alone (threads) and
-    with the agents' asyncio hand-off and codec (no law, checks, telemetry or recording)."""
+    """Lock-step rounds/s of the six-agent Fig. 4 run (the injector and the recording
+    included), per zenoh mode, next to what was measured just before it in the same mode:
+    the one-way hop latency, and the bare lock-step exchange on the same graph with
+    zenoh-python alone (threads) and with an asyncio hand-off and the codec (no law, checks,
+    telemetry or recording). The full run goes twice, secure (the default: mutual TLS and
+    message tags) and ``--insecure`` (plain TCP, as the bare exchanges), so that each ratio
+    compares like with like; ``total_s`` is the whole command, start-up and the end of the
+    recording included."""
     from dat_mesh.netbench import measure_hop_latency, measure_lockstep_floor
     from dat_mesh.supervisor import RunOptions, run_networked
 
-    edges = [(i, j) for i, j in load_scenario(ROOT / "scenarios" / "fig4_ad_dat.toml")
-             .topology().edges_one_based()]
+    path = ROOT / "scenarios" / "fig4_ad_dat.toml"
+    edges = [(i, j) for i, j in load_scenario(path).topology().edges_one_based()]
     rows = []
     for mode in modes:
         hop = measure_hop_latency(mode, rate_hz=1000.0, duration_s=2.0)
         raw = measure_lockstep_floor(edges, mode, rounds=3000, raw=True)
         bare = measure_lockstep_floor(edges, mode, rounds=3000)
-        s = run_networked(RunOptions(scenario_path=ROOT / "scenarios" / "fig4_ad_dat.toml",
-                                     out=out / f"lockstep-{mode}", mode=mode, progress=progress,
-                                     overrides={"run.duration": seconds}))
+        full: dict[str, dict] = {}
+        for label in ("secure", "insecure"):
+            t0 = time.perf_counter()
+            s = run_networked(RunOptions(scenario_path=path, out=out / f"lockstep-{mode}-{label}",
+                                         mode=mode, progress=progress, insecure=label == "insecure",
+                                         overrides={"run.duration": seconds}))
+            full[label] = {"summary": s, "total_s": time.perf_counter() - t0}
+        s = full["secure"]["summary"]
         rps = s["rounds_per_second"] or 0.0
+        rps_ins = full["insecure"]["summary"]["rounds_per_second"] or 0.0
         hop_s = hop.get("p50_ms", float("nan")) / 1e3
         rss = [v for k, v in s["rss_mb"].items() if k.startswith("agent")]
+        raw_rps, bare_rps = raw["rounds_per_s"] or 0.0, bare["rounds_per_s"] or 0.0
         rows.append({"mode": mode, "rounds": s["rounds"], "wall_s": s["wall_seconds"],
-                     "rounds_per_s": rps,
-                     "bare_zenoh_rounds_per_s": raw["rounds_per_s"],
+                     "total_s": full["secure"]["total_s"],
+                     "rounds_per_s": rps, "insecure_rounds_per_s": rps_ins,
+                     "bare_zenoh_rounds_per_s": raw_rps,
                      "bare_zenoh_cpu_ms_per_round": raw["cpu_ms_per_round"],
-                     "bare_asyncio_rounds_per_s": bare["rounds_per_s"],
+                     "bare_asyncio_rounds_per_s": bare_rps,
                      "bare_asyncio_cpu_ms_per_round": bare["cpu_ms_per_round"],
+                     "full_over_bare_zenoh": rps / raw_rps if raw_rps else None,
+                     "insecure_over_bare_zenoh": rps_ins / raw_rps if raw_rps else None,
+                     "full_over_bare_asyncio": rps / bare_rps if bare_rps else None,
                      "hop_p50_ms": hop.get("p50_ms"),
                      "hop_p99_ms": hop.get("p99_ms"), "efficiency": rps * hop_s,
                      "max_abs_diff_x": s["simulator"]["max_abs_diff_x"],
+                     "insecure_max_abs_diff_x":
+                         full["insecure"]["summary"]["simulator"]["max_abs_diff_x"],
                      "agent_rss_mb_max": max(rss) if rss else None,
                      "resent": sum(m.get("resent", 0) for m in s["messages"].values())})
     return rows

@@ -388,8 +388,8 @@ def cmd_bench(a: argparse.Namespace) -> int:
               results["recorder"])
     if "lockstep" in which:
         results["lockstep"] = bench.bench_lockstep(out, seconds=a.seconds)
-        table("lock-step Fig. 4, six agents + injector (efficiency = rounds/s x hop p50)",
-              results["lockstep"])
+        table("lock-step Fig. 4, six agents + injector + recording, next to the bare exchange "
+              "in the same session (efficiency = rounds/s x hop p50)", results["lockstep"])
     if "realtime" in which:
         results["realtime"] = bench.bench_realtime(out, seconds=a.seconds)
         table("real-time, six agents (rt_dat_six) vs a bare asyncio loop", results["realtime"])

@@ -22,6 +22,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 
+import msgpack
 import numpy as np
 
 from dat_mesh import wire
@@ -70,17 +71,19 @@ class Injector:
         self.epoch: float | None = None
         self.auth = cfg.keyring
         self.cmd_seen: set[int] = set()
+        self._pack = msgpack.Packer(use_bin_type=True).pack
 
     def __repr__(self) -> str:
         return f"<Injector targets={[a + 1 for a in self.targets]} sent={self.sent}>"
 
     def send(self, a: int, k: int, t: float, d: np.ndarray, valid_for: float) -> None:
         self.seq += 1
-        msg = wire.Control.model_construct(v=wire.VERSION, sender="injector", target=a + 1, k=k,
-                                           t=t, seq=self.seq, d=d.tolist(), valid_for=valid_for,
-                                           active=True)
+        # the map encode(Control.model_construct(...)) gives, built directly: a lock-step
+        # window is hundreds of these in one burst
+        msg = {"v": wire.VERSION, "sender": "injector", "target": a + 1, "k": k, "t": t,
+               "seq": self.seq, "d": d.tolist(), "valid_for": valid_for, "active": True}
         key = self.keys.ctrl(a + 1)
-        self.tr.put(key, self.auth.seal(key, wire.encode(msg)))
+        self.tr.put(key, self.auth.seal(key, self._pack(msg)))
         self.sent += 1
 
     def send_rounds(self, sends: list[Send]) -> None:

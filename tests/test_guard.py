@@ -286,3 +286,79 @@ def test_a_second_different_value_for_a_round_in_hand_is_equivocation() -> None:
     ag.on_estimate(K.est(nb), _est(nb, 0, 2, x=5.5), "put")  # an insider's copy, later
     ag.on_estimate(K.est(nb), _est(nb, 0, 3, x=0.5), "put")  # a genuine re-send: fine
     assert ag.drops.count("equivocation") == 1 and np.array_equal(ag.est[nb - 1][0], [0.5])
+
+
+# --- the lock-step fast path -----------------------------------------------------------------------
+def test_fast_path_handlers_drop_and_accept_exactly_as_the_loop_handlers(tmp_path: Path) -> None:
+    """The delivery-thread handler (on_estimate_direct) runs the same checks, in the same
+    order, as the loop's: the same drops per reason and the same estimates kept; control
+    values (on the loop in both) land in the same core."""
+    sc = scenario("fig4_ad_dat")
+    sec, creds = _keys(tmp_path, sc)
+    loop_ag = _agent(sc, keyring=load_keyring(creds / "agent-4", RUN))
+    fast_ag = _agent(sc, keyring=load_keyring(creds / "agent-4", RUN))
+    nb = loop_ag.all_nbrs[0] + 1
+    key = K.est(nb)
+
+    def seal(p: bytes) -> bytes:
+        return _sealed(sec, agent_identity(nb), key, p, ["agent-4", SUPERVISOR])
+
+    ctrl_key = K.ctrl(4)
+    inj = sec.keyring(INJECTOR)
+    inj.set_recipients(ctrl_key, ["agent-4", SUPERVISOR])
+    ctrl = wire.encode(wire.Control.model_construct(v=1, sender="injector", target=4, k=0, t=0.0,
+                                                    seq=1, d=[0.5], valid_for=1.0, active=True))
+    stream = [
+        (key, seal(_est(nb, 0, 1))),  # genuine
+        (key, _est(nb, 0, 2, x=9.0)),  # not sealed: auth
+        (key, seal(_est(nb, 0, 3, x=9.0))),  # another value for the round: equivocation
+        (key, seal(_est(nb, 1000, 4))),  # window
+        (key, seal(_est(nb, 0, 2**63))),  # jump
+        (key, seal(b"\x93\x01\x02")),  # authenticated garbage: decoding refuses it
+        (K.est(5 if nb != 5 else 3), seal(_est(nb, 0, 5))),  # sealed for another key: auth
+        (ctrl_key, inj.seal(ctrl_key, ctrl)),  # a control value
+        (ctrl_key, ctrl),  # unsealed control: auth
+    ]
+    for k, p in stream:
+        if "/ctrl/" in k:
+            loop_ag.on_control(k, p, "put")
+            fast_ag.on_control(k, p, "put")
+        else:
+            loop_ag.on_estimate(k, p, "put")
+            fast_ag.on_estimate_direct(k, p, "put")
+    assert not fast_ag._inbox  # taken in at once: nobody else held the lock
+    assert fast_ag.drops.as_dict() == loop_ag.drops.as_dict()
+    assert {"auth", "equivocation", "window", "jump"} <= set(fast_ag.drops.as_dict())
+    assert fast_ag.est == loop_ag.est and fast_ag.est[nb - 1][0].tolist() == [0.1]
+    assert {k: v.tolist() for k, v in fast_ag.ctrl.items()} == {0: [0.5]}
+    assert fast_ag.msgs == loop_ag.msgs
+
+
+def test_injector_control_bytes_are_the_models() -> None:
+    """The injector builds its control values as plain maps: the same bytes as encoding the
+    Control model, which the agents' decoder accepts."""
+    from injector.injector import Injector, InjectorConfig
+
+    sc = scenario("fig4_ad_dat")
+
+    class Capture(MemoryTransport):
+        def __init__(self) -> None:
+            super().__init__(MemoryBus())
+            self.sent: list[tuple[str, bytes]] = []
+
+        def put(self, key: str, payload: bytes) -> None:
+            self.sent.append((key, payload))
+
+    tr = Capture()
+    inj = Injector(InjectorConfig(run=RUN, scenario=sc), tr)
+    sends = inj.pacing.on_token(2)  # the first window of agent 3
+    inj.send_rounds(sends)
+    assert len(tr.sent) == len(sends) >= 512 and tr.sent[0][0] == K.ctrl(3)
+    for j in (0, 1, len(sends) - 1):
+        a, k, d = sends[j]
+        want = wire.encode(wire.Control.model_construct(
+            v=1, sender="injector", target=a + 1, k=k, t=k * sc.run.dt, seq=j + 1,
+            d=d.tolist(), valid_for=1.0, active=True))
+        assert tr.sent[j][1] == want
+        assert wire.decode_control(tr.sent[j][1], key_agent=3, dim=1).k == k
+    tr.close()

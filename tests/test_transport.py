@@ -154,6 +154,45 @@ def test_handlers_run_on_the_loop_thread(make: Factory) -> None:
 
 
 @pytest.mark.timeout(30)
+def test_direct_handlers_run_on_the_delivery_thread_and_forward_to_the_loop(make: Factory) -> None:
+    """subscribe_direct: the handler runs off the loop, in order, none lost; loop_handler
+    hands a sample from that thread back to the loop; close stops both."""
+    a, b = make(), make()
+
+    async def body() -> None:
+        loop_thread = threading.get_ident()
+        threads: set[int] = set()
+        got: list[int] = []
+        on_loop: list[tuple[int, bool]] = []
+        forward = b.loop_handler(
+            lambda k, p, kind: on_loop.append((int(p), threading.get_ident() == loop_thread)))
+
+        def h(k: str, p: bytes, kind: str) -> None:
+            threads.add(threading.get_ident())
+            if p != b"probe":
+                got.append(int(p))
+                if int(p) % 100 == 0:
+                    forward(k, p, kind)
+
+        sub = b.subscribe_direct(KEYS.ctrl(3), h)
+        assert await until(lambda: bool(threads), 10.0, action=lambda: a.put(KEYS.ctrl(3), b"probe"))
+        await asyncio.sleep(0.05)
+        n = 500
+        for i in range(n):
+            a.put(KEYS.ctrl(3), str(i).encode())
+        assert await until(lambda: len(got) >= n and len(on_loop) >= 5, 10.0)
+        assert got == list(range(n))
+        assert loop_thread not in threads
+        assert on_loop == [(i, True) for i in range(0, n, 100)]
+        sub.close()
+        a.put(KEYS.ctrl(3), b"9999")
+        await asyncio.sleep(0.2)
+        assert got[-1] == n - 1
+
+    run(body())
+
+
+@pytest.mark.timeout(30)
 def test_wildcards_own_messages_and_queue(make: Factory) -> None:
     a, b = make(), make()
 
