@@ -99,6 +99,7 @@ class AgentView:
     halt_round: int | None = None
     equivocators: set[int] = field(default_factory=set)  # senders it caught equivocating
     rows: dict[int, dict] = field(default_factory=dict)  # round -> telemetry row
+    top: int = -1  # the newest round in rows (rows only grow): max(rows) per batch was quadratic
     tel_seq: list[tuple[int, int]] = field(default_factory=list)  # (inc, seq) received
     incarnation: int = 0
     lateness_trace: list[tuple[float, float]] = field(default_factory=list)  # (t, p99 recent)
@@ -323,6 +324,7 @@ class SupervisorCore:
         v.tel_seq.append((msg.inc, msg.seq))
         for row in msg.rows:
             v.rows[row.k] = row.model_dump()
+            v.top = max(v.top, row.k)
         v.rounds = max(v.rounds, msg.rows[-1].k + 1)
 
     def telemetry_limit(self, agent: int, now: float) -> int:
@@ -338,7 +340,7 @@ class SupervisorCore:
         if agent in self.partitioned_agents or len(self.views) == 1:
             return K
         # progress as the telemetry rows show it (a status cannot raise the limit)
-        others = max((max(v.rows) + 1 for a, v in self.views.items() if a != agent and v.rows),
+        others = max((v.top + 1 for a, v in self.views.items() if a != agent and v.rows),
                      default=0)
         return min(K, others + 2 * self.tel_batch + len(self.views))
 
@@ -494,7 +496,7 @@ class SupervisorCore:
         """lock-step: every running agent's telemetry reached round k (or the run is done)."""
         if k <= 0:
             return True
-        ks = [max(v.rows) for v in self.views.values() if v.rows and v.state != "stopped"]
+        ks = [v.top for v in self.views.values() if v.rows and v.state != "stopped"]
         return bool(ks) and min(ks) >= k or self.done()
 
     def done(self) -> bool:
@@ -539,7 +541,7 @@ class SupervisorCore:
 
     def current_error(self) -> tuple[int, float]:
         """(round, max tracking error) at the newest round every running agent reported."""
-        ks = [max(v.rows) for v in self.views.values() if v.rows and v.state != "stopped"]
+        ks = [v.top for v in self.views.values() if v.rows and v.state != "stopped"]
         if not ks:
             return 0, math.nan
         k = min(ks)
