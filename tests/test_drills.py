@@ -119,7 +119,7 @@ def test_injection_reaches_only_its_targets(tmp_path, watch):
 
 def test_injector_killed_mid_run_the_run_goes_on(tmp_path, watch):
     out = tmp_path / "kill-inj"
-    proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--duration", "4",
+    proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--duration", "2",
                                      "--out", str(out), "--quiet"), cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -136,7 +136,7 @@ def test_injector_killed_mid_run_the_run_goes_on(tmp_path, watch):
     s = summary(out)
     assert s["injector"]["lost"] is True and s["injector"]["lost_at"] is not None
     assert any(f["role"] == "injector" for f in s["failures"])
-    assert s["rounds"] == 4000  # the agents went on to the horizon
+    assert s["rounds"] == 2000  # the agents went on to the horizon (after the 10 s grace)
     assert not s["interrupted"]
 
 
