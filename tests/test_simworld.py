@@ -97,13 +97,15 @@ def test_replay_459_of_fig6_leave_rejoin_passes():
 
 
 def test_unlimited_answers_livelock_on_schedule_459():
-    """The same schedule with the rate limit switched off still livelocks (so the test
-    above still covers the bug: if the world changes and this one fails, find another seed
-    with ``dat-mesh chaos scenarios/fig6_leave_rejoin.toml --disable answer-limit``)."""
+    """The same schedule with the rate limit switched off livelocks when every answer also
+    carries the next round (as every answer once did; now only a leaver's does, which alone
+    stopped the echo in 300 schedules: the limit stays as the defence that holds even then).
+    If the world changes and this one fails, find another seed with ``dat-mesh chaos
+    scenarios/fig6_leave_rejoin.toml --disable answer-limit``."""
     base = chaos.shorten(scenario("fig6_leave_rejoin"))
     sched = chaos.draw(base, 459)
     sc = chaos.with_members(base, sched.members)
-    w = World(sc, 459, faults=sched.faults, knobs=Knobs(answer_limit=False),
+    w = World(sc, 459, faults=sched.faults, knobs=Knobs(answer_limit=False, answer_next_all=True),
               max_time=chaos.bound(sc))
     w.max_events = 20_000  # a clean run of this schedule takes about 7,000
     out = w.run()

@@ -152,7 +152,8 @@ class Knobs:
 
     resend: bool = True  # re-send a stalled round's estimate and ask for its control value
     answer_limit: bool = True  # answer a neighbour's old round at most once per RESEND_AFTER
-    answer_next: bool = True  # answer a neighbour stuck at round m with our m + 1 as well
+    answer_next: bool = True  # answer a leaver stuck at round m with our m + 1 as well
+    answer_next_all: bool = False  # ... and every other neighbour stuck at m (twice the echo)
 
 
 class Memo:
@@ -248,6 +249,7 @@ class LockstepCore:
         self.all_nbrs: list[int] = sc.topology().neighbours(self.i)  # 0-based, ascending
         self.schedule = schedule(sc)
         self.join_rounds = _join_rounds(self.schedule)
+        self.exit_rounds = _exit_rounds(self.schedule)
         self.targeted = any(self.i in r.targets for r in resolve_injections(sc))
         self.stall_timeout = sc.run.stall_timeout
         self.k = self.start_round
@@ -273,6 +275,7 @@ class LockstepCore:
         self.prev_pub: tuple[int, np.ndarray] | None = None  # round k-1, re-sent with round k
         self.history: dict[int, np.ndarray] = {}  # our last HISTORY published rounds
         self.owed: set[int] = set()  # rounds a neighbour behind us may still need from us
+        self.owed_next: set[int] = set()  # owed rounds m asked by a neighbour leaving at m + 1
         self.answered: dict[int, float] = {}  # round -> when we last answered it
         n = sc.network.agents
         self.mem = Membership(np.ones(n, bool), np.ones(n, bool), np.zeros(n, int))
@@ -332,6 +335,8 @@ class LockstepCore:
             return False
         if msg.k < self.k and msg.k in self.history and self._stuck_at(j, msg.k):
             self.owed.add(msg.k)  # the sender is behind: it may lack our estimate of that round
+            if msg.k + 1 in self.exit_rounds.get(j, ()):
+                self.owed_next.add(msg.k)  # a leaver waits for a sign that we reached its round
         # the window first: a round we cannot use is neither stored nor let into the guard;
         # a genuine neighbour is never behind our previous round, whose late re-sends are
         # harmless
@@ -515,10 +520,12 @@ class LockstepCore:
         most once per RESEND_AFTER.
 
         A neighbour whose newest round is m waits at m for our m, or leaves at m + 1 and
-        waits for a sign that we published m + 1 (then we no longer need its m): so both
-        are sent. (Only m: a leaver whose neighbours ran far ahead while their m + 1..m + 4
-        were lost saw only rounds beyond its window and never left, and its rejoin never
-        came.)
+        waits for a sign that we published m + 1 (then we no longer need its m): so a
+        neighbour the schedule takes out at m + 1 gets both. Others get m only: sending m + 1
+        to everyone stuck at m (often stuck for another neighbour) doubled every answer, and
+        a Fig. 4 run put 3.5 estimates per round on the wire instead of 1.4. (Only m to the
+        leaver too: one whose neighbours ran far ahead while their m + 1..m + 4 were lost saw
+        only rounds beyond its window and never left, and its rejoin never came.)
 
         An answer is an old round again, and a receiver whose copy of our newer round was
         lost cannot tell it from a neighbour waiting at that round: it answers in turn. Each
@@ -533,9 +540,11 @@ class LockstepCore:
             limit = RESEND_AFTER if self.knobs.answer_limit else 0.0
             if m in self.history and now - self.answered.get(m, -INFINITY) >= limit:
                 self.answered[m] = now
-                rounds = (m, m + 1) if self.knobs.answer_next else (m,)
+                nxt = self.knobs.answer_next and (m in self.owed_next or self.knobs.answer_next_all)
+                rounds = (m, m + 1) if nxt else (m,)
                 due += [r for r in rounds if r in self.history and r not in due]
         self.owed.clear()
+        self.owed_next.clear()
         return due
 
     def _need_ctrl(self) -> bool:
@@ -691,6 +700,16 @@ class LockstepCore:
         xhat = None if pre.zhat is None else pre.zhat[0] + phi[0]
         return StepDone(k, x[0], pre.z[0], phi[0], res.u[0], d,
                         None if res.est is None else res.est[0], xhat, tuple(nbrs))
+
+
+def _exit_rounds(sched: list) -> dict[int, set[int]]:
+    """Per agent, the rounds at which the schedule takes it out (leave, crash, freeze)."""
+    out: dict[int, set[int]] = {}
+    for tr in sched:
+        if tr.kind in ("leave", "crash", "freeze"):
+            for j in tr.agents:
+                out.setdefault(int(j), set()).add(tr.k)
+    return out
 
 
 def _join_rounds(sched: list) -> dict[int, set[int]]:
