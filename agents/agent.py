@@ -19,7 +19,9 @@ Clocks (chosen by the scenario):
   in virtual time.
 - real-time: ticks at period h on the drift-free schedule epoch + k h; each tick uses the
   newest neighbour estimates younger than the age limit and integrates with the fixed step h,
-  taking several steps when the loop was late.
+  taking several steps when the loop was late. The decisions are
+  :class:`dat_mesh.core.realtime.RealtimeCore`'s (no I/O): :meth:`Agent.run_realtime` drives
+  it with the monotonic clock, as the simulated world drives it on skewed virtual clocks.
 
 Membership: the scenario's events apply at their rounds (lock-step, deterministic) and
 liveliness tells which neighbours are really there (a neighbour whose token disappears is
@@ -32,7 +34,6 @@ import asyncio
 import contextlib
 import enum
 import logging
-import math
 import os
 import threading
 import time
@@ -47,6 +48,7 @@ import numpy as np
 from dat_mesh import laws, wire
 from dat_mesh.auth import INJECTOR, INSECURE, SUPERVISOR, Keyring, agent_identity
 from dat_mesh.core import lockstep as ls
+from dat_mesh.core import realtime as rtc
 from dat_mesh.core.lockstep import (  # noqa: F401  (the windows and re-sends, re-exported)
     CTRL_AHEAD,
     EST_AHEAD,
@@ -54,12 +56,17 @@ from dat_mesh.core.lockstep import (  # noqa: F401  (the windows and re-sends, r
     RESEND_MAX,
     LockstepCore,
 )
+from dat_mesh.core.realtime import (  # noqa: F401  (the real-time windows, re-exported)
+    CTRL_VALID_MAX,
+    EVENT_SLACK,
+    RT_WINDOW_S,
+    RealtimeCore,
+)
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.injection import resolve as resolve_injections
 from dat_mesh.keys import RunKeys
 from dat_mesh.membership import initial_z, rejoin_z
 from dat_mesh.scenario import Scenario
-from dat_mesh.signals import PhiClock
 from dat_mesh.transport import Token, Transport
 
 log = logging.getLogger("dat_mesh.agent")
@@ -69,15 +76,9 @@ log = logging.getLogger("dat_mesh.agent")
 #: Telemetry rows per message (lock-step) and the longest a row waits to be sent [s].
 TEL_BATCH = wire.TEL_BATCH
 TEL_MAX_AGE = 0.05
-#: Bounded windows: what one message can make an agent store or believe.
-#: real-time: estimates and control values for ticks further than this from ours [s].
-RT_WINDOW_S = 1.0
-#: real-time: the longest a control value is believed, whatever its valid_for says [s].
-CTRL_VALID_MAX = 2.0
+#: real-time windows (RT_WINDOW_S, CTRL_VALID_MAX, EVENT_SLACK): see dat_mesh.core.realtime.
 #: a start epoch further than this from the receiver's clock is refused [s].
 START_SKEW = 30.0
-#: real-time: a leave / partition / heal command is obeyed only this close to its event [s].
-EVENT_SLACK = 5.0
 
 
 class AgentStatus(enum.Enum):
@@ -155,7 +156,6 @@ class Agent:
         self.h = sc.run.dt
         self.K = sc.n_rounds
         self.params = sc.law_params()
-        self.phi_clock = PhiClock(sc.reference_bank().subset([self.i]), self.h)
         self.topo = sc.topology()
         self.all_nbrs = self.topo.neighbours(self.i)  # 0-based, ascending
         self.est_keys = {self.keys.est(j + 1): j + 1 for j in self.all_nbrs}
@@ -165,7 +165,6 @@ class Agent:
         self.cmd_seen: set[int] = set()
         self.cmd_newest = 0
         self.stall_timeout = sc.run.stall_timeout
-        self.rt_window = max(EST_AHEAD, int(math.ceil(RT_WINDOW_S / self.h)))
         self.status = AgentStatus.STARTING
         self.drops = wire.DropCounter(f"agent {cfg.agent}")
         self.guard = wire.SequenceGuard()
@@ -173,16 +172,12 @@ class Agent:
         self.seq = 0  # status messages
         self.est_seq = 0  # estimates: a gap in the recording means a lost estimate
         self.tel_seq = 0
-        self.k = cfg.start_round or 0
+        self.k = max(0, cfg.start_round or 0)
         self.state = self._initial_state()
         # neighbour id (0-based) -> {round: x}; lock-step keeps at most a couple of rounds
         self.est: dict[int, dict[int, np.ndarray]] = {j: {} for j in self.all_nbrs}
-        self.latest: dict[int, tuple[float, np.ndarray, int]] = {}  # real-time: j -> (arrived, x, k)
-        self.est_inc: dict[int, int] = {}  # incarnation of the estimates held per neighbour
         self.ctrl: dict[int, np.ndarray] = {}  # lock-step: round -> d
-        self.ctrl_latest: tuple[float, float, np.ndarray] | None = None  # (arrived, valid, d)
         self.alive: set[int] = set()  # 0-based agents whose token is up
-        self.partitioned = False  # links cut (a partition drill): no estimates in or out
         self.token: Token | None = None
         self.injector_alive = False
         self._waiter: asyncio.Future | None = None  # what message handlers wake
@@ -196,8 +191,6 @@ class Agent:
         self.halt: tuple[wire.HaltCause, int] | None = None  # why and at which round it stopped
         self.equivocators: set[int] = set()  # neighbours (1-based) caught equivocating
         self.last_pub: tuple[int, np.ndarray] | None = None
-        self.leave_requested = False
-        self.last_checkpoint = 0.0
         # lock-step fast path: the core is driven on the delivery threads and the loop under
         # this lock; everything the core, the counters and the publishers touch is behind it.
         # Not re-entrant on purpose: nothing under it takes it again. A delivery thread never
@@ -211,14 +204,24 @@ class Agent:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread: int | None = None
         # lock-step: the core holds the schedule, membership, windows and guard; real-time:
-        # the supervisor enacts the events physically and liveliness tells who is there
+        # the supervisor enacts the events physically, liveliness tells who is there and the
+        # real-time core keeps the newest estimates, the guard and the ticks
         self.core: LockstepCore | None = None
+        self.rt: RealtimeCore | None = None
         if sc.run.clock == "lock-step":
             self.core = LockstepCore(sc, cfg.agent, cfg.incarnation, self.state, self.k,
                                      drops=self.drops, guard=self.guard)
             # one set of books: what the handlers, the status and the tests read is the core's
             self.core.msgs = self.msgs
             self.est, self.ctrl, self.alive = self.core.est, self.core.ctrl, self.core.alive
+        else:
+            self.rt = RealtimeCore(sc, cfg.agent, cfg.incarnation, self.state, self.k,
+                                   drops=self.drops, guard=self.guard,
+                                   checkpoints=cfg.checkpoint_dir is not None)
+            self.rt.msgs = self.msgs
+            self.alive, self.equivocators = self.rt.alive, self.rt.equivocators
+            self.latest = self.rt.latest  # j -> (arrived, x, k), on the monotonic clock
+            self.rt_window = self.rt.rt_window
 
     def __repr__(self) -> str:
         return (f"<Agent {self.cfg.agent} {self.status.value} k={self.k}/{self.K} "
@@ -238,11 +241,20 @@ class Agent:
             z0 = rejoin_z(self.sc, self.i, cfg.incarnation)[None]
         return laws.initial_state(self.params, z0)
 
-    def live_nbrs(self) -> list[int]:
-        """Real-time: the neighbours whose token is up (lock-step: the core decides)."""
-        if self.partitioned:
-            return []
-        return [j for j in self.all_nbrs if j in self.alive]
+    # real-time: what the handlers and the tests read is the core's
+    @property
+    def partitioned(self) -> bool:
+        """Links cut (a partition drill): no estimates in or out."""
+        return self.rt is not None and self.rt.partitioned
+
+    @property
+    def leave_requested(self) -> bool:
+        return self.rt is not None and self.rt.leave_requested
+
+    @property
+    def ctrl_latest(self) -> tuple[float, float, np.ndarray] | None:
+        """Real-time: the newest control value (arrived, valid for, d)."""
+        return None if self.rt is None else self.rt.ctrl_latest
 
     # ---------------------------------------------------------------- messages
     def on_estimate(self, key: str, payload: bytes, kind: str) -> None:
@@ -261,33 +273,10 @@ class Agent:
             with self._locked():
                 self._take_estimate(msg, key)
             return
-        # real-time: the window by our own tick, the guard, equivocation, age by arrival
-        j = msg.sender - 1
-        if j not in self.est:
-            self.drops.drop("not_neighbour", f"agent {msg.sender}", key)
-            return
-        lo, hi = self.k - self.rt_window, self.k + self.rt_window
-        if not lo <= msg.k <= hi:
-            reason = "stale" if msg.k < lo else "window"
-            self.drops.drop(reason, f"agent {msg.sender} round {msg.k} (at tick {self.k})", key)
-            return
-        refused = self.guard.check(("est", j), msg.k, msg.seq, msg.inc)
-        if refused is not None:
-            self.drops.drop(refused, f"agent {msg.sender} round {msg.k}", key)
-            return
-        x = np.asarray(msg.x, float)
-        # one value per round (re-sends repeat it): a different one for the round in hand is
-        # equivocation (someone else speaks with the sender's keys); the first copy stands
-        got = self.latest.get(j)
-        prev = got[1] if got is not None and got[2] == msg.k else None
-        if prev is not None and self.est_inc.get(j) == msg.inc and not np.array_equal(prev, x):
-            self.drops.drop("equivocation", f"agent {msg.sender} round {msg.k}", key)
-            self.equivocators.add(msg.sender)
-            return
-        self.msgs["est_in"] += 1
-        self.est_inc[j] = msg.inc
-        self.latest[j] = (time.monotonic(), x, msg.k)  # age by arrival, on our clock
-        self._wake()
+        # real-time: the core's window by our own tick, guard, equivocation, age by arrival
+        assert self.rt is not None
+        if self.rt.on_estimate(msg, time.monotonic(), key):
+            self._wake()
 
     # lock-step fast path: the delivery thread's handler (decode and check first, unlocked)
     def on_estimate_direct(self, key: str, payload: bytes, kind: str) -> None:
@@ -365,17 +354,10 @@ class Agent:
         if not self.injectable:
             self.drops.drop("not_target", f"agent {self.cfg.agent} is no injection target", key)
             return
-        d = np.asarray(msg.d, float) if msg.active else np.zeros(self.p)
-        if abs(msg.k - self.k) > self.rt_window:
-            self.drops.drop("window", f"control round {msg.k} (at tick {self.k})", key)
-            return
-        reason = self.guard.check("ctrl", msg.k, msg.seq)
-        if reason is not None:
-            self.drops.drop(reason, f"control round {msg.k}", key)
-            return
-        self.ctrl_latest = (time.monotonic(), min(msg.valid_for, CTRL_VALID_MAX), d)
-        self.msgs["ctrl_in"] += 1
-        self._wake()
+        # real-time: the window by our tick, the guard, validity from arrival
+        assert self.rt is not None
+        if self.rt.on_control(msg, time.monotonic(), key):
+            self._wake()
 
     def on_command(self, key: str, payload: bytes, kind: str) -> None:
         with self._locked():  # the drop counters are shared with the delivery threads
@@ -407,17 +389,17 @@ class Agent:
                 self.halt = ("command", self.k)
             self.stop_requested.set()
             self.started.set()
-        elif msg.cmd == "leave":
-            self.leave_requested = True
-        elif msg.cmd == "partition" and not self.partitioned:
-            self.partitioned = True  # cut the links: token withdrawn, estimates neither way
-            if self.token is not None:
-                self.token.close()
-                self.token = None
-            self.latest.clear()
-        elif msg.cmd == "heal" and self.partitioned:
-            self.partitioned = False
+        elif self.rt is not None:  # leave / partition / heal (admitted by the core)
+            for act in self.rt.on_command(msg.cmd):
+                if isinstance(act, rtc.Token):
+                    self._set_token(act.up)
+
+    def _set_token(self, up: bool) -> None:
+        if up and self.token is None:
             self.token = self.tr.declare_token(self.keys.alive_agent(self.cfg.agent))
+        elif not up and self.token is not None:
+            self.token.close()
+            self.token = None
 
     def _refuse_command(self, msg: wire.Command) -> str | None:
         """Why a command (already authenticated) is not obeyed, or None.
@@ -438,16 +420,12 @@ class Agent:
             return None
         if msg.cmd == "stop":
             return None
-        if msg.cmd not in ("leave", "partition", "heal"):
+        if msg.cmd not in rtc.MEMBERSHIP_COMMANDS:
             return "not a command agents take"
-        if self.sc.run.clock == "lock-step":
+        if self.rt is None:
             return "membership is scheduled in lock-step"
         now = time.time() - self.cfg.epoch if self.cfg.epoch is not None else None
-        for ev in self.sc.events:
-            if ev.kind == msg.cmd and self.cfg.agent in ev.agents and (
-                    now is None or abs(ev.t - now) <= EVENT_SLACK):
-                return None
-        return f"no {msg.cmd} of agent {self.cfg.agent} is scheduled near t = {now}"
+        return self.rt.refuse_command(msg.cmd, now)
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         with self._locked():  # the core's membership books are shared with the delivery threads
@@ -463,12 +441,8 @@ class Agent:
             if self.core is not None:  # lock-step: the core keeps alive, dead and the guard
                 self.core.on_token(j, alive, time.monotonic())
                 self.detail = self.core.detail or self.detail
-            elif alive:
-                self.alive.add(j)
-            else:
-                self.alive.discard(j)
-                self.guard.forget(("est", j))
-                self.latest.pop(j, None)
+            elif self.rt is not None:  # real-time: a vanished neighbour is dropped at once
+                self.rt.on_token(j, alive)
         elif key == self.keys.alive_injector():
             self.injector_alive = alive
             if self.core is not None:
@@ -535,25 +509,6 @@ class Agent:
             equivocators=sorted(self.equivocators)[:wire.MAX_SUSPECTS], ctrl_wait=ctrl_wait)
         key = self.keys.status(self.cfg.agent)
         self.tr.put(key, self.auth.seal(key, wire.encode(st)))
-
-    # ---------------------------------------------------------------- one step
-    def _step(self, k: int, x: np.ndarray, phi: np.ndarray, nbr_x: list[np.ndarray],
-              d: np.ndarray, nbrs: list[int]) -> None:
-        p = self.params
-        S = laws.coupling_from_neighbours(x[0], nbr_x, p.sw, p.width, self.i, nbrs)[None]
-        pre = self.state
-        new, out = laws.step(p, pre, S, d[None], self.h)
-        if not new.is_finite():
-            raise RuntimeFailure(f"agent {self.cfg.agent}: state became non-finite at round {k}"
-                                 " (refusing to publish it)")
-        self.state = new
-        xhat = None if pre.zhat is None else pre.zhat[0] + phi[0]
-        self.telemetry(k, x[0], pre.z[0], phi[0], out.u[0], d,
-                       None if out.est is None else out.est[0], xhat, nbrs)
-
-    def x_now(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """(x_i, phi_i) at t_k with x = z + phi (eq. 5b), each of shape (1, p)."""
-        return self.phi_clock.x_phi(k, self.state.z)
 
     # ---------------------------------------------------------------- clocks
     async def run_lockstep(self) -> None:
@@ -647,47 +602,51 @@ class Agent:
                 self.k, self.last_pub = act.k, core.last_pub
 
     async def run_realtime(self) -> None:
-        assert self.cfg.epoch is not None
-        epoch, h = self.cfg.epoch, self.h
-        age = self.sc.run.age_limit
+        """Drive the real-time core on the monotonic clock (the epoch is wall time: it is
+        placed on the monotonic clock once, so the ticks do not follow a wall-clock step)."""
+        core = self.rt
+        assert core is not None and self.cfg.epoch is not None
         if self.cfg.start_round is not None and self.cfg.start_round < 0:
-            # a rejoin in real-time begins at the tick that is due now, not where it left off
-            self.k = max(0, int(math.floor((time.time() - epoch) / h)) + 1)
-        while self.k < self.K and not self.stop_requested.is_set():
-            if self.leave_requested:
-                await self._scheduled_exit(self.k, ["leave"])
-                return
-            if self.cfg.checkpoint_dir is not None and time.monotonic() - self.last_checkpoint > 0.5:
-                # so a crash or a freeze can rejoin "with its last state"
-                save_checkpoint(self.cfg.checkpoint_dir, self.cfg.agent, self.state, self.k)
-                self.last_checkpoint = time.monotonic()
-            now = time.time()
-            due = min(self.K - 1, int(math.floor((now - epoch) / h)))
-            if due < self.k:
-                await asyncio.sleep(max(0.0, epoch + self.k * h - time.time()))
-                continue
-            steps = 0
-            while self.k <= due and self.k < self.K:
-                k = self.k
-                now_m = time.monotonic()
-                nbrs = [j for j in self.live_nbrs()
-                        if j in self.latest and now_m - self.latest[j][0] <= age]
-                x, phi = self.x_now(k)
-                d = np.zeros(self.p)
-                if self.ctrl_latest is not None:
-                    arrived, valid, dv = self.ctrl_latest
-                    if time.monotonic() - arrived <= valid:
-                        d = dv
-                self._step(k, x, phi, [self.latest[j][1] for j in nbrs], d, nbrs)
-                self.lateness.add(time.time() - (epoch + k * h))
-                self.k = k + 1
-                steps += 1
-            self.lateness.catchup_steps += max(0, steps - 1)
-            xn, _ = self.x_now(self.k)
-            self.publish_estimate(self.k, xn[0])
-            if self.k % 1000 < steps:
+            core.start_round = None  # a rejoin: the tick due when it starts
+        core.start(self.cfg.epoch - time.time() + time.monotonic())
+        while not self.stop_requested.is_set():
+            for act in core.poll(time.monotonic()):
+                if await self._realtime_action(act):
+                    return
+            self.k, self.state = core.k, core.state
+            await asyncio.sleep(max(0.0, core.deadline - time.monotonic()))
+
+    async def _realtime_action(self, act: rtc.Action) -> bool:
+        """Carry out one action of the real-time core; True when the loop is over."""
+        core = self.rt
+        assert core is not None
+        if isinstance(act, ls.StepDone):
+            self.k, self.state = act.k + 1, core.state
+            self.telemetry(act.k, act.x, act.z, act.phi, act.u, act.d, act.est, act.xhat,
+                           list(act.nbrs))
+            self.lateness.add(time.monotonic() - core.due_at(act.k))
+        elif isinstance(act, rtc.Ticked):
+            self.lateness.catchup_steps += max(0, act.steps - 1)
+            if act.k % 1000 < act.steps:
                 self.publish_status()
-            await asyncio.sleep(max(0.0, epoch + self.k * h - time.time()))
+        elif isinstance(act, rtc.Publish):
+            self.publish_estimate(act.k, act.x)
+        elif isinstance(act, rtc.Checkpoint):
+            assert self.cfg.checkpoint_dir is not None
+            save_checkpoint(self.cfg.checkpoint_dir, self.cfg.agent, act.state, act.k)
+        elif isinstance(act, rtc.Token):
+            self._set_token(act.up)
+        elif isinstance(act, ls.Failed):
+            self.detail = act.detail
+            raise RuntimeFailure(act.detail)
+        elif isinstance(act, rtc.Exit):
+            self.k, self.state = act.k, core.state
+            await self._scheduled_exit(act.k, list(act.kinds))
+            return True
+        elif isinstance(act, rtc.Done):
+            self.k = act.k
+            return True
+        return False
 
     async def _scheduled_exit(self, k: int, kinds: list[str]) -> None:
         """Leave at the scheduled round: checkpoint, say so, and exit (or wait to be killed).

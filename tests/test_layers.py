@@ -39,6 +39,7 @@ LAYERS = {
     "dat_mesh.wire": "core",
     "dat_mesh.simulator": "core",
     "dat_mesh.core": "core",
+    "dat_mesh.core.realtime": "core",
     "dat_mesh.simworld": "core",
     "dat_mesh.chaos": "core",
     # net: sessions, configuration, identities and keys
