@@ -48,6 +48,9 @@ EVENT_SLACK = 5.0
 CHECKPOINT_EVERY = 0.5
 
 MEMBERSHIP_COMMANDS = ("leave", "partition", "heal")
+#: A tick is due at a clock reading this close below epoch + k h too (in ticks): a driver
+#: woken exactly at the deadline must find the tick due, whatever the rounding of k h.
+DUE_EPS = 1e-6
 
 
 # ------------------------------------------------------------------------- actions
@@ -269,7 +272,7 @@ class RealtimeCore:
         epoch, h = self.epoch, self.h
         if self.start_round is None:
             # a rejoin begins at the tick that is due now, not where it left off
-            self.start_round = self.k = max(0, math.floor((now - epoch) / h) + 1)
+            self.start_round = self.k = max(0, self._due(now) + 1)
         if self.k >= self.K:
             return self._finish(out, Done(self.k))
         if self.leave_requested:
@@ -277,7 +280,7 @@ class RealtimeCore:
         if self.checkpoints and now - self.last_checkpoint > CHECKPOINT_EVERY:
             out.append(Checkpoint(self.k, self.state))
             self.last_checkpoint = now
-        due = min(self.K - 1, math.floor((now - epoch) / h))
+        due = min(self.K - 1, self._due(now))
         steps = 0
         while self.k <= due:
             k = self.k
@@ -306,6 +309,11 @@ class RealtimeCore:
             return self._finish(out, Done(self.k))
         self.deadline = epoch + self.k * h
         return out
+
+    def _due(self, now: float) -> int:
+        """The newest tick due at ``now``."""
+        assert self.epoch is not None
+        return math.floor((now - self.epoch) / self.h + DUE_EPS)
 
     def _finish(self, out: list[Action], last: Action) -> list[Action]:
         self.phase = Phase.FINISHED
