@@ -15,6 +15,17 @@ in :class:`dat_mesh.simworld.World`. Invariants, per run:
 - ``counted``: every message a receiver did not accept is counted under a reason;
 - ``verdicts``: the per-phase verdicts equal the simulator's.
 
+A real-time scenario (``run.clock = "real-time"``) keeps its duration (its bound is judged
+over its tail) and runs in :class:`dat_mesh.simworld.RealtimeWorld`: every schedule also
+draws each process's clock (a constant offset and a rate error) and its tick jitter (late
+wake-ups and rare longer pauses), network faults but no partitions, and the scenario's own
+events only. Invariants (:data:`RT_INVARIANTS`):
+
+- ``converges``: where the simulator's tail error is within the scenario's bound, the
+  world's is too (x of every agent against the simulator's targets over the tail window);
+- ``ran``: every agent that is to run reaches the horizon;
+- ``finite`` and ``counted``, as above.
+
 A failing schedule is shrunk (greedy delta debugging over its fault list: drop a fault,
 keep it dropped while the run still fails) and printed with a one-line replay command.
 """
@@ -35,9 +46,17 @@ import numpy as np
 from dat_mesh import metrics, simulator
 from dat_mesh.core.lockstep import Knobs, Memo
 from dat_mesh.scenario import Scenario, with_overrides
-from dat_mesh.simworld import Fault, Net, Outcome, World
+from dat_mesh.simworld import Clock, Fault, Jitter, Net, Outcome, RealtimeWorld, World
 
 INVARIANTS = ("equal", "no_deadlock", "finite", "counted", "verdicts")
+RT_INVARIANTS = ("converges", "ran", "finite", "counted")
+#: real-time schedules: clock offsets up to this [s], rate errors up to this, tick jitter
+#: of mean up to RT_JITTER [s], pauses up to RT_PAUSE [s] with probability up to RT_PAUSE_P
+RT_OFFSET = 0.01
+RT_RATE = 2e-4
+RT_JITTER = 0.001
+RT_PAUSE = 0.03
+RT_PAUSE_P = 0.02
 TOL = 1e-9
 DURATION = 0.2  # run time of a shortened scenario [s] (200 rounds at h = 1 ms)
 STALL_S = 5.0  # virtual stall timeout in a campaign [s]
@@ -51,6 +70,8 @@ class Schedule:
     seed: int
     faults: tuple[Fault, ...]
     members: tuple[dict[str, Any], ...]  # extra scenario events (t, kind, agents, state)
+    clocks: tuple[Clock, ...] = ()  # real time: each process's clock (kept when shrinking)
+    jitter: Jitter = Jitter()  # real time: how late processes wake for their ticks
 
     def items(self) -> list[tuple[str, int]]:
         """Every fault as (list, index): what shrinking removes one at a time."""
@@ -60,10 +81,16 @@ class Schedule:
     def keep(self, items: list[tuple[str, int]]) -> Schedule:
         f = tuple(x for i, x in enumerate(self.faults) if ("f", i) in items)
         m = tuple(x for i, x in enumerate(self.members) if ("m", i) in items)
-        return Schedule(self.seed, f, m)
+        return Schedule(self.seed, f, m, self.clocks, self.jitter)
 
     def describe(self) -> list[str]:
-        out = [_fault_text(f) for f in self.faults]
+        out = [f"clock of agent {i + 1}: offset {c.offset * 1e3:+.2f} ms, rate {c.rate * 1e6:+.0f} ppm"
+               for i, c in enumerate(self.clocks)]
+        if self.clocks:
+            j = self.jitter
+            out.append(f"tick jitter: mean {j.mean * 1e3:.2f} ms, pauses up to "
+                       f"{j.pause * 1e3:.0f} ms at {j.pause_p:.1%} of wake-ups")
+        out += [_fault_text(f) for f in self.faults]
         out += [f"{e['kind']} of agent {e['agents'][0]} at t = {e['t']:.3f} s"
                 + (f" ({e['state']})" if e["kind"] == "rejoin" else "") for e in self.members]
         return out
@@ -90,7 +117,10 @@ def _name(a: int) -> str:
 # ------------------------------------------------------------------------- drawing
 def shorten(sc: Scenario, duration: float = DURATION) -> Scenario:
     """The scenario over ``duration`` seconds, its events scaled into it, every round
-    recorded, and a stall timeout in virtual time."""
+    recorded, and a stall timeout in virtual time. A real-time scenario keeps its duration
+    and events (its bound is judged over its tail window): every round recorded."""
+    if sc.run.clock == "real-time":
+        return with_overrides(sc, **{"run.record_every": 1})
     scale = duration / sc.run.duration
     events = [{**e.model_dump(), "t": e.t * scale} for e in sc.events]
     return with_overrides(sc, **{"run.duration": duration, "run.record_every": 1,
@@ -99,6 +129,8 @@ def shorten(sc: Scenario, duration: float = DURATION) -> Scenario:
 
 def draw(sc: Scenario, seed: int, members: bool = True) -> Schedule:
     """One random schedule for the (shortened) scenario ``sc``: what, where, when, how much."""
+    if sc.run.clock == "real-time":
+        return draw_rt(sc, seed)
     rng = random.Random(seed)
     n, T = sc.network.agents, sc.run.duration
     span = T * 1.5  # virtual time roughly follows run time (about 1 ms a round)
@@ -127,6 +159,42 @@ def draw(sc: Scenario, seed: int, members: bool = True) -> Schedule:
         else:
             faults.append(Fault("rogue", t0, t1, a=rng.randrange(n), amount=rng.uniform(100, 3000)))
     return Schedule(seed, tuple(faults), tuple(_draw_members(sc, rng) if members else ()))
+
+
+def draw_rt(sc: Scenario, seed: int) -> Schedule:
+    """One random real-time schedule: clocks, jitter and network faults (no partitions, no
+    membership beyond the scenario's: the simulator's timeline is the scenario's)."""
+    rng = random.Random(seed)
+    n, T = sc.network.agents, sc.run.duration
+    clocks = tuple(Clock(rng.uniform(-RT_OFFSET, RT_OFFSET), rng.uniform(-RT_RATE, RT_RATE))
+                   for _ in range(n))
+    jitter = Jitter(rng.uniform(0.0, RT_JITTER), rng.uniform(0.0, RT_PAUSE_P),
+                    rng.uniform(0.0, RT_PAUSE))
+    edges = [(a - 1, b - 1) for a, b in sc.network.edges]
+    faults: list[Fault] = []
+    for _ in range(rng.randrange(0, 6)):
+        t0 = rng.uniform(0.0, T)
+        t1 = t0 + rng.uniform(0.05, 0.3 * T)
+        kind = rng.choice(("noise", "link", "link", "spike", "rogue"))
+        if kind == "noise":
+            faults.append(Fault("noise", t0, t1, loss=rng.uniform(0, 0.3), dup=rng.uniform(0, 0.3),
+                                reorder=rng.uniform(0, 0.5)))
+        elif kind == "link":
+            a, b = rng.choice(edges)
+            if rng.random() < 0.5:
+                a, b = b, a
+            faults.append(Fault("link", t0, t1, a=a, b=b, loss=rng.uniform(0, 0.9),
+                                dup=rng.uniform(0, 0.5), reorder=rng.uniform(0, 0.8)))
+        elif kind == "spike":
+            faults.append(Fault("spike", t0, t1, a=rng.randrange(n), amount=rng.uniform(0.001, 0.05)))
+        else:
+            faults.append(Fault("rogue", t0, t1, a=rng.randrange(n), amount=rng.uniform(100, 3000)))
+    return Schedule(seed, tuple(faults), (), clocks, jitter)
+
+
+def invariants(sc: Scenario) -> tuple[str, ...]:
+    """The invariants a campaign on ``sc`` checks (its clock's)."""
+    return RT_INVARIANTS if sc.run.clock == "real-time" else INVARIANTS
 
 
 def _draw_members(sc: Scenario, rng: random.Random) -> list[dict[str, Any]]:
@@ -183,6 +251,8 @@ def run_one(base: Scenario, sched: Schedule, knobs: Knobs | None = None,
             memo: Memo | None = None) -> RunResult:
     """Run ``sched`` on the shortened scenario ``base``; check every invariant. ``memo``:
     the arithmetic already done by earlier schedules of the campaign (see Memo)."""
+    if base.run.clock == "real-time":
+        return run_one_rt(base, sched)
     sc = with_members(base, sched.members)
     t = time.perf_counter()
     out = World(sc, sched.seed, net=Net(), faults=sched.faults, knobs=knobs,
@@ -191,6 +261,46 @@ def run_one(base: Scenario, sched: Schedule, knobs: Knobs | None = None,
     rec = _reference(sc)
     return RunResult(sched.seed, check(sc, rec, out), wall, out.t_end, sc.n_rounds,
                      {**out.drops, **{f"net:{k}": v for k, v in out.lost.items()}})
+
+
+def run_one_rt(sc: Scenario, sched: Schedule) -> RunResult:
+    """Run the real-time schedule ``sched`` on ``sc``; check every real-time invariant."""
+    t = time.perf_counter()
+    out = RealtimeWorld(sc, sched.seed, net=Net(), faults=sched.faults, clocks=sched.clocks,
+                        jitter=sched.jitter).run()
+    wall = time.perf_counter() - t
+    rec = _reference(sc)
+    return RunResult(sched.seed, check_rt(sc, rec, out), wall, out.t_end, sc.n_rounds,
+                     {**out.drops, **{f"net:{k}": v for k, v in out.lost.items()}})
+
+
+def tail_errors(sc: Scenario, rec: simulator.Record, out: Outcome) -> tuple[float, float]:
+    """(the world's, the simulator's) largest tracking error over the tail window: each
+    agent's x against the simulator's target (the centroid of the live references of its
+    component) where the simulator has it live."""
+    err = np.where(rec.live, np.abs(out.x - rec.target()).max(axis=-1), np.nan)
+    world = metrics.judge(sc, rec.t, err, rec.live, rec.components)["tail_max_error"]
+    sim = metrics.judge(sc, rec.t, rec.error(), rec.live, rec.components)["tail_max_error"]
+    return float(world), float(sim)
+
+
+def check_rt(sc: Scenario, rec: simulator.Record, out: Outcome) -> dict[str, str]:
+    """The real-time invariants that do not hold, each with a line saying why."""
+    bad: dict[str, str] = {}
+    b = sc.expect.error_bound
+    world, sim = tail_errors(sc, rec, out)
+    if sim < b and not world < b:
+        bad["converges"] = (f"tail error {world:.4g} against the bound {b:g} "
+                            f"(the simulator: {sim:.4g})")
+    if not out.done:
+        behind = [f"agent {i + 1}" for i in range(sc.network.agents)
+                  if rec.running[-1, i] and np.isnan(out.x[-1, i, 0])]
+        bad["ran"] = f"not every agent reached the horizon ({', '.join(behind) or 'a failure'})"
+    if out.nonfinite or out.failed:
+        bad["finite"] = out.failed[0] if out.failed else f"{out.nonfinite} non-finite rows"
+    if out.uncounted:
+        bad["counted"] = f"{out.uncounted} messages neither accepted nor counted"
+    return bad
 
 
 def bound(sc: Scenario) -> float:
@@ -292,14 +402,15 @@ def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Knobs | Non
     ``jobs`` > 1 runs the schedules in that many worker processes (each schedule is a pure
     function of its seed, so the result is the same; only the wall time differs)."""
     logging.getLogger("dat_mesh").setLevel(logging.ERROR)  # drops are counted, not logged
-    c = Campaign(path)
+    invs = invariants(base)
+    c = Campaign(path, passed=dict.fromkeys(invs, 0), failed=dict.fromkeys(invs, 0))
     memo = Memo(base)
     t0 = time.perf_counter()
     for s, r in _results(base, range(seed, seed + n), knobs, memo, jobs):
         c.schedules += 1
         c.virtual += r.t_virtual
         c.slowest = max(c.slowest, (r.wall, s))
-        for inv in INVARIANTS:
+        for inv in invs:
             if inv in r.failed:
                 c.failed[inv] += 1
             else:

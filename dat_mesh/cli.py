@@ -605,11 +605,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     ch = sub.add_parser("chaos", help="random fault schedules in the simulated world, "
                         "with invariants checked after each")
-    ch.add_argument("scenario", help="a lock-step scenario TOML file (see scenarios/)")
+    ch.add_argument("scenario", help="a scenario TOML file (see scenarios/): lock-step, or "
+                    "real-time (clocks with skew and jitter, judged by its bound)")
     ch.add_argument("--schedules", type=int, default=100, help="how many schedules (default 100)")
     ch.add_argument("--seed", type=int, default=0, help="schedule s uses seed SEED + s")
     ch.add_argument("--duration", type=float, default=0.2,
-                    help="run time of the shortened scenario, s (its events scaled into it)")
+                    help="run time of the shortened lock-step scenario, s (its events scaled "
+                    "into it; a real-time one keeps its own)")
     ch.add_argument("--replay", type=int, metavar="SEED", help="run exactly one schedule")
     ch.add_argument("--keep", help="with --replay: only these faults (as a failure prints)")
     ch.add_argument("--jobs", type=int, default=1,

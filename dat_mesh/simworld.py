@@ -37,6 +37,7 @@ import msgpack
 import numpy as np
 
 from dat_mesh import laws, wire
+from dat_mesh.core import realtime as rtc
 from dat_mesh.core.lockstep import (
     EST_AHEAD,
     CtrlWait,
@@ -51,7 +52,8 @@ from dat_mesh.core.lockstep import (
     Stalled,
     StepDone,
 )
-from dat_mesh.core.pacing import PacingCore, Send
+from dat_mesh.core.pacing import PacingCore, Send, next_period
+from dat_mesh.core.realtime import RealtimeCore
 from dat_mesh.errors import WireError
 from dat_mesh.membership import Transition, initial_z, rejoin_z, schedule
 from dat_mesh.scenario import Scenario
@@ -88,6 +90,7 @@ _CTRL_PACK = msgpack.Packer(use_bin_type=True)
 _ENDS = (Phase.SERVING, Phase.FINISHED)
 INJ = -1  # the injector's node id on the network (agents are 0..N-1)
 ROGUE = -2
+SUP = -3  # the supervisor (real time: its membership commands)
 TEL_BATCH = 200  # as the agents batch telemetry
 TEL_MAX_AGE = 0.05
 
@@ -172,49 +175,136 @@ class Outcome:
     livelock: str = ""  # the event budget ran out: the run keeps busy without finishing
 
 
-class World:
+class _Network:
+    """What both worlds share: the event heap, the links and their faults, the rogue."""
+
+    nodes: dict
+
+    def __init__(self, sc: Scenario, seed: int, net: Net, faults: tuple[Fault, ...]):
+        self.sc = sc
+        self.rng = random.Random(seed)
+        self.net = net
+        self.faults = faults
+        self.n, self.p, self.K, self.h = sc.network.agents, sc.signals.dim, sc.n_rounds, sc.run.dt
+        self.heap: list[tuple[float, int, Callable[..., None], tuple]] = []
+        self.tick = 0
+        self.now = 0.0
+        self.base: dict[tuple[int, int], float] = {}
+        self.captured: list[tuple[int, bytes]] = []  # the rogue's tap: (sender, payload)
+        self._active: tuple[float, list[Fault]] = (-1.0, [])
+        self.lost = wire.DropCounter("network")
+        self.nbrs = [sc.topology().neighbours(i) for i in range(self.n)]
+
+    def at(self, t: float, fn: Callable[..., None], *args: object) -> None:
+        self.tick += 1
+        heapq.heappush(self.heap, (t, self.tick, fn, args))
+
+    def _capture(self, i: int, payload: bytes) -> None:
+        self.captured.append((i, payload))
+        if len(self.captured) > 512:
+            del self.captured[:256]
+
+    def _deliver_est(self, j: int, sender: int, parcel: _Parcel) -> None:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------ the network
+    def _send(self, a: int, b: int, fn: Callable[..., None], args: tuple) -> None:
+        """One message from node a to node b, through the link's faults. (A probability of
+        zero draws nothing: most links are clean most of the time.)"""
+        net, now, rng = self.net, self.now, self.rng
+        loss, dup, reorder, extra = net.loss, net.dup, net.reorder, 0.0
+        if self._active[0] != now:
+            self._active = (now, [f for f in self.faults if f.active(now)])
+        for f in self._active[1]:
+            if f.kind == "partition" and ((a in f.group) != (b in f.group)):
+                self.lost.drop("partition")
+                return
+            if f.kind == "noise" or (f.kind == "link" and f.a == a and f.b == b):
+                loss, dup, reorder = max(loss, f.loss), max(dup, f.dup), max(reorder, f.reorder)
+            elif f.kind == "spike" and f.a in (a, b):
+                extra += f.amount
+        if loss and rng.random() < loss:
+            self.lost.drop("loss")
+            return
+        base = self.base.get((a, b))
+        if base is None:
+            base = self.base[(a, b)] = rng.uniform(net.lat_lo, net.lat_hi)
+        jitter, rand = net.jitter, rng.random
+        for _ in range(2 if dup and rand() < dup else 1):
+            d = base - math.log(1.0 - rand()) * jitter + extra  # random.expovariate, inlined
+            if reorder and rng.random() < reorder:
+                d += rng.uniform(0.0, net.reorder_delay)
+            self.tick += 1
+            heapq.heappush(self.heap, (now + d, self.tick, fn, args))
+
+    # ------------------------------------------------------------ the rogue
+    def _rogue(self, f: Fault) -> None:
+        """One hostile estimate to agent f.a on a neighbour's key, then the next one."""
+        if self.now >= f.t1 or not self.nbrs[f.a]:
+            return
+        victim = self.nodes.get(f.a)
+        if victim is not None and not victim.gone:
+            j = self.rng.choice(self.nbrs[f.a])
+            payload = self._hostile(victim.core, j)
+            if payload is not None:
+                self._send(ROGUE, f.a, self._deliver_est, (f.a, j, _Parcel(payload)))
+        self.at(self.now + self.rng.expovariate(max(f.amount, 1.0)), self._rogue, f)
+
+    def _hostile(self, victim: LockstepCore | RealtimeCore, j: int) -> bytes | None:
+        """A message no genuine sender sends, each of a kind the receiver must stop."""
+        rng, p = self.rng, self.p
+        kind = rng.randrange(8)
+        if kind == 0:
+            return rng.randbytes(rng.randrange(1, 64))
+        if kind == 1:
+            return wire.encode_estimate(j + 1, victim.k, 0.0, 1, [math.nan] * p)
+        if kind == 2:
+            return wire.encode_estimate(j + 1, victim.k, 0.0, 1, [0.0] * (p + 1))
+        if kind == 3:  # another agent's id on j's key
+            return wire.encode_estimate((j + 1) % self.n + 1, victim.k, 0.0, 1, [0.0] * p)
+        mine = [pl for s, pl in self.captured if s == j]
+        if not mine:
+            return None
+        if kind == 4:  # an exact replay of an earlier genuine estimate
+            return rng.choice(mine)
+        newest = victim.guard.newest(("est", j))
+        if newest is None:
+            return None  # (without keys a first message could be forged: see the docstring)
+        m = wire.decode_estimate(mine[-1], key_agent=j + 1, dim=p)
+        if kind == 5:  # far in the future
+            k = self.K + max(EST_AHEAD, getattr(victim, "rt_window", 0)) + rng.randrange(1, 10**6)
+            return wire.encode_estimate(j + 1, k, k * self.h, m.seq, m.x, m.inc)
+        if kind == 6:  # an absurd sequence number
+            return wire.encode_estimate(j + 1, m.k, m.t, m.seq + 2**40, m.x, m.inc)
+        return wire.encode_estimate(j + 1, m.k, m.t, m.seq, m.x, m.inc + 10**6)
+
+
+class World(_Network):
     """A lock-step run of ``sc`` under ``faults`` on network ``net``, seeded by ``seed``."""
 
     def __init__(self, sc: Scenario, seed: int, *, net: Net = Net(), faults: tuple[Fault, ...] = (),
                  knobs: Knobs | None = None, max_time: float | None = None,
                  memo: Memo | None = None):
-        self.sc = sc
-        self.rng = random.Random(seed)
-        self.net = net
-        self.faults = faults
+        super().__init__(sc, seed, net, faults)
         self.knobs = knobs or Knobs()
         self.memo = memo
-        self.n, self.p, self.K, self.h = sc.network.agents, sc.signals.dim, sc.n_rounds, sc.run.dt
         self.max_time = max_time if max_time is not None else 10.0 + 0.1 * self.K * self.h * 1000
         self.max_events = 200 * self.K * self.n  # a clean run takes about 7 per agent a round
-        self.topo = sc.topology()
-        self.nbrs = [self.topo.neighbours(i) for i in range(self.n)]
         self.sched = schedule(sc)
         self.injectable = sc.injectable()
-        self.heap: list[tuple[float, int, Callable[..., None], tuple]] = []
-        self.tick = 0
-        self.now = 0.0
-        self.base: dict[tuple[int, int], float] = {}
         self.nodes: dict[int, Node] = {}
         self.tokens: set[int] = set()  # agents whose token is up (as the router sees it)
         self.checkpoints: dict[int, laws.LawState] = {}
         self.pacing = PacingCore(sc)
         self.ctrl_seq = 0
-        self.captured: list[tuple[int, bytes]] = []  # the rogue's tap: (sender, payload)
         self.out = Outcome(np.full((self.K, self.n, self.p), np.nan), False, 0.0)
         self.rows: list[tuple[int, int, np.ndarray, np.ndarray]] = []  # (k, agent, x, z)
-        self._active: tuple[float, list[Fault]] = (-1.0, [])
-        self.lost = wire.DropCounter("network")
         self._all_nodes: list[Node] = []  # every incarnation, for the drop counts
         self.rejoins_pending = 0
         self.owner: dict[int, Node] = {}  # agent -> the process whose token is up
         self.settled = False
 
     # ------------------------------------------------------------ the event heap
-    def at(self, t: float, fn: Callable[..., None], *args: object) -> None:
-        self.tick += 1
-        heapq.heappush(self.heap, (t, self.tick, fn, args))
-
     def run(self) -> Outcome:
         """Run until every agent is done (or stalled, failed, or time is up)."""
         z0 = initial_z(self.sc)
@@ -348,9 +438,7 @@ class World:
             nd.seq += 1
             payload = wire.encode_estimate(i + 1, act.k, act.k * self.h, nd.seq, act.x.tolist(),
                                            nd.inc)
-            self.captured.append((i, payload))
-            if len(self.captured) > 512:
-                del self.captured[:256]
+            self._capture(i, payload)
             parcel = _Parcel(payload)
             for j in self.nbrs[i]:
                 self._send(i, j, self._deliver_est, (j, i, parcel))
@@ -429,36 +517,6 @@ class World:
             state = laws.initial_state(params, rejoin_z(self.sc, i, inc)[None])
         self._spawn(i, inc, tr.k, state)
 
-    # ------------------------------------------------------------ the network
-    def _send(self, a: int, b: int, fn: Callable[..., None], args: tuple) -> None:
-        """One message from node a to node b, through the link's faults. (A probability of
-        zero draws nothing: most links are clean most of the time.)"""
-        net, now, rng = self.net, self.now, self.rng
-        loss, dup, reorder, extra = net.loss, net.dup, net.reorder, 0.0
-        if self._active[0] != now:
-            self._active = (now, [f for f in self.faults if f.active(now)])
-        for f in self._active[1]:
-            if f.kind == "partition" and ((a in f.group) != (b in f.group)):
-                self.lost.drop("partition")
-                return
-            if f.kind == "noise" or (f.kind == "link" and f.a == a and f.b == b):
-                loss, dup, reorder = max(loss, f.loss), max(dup, f.dup), max(reorder, f.reorder)
-            elif f.kind == "spike" and f.a in (a, b):
-                extra += f.amount
-        if loss and rng.random() < loss:
-            self.lost.drop("loss")
-            return
-        base = self.base.get((a, b))
-        if base is None:
-            base = self.base[(a, b)] = rng.uniform(net.lat_lo, net.lat_hi)
-        jitter, rand = net.jitter, rng.random
-        for _ in range(2 if dup and rand() < dup else 1):
-            d = base - math.log(1.0 - rand()) * jitter + extra  # random.expovariate, inlined
-            if reorder and rng.random() < reorder:
-                d += rng.uniform(0.0, net.reorder_delay)
-            self.tick += 1
-            heapq.heappush(self.heap, (now + d, self.tick, fn, args))
-
     def _node(self, i: int) -> Node | None:
         nd = self.nodes.get(i)
         if nd is None or nd.gone or nd.frozen:
@@ -528,47 +586,6 @@ class World:
     def _ctrl_wait(self, a: int, k: int) -> None:
         self._sends(self.pacing.resend(a, k))
 
-    # ------------------------------------------------------------ the rogue
-    def _rogue(self, f: Fault) -> None:
-        """One hostile estimate to agent f.a on a neighbour's key, then the next one."""
-        if self.now >= f.t1 or not self.nbrs[f.a]:
-            return
-        victim = self.nodes.get(f.a)
-        if victim is not None and not victim.gone:
-            j = self.rng.choice(self.nbrs[f.a])
-            payload = self._hostile(victim, j)
-            if payload is not None:
-                self._send(ROGUE, f.a, self._deliver_est, (f.a, j, _Parcel(payload)))
-        self.at(self.now + self.rng.expovariate(max(f.amount, 1.0)), self._rogue, f)
-
-    def _hostile(self, victim: Node, j: int) -> bytes | None:
-        """A message no genuine sender sends, each of a kind the receiver must stop."""
-        rng, p = self.rng, self.p
-        kind = rng.randrange(8)
-        if kind == 0:
-            return rng.randbytes(rng.randrange(1, 64))
-        if kind == 1:
-            return wire.encode_estimate(j + 1, victim.core.k, 0.0, 1, [math.nan] * p)
-        if kind == 2:
-            return wire.encode_estimate(j + 1, victim.core.k, 0.0, 1, [0.0] * (p + 1))
-        if kind == 3:  # another agent's id on j's key
-            return wire.encode_estimate((j + 1) % self.n + 1, victim.core.k, 0.0, 1, [0.0] * p)
-        mine = [pl for s, pl in self.captured if s == j]
-        if not mine:
-            return None
-        if kind == 4:  # an exact replay of an earlier genuine estimate
-            return rng.choice(mine)
-        newest = victim.core.guard.newest(("est", j))
-        if newest is None:
-            return None  # (without keys a first message could be forged: see the docstring)
-        m = wire.decode_estimate(mine[-1], key_agent=j + 1, dim=p)
-        if kind == 5:  # far in the future
-            k = self.K + EST_AHEAD + rng.randrange(1, 10**6)
-            return wire.encode_estimate(j + 1, k, k * self.h, m.seq, m.x, m.inc)
-        if kind == 6:  # an absurd sequence number
-            return wire.encode_estimate(j + 1, m.k, m.t, m.seq + 2**40, m.x, m.inc)
-        return wire.encode_estimate(j + 1, m.k, m.t, m.seq, m.x, m.inc + 10**6)
-
 
 def _may_act(core: LockstepCore, k: int) -> bool:
     """Whether an input of round k can let ``core`` act: a waiting round completes only
@@ -580,3 +597,345 @@ def _may_act(core: LockstepCore, k: int) -> bool:
 def run_world(sc: Scenario, seed: int = 0, **kw: object) -> Outcome:
     """One lock-step run of ``sc`` in a simulated world (see :class:`World`)."""
     return World(sc, seed, **kw).run()  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------- real time
+@dataclass(frozen=True)
+class Clock:
+    """A process's clock: it reads ``offset + (1 + rate) t`` at virtual time t (a constant
+    offset [s] and a rate error, e.g. 1e-4 = 100 ppm fast)."""
+
+    offset: float = 0.0
+    rate: float = 0.0
+
+    def read(self, t: float) -> float:
+        return self.offset + (1.0 + self.rate) * t
+
+    def when(self, reading: float) -> float:
+        """The virtual time at which this clock reads ``reading``."""
+        return (reading - self.offset) / (1.0 + self.rate)
+
+
+@dataclass(frozen=True)
+class Jitter:
+    """How late a process wakes for its timer [s]: an exponential delay of mean ``mean``,
+    and with probability ``pause_p`` a pause of up to ``pause`` (a busy machine)."""
+
+    mean: float = 0.0
+    pause_p: float = 0.0
+    pause: float = 0.0
+
+
+@dataclass
+class RtNode:
+    """One real-time agent process: its core, its clock and what its driver keeps."""
+
+    core: RealtimeCore
+    inc: int
+    clock: Clock
+    seq: int = 0
+    frozen: bool = False
+    gone: bool = False
+    timer_at: float = math.inf
+
+
+EPOCH = 0.3  # the supervisor's start epoch (its clock; the processes read their own)
+VALID_FOR = 0.25  # the injector's sample validity (injector.VALID_FOR)
+
+
+class RealtimeWorld(_Network):
+    """A real-time run of ``sc`` in virtual time: every agent a
+    :class:`~dat_mesh.core.realtime.RealtimeCore` on its own :class:`Clock` (``clocks[i]``;
+    the same clock for every incarnation of agent i), waking ``jitter`` late for each of its
+    ticks; the injector's real-time pacing (:meth:`PacingCore.samples` on the drift-free
+    schedule of :func:`~dat_mesh.core.pacing.next_period`); links as :class:`Net` and
+    ``faults`` say.
+
+    The supervisor's real-time enactment of the scenario's events, at their run time on the
+    supervisor's clock (virtual time): leave, partition and heal are commands over the
+    network (each agent judges them on its own clock); a crash kills the process (its token
+    vanishes ``kill_delay`` later), a freeze stops it (the token lasts the lease); a rejoin
+    starts a new incarnation at the tick due then, fresh or from the last checkpoint (a
+    frozen predecessor is killed first). Estimates reaching a partitioned agent are counted
+    by the network (``partitioned``): its links are cut, they are no drop of its own.
+    """
+
+    def __init__(self, sc: Scenario, seed: int, *, net: Net = Net(), faults: tuple[Fault, ...] = (),
+                 clocks: tuple[Clock, ...] = (), jitter: Jitter = Jitter(),
+                 max_time: float | None = None):
+        if sc.run.clock != "real-time":
+            raise ValueError(f"scenario {sc.name!r} is {sc.run.clock}: the real-time world runs "
+                             "real-time scenarios (--set run.clock=real-time)")
+        super().__init__(sc, seed, net, faults)
+        if clocks and len(clocks) != self.n:
+            raise ValueError(f"{len(clocks)} clocks for {self.n} agents")
+        self.clocks = clocks or tuple(Clock() for _ in range(self.n))
+        self.jitter = jitter
+        self.max_time = max_time if max_time is not None else EPOCH + sc.run.duration + 5.0
+        self.nodes: dict[int, RtNode] = {}
+        self._all_nodes: list[RtNode] = []
+        self.tokens: set[int] = set()
+        self.owner: dict[int, RtNode] = {}
+        self.checkpoints: dict[int, laws.LawState] = {}
+        self.pacing = PacingCore(sc)
+        self.ctrl_seq = 0
+        self.cmd_seq = 0
+        self.out = Outcome(np.full((self.K, self.n, self.p), np.nan), False, 0.0)
+        self.rows: list[tuple[int, int, np.ndarray, np.ndarray]] = []
+        self.late: list[float] = []  # tick lateness on each process's clock [s]
+        self.catchup_steps = 0
+
+    def run(self) -> Outcome:
+        z0 = initial_z(self.sc)
+        params = self.sc.law_params()
+        for i in range(self.n):
+            self._spawn(i, 0, 0, laws.initial_state(params, z0[i:i + 1]))
+        for i in range(self.n):
+            self.at(EPOCH / 2, self._start, self.nodes[i])  # "start", with the epoch
+        if self.pacing.targets:
+            self.at(EPOCH, self._inject, 0)
+        for ev in self.sc.events:
+            for a in ev.agents:
+                self.at(EPOCH + ev.t, self._event, ev.kind, a - 1, ev.state)
+        for f in self.faults:
+            if f.kind == "rogue":
+                self.at(f.t0, self._rogue, f)
+        heap = self.heap
+        while heap:
+            t, _, fn, args = heapq.heappop(heap)
+            if t > self.max_time:
+                break
+            self.now = t
+            fn(*args)
+            self.out.events += 1
+        return self._outcome()
+
+    def _outcome(self) -> Outcome:
+        o = self.out
+        o.t_end = self.now
+        if self.rows:
+            k = np.fromiter((r[0] for r in self.rows), int, len(self.rows))
+            i = np.fromiter((r[1] for r in self.rows), int, len(self.rows))
+            x = np.stack([r[2] for r in self.rows])
+            z = np.stack([r[3] for r in self.rows])
+            o.nonfinite = int((~(np.isfinite(x).all(axis=1) & np.isfinite(z).all(axis=1))).sum())
+            cell = k * self.n + i
+            o.duplicates = len(cell) - len(np.unique(cell))
+            o.x[k, i] = x
+        o.done = not o.failed and all(nd.gone or nd.frozen or nd.core.k >= self.K
+                                      for nd in self.nodes.values())
+        counts: dict[str, int] = {}
+        for nd in self._all_nodes:
+            for r, c in nd.core.drops.as_dict().items():
+                counts[r] = counts.get(r, 0) + c
+        o.drops = counts
+        o.lost = self.lost.as_dict()
+        return o
+
+    # ------------------------------------------------------------ processes
+    def _spawn(self, i: int, inc: int, k0: int | None, state: laws.LawState) -> RtNode:
+        core = RealtimeCore(self.sc, i + 1, inc, state, k0, drops=_Drops(f"agent {i + 1}"),
+                            checkpoints=True)
+        nd = RtNode(core, inc, self.clocks[i])
+        self._all_nodes.append(nd)
+        self.nodes[i] = nd
+        for j in self.tokens:
+            core.on_token(j, True)
+        self._token(i, True, 0.0, nd)
+        return nd
+
+    def _start(self, nd: RtNode) -> None:
+        nd.core.start(EPOCH)  # the supervisor's epoch, read on this process's clock
+        self._arm(nd)
+
+    def _token(self, i: int, up: bool, delay: float, nd: RtNode) -> None:
+        def change() -> None:
+            if up:
+                self.owner[i] = nd
+            elif self.owner.get(i) is nd:
+                del self.owner[i]
+            else:
+                return
+            (self.tokens.add if up else self.tokens.discard)(i)
+            for j, other in self.nodes.items():
+                if j != i and not other.gone:
+                    self.at(self.now + self.net.token_delay, self._tell_token, other, i, up)
+        self.at(self.now + delay, change)
+
+    def _tell_token(self, nd: RtNode, i: int, up: bool) -> None:
+        if not (nd.gone or nd.frozen):
+            nd.core.on_token(i, up)
+
+    def _arm(self, nd: RtNode) -> None:
+        """The timer for the core's deadline, on the process's clock, woken late by the
+        jitter (one pending timer per process)."""
+        core = nd.core
+        if core.deadline == math.inf or nd.gone or nd.frozen:
+            return
+        j, rng = self.jitter, self.rng
+        t = max(self.now, nd.clock.when(core.deadline))
+        if j.mean:
+            t += rng.expovariate(1.0 / j.mean)
+        if j.pause_p and rng.random() < j.pause_p:
+            t += rng.uniform(0.0, j.pause)
+        if t < nd.timer_at:
+            nd.timer_at = t
+            self.at(t, self._timer, nd, t)
+
+    def _timer(self, nd: RtNode, when: float) -> None:
+        if nd.timer_at != when:
+            return
+        nd.timer_at = math.inf
+        self._poll(nd)
+
+    def _poll(self, nd: RtNode) -> None:
+        if nd.gone or nd.frozen:
+            return
+        core = nd.core
+        now = nd.clock.read(self.now)
+        for act in core.poll(now):
+            self._act(nd, act, now)
+            if nd.gone:
+                return
+        self._arm(nd)
+
+    def _act(self, nd: RtNode, act: rtc.Action, now: float) -> None:
+        core = nd.core
+        i = core.i
+        if isinstance(act, rtc.Publish):
+            nd.seq += 1
+            payload = wire.encode_estimate(i + 1, act.k, act.k * self.h, nd.seq, act.x.tolist(),
+                                           nd.inc)
+            self._capture(i, payload)
+            parcel = _Parcel(payload)
+            for j in self.nbrs[i]:
+                self._send(i, j, self._deliver_est, (j, i, parcel))
+        elif isinstance(act, StepDone):
+            self.rows.append((act.k, i, act.x, act.z))
+            self.late.append(now - core.due_at(act.k))
+        elif isinstance(act, rtc.Ticked):
+            self.catchup_steps += act.steps - 1
+        elif isinstance(act, rtc.Checkpoint):
+            self.checkpoints[i] = act.state
+        elif isinstance(act, rtc.Token):
+            self._token(i, act.up, 0.0, nd)
+        elif isinstance(act, Failed):
+            self.out.failed.append(act.detail)
+        elif isinstance(act, rtc.Exit):
+            self.checkpoints[i] = core.state
+            nd.gone = True
+            self._token(i, False, 0.0, nd)
+
+    # ------------------------------------------------------------ the supervisor
+    def _event(self, kind: str, i: int, state: str) -> None:
+        nd = self.nodes.get(i)
+        if kind in ("leave", "partition", "heal"):
+            self.cmd_seq += 1
+            self._send(SUP, i, self._deliver_cmd, (i, kind))
+        elif kind == "crash" and nd is not None and not nd.gone:
+            nd.gone = True
+            self._token(i, False, self.net.kill_delay, nd)
+        elif kind == "freeze" and nd is not None and not nd.gone:
+            nd.frozen = True
+            self._token(i, False, self.net.lease, nd)
+        elif kind == "rejoin":
+            delay = 0.0
+            if nd is not None and not nd.gone:  # a frozen predecessor is killed first
+                nd.gone = True
+                self._token(i, False, self.net.kill_delay, nd)
+                delay = self.net.kill_delay + self.net.token_delay
+            self.at(self.now + delay + self.net.spawn_delay, self._rejoin, i, state,
+                    (nd.inc + 1) if nd is not None else 1)
+
+    def _rejoin(self, i: int, state: str, inc: int) -> None:
+        ck = self.checkpoints.get(i)
+        if state == "preserved" and ck is not None:
+            st = ck
+        else:
+            st = laws.initial_state(self.sc.law_params(), rejoin_z(self.sc, i, inc)[None])
+        nd = self._spawn(i, inc, None, st)
+        self._start(nd)
+
+    def _deliver_cmd(self, i: int, cmd: str) -> None:
+        nd = self.nodes.get(i)
+        if nd is None or nd.gone or nd.frozen:
+            self.lost.drop("no_receiver")
+            return
+        core = nd.core
+        why = core.refuse_command(cmd, nd.clock.read(self.now) - EPOCH)
+        if why is not None:
+            core.drops.drop("command", f"{cmd}: {why}")
+            return
+        for act in core.on_command(cmd):
+            self._act(nd, act, nd.clock.read(self.now))
+
+    # ------------------------------------------------------------ the injector
+    def _inject(self, n: int) -> None:
+        """Period n of the injector's stream (its clock is the supervisor's)."""
+        period = self.h
+        t = self.now - EPOCH
+        if t > self.sc.run.duration:
+            return
+        valid = max(VALID_FOR, 5 * period)
+        for a, k, d in self.pacing.samples(t):
+            self.ctrl_seq += 1
+            payload = _CTRL_PACK.pack({"v": wire.VERSION, "sender": "injector", "target": a + 1,
+                                       "k": k, "t": t, "seq": self.ctrl_seq, "d": d.tolist(),
+                                       "valid_for": valid, "active": True})
+            self._send(INJ, a, self._deliver_ctrl, (a, payload))
+        n = next_period(n, t, period)
+        late = self.rng.expovariate(1.0 / self.jitter.mean) if self.jitter.mean else 0.0
+        self.at(EPOCH + n * period + late, self._inject, n)
+
+    # ------------------------------------------------------------ deliveries
+    def _receiver(self, j: int) -> RtNode | None:
+        nd = self.nodes.get(j)
+        if nd is None or nd.gone or nd.frozen:
+            self.lost.drop("no_receiver")
+            return None
+        if nd.core.partitioned:
+            self.lost.drop("partitioned")
+            return None
+        return nd
+
+    def _deliver_est(self, j: int, sender: int, parcel: _Parcel) -> None:
+        nd = self._receiver(j)
+        if nd is None:
+            return
+        self.out.delivered += 1
+        core = nd.core
+        drops = cast(_Drops, core.drops)
+        before = drops.n
+        msg = parcel.msg
+        if msg is None:
+            try:
+                msg = parcel.msg = wire.decode_estimate(parcel.payload, key_agent=sender + 1,
+                                                        dim=self.p)
+            except WireError as e:
+                drops.drop_error(e)
+        ok = msg is not None and core.on_estimate(msg, nd.clock.read(self.now))
+        if not ok and drops.n != before + 1:
+            self.out.uncounted += 1
+
+    def _deliver_ctrl(self, a: int, payload: bytes) -> None:
+        nd = self._receiver(a)
+        if nd is None:
+            return
+        self.out.delivered += 1
+        core = nd.core
+        drops = cast(_Drops, core.drops)
+        before = drops.n
+        try:
+            msg = wire.decode_control(payload, key_agent=a + 1, dim=self.p)
+        except WireError as e:
+            drops.drop_error(e)
+            ok = False
+        else:
+            ok = core.on_control(msg, nd.clock.read(self.now))
+        if not ok and drops.n != before + 1:
+            self.out.uncounted += 1
+
+
+def run_realtime_world(sc: Scenario, seed: int = 0, **kw: object) -> Outcome:
+    """One real-time run of ``sc`` in a simulated world (see :class:`RealtimeWorld`)."""
+    return RealtimeWorld(sc, seed, **kw).run()  # type: ignore[arg-type]
