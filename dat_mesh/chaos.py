@@ -50,10 +50,13 @@ from dat_mesh.simworld import Clock, Fault, Jitter, Net, Outcome, RealtimeWorld,
 
 INVARIANTS = ("equal", "no_deadlock", "finite", "counted", "verdicts")
 RT_INVARIANTS = ("converges", "ran", "finite", "counted")
-#: real-time schedules: clock offsets up to this [s], rate errors up to this, tick jitter
-#: of mean up to RT_JITTER [s], pauses up to RT_PAUSE [s] with probability up to RT_PAUSE_P
-RT_OFFSET = 0.01
-RT_RATE = 2e-4
+#: real-time schedules: clock offsets up to this [s] and rate errors up to this (hosts kept
+#: by NTP on one network), tick jitter of mean up to RT_JITTER [s], pauses up to RT_PAUSE [s]
+#: with probability up to RT_PAUSE_P. (Offsets persist, unlike jitter: one agent's ticks
+#: always fall before its neighbour's publish, the other's after, so the coupling is no
+#: longer antisymmetric and the average drifts; AD-DAT on Fig. 6 leaves its bound at +-2 ms.)
+RT_OFFSET = 0.002
+RT_RATE = 5e-5
 RT_JITTER = 0.001
 RT_PAUSE = 0.03
 RT_PAUSE_P = 0.02

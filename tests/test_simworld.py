@@ -11,7 +11,7 @@ import pytest
 from dat_mesh import chaos, simulator
 from dat_mesh.cli import main
 from dat_mesh.core.lockstep import Knobs, Publish
-from dat_mesh.simworld import Fault, Net, World
+from dat_mesh.simworld import Clock, Fault, Jitter, Net, RealtimeWorld, World
 from tests.conftest import scenario
 
 NOISY = Net(loss=0.2, dup=0.2, reorder=0.2)
@@ -161,3 +161,126 @@ def test_chaos_in_worker_processes_gives_the_same_campaign():
     two = chaos.campaign(base, "fig4", 4, 10, jobs=2)
     assert one.passed == two.passed and one.failures == two.failures
     assert one.virtual == two.virtual
+
+
+# ------------------------------------------------------------------------- real time
+SKEWED = tuple(Clock(0.004 * (i - 2.5), 1e-4 * (i - 2.5)) for i in range(6))  # +-10 ms, +-250 ppm
+JITTERY = Jitter(mean=0.0005, pause_p=0.01, pause=0.02)
+
+
+def _tail(sc, out) -> tuple[float, float]:
+    return chaos.tail_errors(sc, simulator.simulate(sc, record_every=1), out)
+
+
+def test_realtime_world_with_skew_and_jitter_converges_within_the_bound():
+    sc = scenario("rt_dat_six")
+    w = RealtimeWorld(sc, 3, net=Net(loss=0.05), clocks=SKEWED, jitter=JITTERY)
+    out = w.run()
+    world, sim = _tail(sc, out)
+    assert sim < sc.expect.error_bound and world < sc.expect.error_bound, (world, sim)
+    assert out.done and not out.failed and out.nonfinite == 0 and out.uncounted == 0
+    assert out.duplicates == 0 and not np.isnan(out.x).any()  # every tick of every agent
+    assert w.catchup_steps > 0 and max(w.late) > 0.005  # the pauses were felt and caught up
+    assert out.lost["loss"] > 0
+
+
+def test_realtime_world_clocks_are_the_processes_own():
+    """A clock running fast reaches the horizon earlier in virtual time; one set ahead
+    ticks earlier: each process's ticks follow its clock, not the world's."""
+    sc = scenario("rt_dat_six", **{"run.duration": 1.0})
+    fast = (Clock(0.0, 0.01), *[Clock()] * 5)  # 1 % fast
+    w = RealtimeWorld(sc, 1, clocks=fast)
+    done: dict[int, float] = {}
+    orig = w._act
+
+    def spy(nd, act, now):
+        if type(act).__name__ == "Done":
+            done[nd.core.i] = w.now
+        orig(nd, act, now)
+
+    w._act = spy  # type: ignore[method-assign]
+    assert w.run().done
+    assert done[0] < min(done[i] for i in range(1, 6)) - 0.005  # ~10 ms early over 1 s
+
+
+def test_realtime_world_stale_estimates_break_convergence_and_the_check_says_so():
+    """Every link slower than the age limit: no estimate is ever young enough, no agent
+    couples, and the convergence invariant fails naming the tail error."""
+    sc = scenario("rt_dat_six")
+    slow = Net(lat_lo=2 * sc.run.age_limit, lat_hi=2 * sc.run.age_limit)
+    out = RealtimeWorld(sc, 0, net=slow).run()
+    bad = chaos.check_rt(sc, simulator.simulate(sc, record_every=1), out)
+    assert "converges" in bad and "tail error" in bad["converges"]
+    assert set(bad) == {"converges"}
+
+
+@pytest.mark.parametrize("name", ["fig6_crash_rt", "fig6_leave_rt", "freeze_drill"])
+def test_realtime_world_membership_drills(name):
+    """The supervisor's real-time enactment: a crash, a leave command, a freeze, each with
+    its rejoin at the tick due then; jittery processes on one host's clock (the drills'
+    setting), skewed clocks for the DAT drill; within the bound."""
+    sc = scenario(name)
+    clocks = SKEWED if sc.law.kind == "dat" else ()
+    out = RealtimeWorld(sc, 2, net=Net(loss=0.02), clocks=clocks, jitter=JITTERY).run()
+    world, sim = _tail(sc, out)
+    assert sim < sc.expect.error_bound and world < sc.expect.error_bound, (world, sim)
+    assert out.done and out.uncounted == 0 and out.nonfinite == 0
+    ev = {e.kind: e for e in sc.events}
+    left = next(e for e in sc.events if e.kind in ("crash", "leave", "freeze"))
+    a, h = left.agents[0] - 1, sc.run.dt
+    gap = out.x[int((left.t + 0.1) / h):int((ev["rejoin"].t - 0.1) / h), a, 0]
+    assert np.isnan(gap).all()  # nothing computed while away
+    assert not np.isnan(out.x[int((ev["rejoin"].t + 0.1) / h):, a, 0]).any()  # back to the end
+
+
+def test_realtime_world_persistent_skew_breaks_ad_dat_where_a_shared_clock_does_not():
+    """Clock offsets of +-2 ms (h = 5 ms): an agent's tick always falls before or always
+    after its neighbour's publish, so one uses the other's previous round and not the other
+    way round; the coupling is no longer antisymmetric and the average drifts. AD-DAT on
+    Fig. 6 leaves its bound, which one shared clock keeps (a finding of the campaign)."""
+    sc = scenario("fig6_crash_rt", events=[])
+    rec = simulator.simulate(sc, record_every=1)
+    shared = RealtimeWorld(sc, 2).run()
+    skewed = RealtimeWorld(sc, 2, clocks=tuple(Clock(0.0008 * (i - 2.5)) for i in range(6))).run()
+    assert chaos.check_rt(sc, rec, shared) == {}
+    bad = chaos.check_rt(sc, rec, skewed)
+    assert set(bad) == {"converges"}, bad
+
+
+def test_realtime_world_partition_cuts_and_heals():
+    sc = scenario("partition_drill", **{"run.clock": "real-time", "run.dt": 0.005,
+                                        "expect.error_bound": 0.5})
+    out = RealtimeWorld(sc, 4, clocks=SKEWED, jitter=JITTERY).run()
+    world, sim = _tail(sc, out)
+    assert world < sc.expect.error_bound, (world, sim)
+    assert out.lost.get("partitioned", 0) > 0 and out.uncounted == 0
+    assert not np.isnan(out.x).any()  # a partitioned agent integrates alone
+
+
+def test_realtime_world_rogue_is_stopped_and_counted():
+    sc = scenario("rt_dat_six", **{"run.duration": 2.0, "expect.tail": [1.5, 2.0]})
+    faults = (Fault("rogue", 0.5, 1.5, a=3, amount=2000.0),)
+    out = RealtimeWorld(sc, 5, faults=faults).run()
+    assert out.uncounted == 0 and out.nonfinite == 0 and out.done
+    assert sum(out.drops.values()) > 500
+
+
+def test_realtime_world_is_deterministic_for_a_seed():
+    sc = scenario("rt_dat_six", **{"run.duration": 1.0})
+    a, b = (RealtimeWorld(sc, 9, net=NOISY, clocks=SKEWED, jitter=JITTERY).run() for _ in range(2))
+    assert (a.t_end, a.events, a.drops, a.lost) == (b.t_end, b.events, b.drops, b.lost)
+    assert np.array_equal(a.x, b.x, equal_nan=True)
+
+
+def test_realtime_world_refuses_a_lockstep_scenario():
+    with pytest.raises(ValueError, match="real-time"):
+        RealtimeWorld(scenario("fig4_ad_dat"), 0)
+
+
+def test_chaos_realtime_passes_and_replays(capsys):
+    assert main(["chaos", "scenarios/rt_dat_six.toml", "--schedules", "3", "--seed", "11"]) == 0
+    out = capsys.readouterr().out
+    assert "converges" in out and "schedules/s" in out
+    assert main(["chaos", "scenarios/rt_dat_six.toml", "--replay", "12"]) == 0
+    again = capsys.readouterr().out
+    assert "clock of agent 1: offset" in again and "tick jitter" in again and "pass" in again
