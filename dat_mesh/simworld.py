@@ -1,4 +1,8 @@
-"""A simulated world: the lock-step cores of a run, in one process, in virtual time.
+"""A simulated world: the cores of a run, in one process, in virtual time.
+
+Lock-step (:class:`World`, below) and real-time (:class:`RealtimeWorld`, at the end: the
+real-time cores on per-process skewed clocks with tick jitter) share the network model and
+the rogue.
 
 Deterministic for a seed (one :class:`random.Random`, one heap of timed events, ties broken
 by insertion order). N :class:`~dat_mesh.core.lockstep.LockstepCore` agents and the
