@@ -284,3 +284,16 @@ def test_chaos_realtime_passes_and_replays(capsys):
     assert main(["chaos", "scenarios/rt_dat_six.toml", "--replay", "12"]) == 0
     again = capsys.readouterr().out
     assert "clock of agent 1: offset" in again and "tick jitter" in again and "pass" in again
+
+
+def test_chaos_realtime_reports_skewed_clocks_that_break_convergence(capsys):
+    """Schedule 6 of rt_dat_six with its network faults removed (``--keep none``, as the
+    campaign shrank it): clocks within +-2 ms and +-50 ppm alone, and the tail leaves the
+    bound the simulator keeps; the replay says so and exits 1."""
+    sched = chaos.parse_keep(chaos.draw(chaos.shorten(scenario("rt_dat_six")), 6), "none")
+    assert sched.faults == () and len(sched.clocks) == 6
+    assert all(abs(c.offset) <= chaos.RT_OFFSET and abs(c.rate) <= chaos.RT_RATE
+               for c in sched.clocks)
+    assert main(["chaos", "scenarios/rt_dat_six.toml", "--replay", "6", "--keep", "none"]) == 1
+    out = capsys.readouterr().out
+    assert "FAIL converges: tail error" in out and "(the simulator: 0.12" in out
