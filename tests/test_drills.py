@@ -353,12 +353,16 @@ def test_inject_attaches_to_a_live_realtime_run(tmp_path, watch):
 
 
 def test_realtime_partition_cuts_and_heals_links(tmp_path, watch):
-    out = tmp_path / "rtpart"
-    r = run_cli("run", scenario_path("partition_drill"), "--out", str(out), "--quiet",
-                "--clock", "real-time", "--set", "run.dt=0.005", "--set", 'law.switch="tanh"',
-                "--set", "law.width=0.05", "--set", "expect.error_bound=1.0", watch=watch)
-    assert r.returncode == 0, r.stderr[-3000:]
-    s = summary(out)
+    # a 10 s horizon: the phase after the heal at 5 s must judge tracking, not how long the
+    # links take to come back on a loaded machine (tests/test_netfault.py, the same drill)
+    s = run_realtime(scenario_path("partition_drill"), "--clock", "real-time",
+                     "--set", "run.dt=0.005", "--set", 'law.switch="tanh"',
+                     "--set", "law.width=0.05", "--set", "expect.error_bound=1.0",
+                     "--duration", "10", "--set", "expect.tail=[9.0, 10.0]",
+                     out=tmp_path / "rtpart", watch=watch)
+    out = Path(s["_dir"])
+    print("phases:", [(p["start"], p["live"], p["verdict"], round(p["tail_max_error"], 3))
+                      for p in s["phases"]])
     assert [e["kind"] for e in s["events"]] == ["partition", "heal"]
     rows = read_trajectory(out / "trajectory.csv")
     cut = (rows["t"] > 2.3) & (rows["t"] < 4.8)
