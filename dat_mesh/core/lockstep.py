@@ -687,19 +687,30 @@ class LockstepCore:
 
     def _compute(self, k: int, x: np.ndarray, phi: np.ndarray, nbr_x: list[np.ndarray],
                  d: np.ndarray, nbrs: list[int]) -> StepDone | Failed:
-        """The law for round k: the simulator's coupling order and step, in plain Python."""
-        p = self.params
-        S = laws.coupling_from_neighbours(x[0], nbr_x, p.sw, p.width, self.i, nbrs)[None]
-        pre = self.state
-        new, res = laws.step(p, pre, S, d[None], self.h)
-        if not new.is_finite():
-            self.detail = (f"agent {self.agent}: state became non-finite at round {k}"
-                           " (refusing to publish it)")
-            return Failed(k, self.detail)
-        self.state = new
-        xhat = None if pre.zhat is None else pre.zhat[0] + phi[0]
-        return StepDone(k, x[0], pre.z[0], phi[0], res.u[0], d,
-                        None if res.est is None else res.est[0], xhat, tuple(nbrs))
+        new, done = agent_step(self.params, self.state, self.agent, self.h, k, x, phi, nbr_x,
+                               d, nbrs)
+        if isinstance(done, Failed):
+            self.detail = done.detail
+        else:
+            self.state = new
+        return done
+
+
+def agent_step(p: laws.LawParams, pre: laws.LawState, agent: int, h: float, k: int,
+               x: np.ndarray, phi: np.ndarray, nbr_x: list[np.ndarray], d: np.ndarray,
+               nbrs: list[int]) -> tuple[laws.LawState, StepDone | Failed]:
+    """One agent's law for round (or tick) k: the coupling sum of eq. 5c over ``nbrs`` in the
+    simulator's order, then the law's forward-Euler step (eq. 5 / 6 + 8 / 24 + 25), in plain
+    Python: the calls the simulator's bits are made of. The new state, and the step's
+    telemetry, or Failed (the state is left as it was) when it became non-finite."""
+    S = laws.coupling_from_neighbours(x[0], nbr_x, p.sw, p.width, agent - 1, nbrs)[None]
+    new, res = laws.step(p, pre, S, d[None], h)
+    if not new.is_finite():
+        return pre, Failed(k, f"agent {agent}: state became non-finite at round {k}"
+                              " (refusing to publish it)")
+    xhat = None if pre.zhat is None else pre.zhat[0] + phi[0]
+    return new, StepDone(k, x[0], pre.z[0], phi[0], res.u[0], d,
+                         None if res.est is None else res.est[0], xhat, tuple(nbrs))
 
 
 def _exit_rounds(sched: list) -> dict[int, set[int]]:

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dat_mesh import laws, wire
-from dat_mesh.core.lockstep import EST_AHEAD, INFINITY, Failed, StepDone
+from dat_mesh.core.lockstep import EST_AHEAD, INFINITY, Failed, StepDone, agent_step
 from dat_mesh.scenario import Scenario
 from dat_mesh.signals import PhiClock
 
@@ -325,16 +325,11 @@ class RealtimeCore:
 
     def _step(self, k: int, x: np.ndarray, phi: np.ndarray, nbr_x: list[np.ndarray],
               d: np.ndarray, nbrs: list[int]) -> StepDone | Failed:
-        """The law for tick k: the simulator's coupling order and step."""
-        p = self.params
-        S = laws.coupling_from_neighbours(x[0], nbr_x, p.sw, p.width, self.i, nbrs)[None]
-        pre = self.state
-        new, res = laws.step(p, pre, S, d[None], self.h)
-        if not new.is_finite():
-            self.detail = (f"agent {self.agent}: state became non-finite at round {k}"
-                           " (refusing to publish it)")
-            return Failed(k, self.detail)
-        self.state = new
-        xhat = None if pre.zhat is None else pre.zhat[0] + phi[0]
-        return StepDone(k, x[0], pre.z[0], phi[0], res.u[0], d,
-                        None if res.est is None else res.est[0], xhat, tuple(nbrs))
+        """The law for tick k: the same step as lock-step's (:func:`agent_step`)."""
+        new, done = agent_step(self.params, self.state, self.agent, self.h, k, x, phi, nbr_x,
+                               d, nbrs)
+        if isinstance(done, Failed):
+            self.detail = done.detail
+        else:
+            self.state = new
+        return done
