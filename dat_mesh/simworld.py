@@ -211,6 +211,17 @@ class _Network:
     def _deliver_est(self, j: int, sender: int, parcel: _Parcel) -> None:
         raise NotImplementedError
 
+    def _decoded(self, drops: wire.DropCounter, sender: int, parcel: _Parcel) -> wire.Estimate | None:
+        """The parcel's estimate, decoded once for all its receivers; None, counted under its
+        reason at this receiver, when it does not decode."""
+        if parcel.msg is None:
+            try:
+                parcel.msg = wire.decode_estimate(parcel.payload, key_agent=sender + 1,
+                                                  dim=self.p)
+            except WireError as e:
+                drops.drop_error(e)
+        return parcel.msg
+
     # ------------------------------------------------------------ the network
     def _send(self, a: int, b: int, fn: Callable[..., None], args: tuple) -> None:
         """One message from node a to node b, through the link's faults. (A probability of
@@ -537,13 +548,7 @@ class World(_Network):
         core = nd.core
         drops = cast(_Drops, core.drops)
         before = drops.n
-        msg = parcel.msg
-        if msg is None:
-            try:
-                msg = parcel.msg = wire.decode_estimate(parcel.payload, key_agent=sender + 1,
-                                                        dim=self.p)
-            except WireError as e:
-                drops.drop_error(e)
+        msg = self._decoded(drops, sender, parcel)
         ok = msg is not None and core.on_estimate(msg)
         if not ok and drops.n != before + 1:
             self.out.uncounted += 1
@@ -910,13 +915,7 @@ class RealtimeWorld(_Network):
         core = nd.core
         drops = cast(_Drops, core.drops)
         before = drops.n
-        msg = parcel.msg
-        if msg is None:
-            try:
-                msg = parcel.msg = wire.decode_estimate(parcel.payload, key_agent=sender + 1,
-                                                        dim=self.p)
-            except WireError as e:
-                drops.drop_error(e)
+        msg = self._decoded(drops, sender, parcel)
         ok = msg is not None and core.on_estimate(msg, nd.clock.read(self.now))
         if not ok and drops.n != before + 1:
             self.out.uncounted += 1
