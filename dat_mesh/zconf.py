@@ -135,6 +135,9 @@ def router_settings(port: int, host: str = "127.0.0.1", lease_ms: int = DEFAULT_
         "mode": "router",
         "listen/endpoints": [tcp_endpoint(port, host, scheme_of(identity))],
         "scouting/multicast/enabled": False,
+        # zenoh holds a router's open for scouting/delay (500 ms by default) to scout before
+        # it serves; with multicast off there is nothing to scout, and every run paid it
+        "scouting/delay": 0,
         # Gossip lets peers that connect to the router learn each other's locators and mesh.
         "scouting/gossip/enabled": True,
         **_lease(lease_ms),
