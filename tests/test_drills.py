@@ -16,7 +16,7 @@ import pytest
 from dat_mesh.output import read_trajectory
 from dat_mesh.recorder import iter_messages, recover
 from dat_mesh.signals import eq49
-from tests.conftest import ROOT
+from tests.conftest import READER_TIMEOUT, ROOT
 from tests.netutil import (
     ProcessWatch,
     cli_argv,
@@ -51,13 +51,10 @@ def started(proc: subprocess.Popen, out: Path, watch: ProcessWatch, n_children: 
 # ------------------------------------------------------------------ attacks (issue: injector)
 
 
-def test_drill_fig3_vs_fig4_networked(tmp_path, watch):
-    out = tmp_path / "drill"
-    # 4 s are enough: the simulator gives tails of 1.22 (Fig. 3) and 0.031 (Fig. 4) over [3, 4]
-    r = run_cli("drill", "attack", scenario_path("fig4_ad_dat"), "--duration", "4",
-                "--set", "expect.tail=[3.0, 4.0]", "--out", str(out), "--quiet", watch=watch)
-    assert r.returncode == 0, r.stderr[-3000:]
-    d = json.loads((out / "drill.json").read_text())
+@pytest.mark.xdist_group("fig4-drill")
+@pytest.mark.timeout(READER_TIMEOUT)
+def test_drill_fig3_vs_fig4_networked(fig4_drill):
+    d = fig4_drill["drill"]
     print(f"\nfig3 (DAT) tail {d['baseline']['tail_max_error']:.3f}, "
           f"fig4 (AD-DAT) tail {d['robust']['tail_max_error']:.4f}")
     assert d["baseline"]["tail_max_error"] > 1.0  # Fig. 3: fails
@@ -73,15 +70,10 @@ def test_drill_fig3_vs_fig4_networked(tmp_path, watch):
         assert s["simulator"]["max_abs_diff_x"] <= 1e-9
 
 
-def test_drill_fig7_vs_fig8_networked(tmp_path, watch):
-    out = tmp_path / "drill"
-    # h = 2 ms halves the rounds; the sign law's chattering grows with h, so the bound is 0.1
-    # (the simulator: Fig. 7 tail 2.73, Fig. 8 0.070; the paper's h is tested in-process)
-    r = run_cli("drill", "attack", scenario_path("fig8_aa_dat"), "--duration", "10",
-                "--set", "run.dt=0.002", "--set", "expect.error_bound=0.1",
-                "--set", "expect.tail=[8.0, 10.0]", "--out", str(out), "--quiet", watch=watch)
-    assert r.returncode == 0, r.stderr[-3000:]
-    d = json.loads((out / "drill.json").read_text())
+@pytest.mark.xdist_group("fig8-drill")
+@pytest.mark.timeout(READER_TIMEOUT)
+def test_drill_fig7_vs_fig8_networked(fig8_drill):
+    d = fig8_drill["drill"]
     print(f"\nfig7 (DAT) tail {d['baseline']['tail_max_error']:.3f}, "
           f"fig8 (AA-DAT) tail {d['robust']['tail_max_error']:.4f}")
     assert d["baseline"]["tail_max_error"] > 2.0  # Fig. 7: fails
@@ -201,6 +193,7 @@ def test_hub_leaving_splits_the_graph_and_the_verdict_says_so(tmp_path, watch):
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9
 
 
+@pytest.mark.realtime
 def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
     s = run_realtime(scenario_path("fig6_crash_rt"), out=tmp_path / "crash", watch=watch)
     out = Path(s["_dir"])
@@ -221,6 +214,7 @@ def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
     assert tr["running"][six & (tr["t"] > 16.0)].all()  # the new incarnation is there
 
 
+@pytest.mark.realtime
 def test_freeze_detected_through_the_lease(tmp_path, watch):
     s = run_realtime(scenario_path("freeze_drill"), out=tmp_path / "freeze", watch=watch)
     det = s["detection"][0]
@@ -231,6 +225,7 @@ def test_freeze_detected_through_the_lease(tmp_path, watch):
     assert s["phases"][2]["verdict"] == "track"
 
 
+@pytest.mark.realtime
 def test_restart_policy_brings_a_dead_agent_back(tmp_path, watch):
     out = tmp_path / "restart"
     proc = subprocess.Popen(cli_argv("run", scenario_path("rt_dat_six"), "--out", str(out),
@@ -313,6 +308,7 @@ def test_lockstep_partition_equals_simulator(tmp_path, watch):
     assert tr["running"][one & cut].all() and not tr["live"][one & cut].any()
 
 
+@pytest.mark.realtime
 def test_inject_attaches_to_a_live_realtime_run(tmp_path, watch):
     """Secure: the run's credentials from `dat-mesh creds`, `inject` speaks as its identity."""
     from dat_mesh.security import RunCredentials
@@ -352,6 +348,7 @@ def test_inject_attaches_to_a_live_realtime_run(tmp_path, watch):
     assert band.label == "dat-mesh inject on 2" and 1.0 < band.stop - band.start < 3.0
 
 
+@pytest.mark.realtime
 def test_realtime_partition_cuts_and_heals_links(tmp_path, watch):
     # a 10 s horizon: the phase after the heal at 5 s must judge tracking, not how long the
     # links take to come back on a loaded machine (tests/test_netfault.py, the same drill)

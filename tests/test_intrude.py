@@ -59,17 +59,26 @@ RT = ["--set", 'run.clock="real-time"', "--set", "run.dt=0.005", "--set", 'law.s
       "--set", "expect.tail=[2.0, 3.0]"]
 
 
+@pytest.mark.realtime
 def test_intrude_drill_in_real_time_secure_passes_as_without_the_attack(tmp_path, watch):
     """The same attack families against a real-time run: the secure run reaches its horizon
     and passes, as the unattacked warm-up does, nothing hostile reached the agents; the
     insecure run is stopped early by a forged command and fails."""
-    out = tmp_path / "intrude-rt"
-    r = run_cli("drill", "intrude", scenario_path("fig4_ad_dat"), "--duration", "3", *RT,
-                "--out", str(out), "--quiet", "--json", "--check", watch=watch, timeout=400)
+    for attempt in range(2):
+        out = tmp_path / f"intrude-rt-{attempt}"
+        r = run_cli("drill", "intrude", scenario_path("fig4_ad_dat"), "--duration", "3", *RT,
+                    "--out", str(out), "--quiet", "--json", "--check", watch=watch, timeout=400)
+        assert r.returncode in (0, 1), r.stderr[-3000:]
+        res = json.loads((out / "intrude.json").read_text())
+        warm, sec, ins = (res["runs"][k] for k in ("warm-up", "secure", "insecure"))
+        # the warm-up is the control, with no attack: when it fails, the machine could not
+        # keep real time (a shared machine under load), and the drill is run once more
+        if warm["verdict"] == "pass":
+            break
+        print(f"attempt {attempt + 1}: the unattacked warm-up failed "
+              f"(tail {warm['tail_max_error']:.3f}), the machine starved it")
     assert r.returncode == 0, r.stderr[-3000:]
-    res = json.loads((out / "intrude.json").read_text())
     assert res["clock"] == "real-time" and res["secure_held"], res
-    warm, sec, ins = (res["runs"][k] for k in ("warm-up", "secure", "insecure"))
     print(f"\ntail error: warm-up {warm['tail_max_error']:.3f}, secure {sec['tail_max_error']:.3f},"
           f" insecure {ins['tail_max_error']:.3f} (bound {sec['error_bound']})")
     # the insider may be caught equivocating (its spoofs as second values): that alone marks

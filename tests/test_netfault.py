@@ -22,6 +22,9 @@ from dat_mesh.scenario import loads_scenario
 from tests.conftest import SCENARIOS
 from tests.netutil import run_cli, run_realtime, summary
 
+#: packet-level faults in network namespaces: fixed names and addresses, one at a time
+pytestmark = [pytest.mark.realtime]
+
 #: real-time drills on a loaded 2-core machine: the law with a smooth switch and a coarser
 #: step, as tests/test_drills.py runs the application-level partition in real time
 LONGER = ["--duration", "10", "--set", "expect.tail=[9.0, 10.0]"]

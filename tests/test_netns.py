@@ -16,7 +16,7 @@ import pytest
 from dat_mesh.netns import SUBNET, Hosts, ip, why_not
 from tests.test_compose import Procs, assert_equals_simulator, load_compose, project_services, run_drill
 
-pytestmark = [pytest.mark.network]
+pytestmark = [pytest.mark.network, pytest.mark.realtime]
 
 ROUTER_PORT = 7447  # free by construction: the hub namespace is new
 

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import psutil
@@ -15,15 +16,14 @@ import pytest
 from dat_mesh.output import read_trajectory
 from dat_mesh.recorder import iter_messages
 from dat_mesh.runs import simulate_to_dir
-from tests.conftest import ROOT, scenario
+from tests.conftest import READER_TIMEOUT, ROOT
 from tests.netutil import cli_argv, run_cli, scenario_path, summary
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(300)]
 
 
 
-def assert_equal_to_simulator(out, name, duration, tmp_path, cols=("x_0", "z_0")):
-    sc = scenario(name, **{"run.duration": duration})
+def assert_equal_to_simulator(out, sc, tmp_path, cols=("x_0", "z_0")):
     simulate_to_dir(sc, tmp_path / "sim")
     net = read_trajectory(out / "trajectory.csv")
     sim = read_trajectory(tmp_path / "sim" / "trajectory.csv")
@@ -36,30 +36,35 @@ def assert_equal_to_simulator(out, name, duration, tmp_path, cols=("x_0", "z_0")
         assert err <= 1e-9, f"{c}: max |net - sim| = {err:g}"
 
 
-@pytest.mark.parametrize("name, cols", [
-    ("fig4_ad_dat", ("x_0", "z_0", "dhat_0", "u_0", "d_0")),
-    ("fig8_aa_dat", ("x_0", "z_0", "deltahat_0", "xhat_0", "u_0", "d_0")),
+@pytest.mark.parametrize("drill, cols", [
+    pytest.param("fig4_drill", ("x_0", "z_0", "dhat_0", "u_0", "d_0"),
+                 marks=pytest.mark.xdist_group("fig4-drill")),
+    pytest.param("fig8_drill", ("x_0", "z_0", "deltahat_0", "xhat_0", "u_0", "d_0"),
+                 marks=pytest.mark.xdist_group("fig8-drill")),
 ])
-def test_lockstep_equals_simulator(tmp_path, watch, name, cols):
-    out = tmp_path / "net"
-    r = run_cli("run", scenario_path(name), "--duration", "1.5", "--out", str(out), "--quiet",
-                watch=watch)
-    assert r.returncode == 0, r.stderr[-3000:]
+@pytest.mark.timeout(READER_TIMEOUT)
+def test_lockstep_equals_simulator(request, tmp_path, drill, cols):
+    """The robust run of a drill (tests/conftest.py DRILLS): every column of every agent's
+    every round equals the simulator's, the injector ran as its own process, every message
+    is in the recording."""
+    made = request.getfixturevalue(drill)
+    sc = made["scenario"]
+    out = Path(made["drill"]["robust"]["dir"])
     s = summary(out)
     assert s["mode"] == "run" and s["clock"] == "lock-step" and not s["interrupted"]
-    assert s["rounds"] == 1500 and s["rounds_per_second"] > 0
+    assert s["rounds"] == sc.n_rounds and s["rounds_per_second"] > 0
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9
     assert all(g == 0 for g in s["telemetry_gaps"].values())
-    assert_equal_to_simulator(out, name, 1.5, tmp_path, cols)
-    # the injector ran as its own process and every agent counted its messages
-    assert any(" -m injector" in c for c in watch.seen.values())
-    assert all(m["est_out"] >= 1500 for m in s["messages"].values())
+    assert_equal_to_simulator(out, sc, tmp_path, cols)
+    assert any(" -m injector" in c for c in made["processes"].values())
+    assert all(m["est_out"] >= sc.n_rounds for m in s["messages"].values())
     # every message went to the recording, readable with the mcap library
     topics = {t for t, _, _ in iter_messages(out / "recording.mcap")}
     assert {f"dat/{s['run_id']}/est/{a}" for a in range(1, 7)} <= topics
     assert {f"dat/{s['run_id']}/ctrl/{a}" for a in range(1, 7)} <= topics
 
 
+@pytest.mark.realtime
 def test_realtime_six_agents_converge(tmp_path, watch):
     out = tmp_path / "rt"
     # a generous bound: on a loaded machine late ticks cost tracking (0.35 quiet, 0.53 seen

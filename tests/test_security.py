@@ -32,7 +32,7 @@ from dat_mesh.security import (
 )
 from dat_mesh.transport import RouterHandle, open_router
 from dat_mesh.zconf import agent_config, apply
-from tests.conftest import scenario
+from tests.conftest import READER_TIMEOUT, scenario
 from tests.netutil import run_cli, scenario_path, summary
 
 RUN = "sec"
@@ -314,21 +314,33 @@ def test_liveliness_tokens_only_under_ones_own_name(creds, router, mode):
 
 
 # ------------------------------------------------------------------ whole runs
-@pytest.mark.network
-@pytest.mark.timeout(300)
-@pytest.mark.parametrize("mode", ["peer", "client"])
-def test_run_is_secure_by_default_and_equals_the_simulator(tmp_path, watch, mode):
-    out = tmp_path / "run"
-    r = run_cli("run", scenario_path("fig4_ad_dat"), "--duration", "1.0", "--out", str(out),
-                "--quiet", "--mode", mode, watch=watch)
-    assert r.returncode == 0, r.stderr[-3000:]
+def _assert_secure_run(out: Path, rounds: int) -> None:
     s = summary(out)
     assert s["security"]["mode"] == "mtls-acl" and s["security"]["link"] == "tls"
     assert s["endpoint"].startswith("tls/127.0.0.1:")
-    assert s["rounds"] == 1000
+    assert s["rounds"] == rounds
     assert s["simulator"]["max_abs_diff_x"] == 0
     assert not list((out / "creds").rglob("key.pem")), "the run's private keys outlived it"
     assert (out / "creds" / "agent-1" / "cert.pem").is_file()
+
+
+@pytest.mark.network
+@pytest.mark.xdist_group("fig4-drill")
+@pytest.mark.timeout(READER_TIMEOUT)
+def test_run_is_secure_by_default_and_equals_the_simulator(fig4_drill):
+    """Peer mode, no security option given: the robust run of the Fig. 4 drill."""
+    for run in ("baseline", "robust"):
+        _assert_secure_run(Path(fig4_drill["drill"][run]["dir"]), fig4_drill["scenario"].n_rounds)
+
+
+@pytest.mark.network
+@pytest.mark.timeout(300)
+def test_run_in_client_mode_is_secure_by_default_and_equals_the_simulator(tmp_path, watch):
+    out = tmp_path / "run"
+    r = run_cli("run", scenario_path("fig4_ad_dat"), "--duration", "1.0", "--out", str(out),
+                "--quiet", "--mode", "client", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    _assert_secure_run(out, 1000)
 
 
 @pytest.mark.network

@@ -415,6 +415,7 @@ async def _watch_child_token(router: RouterHandle, mode: str, sig: signal.Signal
         watcher.close()
 
 
+@pytest.mark.realtime
 @pytest.mark.network
 @pytest.mark.timeout(30)
 @pytest.mark.parametrize("mode", ["peer", "client"])
@@ -423,6 +424,7 @@ def test_sigkilled_process_token_disappears(router: RouterHandle, mode: str) -> 
     assert dt < 3.0, f"token outlived its SIGKILLed process by {dt:.2f} s"
 
 
+@pytest.mark.realtime
 @pytest.mark.network
 @pytest.mark.timeout(30)
 def test_frozen_process_token_expires_with_the_lease(router: RouterHandle) -> None:
