@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, PositiveInt, ValidationError, field_validator,
+                      model_validator)
 
 from dat_mesh import signals as sig
 from dat_mesh.errors import DatMeshError, ScenarioError
@@ -68,6 +69,11 @@ class RunSection(_Model):
         default_factory=list, description="agents open to `dat-mesh inject` besides injection targets")
     stall_timeout: PosFloat = Field(
         60.0, description="lock-step: a round waiting this long [s] fails the run, naming for whom")
+    #: agent hosts: one OS process runs a block of agents. Unset: one process per agent (the
+    #: default). An integer H splits agents 1..N into H contiguous blocks of near-equal size;
+    #: a list gives each host's agent ids explicitly (every agent in exactly one host).
+    hosts: PositiveInt | list[list[int]] | None = Field(
+        None, description="agent hosts: a count, or each host's agent ids (lock-step only)")
 
     @model_validator(mode="after")
     def _rounds(self) -> RunSection:
@@ -351,6 +357,7 @@ class Scenario(_Model):
                            "clock 'real-time' for a packet-level cut: a lock-step round waits for "
                            "every scheduled neighbour, so a cut the schedule does not know would "
                            "not be the simulator's partition (use 'partition' / 'heal' there)")
+        _check_hosts(self)
         if isinstance(self.run.injectable, list):
             bad = [a for a in self.run.injectable if not 1 <= a <= n]
             if bad:
@@ -367,6 +374,11 @@ class Scenario(_Model):
         return self
 
     # ---------------------------------------------------------------- derived objects
+    def host_blocks(self) -> list[list[int]] | None:
+        """Agent hosts: each host's agents (1-based, ascending), host 0 first; None when every
+        agent is its own process (``run.hosts`` unset)."""
+        return host_blocks(self.network.agents, self.run.hosts)
+
     @property
     def n_rounds(self) -> int:
         return int(round(self.run.duration / self.run.dt))
@@ -610,3 +622,66 @@ def with_overrides(sc: Scenario, **changes: Any) -> Scenario:
 
 __all__ = ["Scenario", "load_scenario", "loads_scenario", "parse_scenario", "with_overrides",
            "DatMeshError"]
+
+
+def host_blocks(n: int, hosts: int | list[list[int]] | None) -> list[list[int]] | None:
+    """``run.hosts`` resolved: H contiguous blocks of near-equal size (the first n % H one
+    larger), or the explicit lists sorted; None when unset."""
+    if hosts is None:
+        return None
+    if isinstance(hosts, int):
+        h = min(hosts, n)
+        base, extra = divmod(n, h)
+        out, a = [], 1
+        for b in range(h):
+            size = base + (b < extra)
+            out.append(list(range(a, a + size)))
+            a += size
+        return out
+    return [sorted(ids) for ids in hosts]
+
+
+def _check_hosts(sc: Scenario) -> None:
+    """``run.hosts``: lock-step only, blocks that partition the agents, and a crash or freeze
+    (a signal to a process) naming whole hosts, since it takes the host's whole block."""
+    hosts = sc.run.hosts
+    if hosts is None:
+        return
+    n = sc.network.agents
+    if isinstance(hosts, int) and hosts > n:
+        raise _Bad("run.hosts", hosts, f"at most one host per agent ({n} agents)")
+    if sc.run.clock != "lock-step":
+        raise _Bad("run.hosts", hosts, "clock 'lock-step': agent hosts run lock-step only "
+                   "(a real-time run keeps one process per agent: leave run.hosts unset)")
+    if isinstance(hosts, list):
+        seen: dict[int, int] = {}
+        for h, ids in enumerate(hosts):
+            if not ids:
+                raise _Bad(f"run.hosts.{h}", ids, "at least one agent per host")
+            for a in ids:
+                if not 1 <= a <= n:
+                    raise _Bad(f"run.hosts.{h}", ids, f"agent ids in 1..{n}")
+                if a in seen:
+                    raise _Bad(f"run.hosts.{h}", ids, f"each agent in one host (agent {a} is "
+                               f"also in host {seen[a]})")
+                seen[a] = h
+        missing = [a for a in range(1, n + 1) if a not in seen]
+        if missing:
+            raise _Bad("run.hosts", f"{len(hosts)} hosts", f"every agent in a host (missing "
+                       f"{missing[:10]})", shown=f"{len(hosts)} hosts")
+    blocks = host_blocks(n, hosts) or []
+    host_of = {a: h for h, ids in enumerate(blocks) for a in ids}
+    for e, ev in enumerate(sc.events):
+        if ev.kind not in ("crash", "freeze"):
+            continue
+        for h in {host_of[a] for a in ev.agents}:
+            whole = set(blocks[h])
+            if not whole <= set(ev.agents):
+                raise _Bad(f"events.{e}.agents", ev.agents,
+                           f"every agent of host {h} ({_span(blocks[h])}): a {ev.kind} acts on "
+                           f"the host process and takes its whole block (leave and rejoin act "
+                           f"on one agent)")
+
+
+def _span(ids: list[int]) -> str:
+    return f"agents {ids[0]}-{ids[-1]}" if ids == list(range(ids[0], ids[-1] + 1)) else f"agents {ids}"

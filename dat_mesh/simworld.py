@@ -942,3 +942,131 @@ class RealtimeWorld(_Network):
 def run_realtime_world(sc: Scenario, seed: int = 0, **kw: object) -> Outcome:
     """One real-time run of ``sc`` in a simulated world (see :class:`RealtimeWorld`)."""
     return RealtimeWorld(sc, seed, **kw).run()  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------- agent hosts
+@dataclass
+class HostOutcome:
+    """What a world of agent hosts computed: x, z, u (K, N, p) with NaN where an agent did
+    not run that round, the drops per host, and the virtual time it took."""
+
+    x: np.ndarray
+    z: np.ndarray
+    u: np.ndarray
+    running: np.ndarray  # (K, N) bool
+    drops: dict[int, dict[str, int]]
+    t_end: float
+    finished: bool
+    messages: int
+
+
+class HostWorld:
+    """The block cores of a run of agent hosts (:mod:`dat_mesh.core.block`) in virtual time.
+
+    One heap of timed events, one ``random.Random(seed)``: block messages are encoded and
+    decoded by the real codec (:func:`dat_mesh.wire.encode_block`, ``decode_block``) and cross
+    links with a base latency plus an exponential jitter, each lost with ``loss`` and
+    duplicated with ``dup`` (a lost one is re-sent by the core). Hosts' agents' tokens stay up
+    (a leave's token change is told to the other hosts as the processes' liveliness would).
+    """
+
+    def __init__(self, sc: Scenario, seed: int = 0, *, latency: float = 50e-6,
+                 jitter: float = 50e-6, loss: float = 0.0, dup: float = 0.0,
+                 max_time: float = 600.0) -> None:
+        from dat_mesh.core import block as blk
+
+        self.blk = blk
+        self.sc = sc
+        blocks = sc.host_blocks()
+        if blocks is None:
+            raise ValueError("HostWorld needs run.hosts")
+        self.blocks = blocks
+        self.rng = random.Random(seed)
+        self.latency, self.jitter, self.loss, self.dup = latency, jitter, loss, dup
+        self.max_time = max_time
+        self.now = 0.0
+        self.heap: list[tuple[float, int, Callable[..., None], tuple]] = []
+        self.seq = 0
+        self.cores = [blk.BlockCore(sc, h, blocks, blk.initial_block_state(
+            sc, np.asarray(ids) - 1), drops=_Drops(f"host-{h}")) for h, ids in enumerate(blocks)]
+        self.out_seq = [0] * len(blocks)
+        n, p, K = sc.network.agents, sc.signals.dim, sc.n_rounds
+        self.X = np.full((K, n, p), np.nan)
+        self.Z = np.full((K, n, p), np.nan)
+        self.U = np.full((K, n, p), np.nan)
+        self.RUN = np.zeros((K, n), bool)
+        self.timer = [math.inf] * len(blocks)
+        self.done = [False] * len(blocks)
+        self.messages = 0
+
+    def at(self, t: float, fn: Callable[..., None], *args: object) -> None:
+        self.seq += 1
+        heapq.heappush(self.heap, (t, self.seq, fn, args))
+
+    def run(self) -> HostOutcome:
+        for h, core in enumerate(self.cores):
+            for j in core.ghosts:
+                core.on_token(int(j), True, 0.0)
+            self.at(0.0, self._poll, h)
+        while self.heap and not all(self.done):
+            t, _, fn, args = heapq.heappop(self.heap)
+            if t > self.max_time:
+                break
+            self.now = t
+            fn(*args)
+        return HostOutcome(self.X, self.Z, self.U, self.RUN,
+                           {h: c.drops.as_dict() for h, c in enumerate(self.cores)}, self.now,
+                           all(self.done), self.messages)
+
+    def _poll(self, h: int, timer: bool = False) -> None:
+        core = self.cores[h]
+        if timer and self.now < self.timer[h]:
+            return  # a superseded timer
+        blk = self.blk
+        for act in core.poll(self.now):
+            if isinstance(act, blk.PublishBlock):
+                self.out_seq[h] += 1
+                payload = wire.encode_block(h, act.to, act.k, self.out_seq[h], act.x)
+                self._send(h, act.to, payload)
+            elif isinstance(act, blk.BlockStep):
+                own = core.own
+                self.X[act.k, own] = act.x
+                self.Z[act.k, own] = act.z
+                self.U[act.k, own] = act.u
+                self.RUN[act.k, own] = act.running
+            elif isinstance(act, blk.Token):
+                for g, other in enumerate(self.cores):
+                    if g != h and act.agent - 1 in set(other.ghosts.tolist()):
+                        self.at(self.now + self.latency, other.on_token, act.agent - 1, act.alive,
+                                self.now + self.latency)
+            elif isinstance(act, (Done, blk.BlockExit, Stalled, Failed)):
+                self.done[h] = isinstance(act, (Done, blk.BlockExit))
+                if isinstance(act, (Stalled, Failed)):
+                    raise AssertionError(act.detail)
+        if core.deadline < math.inf:
+            self.timer[h] = core.deadline
+            self.at(core.deadline, self._poll, h, True)
+
+    def _send(self, a: int, b: int, payload: bytes) -> None:
+        self.messages += 1
+        if self.loss and self.rng.random() < self.loss:
+            return
+        copies = 2 if self.dup and self.rng.random() < self.dup else 1
+        for _ in range(copies):
+            delay = self.latency + self.rng.expovariate(1.0 / self.jitter)
+            self.at(self.now + delay, self._deliver, a, b, payload)
+
+    def _deliver(self, a: int, b: int, payload: bytes) -> None:
+        core = self.cores[b]
+        rows = core.recv_ids.get(a)
+        if rows is None:
+            core.drops.drop("not_neighbour", f"host {a}")
+            return
+        try:
+            f = wire.decode_block(payload, key_from=a, key_to=b, rows=rows.size, dim=core.p)
+        except WireError as e:
+            core.drops.drop_error(e)
+            return
+        msg = self.blk.BlockMsg(f["sender"], f["to"], f["k"], f["seq"], f["inc"], f["x"])
+        if core.on_block(msg):
+            self._poll(b)

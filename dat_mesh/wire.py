@@ -80,6 +80,7 @@ from dataclasses import dataclass
 from typing import Annotated, Any, Final, Literal, cast
 
 import msgpack
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError
 
 from dat_mesh.errors import WireError
@@ -1102,6 +1103,59 @@ def hostile_decode_bench(
         out.append(row)
     return out
 
+# --- agent hosts: block messages -----------------------------------------------------------------
+#: Most rows (boundary agents) one block message may carry, and the fixed part of its payload.
+BLOCK_MAX_ROWS: Final = 1_000_000
+_BLK_FIELDS: Final = frozenset({"v", "sender", "to", "k", "seq", "inc", "x"})
+_BLK_BASE: Final = 128
+
+
+def encode_block(sender: int, to: int, k: int, seq: int, x: np.ndarray, inc: int = 0) -> bytes:
+    """A block message ``blk/<sender>/<to>``: host ``sender``'s boundary x (rows, p) towards
+    host ``to`` for round k, as one msgpack map whose ``x`` is the float64 array's bytes
+    (little-endian, C order) in a msgpack bin; the rows are fixed by the graph and the blocks
+    (:func:`dat_mesh.core.block.boundary`), so the shape is not sent."""
+    buf = np.ascontiguousarray(x, "<f8").tobytes()
+    return _packer().pack({"v": VERSION, "sender": sender, "to": to, "k": k, "seq": seq,
+                           "inc": inc, "x": buf})
+
+
+def decode_block(payload: bytes, *, key_from: int, key_to: int, rows: int, dim: int) -> dict[str, Any]:
+    """Decode and validate a block message received on ``blk/<key_from>/<key_to>``; the
+    receiver knows its shape (``rows`` boundary agents of dimension ``dim``). Bounded: the size
+    is checked before unpacking, and the unpacker refuses any longer string, array, map or
+    bin from its header. Returns the fields, ``x`` as an (rows, dim) float64 array; raises
+    :class:`WireError` with the drop reason."""
+    want = 8 * rows * dim
+    cap = _BLK_BASE + want
+    if len(payload) > cap:
+        _check_size("blk", payload, cap)
+    try:
+        obj = _unpackb(payload, max_str_len=_FIELD_STR, max_bin_len=want, max_array_len=8,
+                       max_map_len=_FIELD_MAP, max_ext_len=0)
+    except Exception as e:
+        raise _unpack_failed(e) from e
+    obj = _top(obj)
+    if set(obj) != _BLK_FIELDS:
+        raise WireError("schema", f"block message fields {sorted(map(str, obj))[:8]}")
+    for name in ("sender", "to", "k", "seq", "inc"):
+        val = obj[name]
+        if type(val) is not int or val < 0:
+            raise WireError("schema", f"{name} = {_brief(val)}")
+    if obj["sender"] != key_from or obj["to"] != key_to:
+        raise WireError("sender_mismatch", f"hosts {obj['sender']} -> {obj['to']} on the key "
+                        f"of {key_from} -> {key_to}")
+    buf = obj["x"]
+    if type(buf) is not bytes:
+        raise WireError("schema", f"x is {type(buf).__name__}, expected bin")
+    if len(buf) != want:
+        raise WireError("dimension", f"x of {len(buf)} bytes, expected {rows} x {dim} float64")
+    x = np.frombuffer(buf, "<f8").reshape(rows, dim)
+    if not np.isfinite(x).all():
+        raise WireError("non_finite", "x holds NaN or infinity")
+    obj["x"] = x
+    return obj
+
 
 __all__ = [
     "DECODE_REASONS",
@@ -1125,6 +1179,7 @@ __all__ = [
     "Telemetry",
     "TelemetryRow",
     "decode",
+    "decode_block",
     "decode_command",
     "decode_control",
     "decode_estimate",
@@ -1133,6 +1188,7 @@ __all__ = [
     "decode_status",
     "decode_telemetry",
     "encode",
+    "encode_block",
     "encode_estimate",
     "hostile_decode_bench",
     "hostile_payloads",

@@ -1,0 +1,141 @@
+"""Agent hosts: a block of agents per process (``run.hosts``), in the simulated world.
+
+The block cores (:mod:`dat_mesh.core.block`) exchange real encoded block messages in virtual
+time (:class:`dat_mesh.simworld.HostWorld`); lock-step with hosts equals the simulator to the
+bit, with leaves and rejoins of agents inside a block, lost and duplicated messages.
+"""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+
+from dat_mesh import wire
+from dat_mesh.bench import large_scenario
+from dat_mesh.core.block import boundary
+from dat_mesh.errors import ScenarioError, WireError
+from dat_mesh.scenario import load_scenario, with_overrides
+from dat_mesh.simulator import simulate
+from dat_mesh.simworld import HostWorld
+
+
+def _max_diff(sc, out) -> float:
+    rec = simulate(sc, record_every=1)
+    assert np.array_equal(out.running, rec.running), "membership timeline differs"
+    run = rec.running
+    assert not np.isnan(out.x[run]).any(), "a running agent's round is missing"
+    return float(max(np.abs(out.x[run] - rec.x[run]).max(), np.abs(out.u[run] - rec.u[run]).max(),
+                     np.abs(out.z[run] - rec.z[run]).max()))
+
+
+def test_fig4_on_two_hosts_equals_simulator():
+    sc = with_overrides(load_scenario("scenarios/fig4_ad_dat.toml"),
+                        **{"run.duration": 0.6, "run.hosts": 2})
+    out = HostWorld(sc, seed=3).run()
+    assert out.finished
+    assert _max_diff(sc, out) <= 1e-9
+    assert out.drops == {0: {}, 1: {}}
+
+
+def leave_rejoin_300(rounds: int = 300):
+    """300 agents (random sparse graph, mean degree 4, AD-DAT) on 3 hosts; agent 150 (host 1,
+    agents 101-200) leaves at round 80 and rejoins with a fresh state at round 160, agent 120
+    leaves at 200 and rejoins preserved at 240."""
+    sc = large_scenario(300, rounds, "ad-dat")
+    h = sc.run.dt
+    return with_overrides(sc, **{"run.hosts": 3, "events": [
+        {"t": 80 * h, "kind": "leave", "agents": [150]},
+        {"t": 160 * h, "kind": "rejoin", "agents": [150], "state": "fresh"},
+        {"t": 200 * h, "kind": "leave", "agents": [120]},
+        {"t": 240 * h, "kind": "rejoin", "agents": [120], "state": "preserved"},
+    ]})
+
+
+def test_300_agents_three_hosts_leave_rejoin_equals_simulator():
+    sc = leave_rejoin_300()
+    assert sc.host_blocks()[1][0] == 101 and 150 in sc.host_blocks()[1]
+    out = HostWorld(sc, seed=1).run()
+    assert out.finished
+    assert _max_diff(sc, out) <= 1e-9
+    assert not out.running[100, 149] and out.running[170, 149]
+
+
+def test_300_agents_three_hosts_lossy_network_equals_simulator():
+    """5 % of block messages lost, 5 % duplicated: re-sends and answers carry the rounds."""
+    sc = leave_rejoin_300(200)
+    out = HostWorld(sc, seed=7, loss=0.05, dup=0.05).run()
+    assert out.finished
+    assert _max_diff(sc, out) <= 1e-9
+    reasons = {r for d in out.drops.values() for r in d}
+    assert reasons <= {"late", "duplicate", "stale"}, out.drops
+
+
+def test_one_host_per_agent_blocks_equal_simulator():
+    sc = with_overrides(load_scenario("scenarios/fig4_ad_dat.toml"),
+                        **{"run.duration": 0.3, "run.hosts": 6})
+    out = HostWorld(sc, seed=2).run()
+    assert out.finished and _max_diff(sc, out) <= 1e-9
+
+
+# ------------------------------------------------------------------ scenario validation
+def test_hosts_real_time_is_a_scenario_error():
+    sc = load_scenario("scenarios/fig4_ad_dat.toml")
+    with pytest.raises(ScenarioError) as e:
+        with_overrides(sc, **{"run.hosts": 2, "run.clock": "real-time"})
+    assert "run.hosts" in str(e.value) and "lock-step" in str(e.value)
+
+
+def test_hosts_crash_must_name_a_whole_host():
+    sc = load_scenario("scenarios/fig4_ad_dat.toml")
+    with pytest.raises(ScenarioError) as e:
+        with_overrides(sc, **{"run.hosts": 2, "events": [{"t": 0.1, "kind": "crash", "agents": [2]}]})
+    assert "events.0.agents" in str(e.value) and "whole block" in str(e.value)
+    ok = with_overrides(sc, **{"run.hosts": 2, "events": [{"t": 0.1, "kind": "crash",
+                                                            "agents": [1, 2, 3]}]})
+    assert ok.host_blocks() == [[1, 2, 3], [4, 5, 6]]
+
+
+def test_hosts_explicit_mapping_and_bounds():
+    sc = load_scenario("scenarios/fig4_ad_dat.toml")
+    assert with_overrides(sc, **{"run.hosts": [[6, 1], [2, 3, 4, 5]]}).host_blocks() == [
+        [1, 6], [2, 3, 4, 5]]
+    for bad in ([[1, 2], [2, 3, 4, 5, 6]], [[1, 2, 3]], 7):
+        with pytest.raises(ScenarioError, match="run.hosts"):
+            with_overrides(sc, **{"run.hosts": bad})
+    assert sc.host_blocks() is None
+
+
+# ------------------------------------------------------------------ the block codec
+def test_block_codec_drops_malformed_and_forged():
+    x = np.arange(6.0).reshape(3, 2)
+    good = wire.encode_block(1, 0, 5, 9, x)
+    f = wire.decode_block(good, key_from=1, key_to=0, rows=3, dim=2)
+    assert f["k"] == 5 and np.array_equal(f["x"], x)
+
+    def reason(payload: bytes, **kw) -> str:
+        args = {"key_from": 1, "key_to": 0, "rows": 3, "dim": 2, **kw}
+        with pytest.raises(WireError) as e:
+            wire.decode_block(payload, **args)
+        return e.value.reason
+
+    assert reason(good, key_from=2) == "sender_mismatch"  # another host's message on our key
+    assert reason(good, key_to=2) == "sender_mismatch"
+    assert reason(good, rows=4) == "dimension"
+    assert reason(wire.encode_block(1, 0, 5, 9, x[:2]), rows=3) == "dimension"
+    assert reason(wire.encode_block(1, 0, 5, 9, np.full((3, 2), np.nan))) == "non_finite"
+    assert reason(b"\xc1garbage") == "undecodable"
+    assert reason(b"\x00" * 10_000) == "oversize"
+    obj = msgpack.unpackb(good)
+    assert reason(msgpack.packb({**obj, "extra": 1})) == "schema"
+    assert reason(msgpack.packb({**obj, "k": -1})) == "schema"
+    assert reason(msgpack.packb({**obj, "v": 9})) == "version"
+    assert reason(msgpack.packb({**obj, "x": [1.0] * 6})) == "schema"
+
+
+def test_boundary_rows_are_one_graph_for_both_ends():
+    sc = with_overrides(large_scenario(100, 10), **{"run.hosts": 4})
+    bnd = boundary(sc, sc.host_blocks())
+    host = {a - 1: h for h, ids in enumerate(sc.host_blocks()) for a in ids}
+    for (a, b), rows in bnd.items():
+        assert all(host[int(r)] == a for r in rows) and (b, a) in bnd
