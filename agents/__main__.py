@@ -3,6 +3,10 @@
     python -m agents --scenario scenarios/fig4_ad_dat.toml --id 3 --run demo \
         --connect tls/127.0.0.1:7447 --identity creds/agent-3
 
+An agent host (``run.hosts``) runs a block of agents in one process: ``--id 1-250`` (the
+block of one host) or ``--host 0``, with the host's identity (``creds/host-0``). The
+one-agent path never imports the host's module (nor numba).
+
 Secure by default: ``--identity DIR`` (this agent's certificate, key and ACL) or an explicit
 ``--insecure``; neither is an error.
 """
@@ -27,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "metadata the supervisor publishes)")
     p.add_argument("--meta-timeout", type=float, default=60.0,
                    help="without --scenario: seconds to wait for the run metadata")
-    p.add_argument("--id", type=int, required=True, help="agent id, 1-based")
+    p.add_argument("--id", type=_ids, help="agent id, 1-based; or a host's block A-B")
+    p.add_argument("--host", type=int, help="agent host: run host H's block (0-based)")
     p.add_argument("--run", required=True, help="run id: the key-expression prefix dat/<run>")
     p.add_argument("--connect", required=True, help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--mode", choices=["peer", "client"], default="peer")
@@ -46,8 +51,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _ids(text: str) -> list[int]:
+    """``3`` or a block ``1-250``."""
+    try:
+        if "-" in text:
+            lo, hi = (int(v) for v in text.split("-", 1))
+            if not 1 <= lo <= hi:
+                raise ValueError
+            return list(range(lo, hi + 1))
+        return [int(text)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: an agent id (3) or a block (1-250)") from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    if (a.id is None) == (a.host is None):
+        parser.error("give --id (an agent, or a host's block A-B) or --host H")
+    if a.host is not None or len(a.id) > 1:
+        return _host_main(a)
+    a.id = a.id[0]
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
                         format=f"agent {a.id} %(levelname)s %(message)s")
     try:
@@ -85,6 +109,48 @@ def main(argv: Sequence[str] | None = None) -> int:
         return asyncio.run(coro)
     except DatMeshError as e:
         print(f"agent {a.id}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0
+
+
+def _host_main(a: argparse.Namespace) -> int:
+    """An agent host: the block of ``--host H`` or of the range ``--id A-B``."""
+    who = f"host {a.host}" if a.host is not None else f"agents {a.id[0]}-{a.id[-1]}"
+    logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
+                        format=f"{who} %(levelname)s %(message)s")
+    try:
+        from agents.host import HostConfig, amain, host_of_range
+        from dat_mesh.auth import keyring_for
+        from dat_mesh.scenario import load_scenario, parse_set, with_overrides
+        from dat_mesh.security import identity_arg
+        from dat_mesh.transport import ZenohTransport
+        from dat_mesh.zconf import agent_config
+
+        if not a.scenario:
+            raise DatMeshError("an agent host needs --scenario")
+        sc = load_scenario(a.scenario)
+        if a.set:
+            sc = with_overrides(sc, **parse_set(a.set))
+        h = a.host if a.host is not None else host_of_range(sc, a.id)
+        lease = a.lease_ms or sc.network.lease_ms
+        zcfg = agent_config(a.connect, a.mode, lease, listen=a.listen, override=a.zenoh_config,
+                            identity=identity_arg(a.identity, a.insecure))
+        keyring = keyring_for(a.identity, a.insecure, a.run)
+        cfg = HostConfig(host=h, run=a.run, scenario=sc, keyring=keyring)
+        coro = amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop))
+        prof_dir = os.environ.get("DAT_MESH_PROFILE")
+        if prof_dir:
+            import cProfile
+
+            prof = cProfile.Profile()
+            try:
+                return prof.runcall(asyncio.run, coro)
+            finally:
+                prof.dump_stats(os.path.join(prof_dir, f"host-{h}.prof"))
+        return asyncio.run(coro)
+    except DatMeshError as e:
+        print(f"{who}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 0

@@ -60,6 +60,15 @@ def agent_identity(agent: int) -> str:
     return f"agent-{agent}"
 
 
+def host_identity(host: int) -> str:
+    """The identity name of agent host ``host`` (0-based): ``host-0``."""
+    return f"host-{host}"
+
+
+#: Hosts' recipient codes: HOST_CODE + host (agent ids stay below it).
+HOST_CODE: Final = 0x80000000
+
+
 def code_of(identity: str) -> int:
     """The u32 recipient code of an identity on the wire."""
     c = _CODES.get(identity)
@@ -67,6 +76,8 @@ def code_of(identity: str) -> int:
         return c
     if identity.startswith("agent-"):
         return int(identity[6:])
+    if identity.startswith("host-"):
+        return HOST_CODE + int(identity[5:])
     raise DatMeshError(f"unknown identity {identity!r}")
 
 
@@ -80,6 +91,8 @@ def sender_of(parts: KeyParts) -> str | None:
         return INJECTOR
     if parts.kind in ("cmd", "meta"):
         return SUPERVISOR
+    if parts.kind in ("blk", "htel", "hstatus") and parts.host is not None:
+        return host_identity(parts.host)
     return None
 
 
@@ -214,11 +227,16 @@ class RunSecrets:
 
 
 def peers_of(identity: str, neighbours: Mapping[int, Iterable[int]], injectable: Iterable[int],
-             agents: int) -> set[str]:
-    """Everyone ``identity`` exchanges messages with, both ways (the pairs its file holds)."""
+             agents: int, host_peers: Mapping[int, Iterable[int]] | None = None) -> set[str]:
+    """Everyone ``identity`` exchanges messages with, both ways (the pairs its file holds);
+    ``host_peers``: agent hosts (0-based) and their neighbouring hosts, when the run has them."""
     inj = set(injectable)
+    hosts = {host_identity(h) for h in host_peers or {}}
     if identity == SUPERVISOR:
-        return {agent_identity(a) for a in range(1, agents + 1)} | {INJECTOR}
+        return {agent_identity(a) for a in range(1, agents + 1)} | {INJECTOR} | hosts
+    if identity.startswith("host-"):
+        h = int(identity[5:])
+        return {host_identity(b) for b in (host_peers or {}).get(h, ())} | {SUPERVISOR, INJECTOR}
     if identity == INJECTOR:
         return {agent_identity(a) for a in inj} | {SUPERVISOR}
     a = code_of(identity)
@@ -238,18 +256,39 @@ def write_run_keys(creds: Path, run: str, sc: object) -> RunSecrets:
     n = sc.network.agents  # type: ignore[attr-defined]
     sec = RunSecrets.new(run)
     nbrs = {a: [j + 1 for j in topo.neighbours(a - 1)] for a in range(1, n + 1)}
-    write_keys(creds, sec, nbrs, sc.injectable(), n)  # type: ignore[attr-defined]
+    write_keys(creds, sec, nbrs, sc.injectable(), n,  # type: ignore[attr-defined]
+               host_neighbours(sc))
     return sec
 
 
+def host_neighbours(sc: object) -> dict[int, list[int]] | None:
+    """Agent hosts (0-based) -> the hosts their agents have neighbours in; None without hosts."""
+    blocks = sc.host_blocks()  # type: ignore[attr-defined]
+    if blocks is None:
+        return None
+    host = {a: h for h, ids in enumerate(blocks) for a in ids}
+    out: dict[int, set[int]] = {h: set() for h in range(len(blocks))}
+    for a, b in sc.network.edges:  # type: ignore[attr-defined]
+        if host[a] != host[b]:
+            out[host[a]].add(host[b])
+            out[host[b]].add(host[a])
+    return {h: sorted(v) for h, v in out.items()}
+
+
 def write_keys(creds: Path, sec: RunSecrets, neighbours: Mapping[int, Iterable[int]],
-               injectable: Iterable[int], agents: int) -> dict[str, Path]:
+               injectable: Iterable[int], agents: int,
+               host_peers: Mapping[int, Iterable[int]] | None = None) -> dict[str, Path]:
     """Write ``<creds>/<identity>/keys.json`` for every identity of the run (mode 0600).
 
-    Children get only their own pairs; the supervisor's file holds the master.
+    Children get only their own pairs; the supervisor's file holds the master. With agent
+    hosts (``host_peers``) the processes are the hosts: ``host-<h>`` instead of the agents.
     """
     injectable = sorted(set(injectable))
-    ids = [SUPERVISOR, INJECTOR] + [agent_identity(a) for a in range(1, agents + 1)]
+    ids = [SUPERVISOR, INJECTOR]
+    if host_peers is None:
+        ids += [agent_identity(a) for a in range(1, agents + 1)]
+    else:
+        ids += [host_identity(h) for h in host_peers]
     ids += list(ALIASES)
     paths: dict[str, Path] = {}
     for name in ids:
@@ -257,7 +296,7 @@ def write_keys(creds: Path, sec: RunSecrets, neighbours: Mapping[int, Iterable[i
         d = creds / name
         d.mkdir(parents=True, exist_ok=True)
         pairs = {}
-        for other in sorted(peers_of(me, neighbours, injectable, agents)):
+        for other in sorted(peers_of(me, neighbours, injectable, agents, host_peers)):
             pairs[f"{me}>{other}"] = pair_key(sec.master, me, other).hex()
             pairs[f"{other}>{me}"] = pair_key(sec.master, other, me).hex()
         doc: dict[str, object] = {"run": sec.run, "identity": me, "nonce": sec.nonce.hex(),

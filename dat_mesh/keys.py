@@ -15,6 +15,19 @@ One run is one prefix, ``dat/<run>``; every process of the run derives its keys 
     dat/<run>/alive/supervisor       liveliness token of the supervisor
     dat/<run>/meta/<name>            run descriptor: scenario, topology, start   (wire.Meta)
 
+Agent hosts (``run.hosts``: one process runs a block of agents; hosts are 0-based)::
+
+    dat/<run>/blk/<from>/<to>        host <from>'s boundary agents' x of round k towards host
+                                     <to>: one message per neighbouring host per round
+                                     (wire.encode_block; rows fixed by graph and blocks)
+    dat/<run>/htel/<host>            a host's telemetry: one batch of rounds for all its agents
+                                     as float64 arrays (wire.encode_host_telemetry)
+    dat/<run>/hstatus/<host>         a host's status, with the agents it has out (wire.HostStatus)
+    dat/<run>/alive/agent/<agent>    each hosted agent keeps its own token, declared by its host
+
+Estimates between agents of one host never reach the network; a hosted agent has no
+``est``, ``tel`` or ``status`` key of its own.
+
 ``status`` is not in the design brief's sketch: it keeps one message kind per key, so a
 subscriber picks its decoder from the key alone (:func:`kind_of`).
 
@@ -32,8 +45,9 @@ from dat_mesh.errors import ScenarioError
 
 ROOT: Final = "dat"
 
-Kind = Literal["est", "ctrl", "tel", "status", "cmd", "alive", "meta"]
-KINDS: Final[tuple[str, ...]] = ("est", "ctrl", "tel", "status", "cmd", "alive", "meta")
+Kind = Literal["est", "ctrl", "tel", "status", "cmd", "alive", "meta", "blk", "htel", "hstatus"]
+KINDS: Final[tuple[str, ...]] = ("est", "ctrl", "tel", "status", "cmd", "alive", "meta", "blk",
+                                 "htel", "hstatus")
 
 #: Run ids: 1-64 characters from [A-Za-z0-9_.-], starting with a letter or a digit. Safe in a
 #: zenoh chunk (no '/', '*', '$', '?', '#'), in a file name and on a command line.
@@ -42,6 +56,9 @@ _RUN_RE: Final = re.compile(RUN_ID_PATTERN)
 #: Meta names follow the same rule as run ids.
 _NAME_RE: Final = _RUN_RE
 _AGENT_RE: Final = re.compile(r"[1-9][0-9]{0,8}")
+_HOST_RE: Final = re.compile(r"0|[1-9][0-9]{0,5}")
+#: Most agent hosts in a run (host ids 0 .. MAX_HOSTS - 1).
+MAX_HOSTS: Final = 100_000
 
 
 def validate_run_id(run: object) -> str:
@@ -58,6 +75,12 @@ def validate_agent_id(agent: object) -> int:
     if type(agent) is not int or not 1 <= agent <= 999_999_999:
         raise ScenarioError("agent", agent, "an integer agent id >= 1")
     return agent
+
+
+def _valid_host(host: object) -> int:
+    if type(host) is not int or not 0 <= host < MAX_HOSTS:
+        raise ScenarioError("host", host, f"an integer host id in 0..{MAX_HOSTS - 1}")
+    return host
 
 
 def _validate_name(name: object) -> str:
@@ -83,6 +106,12 @@ class KeyParts:
     kind: str
     agent: int | None
     name: str | None
+    host: int | None = None  # blk (the sender), htel, hstatus
+    to: int | None = None  # blk: the recipient host
+
+
+def _host(s: str) -> int | None:
+    return int(s) if _HOST_RE.fullmatch(s) and int(s) < MAX_HOSTS else None
 
 
 def parse_key(key: str) -> KeyParts | None:
@@ -111,6 +140,16 @@ def parse_key(key: str) -> KeyParts | None:
     if kind == "meta":
         if len(rest) == 1 and _NAME_RE.fullmatch(rest[0]):
             return KeyParts(run, kind, None, rest[0])
+        return None
+    if kind == "blk":
+        if len(rest) == 2:
+            a, b = _host(rest[0]), _host(rest[1])
+            if a is not None and b is not None and a != b:
+                return KeyParts(run, kind, None, None, a, b)
+        return None
+    if kind in ("htel", "hstatus"):
+        if len(rest) == 1 and (h := _host(rest[0])) is not None:
+            return KeyParts(run, kind, None, None, h)
         return None
     return None
 
@@ -175,6 +214,16 @@ class RunKeys:
 
     def meta(self, name: str = "run") -> str:
         return f"{self.prefix}/meta/{_validate_name(name)}"
+
+    def blk(self, frm: int, to: int) -> str:
+        """Host ``frm``'s block message towards host ``to`` (0-based hosts)."""
+        return f"{self.prefix}/blk/{_valid_host(frm)}/{_valid_host(to)}"
+
+    def htel(self, host: int) -> str:
+        return f"{self.prefix}/htel/{_valid_host(host)}"
+
+    def hstatus(self, host: int) -> str:
+        return f"{self.prefix}/hstatus/{_valid_host(host)}"
 
     # --- wildcard key expressions ----------------------------------------------------------
     def est_all(self) -> str:

@@ -27,7 +27,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any, Protocol
+from typing import IO, Any, Final, Protocol
 
 import msgpack
 import orjson
@@ -80,10 +80,20 @@ def _inline_refs(schema: dict) -> dict:
     return walk(schema)
 
 
+#: Key kinds whose messages carry float64 arrays as msgpack bin (agent hosts' block messages
+#: and telemetry): recorded as ``{"msgpack_base64": ...}``, the received bytes, not as JSON
+#: numbers (a 1,000-agent host's batch is ~0.5 MB of arrays).
+BINARY_KINDS: Final = frozenset({"blk", "htel"})
+_BINARY_SCHEMA: Final = {"type": "object", "properties": {"msgpack_base64": {"type": "string"}},
+                         "required": ["msgpack_base64"]}
+
+
 def wire_schema(kind: str) -> tuple[str, dict]:
     """(schema name, JSON schema) of the messages of a key kind."""
     if kind == "alive":
         return "dat_mesh.Liveliness", _ALIVE_SCHEMA
+    if kind in BINARY_KINDS:
+        return f"dat_mesh.{kind}.Binary", _BINARY_SCHEMA
     model = wire.MODELS.get(kind)
     if model is None:
         return f"dat_mesh.{kind}", {"type": "object"}
@@ -177,6 +187,9 @@ class Recorder:
                 parts = parse_key(key)
                 self.derived.on_liveliness(parts.agent if parts else None,
                                            (parts.name if parts else None) or key, kind == "put", now)
+            return
+        if k in BINARY_KINDS:  # agent hosts' arrays: the msgpack bytes as they came, in base64
+            self._write(ch, topic, b'{"msgpack_base64":"' + base64.b64encode(payload) + b'"}', now)
             return
         data, obj = to_json(payload)
         if data is None:
@@ -280,6 +293,8 @@ def _raw(topic: str, encoding: str, kind: str, data: bytes) -> tuple[str, bytes]
         return None
     if topic.endswith("#invalid"):
         return topic[: -len("#invalid")], base64.b64decode(json.loads(data)["msgpack_base64"])
+    if kind in BINARY_KINDS:
+        return topic, base64.b64decode(json.loads(data)["msgpack_base64"])
     if kind == "alive":
         return topic, b""
     return topic, msgpack.packb(json.loads(data), use_bin_type=True)

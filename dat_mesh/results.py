@@ -34,6 +34,18 @@ def record(core: SupervisorCore) -> Record:
     EST = np.full((K, n, p), np.nan) if kind != "dat" else None
     XH = np.full((K, n, p), np.nan) if kind == "aa-dat" else None
     RUN = np.zeros((K, n), bool)
+    hb = core.hosts
+    if hb is not None:  # agent hosts: the telemetry is in arrays already
+        X, Z, PHI, U, D = (hb.arrays[f].copy() for f in ("x", "z", "phi", "u", "d"))
+        if EST is not None:
+            EST = hb.arrays["est"].copy()
+        if XH is not None:
+            XH = hb.arrays["xhat"].copy()
+        RUN = hb.running.copy()
+        # a row counts where the agent integrated; the others are the simulator's NaN
+        for A in (X, Z, PHI, U, D, EST, XH):
+            if A is not None:
+                A[~RUN] = np.nan
     for a, v in core.views.items():
         i = a - 1
         for k, r in v.rows.items():
@@ -109,6 +121,11 @@ def lateness_drift(core: SupervisorCore) -> dict[str, dict[str, float]]:
 
 def telemetry_gaps(core: SupervisorCore) -> dict[str, int]:
     gaps = {}
+    if core.hosts is not None:  # per host: its batches carry all its agents
+        for h, seqs in enumerate(core.hosts.tel_seq):
+            s = sorted(set(seqs))
+            gaps[f"host-{h}"] = (s[-1] - s[0] + 1 - len(s)) if s else 0
+        return gaps
     for a, v in core.views.items():
         missing = 0
         by_inc: dict[int, list[int]] = {}
@@ -141,6 +158,10 @@ def summary(core: SupervisorCore, rec: Record, wall: float, *, endpoint: str = "
                   recorded_messages=recorded_messages,
                   rss_mb=core.rss_mb, restarts=core.restarts)
     s["rounds"] = rounds_done
+    if core.hosts is not None:
+        s["hosts"] = {"blocks": [[b[0], b[-1]] if b == list(range(b[0], b[-1] + 1)) else b
+                                 for b in core.hosts.blocks],
+                      "status": {str(h): st for h, st in sorted(core.hosts.status.items())}}
     s["rss_trace"] = core.rss_trace
     s["lateness_drift"] = lateness_drift(core)
     s["rounds_per_second"] = rounds_done / wall if wall > 0 else None

@@ -671,9 +671,15 @@ def _check_hosts(sc: Scenario) -> None:
                        f"{missing[:10]})", shown=f"{len(hosts)} hosts")
     blocks = host_blocks(n, hosts) or []
     host_of = {a: h for h, ids in enumerate(blocks) for a in ids}
+    killed: set[int] = set()
     for e, ev in enumerate(sc.events):
+        if ev.kind == "rejoin" and killed & set(ev.agents):
+            raise _Bad(f"events.{e}.agents", ev.agents,
+                       f"agents whose host is still running (agents {sorted(killed & set(ev.agents))} "
+                       "went with their host's crash or freeze; a host does not come back)")
         if ev.kind not in ("crash", "freeze"):
             continue
+        killed.update(ev.agents)
         for h in {host_of[a] for a in ev.agents}:
             whole = set(blocks[h])
             if not whole <= set(ev.agents):

@@ -49,7 +49,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dat_mesh.auth import INJECTOR, SUPERVISOR, agent_identity
+from dat_mesh.auth import INJECTOR, SUPERVISOR, agent_identity, host_identity
 from dat_mesh.errors import ScenarioError
 
 CA_FILE = "ca.pem"
@@ -77,8 +77,10 @@ class Role:
 
 
 def run_roles(agents: int, neighbours: Mapping[int, Iterable[int]],
-              injector_targets: Iterable[int]) -> dict[str, Role]:
-    """Every identity of a run and its role; agents and targets are 1-based."""
+              injector_targets: Iterable[int],
+              blocks: list[list[int]] | None = None) -> dict[str, Role]:
+    """Every identity of a run and its role; agents and targets are 1-based. With agent
+    hosts (``blocks``: each host's agents) the processes are ``host-<h>``, not the agents."""
     targets = sorted(set(injector_targets))
     roles = {SUPERVISOR: Role(SUPERVISOR, ("cmd/*", "meta/*"), ("**",), ("alive/supervisor",)),
              ROUTER: Role(ROUTER, ("**",), ("**",), ("alive/**",)),
@@ -88,6 +90,9 @@ def run_roles(agents: int, neighbours: Mapping[int, Iterable[int]],
             INJECTOR, tuple(f"ctrl/{t}" for t in targets) + ("status/injector",),
             tuple(k for t in targets for k in (f"tel/{t}", f"status/{t}")) + ("cmd/all", "meta/run"),
             ("alive/injector",))
+    if blocks is not None:
+        roles.update(host_roles(blocks, neighbours))
+        return roles
     for i in range(1, agents + 1):
         nbrs = sorted(set(neighbours.get(i, ())))
         roles[agent_identity(i)] = Role(
@@ -97,10 +102,35 @@ def run_roles(agents: int, neighbours: Mapping[int, Iterable[int]],
     return roles
 
 
+def host_roles(blocks: list[list[int]], neighbours: Mapping[int, Iterable[int]]) -> dict[str, Role]:
+    """Agent host h: puts its own block messages ``blk/h/<b>`` (b a neighbouring host), its
+    telemetry and status ``htel/h``, ``hstatus/h`` and declares the tokens of its own agents;
+    receives the neighbouring hosts' ``blk/<b>/h``, ``cmd/all`` and ``meta/run``."""
+    host = {a: h for h, ids in enumerate(blocks) for a in ids}
+    peers: dict[int, set[int]] = {h: set() for h in range(len(blocks))}
+    for a, nb in neighbours.items():
+        for b in nb:
+            if host[a] != host[b]:
+                peers[host[a]].add(host[b])
+    out = {}
+    for h, ids in enumerate(blocks):
+        nb = sorted(peers[h])
+        out[host_identity(h)] = Role(
+            host_identity(h), tuple(f"blk/{h}/{b}" for b in nb) + (f"htel/{h}", f"hstatus/{h}"),
+            tuple(f"blk/{b}/{h}" for b in nb) + ("cmd/all", "meta/run"),
+            tuple(f"alive/agent/{a}" for a in ids))
+    return out
+
+
 def _peers_of(name: str, roles: Mapping[str, Role], targets: set[int]) -> list[str]:
     """The identities node ``name`` exchanges data with (its ACL names only these)."""
     if name in (SUPERVISOR, ROUTER):
         return [r for r in roles if r != name]
+    if name.startswith("host-"):
+        h = name.removeprefix("host-")
+        nb = [r.split("/")[1] for r in roles[name].receives if r.startswith("blk/")]
+        assert all(r.split("/")[2] == h for r in roles[name].receives if r.startswith("blk/"))
+        return [SUPERVISOR, ROUTER, *(f"host-{b}" for b in nb)]
     if name == INJECTOR:
         return [SUPERVISOR, ROUTER, *(agent_identity(t) for t in sorted(targets))]
     if name == INJECT:
@@ -239,15 +269,15 @@ class RunCredentials:
 
     @classmethod
     def create(cls, root: Path, run: str, agents: int, neighbours: Mapping[int, Iterable[int]],
-               injector_targets: Iterable[int], hosts: Iterable[str] = DEFAULT_HOSTS
-               ) -> RunCredentials:
+               injector_targets: Iterable[int], hosts: Iterable[str] = DEFAULT_HOSTS,
+               blocks: list[list[int]] | None = None) -> RunCredentials:
         """A fresh CA and one certificate, key and ACL per identity of the run under
         ``root``; the CA key lives in memory only, so nobody can issue more."""
         from dat_mesh.keys import validate_run_id
 
         validate_run_id(run)
         targets = set(injector_targets)
-        roles = run_roles(agents, neighbours, targets)
+        roles = run_roles(agents, neighbours, targets, blocks)
         hosts = tuple(hosts)
         issuer = _Issuer(run, hosts)
         root.mkdir(parents=True, exist_ok=True)
@@ -275,7 +305,7 @@ class RunCredentials:
         topo = sc.topology()
         n = sc.network.agents
         nbrs = {i + 1: [j + 1 for j in topo.neighbours(i)] for i in range(n)}
-        creds = cls.create(root, run, n, nbrs, sc.injectable(), hosts)
+        creds = cls.create(root, run, n, nbrs, sc.injectable(), hosts, sc.host_blocks())
         write_run_keys(root, run, sc)  # the message keys, in the same identity directories
         return creds
 

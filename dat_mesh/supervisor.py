@@ -30,9 +30,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from dat_mesh import output, results, wire
-from dat_mesh.auth import Keyring
+from dat_mesh.auth import Keyring, host_identity
 from dat_mesh.core import supervisor as core
-from dat_mesh.core.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, SupervisorCore
+from dat_mesh.core.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, RoleKind, SupervisorCore
 from dat_mesh.errors import RuntimeFailure
 from dat_mesh.membership import Transition
 from dat_mesh.procs import Child, spawn, stop_all
@@ -227,6 +227,14 @@ class Supervisor:
             args += ["--set", f"{k}={json.dumps(v)}"]
         return args
 
+    def _host_argv(self, h: int) -> list[str]:
+        """An agent host: the block of host h in one process, with its own identity."""
+        argv = [*self._where(f"host{h}"), sys.executable, "-m", "agents",
+                "--scenario", str(self.opts.scenario_path),
+                "--host", str(h), "--run", self.run_id, "--connect", self.endpoint,
+                "--mode", self.opts.mode]
+        return argv + self._common_args(host_identity(h))
+
     def _injector_argv(self) -> list[str]:
         argv = [*self._where("injector"), sys.executable, "-m", "injector",
                 "--scenario", str(self.opts.scenario_path),
@@ -250,6 +258,12 @@ class Supervisor:
         return c
 
     async def spawn_all(self) -> None:
+        if self.core.blocks is not None:  # agent hosts: one process per block, no injector
+            for h in range(len(self.core.blocks)):
+                role = Role.of_host(h)
+                self._adopt(role, await spawn(role.label, self._host_argv(h),
+                                              self.opts.out / "logs" / f"host-{h}.log"))
+            return
         if self.core.injections:
             self._adopt(INJECTOR_ROLE, await spawn(INJECTOR_ROLE.label, self._injector_argv(),
                                                    self.opts.out / "logs" / "injector.log"))
@@ -396,8 +410,14 @@ class Supervisor:
         if act.rejoin:
             await self._rejoin(a, k, state)
             return
-        role = Role.of_agent(a)
+        role = self.core.role_of(a)
         child = self.children.get(role)
+        if role.kind is RoleKind.HOST and act.signal is not None and child is not None \
+                and not child.expected_exit:
+            assert self.core.blocks is not None and role.number is not None
+            b = self.core.blocks[role.number]
+            log.warning("%s of agent %d is a %s of %s: it takes the whole block (agents %d-%d)",
+                        kind, a, kind, role.label, b[0], b[-1])
         if act.expect_exit:
             if child is None:
                 return  # not ours (attached): it leaves by itself
@@ -650,6 +670,12 @@ class Supervisor:
             auth = load_keyring(self.creds.root / SUPERVISOR, self.run_id)
         if auth.master is None:
             raise RuntimeFailure(f"{auth.me}: not the supervisor's message keys")
+        if self.core.blocks is not None:  # agent hosts: the hosts are the processes
+            everyone = [host_identity(h) for h in range(len(self.core.blocks))] + [SUPERVISOR]
+            auth.set_recipients(self.keys.cmd_all(), everyone)
+            auth.set_recipients(self.keys.meta("run"), everyone)
+            self.core.auth = auth
+            return
         everyone = [agent_identity(a) for a in self.views] + [INJECTOR, SUPERVISOR]
         auth.set_recipients(self.keys.cmd_all(), everyone)
         auth.set_recipients(self.keys.meta("run"), everyone)

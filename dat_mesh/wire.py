@@ -251,6 +251,28 @@ class Status(_Msg):
         default_factory=list)
 
 
+class HostStatus(_Msg):
+    """An agent host's status (``hstatus/<host>``): the block's state and round, and which of
+    its agents are out of the run now (``out``: left, by the schedule; they keep their
+    identities, their tokens are withdrawn) with the round each went out at."""
+
+    sender: Annotated[int, Field(ge=0)]
+    seq: Seq
+    t: float
+    inc: Annotated[int, Field(ge=0)] = 0
+    state: AgentState
+    rounds: Annotated[int, Field(ge=0)] = 0
+    drops: dict[str, int] = Field(default_factory=dict)
+    msgs: dict[str, int] = Field(default_factory=dict)
+    detail: str = ""
+    halt: HaltCause | None = None  # the whole block stopped early (a crash / freeze drill)
+    halt_round: Round | None = None
+    out: list[AgentId] = Field(default_factory=list)
+    out_round: list[Round] = Field(default_factory=list)
+    equivocators: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=MAX_SUSPECTS)] = Field(
+        default_factory=list)  # neighbouring hosts caught sending two values for one round
+
+
 def start_epoch(cmd: Command) -> float:
     """The run's start epoch carried by a ``start`` command (now, if it carries none)."""
     import time
@@ -269,6 +291,7 @@ MODELS: Final[dict[str, type[_Msg]]] = {
     "cmd": Command,
     "meta": Meta,
     "status": Status,
+    "hstatus": HostStatus,
 }
 
 
@@ -371,6 +394,8 @@ LIMITS: Final[dict[str, Limits]] = {
     "cmd": Limits(16 * _KiB, 0, 16 * _KiB, max_str=1024, max_array=1024, max_map=64),
     "meta": Limits(256 * _KiB, 0, 256 * _KiB, max_str=128 * _KiB, max_array=4096, max_map=256),
     "status": Limits(32 * _KiB, 0, 32 * _KiB, max_str=8 * _KiB, max_array=64, max_map=64),
+    # a host's status lists the agents of its block that are out (left): up to a whole block
+    "hstatus": Limits(256 * _KiB, 0, 256 * _KiB, max_str=8 * _KiB, max_array=16_384, max_map=64),
 }
 _UNPACK: Final = {kind: lim.unpack_kwargs() for kind, lim in LIMITS.items()}
 _unpackb = msgpack.unpackb
@@ -1157,6 +1182,84 @@ def decode_block(payload: bytes, *, key_from: int, key_to: int, rows: int, dim: 
     return obj
 
 
+#: The arrays of a host's telemetry batch, in order; ``est`` (d-hat or delta-hat) only for a
+#: law with an observer, ``xhat`` only for AA-DAT.
+HOST_TEL_FIELDS: Final = ("x", "z", "phi", "u", "d", "est", "xhat")
+_HTEL_FIXED: Final = frozenset({"v", "sender", "seq", "k0", "rounds", "running"})
+
+
+def host_tel_fields(law: str) -> tuple[str, ...]:
+    """The arrays a host's telemetry carries for law ``law``."""
+    return HOST_TEL_FIELDS[:5] + (("est",) if law != "dat" else ()) + (("xhat",) if law == "aa-dat" else ())
+
+
+def encode_host_telemetry(sender: int, seq: int, k0: int, arrays: dict[str, np.ndarray],
+                          running: np.ndarray) -> bytes:
+    """Host ``sender``'s telemetry for rounds k0 .. k0 + R - 1 of all its agents: each array
+    (R, m, p) float64 as a msgpack bin (little-endian, C order), ``running`` (R, m) as bytes
+    of 0 / 1. One message per batch for the whole block (``htel/<host>``), instead of one row
+    per agent per round: the supervisor takes them in by slices."""
+    R = int(running.shape[0])
+    obj: dict[str, Any] = {"v": VERSION, "sender": sender, "seq": seq, "k0": k0, "rounds": R,
+                           "running": np.ascontiguousarray(running, np.uint8).tobytes()}
+    for name, a in arrays.items():
+        obj[name] = np.ascontiguousarray(a, "<f8").tobytes()
+    return _packer().pack(obj)
+
+
+def decode_host_telemetry(payload: bytes, *, key_host: int, agents: int, dim: int,
+                          law: str) -> dict[str, Any]:
+    """Decode a host's telemetry batch received on ``htel/<key_host>`` for a block of
+    ``agents`` agents of dimension ``dim``: sizes checked before unpacking (at most
+    :data:`TEL_MAX_ROWS` rounds), every array's length from R, m, p, all finite. Returns the
+    fields with the arrays shaped (R, m, p) and ``running`` (R, m) bool."""
+    names = host_tel_fields(law)
+    row = 8 * agents * dim
+    cap = 256 + TEL_MAX_ROWS * (len(names) * row + agents)
+    if len(payload) > cap:
+        _check_size("htel", payload, cap)
+    try:
+        obj = _unpackb(payload, max_str_len=_FIELD_STR, max_bin_len=TEL_MAX_ROWS * max(row, agents),
+                       max_array_len=8, max_map_len=_FIELD_MAP, max_ext_len=0)
+    except Exception as e:
+        raise _unpack_failed(e) from e
+    obj = _top(obj)
+    if set(obj) != _HTEL_FIXED | set(names):
+        raise WireError("schema", f"host telemetry fields {sorted(map(str, obj))[:12]}")
+    for name in ("sender", "seq", "k0", "rounds"):
+        if type(obj[name]) is not int or obj[name] < 0:
+            raise WireError("schema", f"{name} = {_brief(obj[name])}")
+    if obj["sender"] != key_host:
+        raise WireError("sender_mismatch", f"host {obj['sender']} on the key of host {key_host}")
+    R = obj["rounds"]
+    if not 1 <= R <= TEL_MAX_ROWS:
+        raise WireError("schema", f"rounds = {R}, expected 1..{TEL_MAX_ROWS}")
+    run = obj["running"]
+    if type(run) is not bytes or len(run) != R * agents:
+        raise WireError("dimension", f"running of {_brief(run)}, expected {R} x {agents} bytes")
+    obj["running"] = np.frombuffer(run, np.uint8).reshape(R, agents).astype(bool)
+    for name in names:
+        buf = obj[name]
+        if type(buf) is not bytes or len(buf) != R * row:
+            raise WireError("dimension", f"{name} of {_brief(buf)}, expected {R} x {agents} x "
+                            f"{dim} float64")
+        a = np.frombuffer(buf, "<f8").reshape(R, agents, dim)
+        if not np.isfinite(a).all():
+            raise WireError("non_finite", f"{name} holds NaN or infinity")
+        obj[name] = a
+    return obj
+
+
+def decode_host_status(payload: bytes, *, key_host: int) -> HostStatus:
+    """Decode a :class:`HostStatus` received on ``hstatus/<key_host>``."""
+    m: HostStatus = _validate(HostStatus, _load("hstatus", payload))
+    if m.sender != key_host:
+        raise WireError("sender_mismatch", f"host {m.sender} on the key of host {key_host}")
+    if len(m.out) != len(m.out_round):
+        raise WireError("schema", "out and out_round differ in length")
+    return m
+
+
 __all__ = [
     "DECODE_REASONS",
     "DROP_REASONS",
@@ -1171,6 +1274,7 @@ __all__ = [
     "Control",
     "DropCounter",
     "Estimate",
+    "HostStatus",
     "Limits",
     "Message",
     "Meta",
@@ -1180,6 +1284,8 @@ __all__ = [
     "TelemetryRow",
     "decode",
     "decode_block",
+    "decode_host_status",
+    "decode_host_telemetry",
     "decode_command",
     "decode_control",
     "decode_estimate",
@@ -1189,6 +1295,7 @@ __all__ = [
     "decode_telemetry",
     "encode",
     "encode_block",
+    "encode_host_telemetry",
     "encode_estimate",
     "hostile_decode_bench",
     "hostile_payloads",

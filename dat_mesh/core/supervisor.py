@@ -45,6 +45,7 @@ REAL_TIME_AHEAD_S = 1.0  # real-time: telemetry up to the tick due now plus this
 # ------------------------------------------------------------------------- roles
 class RoleKind(enum.Enum):
     AGENT = "agent"
+    HOST = "host"  # an agent host: one process, a block of agents
     INJECTOR = "injector"
     ROUTER = "router"
     COMPANION = "companion"  # a drill's extra process (a rogue); its exit is nobody's failure
@@ -63,6 +64,10 @@ class Role:
         return Role(RoleKind.AGENT, a)
 
     @staticmethod
+    def of_host(h: int) -> Role:
+        return Role(RoleKind.HOST, h)
+
+    @staticmethod
     def companion(name: str) -> Role:
         return Role(RoleKind.COMPANION, None, name)
 
@@ -75,6 +80,8 @@ class Role:
         """How people (logs, ``summary.failures``) name it: ``agent 3``, ``injector``."""
         if self.kind is RoleKind.AGENT:
             return f"agent {self.number}"
+        if self.kind is RoleKind.HOST:
+            return f"host {self.number}"
         return self.name if self.kind is RoleKind.COMPANION else self.kind.value
 
     def __str__(self) -> str:
@@ -86,6 +93,38 @@ ROUTER_ROLE = Role(RoleKind.ROUTER)
 
 
 # ------------------------------------------------------------------------- books
+class HostBooks:
+    """Agent hosts' telemetry, taken in by slices: one (K, N, p) array per quantity and the
+    (K, N) rounds each agent ran, written a batch (rounds x the block's agents) at a time,
+    never a Python row per agent per round; each host's telemetry sequence and status."""
+
+    def __init__(self, sc: Scenario, blocks: list[list[int]]) -> None:
+        n, p, K = sc.network.agents, sc.signals.dim, sc.n_rounds
+        self.blocks = blocks
+        self.rows = [np.asarray(b, np.int64) - 1 for b in blocks]
+        self.fields = wire.host_tel_fields(sc.law.kind)
+        self.arrays = {f: np.full((K, n, p), np.nan) for f in self.fields}
+        self.running = np.zeros((K, n), bool)
+        self.top = np.full(len(blocks), -1)  # newest round each host reported
+        self.tel_seq: list[list[int]] = [[] for _ in blocks]
+        self.status: dict[int, dict] = {}
+
+    def take(self, h: int, f: dict[str, Any]) -> int:
+        """One decoded batch of host h; the last round it holds."""
+        k0, R = f["k0"], f["rounds"]
+        K = self.running.shape[0]
+        k1 = min(K, k0 + R)
+        if k1 <= k0:
+            return self.top[h]
+        cols = self.rows[h]
+        for name in self.fields:
+            self.arrays[name][k0:k1, cols] = f[name][: k1 - k0]
+        self.running[k0:k1, cols] = f["running"][: k1 - k0]
+        self.tel_seq[h].append(f["seq"])
+        self.top[h] = max(self.top[h], k1 - 1)
+        return k1 - 1
+
+
 @dataclass
 class AgentView:
     """What the supervisor knows of one agent, from its messages and its token."""
@@ -233,6 +272,11 @@ class SupervisorCore:
         self.tel_batch = tel_batch
         n = sc.network.agents
         self.views = {a: AgentView(a) for a in range(1, n + 1)}
+        # agent hosts: the processes are the hosts; membership and verdicts stay per agent
+        self.blocks = sc.host_blocks()
+        self.host_of = ({a: h for h, ids in enumerate(self.blocks) for a in ids}
+                        if self.blocks is not None else {})
+        self.hosts = HostBooks(sc, self.blocks) if self.blocks is not None else None
         self.injector = InjectorView()
         self.injections = resolve_injections(sc)
         self.drops = wire.DropCounter("supervisor")
@@ -285,6 +329,10 @@ class SupervisorCore:
                 self._on_status(wire.decode_status(payload, key_agent=parts.agent), key, now)
             elif parts.kind in ("cmd", "meta"):
                 self._on_own_message(parts.kind, payload, key, now)
+            elif parts.kind == "htel" and self.hosts is not None:
+                self._on_host_telemetry(parts.host, payload, key, now)
+            elif parts.kind == "hstatus" and self.hosts is not None:
+                self._on_host_status(wire.decode_host_status(payload, key_host=parts.host), key)
         except WireError as e:
             self.drops.drop_error(e, key)
         except KeyError:
@@ -327,6 +375,52 @@ class SupervisorCore:
             v.top = max(v.top, row.k)
         v.rounds = max(v.rounds, msg.rows[-1].k + 1)
 
+    def _on_host_telemetry(self, h: int | None, payload: bytes, key: str, now: float) -> None:
+        """A host's telemetry batch (arrays for its whole block), taken in by slices; a batch
+        for rounds the run cannot have reached yet is refused (``ahead``)."""
+        assert self.hosts is not None and self.blocks is not None
+        if h is None or not 0 <= h < len(self.blocks):
+            self.drops.drop("not_agent", f"no host {h}", key)
+            return
+        block = self.blocks[h]
+        f = wire.decode_host_telemetry(payload, key_host=h, agents=len(block),
+                                       dim=self.sc.signals.dim, law=self.sc.law.kind)
+        last = f["k0"] + f["rounds"] - 1
+        limit = self.telemetry_limit(block[0], now)
+        if last > limit:
+            self.drops.drop("ahead", f"host {h} rows up to round {last}, the run can be at "
+                            f"{limit} at most", key)
+            self._intrusion(key, "ahead", f"telemetry up to round {last}", applied=False, now=now)
+            return
+        top = self.hosts.take(h, f)
+        for a in block:
+            v = self.views[a]
+            v.top = max(v.top, top)
+            v.rounds = max(v.rounds, top + 1)
+
+    def _on_host_status(self, msg: wire.HostStatus, key: str) -> None:
+        """A host's status, as each of its agents' state: the agents it has out (left)
+        are ``stopped`` at their round, the others share the host's state and halt."""
+        assert self.hosts is not None and self.blocks is not None
+        if not 0 <= msg.sender < len(self.blocks):
+            self.drops.drop("not_agent", f"no host {msg.sender}", key)
+            return
+        block = self.blocks[msg.sender]
+        if msg.rounds > self.telemetry_limit(block[0], 0.0) + 1:
+            self.drops.drop("ahead", f"host {msg.sender} status at round {msg.rounds}", key)
+            return
+        self.hosts.status[msg.sender] = msg.model_dump()
+        out = dict(zip(msg.out, msg.out_round, strict=True))
+        for a in block:
+            v = self.views[a]
+            if a in out:
+                v.state, v.halt, v.halt_round = "stopped", "leave", out[a]
+            else:
+                v.state, v.halt, v.halt_round = msg.state, msg.halt, msg.halt_round
+            v.rounds = max(v.rounds, msg.rounds)
+            v.status = {"host": msg.sender, "state": v.state}
+        self.statuses += 1
+
     def telemetry_limit(self, agent: int, now: float) -> int:
         """The newest round agent ``agent`` can have reached: real-time, the tick due now (plus
         a second); lock-step, a neighbour cannot be more than one round ahead of another, so
@@ -340,6 +434,13 @@ class SupervisorCore:
         if agent in self.partitioned_agents or len(self.views) == 1:
             return K
         # progress as the telemetry rows show it (a status cannot raise the limit)
+        if self.hosts is not None:  # hosts: no host runs more than n rounds ahead of another
+            h = self.host_of[agent]
+            others = max((int(t) + 1 for g, t in enumerate(self.hosts.top) if g != h and t >= 0),
+                         default=0)
+            if len(self.hosts.blocks) == 1:
+                return K
+            return min(K, others + 2 * wire.TEL_MAX_ROWS + len(self.views))
         others = max((v.top + 1 for a, v in self.views.items() if a != agent and v.rows),
                      default=0)
         return min(K, others + 2 * self.tel_batch + len(self.views))
@@ -413,6 +514,11 @@ class SupervisorCore:
             v = self.views[role.number]
             if v.state == "stopped" or v.rounds >= self.sc.n_rounds:
                 return []  # a scheduled leave, or done with the horizon
+        if role.kind is RoleKind.HOST and rc == 0 and self.blocks is not None:
+            assert role.number is not None
+            if all(self.views[a].state == "stopped" or self.views[a].rounds >= self.sc.n_rounds
+                   for a in self.blocks[role.number]):
+                return []
         t = self.run_time(now)
         f = Failure(role, p.pid, rc, t, tail)
         self.failures.append(f)
@@ -470,7 +576,8 @@ class SupervisorCore:
         """Before the start: agents not live and reporting yet, and whether the injector is
         still awaited."""
         missing = [a for a, v in self.views.items() if not (v.alive and v.state != "unknown")]
-        return missing, bool(self.injections) and not self.injector.alive
+        # a host evaluates its block's injections itself: no injector process serves hosts
+        return missing, bool(self.injections) and not self.injector.alive and self.hosts is None
 
     def not_started(self) -> list[int]:
         """After ``start``: agents that have not said they run (or stopped)."""
@@ -496,7 +603,7 @@ class SupervisorCore:
         """lock-step: every running agent's telemetry reached round k (or the run is done)."""
         if k <= 0:
             return True
-        ks = [v.top for v in self.views.values() if v.rows and v.state != "stopped"]
+        ks = [v.top for v in self.views.values() if v.top >= 0 and v.state != "stopped"]
         return bool(ks) and min(ks) >= k or self.done()
 
     def done(self) -> bool:
@@ -508,7 +615,7 @@ class SupervisorCore:
     def _finished(self, a: int, v: AgentView) -> bool:
         if v.rounds >= self.sc.n_rounds:
             return True
-        p = self.procs.get(Role.of_agent(a))
+        p = self.procs.get(self.role_of(a))
         # a "stopped" status counts for a process we did not spawn, or one that a drill
         # stops (its pause before SIGKILL / SIGSTOP); a spawned process that says "stopped"
         # but runs on is not believed (a status can be forged)
@@ -518,6 +625,11 @@ class SupervisorCore:
             return False  # a restart is on its way
         return p is not None and p.returncode is not None  # killed by a drill, or died
 
+    def role_of(self, a: int) -> Role:
+        """The process that runs agent a: its own, or its host's."""
+        h = self.host_of.get(a)
+        return Role.of_agent(a) if h is None else Role.of_host(h)
+
     def assess(self, now: float, horizon_slack: float) -> Assessment:
         """What the monitor does next: finish, abort (a crash ends a lock-step run without
         events; a real-time run far past its horizon), or show progress."""
@@ -525,8 +637,8 @@ class SupervisorCore:
             return Finished()
         # a crash (a non-zero exit) ends a lock-step run; an agent that exited 0 obeyed a
         # stop (perhaps a forged one: the verdict says so) and the run ends as it can
-        crashed = [f for f in self.failures if f.role is not None and f.role.is_agent
-                   and f.exit_code != 0]
+        crashed = [f for f in self.failures if f.role is not None and f.exit_code != 0
+                   and f.role.kind in (RoleKind.AGENT, RoleKind.HOST)]
         if crashed and self.sc.run.clock == "lock-step" and not self.sc.events:
             f = crashed[0]
             assert f.role is not None
@@ -541,10 +653,16 @@ class SupervisorCore:
 
     def current_error(self) -> tuple[int, float]:
         """(round, max tracking error) at the newest round every running agent reported."""
-        ks = [v.top for v in self.views.values() if v.rows and v.state != "stopped"]
+        ks = [v.top for v in self.views.values() if v.top >= 0 and v.state != "stopped"]
         if not ks:
             return 0, math.nan
         k = min(ks)
+        if self.hosts is not None:
+            run = self.hosts.running[k]
+            if not run.any():
+                return k, math.nan
+            x, phi = self.hosts.arrays["x"][k, run], self.hosts.arrays["phi"][k, run]
+            return k, float(np.abs(x - phi.mean(axis=0)).max())
         rows = [v.rows[k] for v in self.views.values() if k in v.rows]
         if not rows:
             return k, math.nan
@@ -608,6 +726,8 @@ class SupervisorCore:
         crash = SIGKILL, freeze = SIGSTOP, partition / heal = commands, rejoin = a new
         incarnation at the current tick."""
         lock = self.sc.run.clock == "lock-step"
+        if self.hosts is not None and kind in ("leave", "rejoin", "partition", "heal"):
+            return None  # the host applies the schedule to its rows itself
         if kind in ("leave", "crash", "freeze"):
             sig = {"crash": signal.SIGKILL, "freeze": signal.SIGSTOP}.get(kind)
             cmd: wire.CommandName | None = "leave" if kind == "leave" and not lock else None
