@@ -159,7 +159,7 @@ def summary(core: SupervisorCore, rec: Record, wall: float, *, endpoint: str = "
                   rss_mb=core.rss_mb, restarts=core.restarts)
     s["rounds"] = rounds_done
     if core.hosts is not None:
-        s["hosts"] = {"blocks": [[b[0], b[-1]] if b == list(range(b[0], b[-1] + 1)) else b
+        s["hosts"] = {"blocks": [f"{b[0]}..{b[-1]}" if b == list(range(b[0], b[-1] + 1)) else b
                                  for b in core.hosts.blocks],
                       "status": {str(h): st for h, st in sorted(core.hosts.status.items())}}
     s["rss_trace"] = core.rss_trace

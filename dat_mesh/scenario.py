@@ -8,6 +8,7 @@ was expected.
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from pathlib import Path
@@ -622,6 +623,40 @@ def with_overrides(sc: Scenario, **changes: Any) -> Scenario:
 
 __all__ = ["Scenario", "load_scenario", "loads_scenario", "parse_scenario", "with_overrides",
            "DatMeshError"]
+
+
+def dumps_toml(sc: Scenario) -> str:
+    """The scenario as TOML text that :func:`loads_scenario` reads back to an equal scenario
+    (for scenarios built in code, e.g. the benchmarks' large graphs, given to processes)."""
+    data = sc.model_dump(exclude_none=True)
+    out: list[str] = []
+
+    def val(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int | float):
+            return repr(v)
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list | tuple):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+    def table(name: str, d: dict, header: str) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)
+                   and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))}
+        if header:
+            out.append(f"\n{header}")
+        out.extend(f"{k} = {val(v)}" for k, v in scalars.items())
+        for k, v in d.items():
+            if isinstance(v, dict):
+                table(f"{name}{k}.", v, f"[{name}{k}]")
+            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+                for item in v:
+                    table(f"{name}{k}.", item, f"[[{name}{k}]]")
+
+    table("", data, "")
+    return "\n".join(out) + "\n"
 
 
 def host_blocks(n: int, hosts: int | list[list[int]] | None) -> list[list[int]] | None:

@@ -32,6 +32,23 @@ def verdict_table(summary: dict) -> Table:
     return fit(t)
 
 
+def id_ranges(ids: list[int]) -> str:
+    """Agent ids as runs: ``1,2,3,5`` stays, ``1..149,151..300`` for long runs (four or more)."""
+    out: list[str] = []
+    i = 0
+    ids = sorted(ids)
+    while i < len(ids):
+        j = i
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        if j - i >= 3:
+            out.append(f"{ids[i]}..{ids[j]}")
+        else:
+            out.extend(str(a) for a in ids[i:j + 1])
+        i = j + 1
+    return ",".join(out)
+
+
 def phase_table(summary: dict) -> Table | None:
     phases = summary.get("phases") or []
     if len(phases) <= 1:
@@ -47,8 +64,8 @@ def phase_table(summary: dict) -> Table | None:
                 + (" (split)" if ph.get("split") else "") for ph in phases]
     t.add_column("verdict", min_width=max(map(len, verdicts)))
     for ph, verdict in zip(phases, verdicts, strict=True):
-        comps = " | ".join(",".join(map(str, c)) for c in ph["components"])
-        t.add_row(f"{fmt(ph['start'])}..{fmt(ph['end'])}", ",".join(map(str, ph["live"])), comps,
+        comps = " | ".join(id_ranges(c) for c in ph["components"])
+        t.add_row(f"{fmt(ph['start'])}..{fmt(ph['end'])}", id_ranges(ph["live"]), comps,
                   fmt(ph["settling_time"]),
                   " | ".join(fmt(e) for e in ph.get("component_errors") or [ph["tail_max_error"]]),
                   verdict)
@@ -56,6 +73,8 @@ def phase_table(summary: dict) -> Table | None:
 
 
 def network_table(summary: dict) -> Table:
+    if summary.get("hosts"):
+        return _host_table(summary)
     t = Table(title=f"network run {summary.get('run_id', '')}")
     for c in ("agent", "est out", "est in", "resent", "late", "drops", "tel gaps"):
         t.add_column(c, justify="right")
@@ -71,6 +90,31 @@ def network_table(summary: dict) -> Table:
                   str(late), ", ".join(f"{k}={v}" for k, v in d.items()
                                        if k not in EXPECTED_REASONS) or "0",
                   str(gaps.get(a, "-")))
+    _caption(t, summary)
+    return fit(t)
+
+
+def _host_table(summary: dict) -> Table:
+    """Agent hosts: one row per host process (its block, block messages, drops)."""
+    t = Table(title=f"network run {summary.get('run_id', '')} (agent hosts)")
+    for c in ("host", "agents", "blk out", "blk in", "resent", "late", "drops", "tel gaps"):
+        t.add_column(c, justify="right")
+    hosts = summary["hosts"]
+    gaps = summary.get("telemetry_gaps", {})
+    for h, b in enumerate(hosts["blocks"]):
+        st = hosts.get("status", {}).get(str(h), {})
+        m, d = st.get("msgs", {}), st.get("drops", {})
+        late = sum(v for k, v in d.items() if k in EXPECTED_REASONS)
+        t.add_row(str(h), b if isinstance(b, str) else id_ranges(b),
+                  str(m.get("blk_out", "-")), str(m.get("blk_in", "-")), str(m.get("resent", "-")),
+                  str(late), ", ".join(f"{k}={v}" for k, v in d.items()
+                                       if k not in EXPECTED_REASONS) or "0",
+                  str(gaps.get(f"host-{h}", "-")))
+    _caption(t, summary)
+    return fit(t)
+
+
+def _caption(t: Table, summary: dict) -> None:
     rps = summary.get("rounds_per_second")
     ref = summary.get("simulator") or {}
     sim = (f"simulator: tail {fmt(ref.get('tail_max_error'))}, verdict {ref.get('verdict')}, "
@@ -78,4 +122,3 @@ def network_table(summary: dict) -> Table:
     t.caption = sim + (f"{summary.get('rounds')} rounds in {fmt(summary.get('wall_seconds'), 3)} s = "
                  f"{fmt(rps, 4)} rounds/s; recorded {summary.get('recorded_messages')} messages"
                  + ("; INTERRUPTED" if summary.get("interrupted") else ""))
-    return fit(t)

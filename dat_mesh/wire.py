@@ -865,6 +865,9 @@ _DECODERS: Final[dict[str, Callable[..., Message]]] = {
     "cmd": decode_command,
     "meta": decode_meta,
     "status": decode_status,
+    # agent hosts: the "key agent" is the host the key names
+    "hstatus": lambda payload, key_agent=None, dim=None: decode_host_status(payload,
+                                                                             key_host=key_agent),
 }
 
 
@@ -883,7 +886,8 @@ def decode_key(key: str, payload: bytes, *, dim: int | None = None) -> Message:
     parts = parse_key(key)
     if parts is None:
         raise WireError("schema", f"{key!r} is not a dat-mesh message key")
-    return decode(parts.kind, payload, key_agent=parts.agent, dim=dim)
+    return decode(parts.kind, payload,
+                  key_agent=parts.host if parts.kind == "hstatus" else parts.agent, dim=dim)
 
 
 # --- sequence guard and drop counter -----------------------------------------------------------
@@ -1250,10 +1254,10 @@ def decode_host_telemetry(payload: bytes, *, key_host: int, agents: int, dim: in
     return obj
 
 
-def decode_host_status(payload: bytes, *, key_host: int) -> HostStatus:
+def decode_host_status(payload: bytes, *, key_host: int | None) -> HostStatus:
     """Decode a :class:`HostStatus` received on ``hstatus/<key_host>``."""
     m: HostStatus = _validate(HostStatus, _load("hstatus", payload))
-    if m.sender != key_host:
+    if key_host is not None and m.sender != key_host:
         raise WireError("sender_mismatch", f"host {m.sender} on the key of host {key_host}")
     if len(m.out) != len(m.out_round):
         raise WireError("schema", "out and out_round differ in length")

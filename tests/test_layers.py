@@ -161,9 +161,27 @@ def test_the_check_sees_imports_inside_functions(tmp_path):
 def test_agent_and_injector_processes_do_not_load_numba_or_scipy():
     """They run the kernels as plain Python: numba and LLVM would add ~40 MB to each process,
     scipy (the gains' solvers) more."""
-    code = ("import sys, agents.agent, injector.injector; "
-            "print(sorted(m for m in ('numba', 'llvmlite', 'scipy') if m in sys.modules))")
+    code = ("import sys, agents.__main__, agents.agent, injector.injector; "
+            "print(sorted(m for m in ('numba', 'llvmlite', 'scipy', 'agents.host', "
+            "'dat_mesh.core.block') if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
+
+
+def test_agent_hosts_are_the_process_that_loads_numba():
+    """The one exception, by design: an agent host (agents/host.py, dat_mesh/core/block.py)
+    steps its block with the simulator's compiled kernels, so it loads numba (and the scipy
+    that numba itself imports when installed). The one-agent path above never imports it."""
+    code = ("import sys; from agents.host import Host; from dat_mesh.core.block import BlockCore, "
+            "initial_block_state; from dat_mesh.scenario import load_scenario, with_overrides; "
+            "import numpy as np; "
+            "sc = with_overrides(load_scenario('scenarios/fig4_ad_dat.toml'), "
+            "**{'run.hosts': 2, 'run.duration': 0.01}); "
+            "BlockCore(sc, 0, sc.host_blocks(), initial_block_state(sc, np.arange(3))); "
+            "print('numba' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                       cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "True"

@@ -30,6 +30,7 @@ from dat_mesh.wire import (
     Control,
     DropCounter,
     Estimate,
+    HostStatus,
     Meta,
     SequenceGuard,
     Status,
@@ -92,6 +93,11 @@ SAMPLES: dict[str, tuple[Any, int | None]] = {
         ),
         3,
     ),
+    "hstatus": (
+        HostStatus(sender=1, seq=3, t=0.5, state="running", rounds=500, drops={"late": 4},
+                   msgs={"blk_in": 1000}, out=[7, 9], out_round=[120, 300], equivocators=[2]),
+        1,
+    ),
 }
 
 
@@ -118,6 +124,7 @@ def test_round_trip_through_the_key(kind: str) -> None:
         "ctrl": keys.ctrl,
         "tel": keys.tel,
         "status": keys.status,
+        "hstatus": keys.hstatus,
     }.get(kind)
     k = key(key_agent) if key else (keys.cmd_all() if kind == "cmd" else keys.meta("run"))
     assert decode_key(k, encode(msg), dim=P) == msg
@@ -469,9 +476,12 @@ def _reference(kind: str, payload: bytes, key_agent: int | None, dim: int | None
     except Exception as e:
         raise WireError("undecodable") from e
     m = wire._validate(MODELS[kind], wire._top(obj))
-    who = {"est": "sender", "tel": "sender", "status": "sender", "ctrl": "target"}.get(kind)
+    who = {"est": "sender", "tel": "sender", "status": "sender", "ctrl": "target",
+           "hstatus": "sender"}.get(kind)
     if who is not None and key_agent is not None and getattr(m, who) != key_agent:
         raise WireError("sender_mismatch")
+    if kind == "hstatus" and len(m.out) != len(m.out_round):
+        raise WireError("schema")
     for name, vec in _vectors(m):
         if dim is not None and vec is not None and len(vec) != dim:
             raise WireError("dimension", name)

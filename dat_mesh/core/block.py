@@ -253,7 +253,8 @@ class BlockCore:
             return False
         if msg.k < self.k and msg.k in self.history and self._stuck_at(b, msg.k):
             self.owed.setdefault(b, set()).add(msg.k)  # b is behind and may lack our round
-        lo, hi = self.k - 1, self.k + EST_AHEAD
+        # a round we are past is a copy crossing (re-sends, answers): nothing to store
+        lo, hi = self.k, self.k + EST_AHEAD
         if not lo <= msg.k <= hi:
             out = "late" if msg.k < lo else "window"
             self.drops.drop(out, f"host {b} round {msg.k} (at round {self.k})", key)

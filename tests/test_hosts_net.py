@@ -1,0 +1,67 @@
+"""Agent hosts as real processes on a loopback Zenoh router: lock-step equals the simulator.
+
+Secure as every run (per-run CA, one mTLS identity per host, deny-by-default ACL, sealed
+envelopes with host pair keys). Short horizons: a few hundred rounds, generous timeouts.
+"""
+
+from __future__ import annotations
+
+import msgpack
+import pytest
+
+from dat_mesh.recorder import iter_messages
+from dat_mesh.scenario import dumps_toml
+from tests.netutil import run_cli, scenario_path, summary
+from tests.test_hosts import leave_rejoin_300
+
+pytestmark = [pytest.mark.network, pytest.mark.timeout(600)]
+
+
+def _equal_to_simulator(s: dict, rows: int) -> None:
+    assert s["failures"] == [] and s["supervisor_drops"] == {} and s["intrusions"] == []
+    assert s["security"]["mode"] == "mtls-acl"
+    sim = s["simulator"]
+    assert sim["max_abs_diff_x"] <= 1e-9 and sim["max_abs_diff_z"] <= 1e-9
+    assert sim["max_abs_diff_est"] <= 1e-9
+    assert sim["compared_rows"] == rows
+    assert s["verdict_reasons"] == []
+
+
+def test_300_agents_on_3_hosts_leave_rejoin_equals_simulator(tmp_path, watch):
+    """300 agents (random sparse graph, mean degree 4, AD-DAT) as 3 host processes; agent 150
+    leaves inside host 1's block at round 80 and rejoins fresh at 160, agent 120 leaves at 200
+    and rejoins preserved at 240: every row equals the simulator's."""
+    path = tmp_path / "lr300.toml"
+    path.write_text(dumps_toml(leave_rejoin_300(300)))
+    out = tmp_path / "run"
+    r = run_cli("run", str(path), "--out", str(out), "--quiet", watch=watch, timeout=500)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    _equal_to_simulator(s, 300 * 300 - 80 - 40)
+    assert sorted(s["rss_mb"]) == ["host 0", "host 1", "host 2"]
+    assert s["hosts"]["blocks"] == ["1..100", "101..200", "201..300"]
+    assert [e["kind"] for e in s["events"]] == ["leave", "rejoin", "leave", "rejoin"]
+    # the leaver's token went and came back: liveliness is per agent, inside the block
+    # (every token goes at the end of the run: up to the first of agent 1's, which never leaves)
+    ev = [(e["agent"], e["event"]) for e in s["liveliness_events"]]
+    end = ev.index((1, "gone"))
+    for a in (120, 150):
+        assert [what for who, what in ev[:end] if who == a] == ["alive", "gone", "alive"], a
+    # one block message per neighbouring host per round, sealed, in sequence
+    topics: dict[str, list[int]] = {}
+    for topic, _, payload in iter_messages(out / "recording.mcap"):
+        if "/blk/" in topic:
+            topics.setdefault(topic, []).append(msgpack.unpackb(payload[3 + 20 * payload[2]:])["k"])
+    assert topics and all(len(set(ks)) == 300 for ks in topics.values()), \
+        {t: len(set(k)) for t, k in topics.items()}
+
+
+def test_fig4_on_two_hosts_equals_simulator(tmp_path, watch):
+    out = tmp_path / "fig4"
+    r = run_cli("run", scenario_path("fig4_ad_dat"), "--set", "run.hosts=2", "--duration", "1",
+                "--out", str(out), "--quiet", watch=watch, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    _equal_to_simulator(s, 1000 * 6)
+    assert s["hosts"]["blocks"] == ["1..3", "4..6"]
+    assert s["verdict"] == s["simulator"]["verdict"]
