@@ -311,3 +311,82 @@ def bench_recorder(rounds: int = 2000, scenario: str = "fig4_ad_dat", repeats: i
                          "messages_per_s": round(len(stream) / best), "seconds": round(best, 4),
                          "file_bytes": size, "bytes_per_message": round(size / len(stream), 1)})
     return rows
+
+
+#: ``bench scale``: rounds per run by N (long enough to time, short enough to finish on a
+#: shared machine), for one agent per process and for agent hosts.
+SCALE_ROUNDS_PROCESS = {6: 2000, 30: 1000, 100: 300, 300: 200, 1000: 100}
+SCALE_ROUNDS_HOSTS = {6: 2000, 30: 2000, 100: 2000, 300: 2000, 1000: 1000}
+
+
+def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
+                per_process_max: int = 100, hosts: int = 4, progress: bool = False,
+                rounds_scale: float = 1.0) -> list[dict]:
+    """Lock-step AD-DAT on random sparse graphs (mean degree 4, :func:`large_scenario`), as
+    real processes over zenoh (secure: mTLS, ACL, sealed messages; recorded): one agent per
+    process for N <= ``per_process_max``, and ``hosts`` agent hosts for every N.
+
+    Per run: rounds/s over the run's rounds; CPU per agent-round: the agent processes' (or
+    hosts') user + system time while the rounds ran (psutil, from the start command to the
+    last round) over N x rounds (``cpu_us_per_agent_round``); the same with their start-up
+    and shutdown (``..._with_startup``: this process's children's ``RUSAGE_CHILDREN``, the
+    supervisor runs here and reaps them); and with the supervisor's own CPU added (router,
+    recording, the simulator comparison at the end: ``all_cpu_us_per_agent_round``);
+    resident memory, the agent processes' peaks summed and per process (psutil, sampled
+    every 0.25 s)."""
+    import resource
+
+    from dat_mesh.scenario import dumps_toml, with_overrides
+    from dat_mesh.supervisor import RunOptions, run_networked
+
+    rows = []
+    out.mkdir(parents=True, exist_ok=True)
+    for n in sizes:
+        for mode in ("process", "hosts"):
+            if mode == "process" and n > per_process_max:
+                continue
+            table = SCALE_ROUNDS_PROCESS if mode == "process" else SCALE_ROUNDS_HOSTS
+            rounds = max(50, int(table.get(n, 200) * rounds_scale))
+            sc = large_scenario(n, rounds)
+            if mode == "hosts":
+                sc = with_overrides(sc, **{"run.hosts": min(hosts, n)})
+            d = out / f"scale-{mode}-{n}"
+            d.mkdir(parents=True, exist_ok=True)
+            path = d / "scenario.toml"
+            path.write_text(dumps_toml(sc))
+            c0, s0, t0 = (resource.getrusage(resource.RUSAGE_CHILDREN),
+                          resource.getrusage(resource.RUSAGE_SELF), time.perf_counter())
+            s = run_networked(RunOptions(scenario_path=path, out=d / "run", progress=progress,
+                                         live_timeout=900.0))
+            c1, s1, wall = (resource.getrusage(resource.RUSAGE_CHILDREN),
+                            resource.getrusage(resource.RUSAGE_SELF), time.perf_counter() - t0)
+            kids = (c1.ru_utime + c1.ru_stime) - (c0.ru_utime + c0.ru_stime)
+            sup = (s1.ru_utime + s1.ru_stime) - (s0.ru_utime + s0.ru_stime)
+            agent_rounds = n * (s["rounds"] or 0)
+            running = sum(v for k, v in s.get("cpu_running_s", {}).items()
+                          if k.startswith(("agent", "host")))
+            rss = {k: v for k, v in s.get("rss_mb", {}).items()
+                   if k.startswith(("agent", "host"))}
+            per = sorted(rss.values())
+            rows.append({
+                "mode": "one agent per process" if mode == "process" else f"{min(hosts, n)} hosts",
+                "agents": n, "processes": len(rss), "rounds": s["rounds"],
+                "rounds_per_s": s["rounds_per_second"],
+                # while the rounds ran (psutil, start command to the last round), and with the
+                # processes' start-up (imports, zenoh, TLS) and shutdown
+                "cpu_us_per_agent_round": 1e6 * running / agent_rounds if agent_rounds else None,
+                "cpu_us_per_agent_round_with_startup": (1e6 * kids / agent_rounds
+                                                        if agent_rounds else None),
+                "all_cpu_us_per_agent_round": (1e6 * (kids + sup) / agent_rounds
+                                               if agent_rounds else None),
+                "process_cpu_s": round(kids, 2), "supervisor_cpu_s": round(sup, 2),
+                "total_rss_mb": round(sum(per), 1),
+                "rss_mb_per_process_max": round(per[-1], 1) if per else None,
+                "rss_mb_per_process_median": round(per[len(per) // 2], 1) if per else None,
+                "max_abs_diff_x": s["simulator"]["max_abs_diff_x"],
+                "wall_s_with_setup": round(wall, 1),
+                "loadavg": os.getloadavg()[0],
+            })
+            if progress:
+                print(rows[-1], flush=True)
+    return rows

@@ -358,11 +358,12 @@ def cmd_bench(a: argparse.Namespace) -> int:
     from dat_mesh import bench
     from dat_mesh.console import console, fit, fmt
 
-    known = ["sim", "lockstep", "realtime", "recorder", "security", "soak"]
+    known = ["sim", "lockstep", "realtime", "recorder", "security", "soak", "scale"]
     bad = [w for w in a.which if w not in known]
     if bad:
         raise DatMeshError(f"bench: unknown benchmark {bad[0]!r}; expected one of {known}")
-    which = a.which or [w for w in known if w != "soak"]  # a soak only when asked
+    # a soak and the scaling table (hundreds of processes) only when asked
+    which = a.which or [w for w in known if w not in ("soak", "scale")]
     results: dict = {}
     out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="dat-mesh-bench-"))
 
@@ -397,6 +398,12 @@ def cmd_bench(a: argparse.Namespace) -> int:
         results["security"] = bench.bench_security(out, seconds=a.seconds)
         table("security: lock-step Fig. 4, secure (default) vs --insecure, medians", [
             {k: v for k, v in results["security"].items() if not k.startswith("runs_")}])
+    if "scale" in which:
+        results["scale"] = bench.bench_scale(out, sizes=tuple(a.scale_sizes),
+                                             per_process_max=a.per_process_max, hosts=a.hosts,
+                                             rounds_scale=a.rounds_scale)
+        table("scale: lock-step AD-DAT, random graph (mean degree 4), secure, recorded; "
+              "one agent per process vs agent hosts", results["scale"])
     if "soak" in which:
         results["soak"] = bench.bench_soak(out, minutes=a.minutes)
         console.print_json(data=results["soak"])
@@ -571,7 +578,8 @@ def build_parser() -> argparse.ArgumentParser:
     cr.set_defaults(func=cmd_creds)
 
     b = sub.add_parser("bench", help="benchmarks that print their figures")
-    b.add_argument("which", nargs="*", metavar="{sim,lockstep,realtime,recorder,security,soak}",
+    b.add_argument("which", nargs="*",
+                   metavar="{sim,lockstep,realtime,recorder,security,soak,scale}",
                    help="which benchmarks (default all)")
     b.add_argument("--sizes", type=int, nargs="+", default=[6, 1000, 100_000],
                    help="simulator benchmark: numbers of agents (default 6 1000 100000)")
@@ -579,6 +587,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seconds", type=float, default=4.0, help="simulated seconds per network run")
     b.add_argument("--out", help="where the benchmark runs are written")
     b.add_argument("--minutes", type=float, default=10.0, help="soak: minutes of real time")
+    b.add_argument("--scale-sizes", type=int, nargs="+", default=[6, 30, 100, 300, 1000],
+                   help="scale: numbers of agents (default 6 30 100 300 1000)")
+    b.add_argument("--per-process-max", type=int, default=100,
+                   help="scale: largest N run as one process per agent (default 100)")
+    b.add_argument("--hosts", type=int, default=4, help="scale: agent hosts (default 4)")
+    b.add_argument("--rounds-scale", type=float, default=1.0,
+                   help="scale: multiply each run's rounds (default 1)")
     b.add_argument("--json", action="store_true", help="print the figures as JSON too")
     b.set_defaults(func=cmd_bench)
 

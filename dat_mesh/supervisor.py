@@ -59,6 +59,8 @@ log = logging.getLogger("dat_mesh.supervisor")
 #: The spooled estimates and control values are recorded in a batch this often [s] (and at
 #: the end): a SIGKILLed supervisor loses at most that much of them.
 SPOOL_EVERY = 0.25
+#: After the start command, every process must say it runs within this long [s].
+START_TIMEOUT = 30.0
 
 
 NETNS_ROUTER_PORT = 7447  # --netns: free by construction, the hub namespace is new
@@ -134,6 +136,7 @@ class Supervisor:
         self.router_child: Child | None = None  # --netns: the router, a process on the hub
         self._losses: dict[int, str] = {}  # netloss event index -> installed fault
         self._router_starts = 0
+        self.cpu_running: dict[str, float] = {}  # CPU s of each child while the rounds ran
 
     # the core's books, under the names the tools and tests read
     @property
@@ -339,14 +342,15 @@ class Supervisor:
         epoch = self.core.start(time.time())
         self.t_start = time.monotonic()
         self.publish_meta()
-        deadline = time.monotonic() + 10.0
+        # generous: on a loaded shared machine a process can be starved for seconds
+        deadline = time.monotonic() + START_TIMEOUT
         while True:
             self.send("start", epoch=epoch)
             slow = self.core.not_started()
             if not slow:
                 return
             if time.monotonic() > deadline:
-                raise RuntimeFailure(f"agents {slow} did not start within 10 s")
+                raise RuntimeFailure(f"agents {slow} did not start within {START_TIMEOUT:g} s")
             await self._nap(0.2)
 
     def publish_meta(self) -> None:
@@ -526,6 +530,20 @@ class Supervisor:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.stop_event.wait(), 0.25)
 
+    def cpu_times(self) -> dict[str, float]:
+        """User + system CPU seconds of every running child so far (psutil), by role."""
+        import psutil
+
+        out = {}
+        for role, c in self.children.items():
+            if c.returncode is None:
+                try:
+                    t = psutil.Process(c.pid).cpu_times()
+                except psutil.Error:
+                    continue
+                out[role.label] = t.user + t.system
+        return out
+
     def sample_memory(self) -> None:
         """Peak resident memory per child process [MB] (psutil), sampled by the monitor."""
         import psutil
@@ -548,6 +566,8 @@ class Supervisor:
             s["netns"] = {"tag": self.hosts.tag,
                           "hosts": {h: self.hosts.addr(h) for h in self.hosts.everyone()}}
         s["simulator"] = results.reference_comparison(self.sc, rec)
+        if self.cpu_running:  # from the start command to the end of the rounds
+            s["cpu_running_s"] = {k: round(v, 3) for k, v in self.cpu_running.items()}
         self.judge_integrity(s)
         output.write_summary(self.opts.out / "summary.json", s)
         output.write_trajectory(self.opts.out / "trajectory.csv", rec, self.sc.offsets())
@@ -574,8 +594,11 @@ class Supervisor:
             await self.spawn_companions()
             await self.wait_live()
             await self.start_clock()
+            cpu0 = self.cpu_times()
             await self._watch()
             self.t_end = time.monotonic()
+            cpu1 = self.cpu_times()
+            self.cpu_running = {k: cpu1[k] - cpu0[k] for k in cpu1 if k in cpu0}
         finally:
             if self.t_start is not None:
                 wall = (self.t_end or time.monotonic()) - self.t_start

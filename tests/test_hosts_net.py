@@ -51,7 +51,7 @@ def test_300_agents_on_3_hosts_leave_rejoin_equals_simulator(tmp_path, watch):
     topics: dict[str, list[int]] = {}
     for topic, _, payload in iter_messages(out / "recording.mcap"):
         if "/blk/" in topic:
-            topics.setdefault(topic, []).append(msgpack.unpackb(payload[3 + 20 * payload[2]:])["k"])
+            topics.setdefault(topic, []).append(msgpack.unpackb(payload)["k"])  # as opened
     assert topics and all(len(set(ks)) == 300 for ks in topics.values()), \
         {t: len(set(k)) for t, k in topics.items()}
 
