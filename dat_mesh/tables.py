@@ -33,10 +33,13 @@ def verdict_table(summary: dict) -> Table:
 
 
 def id_ranges(ids: list[int]) -> str:
-    """Agent ids as runs: ``1,2,3,5`` stays, ``1..149,151..300`` for long runs (four or more)."""
+    """Agent ids as a list, ``1,2,3,5``; more than 12 of them as runs, ``1..149,151..300``
+    (runs of four or more ids)."""
+    ids = sorted(ids)
+    if len(ids) <= 12:
+        return ",".join(map(str, ids))
     out: list[str] = []
     i = 0
-    ids = sorted(ids)
     while i < len(ids):
         j = i
         while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
