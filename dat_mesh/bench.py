@@ -334,6 +334,7 @@ def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
     recording, the simulator comparison at the end: ``all_cpu_us_per_agent_round``);
     resident memory, the agent processes' peaks summed and per process (psutil, sampled
     every 0.25 s)."""
+    import json
     import resource
 
     from dat_mesh.scenario import dumps_toml, with_overrides
@@ -387,6 +388,8 @@ def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
                 "wall_s_with_setup": round(wall, 1),
                 "loadavg": os.getloadavg()[0],
             })
+            with (out / "scale.jsonl").open("a") as f:  # what is done survives an interrupt
+                f.write(json.dumps(rows[-1]) + "\n")
             if progress:
                 print(rows[-1], flush=True)
     return rows
