@@ -42,11 +42,11 @@ def test_300_agents_on_3_hosts_leave_rejoin_equals_simulator(tmp_path, watch):
     assert s["hosts"]["blocks"] == ["1..100", "101..200", "201..300"]
     assert [e["kind"] for e in s["events"]] == ["leave", "rejoin", "leave", "rejoin"]
     # the leaver's token went and came back: liveliness is per agent, inside the block
-    # (every token goes at the end of the run: up to the first of agent 1's, which never leaves)
+    # (every token goes at the end of the run, in any order: the first three changes count)
     ev = [(e["agent"], e["event"]) for e in s["liveliness_events"]]
-    end = ev.index((1, "gone"))
     for a in (120, 150):
-        assert [what for who, what in ev[:end] if who == a] == ["alive", "gone", "alive"], a
+        assert [what for who, what in ev if who == a][:3] == ["alive", "gone", "alive"], a
+    assert [what for who, what in ev if who == 1][:2] == ["alive", "gone"]
     # one block message per neighbouring host per round, sealed, in sequence
     topics: dict[str, list[int]] = {}
     for topic, _, payload in iter_messages(out / "recording.mcap"):
