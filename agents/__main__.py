@@ -51,15 +51,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _ids(text: str) -> list[int]:
-    """``3`` or a block ``1-250``."""
+def _ids(text: str) -> int | list[int]:
+    """``3`` (an agent: the int) or a block ``1-250`` (its ids)."""
     try:
         if "-" in text:
             lo, hi = (int(v) for v in text.split("-", 1))
             if not 1 <= lo <= hi:
                 raise ValueError
             return list(range(lo, hi + 1))
-        return [int(text)]
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: an agent id (3) or a block (1-250)") from None
 
@@ -69,9 +69,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = parser.parse_args(argv)
     if (a.id is None) == (a.host is None):
         parser.error("give --id (an agent, or a host's block A-B) or --host H")
-    if a.host is not None or len(a.id) > 1:
+    if a.host is not None or isinstance(a.id, list):
         return _host_main(a)
-    a.id = a.id[0]
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
                         format=f"agent {a.id} %(levelname)s %(message)s")
     try:
