@@ -123,8 +123,8 @@ def telemetry_gaps(core: SupervisorCore) -> dict[str, int]:
     gaps = {}
     if core.hosts is not None:  # per host: its batches carry all its agents
         for h, seqs in enumerate(core.hosts.tel_seq):
-            s = sorted(set(seqs))
-            gaps[f"host-{h}"] = (s[-1] - s[0] + 1 - len(s)) if s else 0
+            got = sorted(set(seqs))
+            gaps[f"host-{h}"] = (got[-1] - got[0] + 1 - len(got)) if got else 0
         return gaps
     for a, v in core.views.items():
         missing = 0

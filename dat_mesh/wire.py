@@ -281,7 +281,7 @@ def start_epoch(cmd: Command) -> float:
     return float(ep) if isinstance(ep, int | float) else time.time()
 
 
-Message = Estimate | Control | Telemetry | Command | Meta | Status
+Message = Estimate | Control | Telemetry | Command | Meta | Status | HostStatus
 
 #: Message model per key kind (see dat_mesh.keys).
 MODELS: Final[dict[str, type[_Msg]]] = {

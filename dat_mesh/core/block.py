@@ -38,9 +38,20 @@ import numpy as np
 
 from dat_mesh import injection as inj
 from dat_mesh import kernels, laws, wire
-from dat_mesh.core.lockstep import (DEATH_GRACE, EST_AHEAD, EXIT_WAIT, INFINITY, RESEND_AFTER,
-                                    SERVE_EVERY, Backoff, Done, Failed, Phase, Stalled,
-                                    _stall_detail)
+from dat_mesh.core.lockstep import (
+    DEATH_GRACE,
+    EST_AHEAD,
+    EXIT_WAIT,
+    INFINITY,
+    RESEND_AFTER,
+    SERVE_EVERY,
+    Backoff,
+    Done,
+    Failed,
+    Phase,
+    Stalled,
+    _stall_detail,
+)
 from dat_mesh.membership import Membership, apply_transition, rejoin_z, schedule
 from dat_mesh.scenario import Scenario
 from dat_mesh.signals import PhiClock
@@ -447,6 +458,7 @@ class BlockCore:
             self.phase = Phase.FINISHED
             return False
         if pre is not None:
+            assert x_k is not None and phi_k is not None
             obs = self.params.law.observer
             out.append(BlockStep(k, x_k, pre[0], phi_k, self.u.copy(), self.d.copy(),
                                  self.est_out.copy() if obs is not None else None, pre[1],
@@ -464,7 +476,7 @@ class BlockCore:
         if now - b.start >= self.sc.run.stall_timeout:
             waiting = tuple(int(j) + 1 for h in self.need if k not in self.inbox[h]
                             for j in self.recv_ids[h] if self.mem.live[j])
-            ctrl = not self.local_controls and self.targets.any()
+            ctrl = bool(not self.local_controls and self.targets.any())
             self.detail = _stall_detail(k, self.sc.run.stall_timeout, waiting, ctrl)
             self.phase = Phase.FINISHED
             self.deadline = INFINITY
