@@ -176,3 +176,16 @@ def test_host_identities_acl_and_pair_keys(tmp_path):
         sec.keyring("supervisor").open(key, k1.seal(key, b"forged"))
     with pytest.raises(WireError, match="auth"):
         k1.open("dat/r1/blk/2/1", sealed)  # moved to another host's key: the tag fails
+
+
+def test_crash_of_a_whole_host_equals_simulator():
+    """A crash names a whole block (the scenario demands it): that host exits at the round,
+    the others run on without its agents, as the simulator's crash of those agents."""
+    sc = large_scenario(60, 200)
+    h = sc.run.dt
+    sc = with_overrides(sc, **{"run.hosts": 3, "events": [
+        {"t": 90 * h, "kind": "crash", "agents": list(range(41, 61))}]})
+    out = HostWorld(sc, seed=4).run()
+    assert out.finished
+    assert _max_diff(sc, out) <= 1e-9
+    assert not out.running[100:, 40:].any() and out.running[100:, :40].all()
