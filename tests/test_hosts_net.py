@@ -65,3 +65,17 @@ def test_fig4_on_two_hosts_equals_simulator(tmp_path, watch):
     _equal_to_simulator(s, 1000 * 6)
     assert s["hosts"]["blocks"] == ["1..3", "4..6"]
     assert s["verdict"] == s["simulator"]["verdict"]
+
+
+def test_crash_drill_on_a_host_kills_its_block(tmp_path, watch):
+    """A crash names a whole host's block: the host pauses at the round, the supervisor
+    SIGKILLs it and says so; the other host runs on, equal to the simulator."""
+    out = tmp_path / "crash"
+    ev = 'events=[{"t": 0.3, "kind": "crash", "agents": [4, 5, 6]}]'
+    r = run_cli("run", scenario_path("fig4_ad_dat"), "--set", "run.hosts=2", "--duration", "0.6",
+                "--set", ev, "--out", str(out), "--quiet", watch=watch, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "is a crash of host 1: it takes the whole block (agents 4-6)" in r.stderr
+    s = summary(out)
+    _equal_to_simulator(s, 600 * 3 + 300 * 3)
+    assert [e["kind"] for e in s["events"]] == ["crash"]
