@@ -30,9 +30,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from dat_mesh import output, results, wire
-from dat_mesh.auth import Keyring
+from dat_mesh.auth import Keyring, host_identity
 from dat_mesh.core import supervisor as core
-from dat_mesh.core.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, SupervisorCore
+from dat_mesh.core.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, RoleKind, SupervisorCore
 from dat_mesh.errors import RuntimeFailure
 from dat_mesh.membership import Transition
 from dat_mesh.procs import Child, spawn, stop_all
@@ -59,6 +59,8 @@ log = logging.getLogger("dat_mesh.supervisor")
 #: The spooled estimates and control values are recorded in a batch this often [s] (and at
 #: the end): a SIGKILLed supervisor loses at most that much of them.
 SPOOL_EVERY = 0.25
+#: After the start command, every process must say it runs within this long [s].
+START_TIMEOUT = 30.0
 
 
 NETNS_ROUTER_PORT = 7447  # --netns: free by construction, the hub namespace is new
@@ -134,6 +136,7 @@ class Supervisor:
         self.router_child: Child | None = None  # --netns: the router, a process on the hub
         self._losses: dict[int, str] = {}  # netloss event index -> installed fault
         self._router_starts = 0
+        self.cpu_running: dict[str, float] = {}  # CPU s of each child while the rounds ran
 
     # the core's books, under the names the tools and tests read
     @property
@@ -227,6 +230,14 @@ class Supervisor:
             args += ["--set", f"{k}={json.dumps(v)}"]
         return args
 
+    def _host_argv(self, h: int) -> list[str]:
+        """An agent host: the block of host h in one process, with its own identity."""
+        argv = [*self._where(f"host{h}"), sys.executable, "-m", "agents",
+                "--scenario", str(self.opts.scenario_path),
+                "--host", str(h), "--run", self.run_id, "--connect", self.endpoint,
+                "--mode", self.opts.mode]
+        return argv + self._common_args(host_identity(h))
+
     def _injector_argv(self) -> list[str]:
         argv = [*self._where("injector"), sys.executable, "-m", "injector",
                 "--scenario", str(self.opts.scenario_path),
@@ -250,6 +261,12 @@ class Supervisor:
         return c
 
     async def spawn_all(self) -> None:
+        if self.core.blocks is not None:  # agent hosts: one process per block, no injector
+            for h in range(len(self.core.blocks)):
+                role = Role.of_host(h)
+                self._adopt(role, await spawn(role.label, self._host_argv(h),
+                                              self.opts.out / "logs" / f"host-{h}.log"))
+            return
         if self.core.injections:
             self._adopt(INJECTOR_ROLE, await spawn(INJECTOR_ROLE.label, self._injector_argv(),
                                                    self.opts.out / "logs" / "injector.log"))
@@ -325,14 +342,15 @@ class Supervisor:
         epoch = self.core.start(time.time())
         self.t_start = time.monotonic()
         self.publish_meta()
-        deadline = time.monotonic() + 10.0
+        # generous: on a loaded shared machine a process can be starved for seconds
+        deadline = time.monotonic() + START_TIMEOUT
         while True:
             self.send("start", epoch=epoch)
             slow = self.core.not_started()
             if not slow:
                 return
             if time.monotonic() > deadline:
-                raise RuntimeFailure(f"agents {slow} did not start within 10 s")
+                raise RuntimeFailure(f"agents {slow} did not start within {START_TIMEOUT:g} s")
             await self._nap(0.2)
 
     def publish_meta(self) -> None:
@@ -396,8 +414,14 @@ class Supervisor:
         if act.rejoin:
             await self._rejoin(a, k, state)
             return
-        role = Role.of_agent(a)
+        role = self.core.role_of(a)
         child = self.children.get(role)
+        if role.kind is RoleKind.HOST and act.signal is not None and child is not None \
+                and not child.expected_exit:
+            assert self.core.blocks is not None and role.number is not None
+            b = self.core.blocks[role.number]
+            log.warning("%s of agent %d is a %s of %s: it takes the whole block (agents %d-%d)",
+                        kind, a, kind, role.label, b[0], b[-1])
         if act.expect_exit:
             if child is None:
                 return  # not ours (attached): it leaves by itself
@@ -506,6 +530,20 @@ class Supervisor:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.stop_event.wait(), 0.25)
 
+    def cpu_times(self) -> dict[str, float]:
+        """User + system CPU seconds of every running child so far (psutil), by role."""
+        import psutil
+
+        out = {}
+        for role, c in self.children.items():
+            if c.returncode is None:
+                try:
+                    t = psutil.Process(c.pid).cpu_times()
+                except psutil.Error:
+                    continue
+                out[role.label] = t.user + t.system
+        return out
+
     def sample_memory(self) -> None:
         """Peak resident memory per child process [MB] (psutil), sampled by the monitor."""
         import psutil
@@ -528,6 +566,8 @@ class Supervisor:
             s["netns"] = {"tag": self.hosts.tag,
                           "hosts": {h: self.hosts.addr(h) for h in self.hosts.everyone()}}
         s["simulator"] = results.reference_comparison(self.sc, rec)
+        if self.cpu_running:  # from the start command to the end of the rounds
+            s["cpu_running_s"] = {k: round(v, 3) for k, v in self.cpu_running.items()}
         self.judge_integrity(s)
         output.write_summary(self.opts.out / "summary.json", s)
         output.write_trajectory(self.opts.out / "trajectory.csv", rec, self.sc.offsets())
@@ -554,8 +594,11 @@ class Supervisor:
             await self.spawn_companions()
             await self.wait_live()
             await self.start_clock()
+            cpu0 = self.cpu_times()
             await self._watch()
             self.t_end = time.monotonic()
+            cpu1 = self.cpu_times()
+            self.cpu_running = {k: cpu1[k] - cpu0[k] for k in cpu1 if k in cpu0}
         finally:
             if self.t_start is not None:
                 wall = (self.t_end or time.monotonic()) - self.t_start
@@ -650,6 +693,12 @@ class Supervisor:
             auth = load_keyring(self.creds.root / SUPERVISOR, self.run_id)
         if auth.master is None:
             raise RuntimeFailure(f"{auth.me}: not the supervisor's message keys")
+        if self.core.blocks is not None:  # agent hosts: the hosts are the processes
+            everyone = [host_identity(h) for h in range(len(self.core.blocks))] + [SUPERVISOR]
+            auth.set_recipients(self.keys.cmd_all(), everyone)
+            auth.set_recipients(self.keys.meta("run"), everyone)
+            self.core.auth = auth
+            return
         everyone = [agent_identity(a) for a in self.views] + [INJECTOR, SUPERVISOR]
         auth.set_recipients(self.keys.cmd_all(), everyone)
         auth.set_recipients(self.keys.meta("run"), everyone)
