@@ -449,17 +449,18 @@ class Agent:
                 self.core.on_injector_token(alive, time.monotonic())
 
     # ---------------------------------------------------------------- publishing
-    def publish_estimate(self, k: int, x: np.ndarray) -> None:
+    def publish_estimate(self, k: int, x: np.ndarray, xdot: np.ndarray | None = None) -> None:
         with self._locked():
-            self._publish_estimate(k, x)
+            self._publish_estimate(k, x, xdot)
 
-    def _publish_estimate(self, k: int, x: np.ndarray) -> None:
+    def _publish_estimate(self, k: int, x: np.ndarray, xdot: np.ndarray | None = None) -> None:
         if self.partitioned:
             return
         self.est_seq += 1
         key = self.keys.est(self.cfg.agent)
         self.tr.put(key, self.auth.seal(key, wire.encode_estimate(
-            self.cfg.agent, k, k * self.h, self.est_seq, x.tolist(), self.cfg.incarnation)))
+            self.cfg.agent, k, k * self.h, self.est_seq, x.tolist(), self.cfg.incarnation,
+            None if xdot is None else xdot.tolist())))
         self.msgs["est_out"] += 1
 
     def telemetry(self, k: int, x, z, phi, u, d, est, xhat, nbrs) -> None:
@@ -630,7 +631,7 @@ class Agent:
             if act.k % 1000 < act.steps:
                 self.publish_status()
         elif isinstance(act, rtc.Publish):
-            self.publish_estimate(act.k, act.x)
+            self.publish_estimate(act.k, act.x, act.xdot)
         elif isinstance(act, rtc.Checkpoint):
             assert self.cfg.checkpoint_dir is not None
             save_checkpoint(self.cfg.checkpoint_dir, self.cfg.agent, act.state, act.k)

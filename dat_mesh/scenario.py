@@ -61,6 +61,12 @@ class RunSection(_Model):
     seed: int = 1
     record_every: int = Field(1, ge=1, description="record one round in this many")
     age_limit: PosFloat = Field(0.05, description="real-time: oldest neighbour estimate used, s")
+    compensate: bool = Field(True, description=(
+        "real-time: take each neighbour's estimate of the tick's own round when in hand (else "
+        "the newest, first order from its xdot up to comp_ticks ticks)"))
+    comp_ticks: int = Field(0, ge=0, le=8, description=(
+        "real-time: the most ticks an estimate is moved first order by its xdot (0: never; "
+        "senders then leave xdot out)"))
     restart: RestartSection = RestartSection()
     #: agents that may receive ad-hoc control inputs (`dat-mesh inject`) besides the targets
     #: of [[injections]]: an agent applies a control value only where the scenario allows it

@@ -814,7 +814,7 @@ class RealtimeWorld(_Network):
         if isinstance(act, rtc.Publish):
             nd.seq += 1
             payload = wire.encode_estimate(i + 1, act.k, act.k * self.h, nd.seq, act.x.tolist(),
-                                           nd.inc)
+                                           nd.inc, None if act.xdot is None else act.xdot.tolist())
             self._capture(i, payload)
             parcel = _Parcel(payload)
             for j in self.nbrs[i]:

@@ -26,8 +26,8 @@ schema, sender_mismatch.
 Limits, cheapest first (a hostile payload must cost its receiver nothing):
 
 1. Size cap per kind, before unpacking (:meth:`Limits.max_bytes`; ``p`` = ``dim``, or
-   :data:`MAX_DIM` = 1024 when the caller does not know it): est ``256 + 16p`` bytes (a real one
-   is ``39 + 9p``, at most ``74 + 9p``); ctrl ``512 + 16p`` (95 B for p = 2); tel
+   :data:`MAX_DIM` = 1024 when the caller does not know it): est ``256 + 24p`` bytes (a real one
+   is ``39 + 9p``, at most ``74 + 9p``; ``80 + 18p`` with the real-time ``xdot``); ctrl ``512 + 16p`` (95 B for p = 2); tel
    ``256 + 1024 * (512 + 128p)``, at most 4 MiB (up to :data:`TEL_MAX_ROWS` = 1024 rows, 5x the
    agents' batch of 200 rows, ~190 B per row for p = 2); cmd 16 KiB; meta 256 KiB (the scenario's
    TOML is ~1 KB); status 32 KiB.
@@ -106,10 +106,11 @@ GUARD_REASONS: Final[tuple[str, ...]] = ("stale", "duplicate", "jump")
 #: an agent the scenario does not inject into), ``command`` (a command refused: unscheduled, or a
 #: start epoch far from now), ``ahead`` (telemetry for rounds beyond what the run can have
 #: reached), ``equivocation`` (a second, different value for a round in hand: someone speaks with
-#: the sender's keys), ``not_neighbour``, ``not_agent``.
+#: the sender's keys), ``not_neighbour``, ``not_agent``, ``derivative`` (a real-time estimate's
+#: ``xdot`` absurd: not applied, the estimate's x is taken).
 CHECK_REASONS: Final[tuple[str, ...]] = (
     "auth", "late", "window", "not_target", "command", "ahead", "equivocation", "not_neighbour",
-    "not_agent")
+    "not_agent", "derivative")
 #: SequenceGuard bounds: an incarnation grows by at most INC_JUMP across one token loss; seq
 #: by at most SEQ_JUMP plus SEQ_PER_ROUND per round (re-sends of a stalled round included).
 INC_JUMP: Final = 2
@@ -140,7 +141,13 @@ class _Msg(BaseModel):
 
 
 class Estimate(_Msg):
-    """Agent ``sender``'s estimate x_i (shape (p,)) for round ``k`` at run time ``t`` [s]."""
+    """Agent ``sender``'s estimate x_i (shape (p,)) for round ``k``, sampled at run time
+    ``t = k h`` [s].
+
+    ``xdot`` (optional, shape (p,)): the sender's backward difference ``(x(k) - x(k-1)) / h``,
+    what a real-time receiver needs to carry the sample to its own tick (first order, bounded:
+    see :mod:`dat_mesh.core.realtime`); lock-step senders leave it out.
+    """
 
     sender: AgentId
     k: Round
@@ -148,6 +155,7 @@ class Estimate(_Msg):
     seq: Seq
     inc: Annotated[int, Field(ge=0)] = 0  # incarnation: bumps when the agent rejoins
     x: Vec
+    xdot: Vec | None = None
 
 
 class Control(_Msg):
@@ -297,12 +305,16 @@ def encode(msg: BaseModel) -> bytes:
     return _packer().pack(msg.__dict__)
 
 
-def encode_estimate(sender: int, k: int, t: float, seq: int, x: Any, inc: int = 0) -> bytes:
+def encode_estimate(sender: int, k: int, t: float, seq: int, x: Any, inc: int = 0,
+                    xdot: Any = None) -> bytes:
     """Hot path: the bytes of ``encode(Estimate(...))`` without building a model.
 
-    ``x`` is a sequence of floats or a numpy array of shape (p,).
+    ``x`` (and ``xdot``, left out when None) is a sequence of floats of length p.
     """
-    return _packer().pack({"v": VERSION, "sender": sender, "k": k, "t": t, "seq": seq, "inc": inc, "x": x})
+    m = {"v": VERSION, "sender": sender, "k": k, "t": t, "seq": seq, "inc": inc, "x": x}
+    if xdot is not None:
+        m["xdot"] = xdot
+    return _packer().pack(m)
 
 
 # --- decoding: limits ----------------------------------------------------------------------------
@@ -353,11 +365,12 @@ class Limits:
 _KiB: Final = 1024
 _FIELD_STR: Final = 16  # est, ctrl, tel: the only strings are field names ("deltahat", "valid_for")
 _FIELD_MAP: Final = 16  # est, ctrl, a tel row: at most 11 fields
-#: Per kind. Real sizes (p = dimension): est 39 + 9p bytes at most 74 + 9p (57 B for p = 2);
+#: Per kind. Real sizes (p = dimension): est 39 + 9p bytes at most 74 + 9p (57 B for p = 2),
+#: with the real-time ``xdot`` 45 + 18p at most 80 + 18p;
 #: ctrl 95 B for p = 2; a 200-row telemetry batch ~190 B per row for p = 2 (35-39 KB);
 #: the scenario files are ~1 KB of TOML; status and commands a few hundred bytes.
 LIMITS: Final[dict[str, Limits]] = {
-    "est": Limits(256, 16, 64 * 1024 * _KiB, max_str=_FIELD_STR, max_array=MAX_DIM, max_map=_FIELD_MAP),
+    "est": Limits(256, 24, 64 * 1024 * _KiB, max_str=_FIELD_STR, max_array=MAX_DIM, max_map=_FIELD_MAP),
     "ctrl": Limits(512, 16, 64 * 1024 * _KiB, max_str=_FIELD_STR, max_array=MAX_DIM, max_map=_FIELD_MAP),
     "tel": Limits(
         256 + 512 * TEL_MAX_ROWS,  # row keys, k, t and up to ~150 neighbour ids
@@ -551,6 +564,10 @@ def _f_vec(v: object) -> tuple[int, Any]:
     return _OK, [float(e) for e in cast("list[Any]", v)]  # _vec_code: a list
 
 
+def _f_vec_opt(v: object) -> tuple[int, Any]:
+    return (_OK, None) if v is None else _f_vec(v)
+
+
 Check = Any  # (name, checker, default or _REQUIRED, what is expected)
 _EST_SPEC: Final[tuple[Check, ...]] = (
     ("sender", _f_id, _REQUIRED, "an int >= 1"),
@@ -559,6 +576,7 @@ _EST_SPEC: Final[tuple[Check, ...]] = (
     ("seq", _f_uint, _REQUIRED, "an int >= 0"),
     ("inc", _f_uint, 0, "an int >= 0"),
     ("x", _f_vec, _REQUIRED, "a non-empty list of finite floats"),
+    ("xdot", _f_vec_opt, None, "a non-empty list of finite floats or nil"),
 )
 _CTRL_SPEC: Final[tuple[Check, ...]] = (
     ("sender", _f_injector, "injector", "'injector'"),
@@ -640,8 +658,11 @@ def decode_estimate(payload: bytes, *, key_agent: int | None = None, dim: int | 
         _check_size("est", payload, cap)
     obj = _unpack_vector_msg(payload, MAX_DIM if dim is None or dim <= MAX_DIM else dim)
     x: Any = obj.get("x")
+    xdot: Any = obj.get("xdot")
     if dim is not None and type(x) is list and len(x) != dim:
         _check_dim("x", x, dim)
+    if dim is not None and type(xdot) is list and len(xdot) != dim:
+        _check_dim("xdot", xdot, dim)
     sender, k, t, seq, inc = obj.get("sender"), obj.get("k"), obj.get("t"), obj.get("seq"), obj.get("inc", 0)
     exact = (
         type(sender) is int and sender >= 1
@@ -650,18 +671,26 @@ def decode_estimate(payload: bytes, *, key_agent: int | None = None, dim: int | 
         and type(seq) is int and seq >= 0
         and type(inc) is int and inc >= 0
         and type(x) is list and len(x) > 0
-        and len(obj) == 6 + ("inc" in obj)
+        and (xdot is None or type(xdot) is list and len(xdot) == len(x))
+        and len(obj) == 6 + ("inc" in obj) + ("xdot" in obj)
     )  # fmt: skip
     if exact:
         for e in x:
             if type(e) is not float or e - e != 0.0:
                 exact = False
                 break
+    if exact and xdot is not None:
+        for e in xdot:
+            if type(e) is not float or e - e != 0.0:
+                exact = False
+                break
     if exact:
         m: Estimate = _build(Estimate, {"v": VERSION, "sender": sender, "k": k, "t": t, "seq": seq,
-                                        "inc": inc, "x": x}, set(obj))  # fmt: skip
+                                        "inc": inc, "x": x, "xdot": xdot}, set(obj))  # fmt: skip
     else:
         m = _check_fields(Estimate, obj, _EST_SPEC)
+        if m.xdot is not None and len(m.xdot) != len(m.x):
+            raise WireError("dimension", f"xdot has length {len(m.xdot)}; x has {len(m.x)}")
     if key_agent is not None and m.sender != key_agent:
         _check_key("sender", m.sender, key_agent)
     return m

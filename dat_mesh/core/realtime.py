@@ -5,8 +5,25 @@ move the ones after it). At a poll, every tick due and not yet computed is compu
 loop catches up with several steps of the fixed h), each with the newest estimate of every
 neighbour whose token is up and which arrived no longer than the age limit ago, and with the
 newest control value while it is valid (``valid_for`` from its arrival, capped at
-:data:`CTRL_VALID_MAX`); then the estimate of the next tick is published. Age and validity
-are judged by arrival on the receiver's clock, never by the sender's timestamps.
+:data:`CTRL_VALID_MAX`); then the estimate of the next tick is published, with its backward
+difference ``xdot``. Whether a neighbour counts (its age) is judged by arrival on the
+receiver's clock, never by the sender's timestamps.
+
+Compensation (``run.compensate``, on by default): the law of tick k wants every neighbour's
+x(k), as the simulator has it. A neighbour's sample of round m is carried to our tick k in
+logical time, by its age in ticks ``a = k - m`` (the round numbers of both ends count from
+the one epoch, so a clock offset or rate error between the processes changes which samples
+have arrived, not what a sample's round means): the sample of round k itself when in hand
+(a neighbour whose clock runs ahead has already sent round k + 1: it is not used in place of
+round k); else, with ``run.comp_ticks`` > 0, the nearest round m with ``|a| <= comp_ticks``,
+moved first order, ``x(m) + a h xdot(m)`` with xdot clipped to :data:`XDOT_CLIP` per
+component (one tick back is exact: xdot is the backward difference); else, or without an
+xdot, the newest sample as is (the behaviour with compensation off). ``comp_ticks`` is 0 by
+default: in the simulated world the first-order step made the tail error worse, not better
+(the consensus term of x's motion chatters from tick to tick), while taking the sample of
+the tick's own round is what brings the run back to the simulator (docs/architecture.md,
+"Clocks"). A derivative that is not (p,) finite values within
+:data:`XDOT_MAX` is dropped (``derivative``) and never applied; the x it came with is taken.
 
 What the core decides besides: which estimates and control values are taken (a window of
 :data:`RT_WINDOW_S` around our own tick, :class:`~dat_mesh.wire.SequenceGuard`,
@@ -51,15 +68,25 @@ MEMBERSHIP_COMMANDS = ("leave", "partition", "heal")
 #: A tick is due at a clock reading this close below epoch + k h too (in ticks): a driver
 #: woken exactly at the deadline must find the tick due, whatever the rounding of k h.
 DUE_EPS = 1e-6
+#: A neighbour's xdot beyond this [x per s] is absurd: dropped (``derivative``), never applied.
+XDOT_MAX = 1e6
+#: Compensation moves a sample by xdot clipped to this per component [x per s]: ~2.5x the
+#: fastest genuine transient in the paper's scenarios (~420 /s), so a correction is at most
+#: ``comp_ticks h XDOT_CLIP``.
+XDOT_CLIP = 1e3
+#: Rounds of each neighbour's samples kept for compensation.
+COMP_HISTORY = 8
 
 
 # ------------------------------------------------------------------------- actions
 @dataclass(frozen=True)
 class Publish:
-    """Publish this agent's estimate x (p,) of tick k."""
+    """Publish this agent's estimate x (p,) of tick k, with its backward difference
+    ``xdot = (x(k) - x(k-1)) / h`` (None with compensation off)."""
 
     k: int
     x: np.ndarray
+    xdot: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -143,6 +170,13 @@ class RealtimeCore:
         self.rt_window = max(EST_AHEAD, int(math.ceil(RT_WINDOW_S / self.h)))
         self.k = self.start_round if self.start_round is not None and self.start_round >= 0 else 0
         self.latest: dict[int, tuple[float, np.ndarray, int]] = {}  # j -> (arrived, x, k)
+        self.compensate = sc.run.compensate
+        self.comp_ticks = sc.run.comp_ticks
+        # j -> round -> (x, xdot or None): the last COMP_HISTORY rounds of each neighbour
+        self.hist: dict[int, dict[int, tuple[np.ndarray, np.ndarray | None]]] = {}
+        #: how neighbour samples were used: its round (exact), moved by its age
+        #: (compensated), newest as is (as_is: compensation off, no xdot or too old)
+        self.comp = {"exact": 0, "compensated": 0, "as_is": 0}
         self.est_inc: dict[int, int] = {}
         self.ctrl_latest: tuple[float, float, np.ndarray] | None = None  # (arrived, valid, d)
         self.alive: set[int] = set()  # 0-based agents whose token is up
@@ -206,9 +240,22 @@ class RealtimeCore:
             self.drops.drop("equivocation", f"agent {msg.sender} round {msg.k}", key)
             self.equivocators.add(msg.sender)
             return False
+        xdot = None
+        if msg.xdot is not None:
+            xdot = np.asarray(msg.xdot, float)
+            if xdot.shape != (self.p,) or not np.isfinite(xdot).all() or np.abs(xdot).max() > XDOT_MAX:
+                self.drops.drop("derivative", f"agent {msg.sender} round {msg.k}: xdot not "
+                                f"{self.p} finite values within {XDOT_MAX:g}", key)
+                xdot = None  # the x is taken, the derivative never applied
         self.msgs["est_in"] += 1
+        if self.est_inc.get(j) != msg.inc:
+            self.hist.pop(j, None)  # a new incarnation: its predecessor's rounds are no guide
         self.est_inc[j] = msg.inc
         self.latest[j] = (now, x, msg.k)  # age by arrival, on our clock
+        hist = self.hist.setdefault(j, {})
+        hist[msg.k] = (x, xdot)
+        if len(hist) > COMP_HISTORY:
+            del hist[min(hist)]
         return True
 
     def on_control(self, msg: wire.Control, now: float, key: str | None = None) -> bool:
@@ -237,6 +284,7 @@ class RealtimeCore:
         self.alive.discard(j)
         self.guard.forget(("est", j))
         self.latest.pop(j, None)
+        self.hist.pop(j, None)
 
     def refuse_command(self, cmd: str, t_run: float | None) -> str | None:
         """Why membership command ``cmd`` is not obeyed at run time ``t_run`` (None: not
@@ -255,6 +303,7 @@ class RealtimeCore:
         elif cmd == "partition" and not self.partitioned:
             self.partitioned = True  # cut the links: token withdrawn, estimates neither way
             self.latest.clear()
+            self.hist.clear()
             return [Token(False)]
         elif cmd == "heal" and self.partitioned:
             self.partitioned = False
@@ -292,7 +341,7 @@ class RealtimeCore:
                 arrived, valid, dv = self.ctrl_latest
                 if now - arrived <= valid:
                     d = dv
-            done = self._step(k, x, phi, [self.latest[j][1] for j in nbrs], d, nbrs)
+            done = self._step(k, x, phi, [self._nbr_x(j, k) for j in nbrs], d, nbrs)
             out.append(done)
             if isinstance(done, Failed):
                 self.phase = Phase.FINISHED
@@ -304,11 +353,32 @@ class RealtimeCore:
             out.append(Ticked(self.k, steps))
             if not self.partitioned:
                 xn, _ = self.phi_clock.x_phi(self.k, self.state.z)
-                out.append(Publish(self.k, xn[0]))
+                xdot = (xn[0] - x[0]) / h if self.compensate and self.comp_ticks else None
+                out.append(Publish(self.k, xn[0], xdot))
         if self.k >= self.K:
             return self._finish(out, Done(self.k))
         self.deadline = epoch + self.k * h
         return out
+
+    def _nbr_x(self, j: int, k: int) -> np.ndarray:
+        """Neighbour j's x for tick k: see the module's "Compensation"."""
+        newest = self.latest[j][1]
+        if not self.compensate:
+            self.comp["as_is"] += 1
+            return newest
+        hist = self.hist.get(j, {})
+        got = hist.get(k)
+        if got is not None:
+            self.comp["exact"] += 1
+            return got[0]
+        m = min(hist, key=lambda r: (abs(k - r), -r), default=None)  # nearest, later first
+        if m is None or abs(k - m) > self.comp_ticks or hist[m][1] is None:
+            self.comp["as_is"] += 1
+            return newest
+        x, xdot = hist[m]
+        assert xdot is not None
+        self.comp["compensated"] += 1
+        return x + (k - m) * self.h * np.clip(xdot, -XDOT_CLIP, XDOT_CLIP)
 
     def _due(self, now: float) -> int:
         """The newest tick due at ``now``."""
