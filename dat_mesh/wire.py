@@ -301,8 +301,12 @@ def _packer() -> msgpack.Packer:
 
 
 def encode(msg: BaseModel) -> bytes:
-    """Encode a message (validated or built with ``model_construct``) as a msgpack map."""
-    return _packer().pack(msg.__dict__)
+    """Encode a message (validated or built with ``model_construct``) as a msgpack map (an
+    Estimate without ``xdot`` leaves the field out, as :func:`encode_estimate` does)."""
+    d = msg.__dict__
+    if type(msg) is Estimate and d.get("xdot", 0) is None:
+        d = {k: v for k, v in d.items() if k != "xdot"}
+    return _packer().pack(d)
 
 
 def encode_estimate(sender: int, k: int, t: float, seq: int, x: Any, inc: int = 0,

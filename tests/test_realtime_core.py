@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from dat_mesh import laws, wire
+from dat_mesh.core import realtime as rtc
 from dat_mesh.core.lockstep import Failed, StepDone
 from dat_mesh.core.realtime import (
     CHECKPOINT_EVERY,
@@ -35,9 +36,9 @@ def _core(name: str = "rt_dat_six", agent: int = 4, start: int | None = 0, **ov)
 
 
 def _est(sender: int, k: int, seq: int, x: float = 0.1, inc: int = 0,
-         t: float | None = None) -> wire.Estimate:
+         t: float | None = None, xdot: list[float] | None = None) -> wire.Estimate:
     return wire.Estimate(sender=sender, k=k, t=k * 0.005 if t is None else t, seq=seq, x=[x],
-                         inc=inc)
+                         inc=inc, xdot=xdot)
 
 
 def _of(acts: list, kind: type) -> list:
@@ -179,6 +180,7 @@ def test_non_finite_state_fails_and_publishes_nothing():
     j = core.all_nbrs[0]
     core.on_estimate(_est(j + 1, 0, 1), EPOCH)
     core.latest[j] = (EPOCH, np.array([np.nan]), 0)  # past the decoder (it refuses NaN)
+    core.hist[j][0] = (np.array([np.nan]), None)  # the round the tick takes
     acts = core.poll(EPOCH)
     assert _of(acts, Failed) and not _of(acts, Publish) and core.deadline == np.inf
     assert core.poll(EPOCH + 1.0) == []
@@ -189,3 +191,105 @@ def test_the_horizon_is_done():
     acts = core.poll(EPOCH + 1.0)
     assert len(_of(acts, StepDone)) == core.K and acts[-1] == Done(core.K)
     assert core.poll(EPOCH + 2.0) == []
+
+
+# ------------------------------------------------------------------ compensation
+def _coupled(core: RealtimeCore, j: int, k: int, xk: float = 0.0) -> list[float]:
+    return [float(v[0]) for v in core._pairs(j, k, np.array([xk]))]
+
+
+def test_a_tick_couples_the_neighbours_sample_of_its_own_round():
+    """A neighbour whose clock runs ahead has sent round k + 1 before our tick k: the tick
+    still couples its round k (the simulator's pairing), and round k + 1 at tick k + 1; off,
+    the newest (the old behaviour)."""
+    for comp in (True, False):
+        core = _core(**{"run.compensate": comp})
+        j = core.all_nbrs[0]
+        core.on_estimate(_est(j + 1, 0, 1, x=0.25), EPOCH)
+        core.on_estimate(_est(j + 1, 1, 2, x=0.75), EPOCH)
+        (step,) = _of(core.poll(EPOCH), StepDone)
+        (ref,) = _of(_core().poll(EPOCH), StepDone)  # nobody coupled
+        # u = -alpha sum tanh((x_i - x_j) / width) for DAT (alpha 8.5): who was coupled shows
+        xj = 0.25 if comp else 0.75
+        assert step.u[0] == pytest.approx(ref.u[0] - 8.5 * np.tanh((step.x[0] - xj) / 0.05))
+        if comp:
+            assert core.comp["exact"] == 1 and core.next_round[j] == 1
+            assert _coupled(core, j, 1) == [0.75] and core.comp["exact"] == 2
+        else:
+            assert core.comp["as_is"] == 1
+
+
+def test_a_late_round_is_coupled_once_at_its_own_value_and_nothing_twice():
+    """A neighbour behind us: its round r comes after our tick r. It is coupled at the next
+    tick, moved by our own motion since round r (so that the pair's value is the one at
+    round r); a tick with nothing new couples nothing of it; a backlog after a pause is made
+    up at most MAX_PAIRS rounds a tick."""
+    core = _core()
+    j = core.all_nbrs[0]
+    core.own.update({5: np.array([1.0]), 6: np.array([1.5]), 7: np.array([2.0])})
+    core.on_estimate(_est(j + 1, 5, 1, x=0.25), EPOCH)
+    assert _coupled(core, j, 5, 1.0) == [0.25]  # on time
+    assert _coupled(core, j, 6, 1.5) == []  # round 6 not here yet: waiting, not 5 again
+    core.on_estimate(_est(j + 1, 6, 2, x=0.5), EPOCH)
+    assert _coupled(core, j, 7, 2.0) == pytest.approx([0.5 + (2.0 - 1.5)])  # round 6, late
+    for r in (7, 8, 9, 10):  # a pause: four rounds at once
+        core.on_estimate(_est(j + 1, r, r, x=0.1 * r), EPOCH)
+    assert len(_coupled(core, j, 10, 0.0)) == rtc.MAX_PAIRS
+    assert core.next_round[j] == 7 + rtc.MAX_PAIRS
+    assert core.comp["exact"] == 1 and core.comp["late"] == 1 + rtc.MAX_PAIRS
+    assert core.comp["waiting"] == 1
+
+
+def test_a_lost_round_is_filled_from_the_nearest_sample_first_order_within_comp_ticks():
+    core = _core(**{"run.comp_ticks": 2})
+    j, h = core.all_nbrs[0], core.h
+    core.on_estimate(_est(j + 1, 10, 1, x=1.0, xdot=[4.0]), EPOCH)
+    assert _coupled(core, j, 10) == [1.0]
+    core.on_estimate(_est(j + 1, 12, 2, x=2.0, xdot=[1e5]), EPOCH)  # 11 lost; fast: clipped
+    assert _coupled(core, j, 12) == pytest.approx([2.0 - h * rtc.XDOT_CLIP, 2.0])
+    assert core.comp == {"exact": 2, "late": 0, "filled": 1, "waiting": 0, "as_is": 0}
+    plain = _core()  # comp_ticks 0, the default: the nearest sample as is
+    plain.on_estimate(_est(j + 1, 10, 1, x=1.0, xdot=[4.0]), EPOCH)
+    assert _coupled(plain, j, 10) == [1.0]
+    plain.on_estimate(_est(j + 1, 12, 2, x=2.0, xdot=[4.0]), EPOCH)
+    assert _coupled(plain, j, 12) == [2.0, 2.0]
+
+
+@pytest.mark.parametrize("bad", [[1e7], [-1e300]])
+def test_an_absurd_derivative_is_dropped_and_counted_never_applied(bad):
+    core = _core(**{"run.comp_ticks": 2})
+    j = core.all_nbrs[0]
+    assert core.on_estimate(_est(j + 1, 0, 1, x=0.5, xdot=bad), EPOCH)  # the x is taken
+    assert core.drops.as_dict() == {"derivative": 1}
+    assert core.hist[j][0][1] is None
+    acts = core.poll(EPOCH + 3 * core.h)
+    assert not _of(acts, Failed) and np.isfinite(core.state.z).all()
+
+
+def test_a_nan_derivative_past_the_decoder_is_dropped_too():
+    core = _core(**{"run.comp_ticks": 2})
+    j = core.all_nbrs[0]
+    msg = wire.Estimate.model_construct(sender=j + 1, k=0, t=0.0, seq=1, inc=0, x=[0.5],
+                                        xdot=[float("nan")])
+    assert core.on_estimate(msg, EPOCH) and core.drops.as_dict() == {"derivative": 1}
+    core.on_estimate(_est(j + 1, 2, 2, x=0.5), EPOCH)  # round 1 lost: filled from round 0/2
+    core.poll(EPOCH + 3 * core.h)
+    assert np.isfinite(core.state.z).all() and core.comp["filled"] >= 1
+
+
+def test_the_published_xdot_is_the_smoothed_backward_difference():
+    core = _core(**{"run.comp_ticks": 2})
+    acts = core.poll(EPOCH)
+    (pub,) = _of(acts, Publish)
+    (step,) = _of(acts, StepDone)
+    assert pub.xdot == pytest.approx((pub.x - step.x) / core.h)  # the first: the difference
+    assert _of(_core().poll(EPOCH), Publish)[0].xdot is None  # comp_ticks 0: left out
+
+
+def test_a_vanished_neighbours_rounds_are_forgotten():
+    core = _core()
+    j = core.all_nbrs[0]
+    core.on_estimate(_est(j + 1, 0, 1, x=0.25), EPOCH)
+    core.poll(EPOCH)
+    core.on_token(j, False)
+    assert j not in core.hist and j not in core.latest and j not in core.next_round

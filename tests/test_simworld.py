@@ -235,18 +235,56 @@ def test_realtime_world_membership_drills(name):
     assert not np.isnan(out.x[int((ev["rejoin"].t + 0.1) / h):, a, 0]).any()  # back to the end
 
 
-def test_realtime_world_persistent_skew_breaks_ad_dat_where_a_shared_clock_does_not():
+@pytest.mark.parametrize("compensate", [False, True], ids=["newest", "paired"])
+def test_realtime_world_persistent_skew_and_rounds_coupled_by_their_round(compensate):
     """Clock offsets of +-2 ms (h = 5 ms): an agent's tick always falls before or always
-    after its neighbour's publish, so one uses the other's previous round and not the other
-    way round; the coupling is no longer antisymmetric and the average drifts. AD-DAT on
-    Fig. 6 leaves its bound, which one shared clock keeps (a finding of the campaign)."""
-    sc = scenario("fig6_crash_rt", events=[])
+    after its neighbour's publish. Taking each neighbour's newest estimate, one end of an
+    edge couples the other's previous round, the other end the next one: the coupling is no
+    longer antisymmetric, the average drifts and AD-DAT on Fig. 6 leaves its bound (a finding
+    of the campaign). Coupling each neighbour's sample by its round (``run.compensate``, the
+    default) keeps the pairing of the simulator: within the bound, as on one shared clock."""
+    sc = scenario("fig6_crash_rt", events=[], **{"run.compensate": compensate})
     rec = simulator.simulate(sc, record_every=1)
     shared = RealtimeWorld(sc, 2).run()
     skewed = RealtimeWorld(sc, 2, clocks=tuple(Clock(0.0008 * (i - 2.5)) for i in range(6))).run()
     assert chaos.check_rt(sc, rec, shared) == {}
     bad = chaos.check_rt(sc, rec, skewed)
-    assert set(bad) == {"converges"}, bad
+    assert set(bad) == (set() if compensate else {"converges"}), bad
+    if compensate:
+        world, sim = chaos.tail_errors(sc, rec, skewed)
+        assert world < 1.5 * sim, (world, sim)  # 0.113 against the simulator's 0.111 (1.20 off)
+
+
+def test_realtime_world_compensation_brings_the_tail_error_closer_to_the_simulator():
+    """rt_dat_six under a campaign's clocks (+-2 ms, +-50 ppm) and jitter (pauses of up to
+    19 ms): coupling the neighbours' samples by their rounds brings the tail error closer to
+    the simulator's than the newest samples, and everything stays finite."""
+    base = scenario("rt_dat_six")
+    sched = chaos.draw_rt(base, 0)
+    rec = simulator.simulate(base, record_every=1)
+    err = {}
+    for comp in (False, True):
+        sc = scenario("rt_dat_six", **{"run.compensate": comp})
+        out = RealtimeWorld(sc, 0, clocks=sched.clocks, jitter=sched.jitter).run()
+        assert out.done and not out.failed and out.nonfinite == 0 and out.uncounted == 0
+        err[comp] = chaos.tail_errors(sc, rec, out)[0]
+    sim = chaos.tail_errors(base, rec, RealtimeWorld(base, 0).run())[1]
+    assert err[True] < base.expect.error_bound
+    assert err[True] - sim < 0.6 * (err[False] - sim), (err, sim)  # 0.22, 0.61; sim 0.125
+
+
+def test_realtime_world_first_order_compensation_keeps_convergence():
+    """With the first-order fill on (``run.comp_ticks`` = 2: xdot on the wire, lost rounds
+    filled from the nearest sample moved by it, capped), under skewed clocks, jitter and
+    losses: within the bound, nothing non-finite, and filled rounds were coupled."""
+    sc = scenario("rt_dat_six", **{"run.comp_ticks": 2})
+    w = RealtimeWorld(sc, 3, net=Net(loss=0.05), clocks=SKEWED, jitter=JITTERY)
+    out = w.run()
+    world, sim = _tail(sc, out)
+    assert world < sc.expect.error_bound, (world, sim)
+    assert out.done and not out.failed and out.nonfinite == 0 and out.uncounted == 0
+    assert sum(nd.core.comp["filled"] for nd in w._all_nodes) > 0
+    assert "derivative" not in out.drops
 
 
 def test_realtime_world_partition_cuts_and_heals():
@@ -288,14 +326,16 @@ def test_chaos_realtime_passes_and_replays(capsys):
     assert "clock of agent 1: offset" in again and "tick jitter" in again and "pass" in again
 
 
-def test_chaos_realtime_reports_skewed_clocks_that_break_convergence(capsys):
+def test_chaos_realtime_skewed_clocks_that_broke_convergence_now_pass(capsys):
     """Schedule 6 of rt_dat_six with its network faults removed (``--keep none``, as the
-    campaign shrank it): clocks within +-2 ms and +-50 ppm alone, and the tail leaves the
-    bound the simulator keeps; the replay says so and exits 1."""
+    campaign shrank it): clocks within +-2 ms and +-50 ppm alone. With the neighbours'
+    samples coupled by their rounds (the default) the replay passes; with the newest samples
+    (``run.compensate = false``) the tail leaves the bound the simulator keeps."""
     sched = chaos.parse_keep(chaos.draw(chaos.shorten(scenario("rt_dat_six")), 6), "none")
     assert sched.faults == () and len(sched.clocks) == 6
     assert all(abs(c.offset) <= chaos.RT_OFFSET and abs(c.rate) <= chaos.RT_RATE
                for c in sched.clocks)
-    assert main(["chaos", "scenarios/rt_dat_six.toml", "--replay", "6", "--keep", "none"]) == 1
-    out = capsys.readouterr().out
-    assert "FAIL converges: tail error" in out and "(the simulator: 0.12" in out
+    assert main(["chaos", "scenarios/rt_dat_six.toml", "--replay", "6", "--keep", "none"]) == 0
+    assert "pass" in capsys.readouterr().out
+    off = chaos.run_one_rt(scenario("rt_dat_six", **{"run.compensate": False}), sched)
+    assert set(off.failed) == {"converges"} and "tail error" in off.failed["converges"]

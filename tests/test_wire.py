@@ -135,6 +135,17 @@ def test_fast_encoders_match_the_model() -> None:
     assert decode_estimate(encode(arr), key_agent=3, dim=2) == ref
 
 
+def test_estimate_xdot_is_optional_and_round_trips() -> None:
+    """Lock-step estimates leave xdot out (the same bytes as before it existed); real-time
+    ones carry it, validated like x (ints become floats)."""
+    plain = encode_estimate(3, 7, 0.07, 12, [0.5, 1.0])
+    assert b"xdot" not in plain and decode("est", plain, key_agent=3, dim=2).xdot is None
+    assert encode(decode("est", plain, key_agent=3, dim=2)) == plain
+    m = decode("est", encode_estimate(3, 7, 0.07, 12, [0.5, 1.0], 0, [2.5, -1]), key_agent=3, dim=2)
+    assert m.xdot == [2.5, -1.0] and all(type(v) is float for v in m.xdot)
+    assert decode("est", _est(xdot=None), key_agent=3, dim=2).xdot is None
+
+
 def test_integers_are_accepted_as_floats() -> None:
     m = decode_estimate(encode_estimate(1, 0, 0, 0, [1, 2]), dim=2)
     assert m.t == 0.0 and m.x == [1.0, 2.0] and all(type(v) is float for v in m.x)
@@ -198,6 +209,14 @@ REJECT = [
     ("ctrl from a stranger", "ctrl", _pack(_CTRL, sender="mallory"), 2, P, "schema"),
     ("unknown command", "cmd", _pack(_CMD, cmd="explode"), None, None, "schema"),
     ("unknown kind", "bogus", _est(), 3, P, "schema"),
+    # the real-time xdot: optional, but when there, (p,) finite floats
+    ("nan xdot", "est", _est(xdot=[float("nan"), 1.0]), 3, P, "non_finite"),
+    ("inf xdot", "est", _est(xdot=[1.0, float("-inf")]), 3, P, "non_finite"),
+    ("short xdot", "est", _est(xdot=[0.5]), 3, P, "dimension"),
+    ("xdot unlike x, no dim", "est", _est(xdot=[0.5, 1.0, 2.0]), 3, None, "dimension"),
+    ("xdot not a list", "est", _est(xdot=3.0), 3, P, "schema"),
+    ("xdot of strings", "est", _est(xdot=["a", "b"]), 3, P, "schema"),
+    ("empty xdot", "est", _est(xdot=[]), 3, None, "schema"),
 ]
 
 
@@ -440,6 +459,7 @@ def _tel_rows(n: int, p: int, nbrs: int) -> bytes:
         ("est", encode_estimate(2**63, 2**63, 1e9, 2**64 - 1, [1.5] * 64, inc=2**63), None, 64),
         ("est", encode_estimate(3, 1, 0.5, 1, [1.5] * MAX_DIM), 3, None),
         ("est", encode_estimate(3, 1, 0.5, 1, [1.5] * 3000), 3, 3000),
+        ("est", encode_estimate(3, 1, 0.5, 1, [1.5] * MAX_DIM, 0, [-1e300] * MAX_DIM), 3, None),
         ("ctrl", _pack(_CTRL, d=[0.25] * 3000), 2, 3000),
         ("tel", _tel_rows(10, 3000, 6), 3, 3000),
         ("ctrl", _pack(_CTRL, target=2**63, seq=2**64 - 1, k=2**63, d=[0.25] * 64), None, 64),
@@ -451,7 +471,7 @@ def _tel_rows(n: int, p: int, nbrs: int) -> bytes:
         ("status", _pack(SAMPLES["status"][0].__dict__, detail="e" * 8000), 3, None),
         ("cmd", _pack(_CMD, cmd="partition", args={"groups": list(range(1, 300)), "at": 1.0}), None, None),
     ],
-    ids=["est p=64", "est p=MAX_DIM", "est p=3000", "ctrl p=3000", "tel p=3000", "ctrl p=64",
+    ids=["est p=64", "est p=MAX_DIM", "est p=3000", "est xdot p=MAX_DIM", "ctrl p=3000", "tel p=3000", "ctrl p=64",
          "tel max rows", "tel p=8", "tel p=64", "meta 100 KB",
          "status long detail", "cmd partition"],
 )  # fmt: skip

@@ -9,21 +9,34 @@ newest control value while it is valid (``valid_for`` from its arrival, capped a
 difference ``xdot``. Whether a neighbour counts (its age) is judged by arrival on the
 receiver's clock, never by the sender's timestamps.
 
-Compensation (``run.compensate``, on by default): the law of tick k wants every neighbour's
-x(k), as the simulator has it. A neighbour's sample of round m is carried to our tick k in
-logical time, by its age in ticks ``a = k - m`` (the round numbers of both ends count from
-the one epoch, so a clock offset or rate error between the processes changes which samples
-have arrived, not what a sample's round means): the sample of round k itself when in hand
-(a neighbour whose clock runs ahead has already sent round k + 1: it is not used in place of
-round k); else, with ``run.comp_ticks`` > 0, the nearest round m with ``|a| <= comp_ticks``,
-moved first order, ``x(m) + a h xdot(m)`` with xdot clipped to :data:`XDOT_CLIP` per
-component (one tick back is exact: xdot is the backward difference); else, or without an
-xdot, the newest sample as is (the behaviour with compensation off). ``comp_ticks`` is 0 by
-default: in the simulated world the first-order step made the tail error worse, not better
-(the consensus term of x's motion chatters from tick to tick), while taking the sample of
-the tick's own round is what brings the run back to the simulator (docs/architecture.md,
-"Clocks"). A derivative that is not (p,) finite values within
-:data:`XDOT_MAX` is dropped (``derivative``) and never applied; the x it came with is taken.
+Compensation (``run.compensate``, on by default). The simulator's round k couples every
+pair of neighbours through ``sigma(x_i(k) - x_j(k))`` at both ends, the same value with
+opposite signs, so the coupling adds up to nothing over the graph and the average of the x
+stays the average of the references. Taking each neighbour's newest estimate breaks that
+pairing: with clock offsets of a fraction of h, or a paused process, one end couples its
+neighbour's previous or next round, the other end the right one, and the average drifts. So
+each neighbour's sample of round r is coupled once, by its round (logical time: the round
+numbers of both ends count from the one epoch, so a clock offset or rate error changes when
+samples arrive, never what their round means), in our own tick's law:
+
+- at tick k the sample of round k, when in hand (a neighbour whose clock runs ahead has sent
+  round k + 1 already: it waits for tick k + 1);
+- a round r < k whose sample came after tick r (a neighbour behind us, or a pause) at the next
+  tick, as ``sigma(x_i(r) - x_j(r))``, the pair's value at its own round: the neighbour's x is
+  moved by our own motion since, ``x_j(r) + x_i(k) - x_i(r)`` (its age compensated exactly,
+  from our own history of :data:`COMP_HISTORY` rounds), at most :data:`MAX_PAIRS` rounds of a
+  neighbour a tick (a backlog after a pause is made up over the next ticks, not in one jolt);
+- a round that never came (lost) from the nearest sample held, moved first order by its
+  ``xdot`` with ``run.comp_ticks`` > 0 (bounded: at most comp_ticks ticks, xdot clipped to
+  :data:`XDOT_CLIP`), as is otherwise (``comp_ticks`` is 0 by default: the first-order step
+  measured no better in the simulated world, the consensus term of x's motion chatters);
+- nothing for a neighbour whose next round has not come yet (it is coupled when it comes).
+
+Rounds further back than COMP_HISTORY are given up. Whether a neighbour counts at all is
+still its token and the age of its newest sample by arrival (``run.age_limit``). With
+compensation off a tick couples each neighbour's newest sample, whatever its round. A
+derivative that is not (p,) finite values within :data:`XDOT_MAX` is dropped
+(``derivative``) and never applied; the x it came with is taken.
 
 What the core decides besides: which estimates and control values are taken (a window of
 :data:`RT_WINDOW_S` around our own tick, :class:`~dat_mesh.wire.SequenceGuard`,
@@ -45,7 +58,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -74,8 +87,13 @@ XDOT_MAX = 1e6
 #: fastest genuine transient in the paper's scenarios (~420 /s), so a correction is at most
 #: ``comp_ticks h XDOT_CLIP``.
 XDOT_CLIP = 1e3
-#: Rounds of each neighbour's samples kept for compensation.
+#: The published xdot is the backward difference smoothed over ~1 / XDOT_EMA ticks: x's
+#: consensus term chatters from tick to tick, and the raw difference extrapolated it.
+XDOT_EMA = 0.2
+#: Rounds of each neighbour's samples (and of our own x) kept for compensation.
 COMP_HISTORY = 8
+#: The most rounds of one neighbour coupled in one tick: its next one and one of a backlog.
+MAX_PAIRS = 2
 
 
 # ------------------------------------------------------------------------- actions
@@ -174,9 +192,13 @@ class RealtimeCore:
         self.comp_ticks = sc.run.comp_ticks
         # j -> round -> (x, xdot or None): the last COMP_HISTORY rounds of each neighbour
         self.hist: dict[int, dict[int, tuple[np.ndarray, np.ndarray | None]]] = {}
-        #: how neighbour samples were used: its round (exact), moved by its age
-        #: (compensated), newest as is (as_is: compensation off, no xdot or too old)
-        self.comp = {"exact": 0, "compensated": 0, "as_is": 0}
+        #: how neighbour samples were coupled (see the module's "Compensation"): at their
+        #: own tick (exact), at a later one (late), a lost round from the nearest sample
+        #: (filled), none this tick (waiting), the newest (as_is: compensation off)
+        self.comp = {"exact": 0, "late": 0, "filled": 0, "waiting": 0, "as_is": 0}
+        self._xdot: np.ndarray | None = None  # what we publish as our xdot (smoothed)
+        self.own: dict[int, np.ndarray] = {}  # round -> our x, the last COMP_HISTORY rounds
+        self.next_round: dict[int, int] = {}  # j -> the first of j's rounds not yet coupled
         self.est_inc: dict[int, int] = {}
         self.ctrl_latest: tuple[float, float, np.ndarray] | None = None  # (arrived, valid, d)
         self.alive: set[int] = set()  # 0-based agents whose token is up
@@ -250,6 +272,7 @@ class RealtimeCore:
         self.msgs["est_in"] += 1
         if self.est_inc.get(j) != msg.inc:
             self.hist.pop(j, None)  # a new incarnation: its predecessor's rounds are no guide
+            self.next_round.pop(j, None)
         self.est_inc[j] = msg.inc
         self.latest[j] = (now, x, msg.k)  # age by arrival, on our clock
         hist = self.hist.setdefault(j, {})
@@ -285,6 +308,7 @@ class RealtimeCore:
         self.guard.forget(("est", j))
         self.latest.pop(j, None)
         self.hist.pop(j, None)
+        self.next_round.pop(j, None)
 
     def refuse_command(self, cmd: str, t_run: float | None) -> str | None:
         """Why membership command ``cmd`` is not obeyed at run time ``t_run`` (None: not
@@ -304,6 +328,7 @@ class RealtimeCore:
             self.partitioned = True  # cut the links: token withdrawn, estimates neither way
             self.latest.clear()
             self.hist.clear()
+            self.next_round.clear()
             return [Token(False)]
         elif cmd == "heal" and self.partitioned:
             self.partitioned = False
@@ -341,7 +366,23 @@ class RealtimeCore:
                 arrived, valid, dv = self.ctrl_latest
                 if now - arrived <= valid:
                     d = dv
-            done = self._step(k, x, phi, [self._nbr_x(j, k) for j in nbrs], d, nbrs)
+            if self.compensate:
+                xk = x[0]
+                self.own[k] = xk
+                if len(self.own) > COMP_HISTORY:
+                    del self.own[min(self.own)]
+                vals: list[np.ndarray] = []
+                ids: list[int] = []
+                for j in nbrs:
+                    for v in self._pairs(j, k, xk):
+                        vals.append(v)
+                        ids.append(j)
+                done = self._step(k, x, phi, vals, d, ids)
+                if isinstance(done, StepDone) and len(ids) != len(set(ids)):
+                    done = replace(done, nbrs=tuple(sorted(set(ids))))
+            else:
+                self.comp["as_is"] += len(nbrs)
+                done = self._step(k, x, phi, [self.latest[j][1] for j in nbrs], d, nbrs)
             out.append(done)
             if isinstance(done, Failed):
                 self.phase = Phase.FINISHED
@@ -353,32 +394,52 @@ class RealtimeCore:
             out.append(Ticked(self.k, steps))
             if not self.partitioned:
                 xn, _ = self.phi_clock.x_phi(self.k, self.state.z)
-                xdot = (xn[0] - x[0]) / h if self.compensate and self.comp_ticks else None
+                xdot = None
+                if self.compensate and self.comp_ticks:
+                    d = (xn[0] - x[0]) / h
+                    e = self._xdot
+                    xdot = self._xdot = d if e is None else e + XDOT_EMA * (d - e)
                 out.append(Publish(self.k, xn[0], xdot))
         if self.k >= self.K:
             return self._finish(out, Done(self.k))
         self.deadline = epoch + self.k * h
         return out
 
-    def _nbr_x(self, j: int, k: int) -> np.ndarray:
-        """Neighbour j's x for tick k: see the module's "Compensation"."""
-        newest = self.latest[j][1]
-        if not self.compensate:
-            self.comp["as_is"] += 1
-            return newest
-        hist = self.hist.get(j, {})
-        got = hist.get(k)
-        if got is not None:
-            self.comp["exact"] += 1
-            return got[0]
-        m = min(hist, key=lambda r: (abs(k - r), -r), default=None)  # nearest, later first
-        if m is None or abs(k - m) > self.comp_ticks or hist[m][1] is None:
-            self.comp["as_is"] += 1
-            return newest
-        x, xdot = hist[m]
-        assert xdot is not None
-        self.comp["compensated"] += 1
-        return x + (k - m) * self.h * np.clip(xdot, -XDOT_CLIP, XDOT_CLIP)
+    def _pairs(self, j: int, k: int, xk: np.ndarray) -> list[np.ndarray]:
+        """The values of neighbour j to couple at tick k (our x is ``xk``), each the x_j
+        whose ``sigma(xk - x_j)`` is the pair's value at its own round (the module's
+        "Compensation"); an empty list while j's next round has not come."""
+        hist = self.hist.get(j)
+        if not hist:
+            self.comp["waiting"] += 1
+            return []
+        upto = min(k, max(hist))
+        start = max(self.next_round.get(j, upto), upto - COMP_HISTORY + 1)
+        upto = min(upto, start + MAX_PAIRS - 1)
+        if start > upto:
+            self.comp["waiting"] += 1
+            return []
+        self.next_round[j] = upto + 1
+        out = []
+        for r in range(start, upto + 1):
+            got = hist.get(r)
+            if got is not None and r == k:
+                self.comp["exact"] += 1
+                out.append(got[0])
+                continue
+            if got is not None:
+                self.comp["late"] += 1
+                xr = got[0]
+            else:  # lost: the nearest sample held (a later one first), moved to round r
+                self.comp["filled"] += 1
+                m = min(hist, key=lambda q: (abs(q - r), -q))
+                xm, xdot = hist[m]
+                xr = xm
+                if xdot is not None and abs(r - m) <= self.comp_ticks:
+                    xr = xm + (r - m) * self.h * np.clip(xdot, -XDOT_CLIP, XDOT_CLIP)
+            own = self.own.get(r)
+            out.append(xr if own is None else xr + (xk - own))
+        return out
 
     def _due(self, now: float) -> int:
         """The newest tick due at ``now``."""
