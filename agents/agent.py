@@ -33,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
+import gc
 import logging
 import os
 import threading
@@ -79,6 +80,27 @@ TEL_MAX_AGE = 0.05
 #: real-time windows (RT_WINDOW_S, CTRL_VALID_MAX, EVENT_SLACK): see dat_mesh.core.realtime.
 #: a start epoch further than this from the receiver's clock is refused [s].
 START_SKEW = 30.0
+
+#: real-time: the asyncio sleep ends this long before a tick's deadline and a blocking sleep
+#: takes the rest [s]. The loop's timer waits in whole milliseconds (epoll rounds the timeout
+#: up), so an asyncio sleep alone wakes up to 1 ms late; time.sleep is precise to ~0.1 ms and
+#: holds the loop at most this long (what arrives meanwhile is taken just before the tick).
+RT_NAP = 0.0015
+#: real-time: the collector's first-generation threshold while ticking (700 by default: a
+#: young collection every few ticks; the setup is frozen out of the collector's sight).
+RT_GC_THRESHOLD = 20_000
+
+
+async def _sleep_until(deadline: float) -> None:
+    """Sleep until ``deadline`` on the monotonic clock: asyncio until RT_NAP before it, then a
+    precise blocking nap, then one pass of the loop for what arrived meanwhile."""
+    wait = deadline - time.monotonic()
+    if wait > RT_NAP:
+        await asyncio.sleep(wait - RT_NAP)
+        wait = deadline - time.monotonic()
+    if wait > 0:
+        time.sleep(wait)
+    await asyncio.sleep(0)
 
 
 class AgentStatus(enum.Enum):
@@ -610,12 +632,17 @@ class Agent:
         if self.cfg.start_round is not None and self.cfg.start_round < 0:
             core.start_round = None  # a rejoin: the tick due when it starts
         core.start(self.cfg.epoch - time.time() + time.monotonic())
+        # the setup's objects never become garbage: out of the collector's sight, so that a
+        # collection on the hot path looks at the few objects of the ticks only
+        gc.collect()
+        gc.freeze()
+        gc.set_threshold(RT_GC_THRESHOLD, *gc.get_threshold()[1:])
         while not self.stop_requested.is_set():
             for act in core.poll(time.monotonic()):
                 if await self._realtime_action(act):
                     return
             self.k, self.state = core.k, core.state
-            await asyncio.sleep(max(0.0, core.deadline - time.monotonic()))
+            await _sleep_until(core.deadline)
 
     async def _realtime_action(self, act: rtc.Action) -> bool:
         """Carry out one action of the real-time core; True when the loop is over."""
