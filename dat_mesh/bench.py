@@ -156,31 +156,113 @@ def bench_lockstep(out: Path, *, seconds: float = 4.0, modes: tuple[AgentMode, .
     return rows
 
 
-def bench_realtime(out: Path, *, seconds: float = 5.0, periods: tuple[float, ...] = (0.001, 0.005),
-                   progress: bool = False) -> list[dict]:
-    """Six real-time agents (rt_dat_six) at period h: achieved tick rate and lateness, next to
-    a bare asyncio sleep loop at the same h measured just before."""
+def bare_loop_until(h: float, stop: str, out: str, max_seconds: float = 600.0) -> None:
+    """The bare asyncio loop of :func:`asyncio_sleep_lateness`, run until the file ``stop``
+    exists (or ``max_seconds``); writes each tick's due wall time and lateness [s] to ``out``
+    (JSON), so that the caller can keep the ticks of a window of its choice."""
+    import asyncio
+    import json
+
+    async def loop() -> tuple[list[float], list[float]]:
+        t0 = time.time() + 0.05
+        due_at, late = [], []
+        k = 0
+        while True:
+            due = t0 + k * h
+            delay = due - time.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            now = time.time()
+            due_at.append(due)
+            late.append(now - due)
+            k += 1
+            if k % 50 == 0 and (os.path.exists(stop) or now - t0 > max_seconds):
+                return due_at, late
+
+    due_at, late = asyncio.run(loop())
+    Path(out).write_text(json.dumps({"due": due_at, "late": late}))
+
+
+def _bare_loop_cmd(h: float, stop: Path, out: Path) -> list[str]:
+    """A child process running :func:`bare_loop_until`."""
+    import sys
+
+    code = ("from dat_mesh.bench import bare_loop_until as f; "
+            f"f({h!r}, {str(stop)!r}, {str(out)!r})")
+    return [sys.executable, "-c", code]
+
+
+def _bare_window(path: Path, t0: float, t1: float) -> dict:
+    """p50 / p99 / max tick lateness [ms] of the bare loop's ticks due in [t0, t1]."""
+    import json
+
+    import numpy as np
+
+    d = json.loads(path.read_text())
+    due, late = np.asarray(d["due"]), np.asarray(d["late"])
+    a = late[(due >= t0) & (due <= t1)]
+    if not a.size:
+        return {}
+    return {"ticks": int(a.size), "p50_ms": float(np.percentile(a, 50) * 1e3),
+            "p99_ms": float(np.percentile(a, 99) * 1e3), "max_ms": float(a.max() * 1e3)}
+
+
+def bench_realtime(out: Path, *, seconds: float = 8.0,
+                   periods: tuple[float, ...] = (0.001, 0.005, 0.02),
+                   compensate: tuple[bool, ...] = (True, False), progress: bool = False) -> list[dict]:
+    """Six real-time agents (rt_dat_six) at each period h, with and without compensation
+    (``run.compensate``): tick lateness of the agents next to a bare asyncio loop on the same
+    schedule in a process of its own over the same seconds (the same load), and the tail
+    error of the networked run against the simulator's at the same h. The tail is the
+    scenario's last 3 s (the run lasts at least 4 s)."""
+    import subprocess
+
     import numpy as np
 
     from dat_mesh.supervisor import RunOptions, run_networked
 
+    seconds = max(seconds, 4.0)
     rows = []
     for h in periods:
-        bare = asyncio_sleep_lateness(h, min(seconds, 3.0))
-        s = run_networked(RunOptions(scenario_path=ROOT / "scenarios" / "rt_dat_six.toml",
-                                     out=out / f"realtime-{h:g}", progress=progress,
-                                     overrides={"run.duration": seconds, "run.dt": h}))
-        lat = [v for v in s["lateness"].values() if v]
-        p50 = float(np.median([v["p50"] for v in lat])) * 1e3 if lat else None
-        p99 = float(np.max([v["p99"] for v in lat])) * 1e3 if lat else None
-        ticks = float(np.mean([v["ticks"] for v in lat])) if lat else 0.0
-        catch = float(np.mean([v["catchup_steps"] for v in lat])) if lat else 0.0
-        rows.append({"h": h, "target_hz": 1 / h, "ticks_per_agent": ticks,
-                     "achieved_hz": ticks / seconds, "catchup_steps_per_agent": catch,
-                     "lateness_p50_ms": p50, "lateness_p99_ms_worst_agent": p99,
-                     "bare_asyncio_p50_ms": bare["p50_ms"], "bare_asyncio_p99_ms": bare["p99_ms"],
-                     "tail_max_error": s["tail_max_error"],
-                     "simulator_tail_max_error": s["simulator"]["tail_max_error"]})
+        for comp in compensate:
+            # the bare loop runs through the whole run in a process of its own; the ticks kept
+            # are those due while the agents ticked: the run's last `seconds` before its
+            # recording was last written (the agents' final telemetry, at the horizon)
+            d = out / f"realtime-{h:g}-{'comp' if comp else 'nocomp'}"
+            stop, data = out / f"bare-{d.name}.stop", out / f"bare-{d.name}.json"
+            out.mkdir(parents=True, exist_ok=True)
+            stop.unlink(missing_ok=True)
+            bare_p = subprocess.Popen(_bare_loop_cmd(h, stop, data))
+            try:
+                s = run_networked(RunOptions(
+                    scenario_path=ROOT / "scenarios" / "rt_dat_six.toml", out=d,
+                    progress=progress,
+                    overrides={"run.duration": seconds, "run.dt": h, "run.compensate": comp,
+                               "expect.tail": [seconds - 3.0, seconds]}))
+            finally:
+                stop.touch()
+                bare_p.wait(timeout=60.0)
+            end = (d / "recording.mcap").stat().st_mtime
+            bare = _bare_window(data, end - seconds, end - 0.2) if bare_p.returncode == 0 else {}
+            lat = [v for v in s["lateness"].values() if v]
+            p50 = float(np.median([v["p50"] for v in lat])) * 1e3 if lat else None
+            p99 = float(np.max([v["p99"] for v in lat])) * 1e3 if lat else None
+            p99_med = float(np.median([v["p99"] for v in lat])) * 1e3 if lat else None
+            ticks = float(np.mean([v["ticks"] for v in lat])) if lat else 0.0
+            catch = float(np.mean([v["catchup_steps"] for v in lat])) if lat else 0.0
+            err, sim = s["tail_max_error"], s["simulator"]["tail_max_error"]
+            bp99 = bare.get("p99_ms")
+            rows.append({"h": h, "compensate": comp, "target_hz": 1 / h,
+                         "ticks_per_agent": ticks, "achieved_hz": ticks / seconds,
+                         "catchup_steps_per_agent": catch,
+                         "lateness_p50_ms": p50, "lateness_p99_ms_median_agent": p99_med,
+                         "lateness_p99_ms_worst_agent": p99,
+                         "bare_asyncio_p50_ms": bare.get("p50_ms"), "bare_asyncio_p99_ms": bp99,
+                         "p99_over_bare": p99_med / bp99 if p99_med is not None and bp99 else None,
+                         "tail_max_error": err, "simulator_tail_max_error": sim,
+                         "error_over_simulator": err / sim if err is not None and sim else None,
+                         "verdict": s.get("verdict"),
+                         "loadavg_1min": os.getloadavg()[0]})
     return rows
 
 

@@ -471,7 +471,8 @@ def _tel_rows(n: int, p: int, nbrs: int) -> bytes:
         ("status", _pack(SAMPLES["status"][0].__dict__, detail="e" * 8000), 3, None),
         ("cmd", _pack(_CMD, cmd="partition", args={"groups": list(range(1, 300)), "at": 1.0}), None, None),
     ],
-    ids=["est p=64", "est p=MAX_DIM", "est p=3000", "est xdot p=MAX_DIM", "ctrl p=3000", "tel p=3000", "ctrl p=64",
+    ids=["est p=64", "est p=MAX_DIM", "est p=3000", "est xdot p=MAX_DIM", "ctrl p=3000",
+         "tel p=3000", "ctrl p=64",
          "tel max rows", "tel p=8", "tel p=64", "meta 100 KB",
          "status long detail", "cmd partition"],
 )  # fmt: skip
