@@ -52,10 +52,13 @@ def test_ticks_on_the_drift_free_schedule_and_catch_up_when_late():
     acts = core.poll(EPOCH + 2.5 * h)  # three ticks due: 0, 1, 2
     assert [a.k for a in _of(acts, StepDone)] == [0, 1, 2]
     assert _of(acts, Ticked) == [Ticked(3, 3)]
-    (pub,) = _of(acts, Publish)
-    assert pub.k == 3 and core.k == 3
+    # the rounds computed on the way are published too (the neighbours couple each of them)
+    assert [p.k for p in _of(acts, Publish)] == [1, 2, 3] and core.k == 3
+    assert [p.x[0] for p in _of(acts, Publish)[:2]] == [s.x[0] for s in _of(acts, StepDone)[1:]]
     assert core.deadline == pytest.approx(EPOCH + 3 * h)  # not moved by the lateness
     assert core.poll(EPOCH + 2.9 * h) == []  # nothing due yet
+    off = _core(**{"run.compensate": False})  # without compensation: the last round only
+    assert [p.k for p in _of(off.poll(EPOCH + 2.5 * h), Publish)] == [3]
 
 
 def test_a_late_poll_computes_what_polls_on_time_would():

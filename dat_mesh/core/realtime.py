@@ -32,6 +32,9 @@ samples arrive, never what their round means), in our own tick's law:
   measured no better in the simulated world, the consensus term of x's motion chatters);
 - nothing for a neighbour whose next round has not come yet (it is coupled when it comes).
 
+A catch-up publishes every round it computes on the way (the last COMP_HISTORY of them),
+not only the last: its neighbours had none of them while it was late, and couple each.
+
 Rounds further back than COMP_HISTORY are given up. Whether a neighbour counts at all is
 still its token and the age of its newest sample by arrival (``run.age_limit``). With
 compensation off a tick couples each neighbour's newest sample, whatever its round. A
@@ -368,6 +371,10 @@ class RealtimeCore:
                     d = dv
             if self.compensate:
                 xk = x[0]
+                if steps and due - k < COMP_HISTORY and not self.partitioned:
+                    # a catch-up: the rounds it computes on the way are published too, so
+                    # that the neighbours couple each of them (they had none while we were late)
+                    out.append(Publish(k, xk, None))
                 self.own[k] = xk
                 if len(self.own) > COMP_HISTORY:
                     del self.own[min(self.own)]
