@@ -57,6 +57,8 @@ def test_ticks_on_the_drift_free_schedule_and_catch_up_when_late():
     assert [p.x[0] for p in _of(acts, Publish)[:2]] == [s.x[0] for s in _of(acts, StepDone)[1:]]
     assert core.deadline == pytest.approx(EPOCH + 3 * h)  # not moved by the lateness
     assert core.poll(EPOCH + 2.9 * h) == []  # nothing due yet
+    long = _core()  # a long catch-up: the last CATCHUP_PUBLISH rounds on the way, then the last
+    assert [p.k for p in _of(long.poll(EPOCH + 5.5 * h), Publish)] == [4, 5, 6]
     off = _core(**{"run.compensate": False})  # without compensation: the last round only
     assert [p.k for p in _of(off.poll(EPOCH + 2.5 * h), Publish)] == [3]
 

@@ -32,8 +32,9 @@ samples arrive, never what their round means), in our own tick's law:
   measured no better in the simulated world, the consensus term of x's motion chatters);
 - nothing for a neighbour whose next round has not come yet (it is coupled when it comes).
 
-A catch-up publishes every round it computes on the way (the last COMP_HISTORY of them),
-not only the last: its neighbours had none of them while it was late, and couple each.
+A catch-up publishes the rounds it computes on the way (the last :data:`CATCHUP_PUBLISH`
+of them), not only the last: its neighbours had none of them while it was late, and couple
+each (the rest they fill from the nearest sample).
 
 Rounds further back than COMP_HISTORY are given up. Whether a neighbour counts at all is
 still its token and the age of its newest sample by arrival (``run.age_limit``). With
@@ -97,6 +98,9 @@ XDOT_EMA = 0.2
 COMP_HISTORY = 8
 #: The most rounds of one neighbour coupled in one tick: its next one and one of a backlog.
 MAX_PAIRS = 2
+#: A catch-up publishes the rounds it computes on the way, at most this many (the last),
+#: besides its last: a starved process must not spend its few slices publishing a backlog.
+CATCHUP_PUBLISH = 2
 
 
 # ------------------------------------------------------------------------- actions
@@ -371,7 +375,7 @@ class RealtimeCore:
                     d = dv
             if self.compensate:
                 xk = x[0]
-                if steps and due - k < COMP_HISTORY and not self.partitioned:
+                if steps and due - k < CATCHUP_PUBLISH and not self.partitioned:
                     # a catch-up: the rounds it computes on the way are published too, so
                     # that the neighbours couple each of them (they had none while we were late)
                     out.append(Publish(k, xk, None))
