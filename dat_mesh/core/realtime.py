@@ -30,7 +30,10 @@ samples arrive, never what their round means), in our own tick's law:
   ``xdot`` with ``run.comp_ticks`` > 0 (bounded: at most comp_ticks ticks, xdot clipped to
   :data:`XDOT_CLIP`), as is otherwise (``comp_ticks`` is 0 by default: the first-order step
   measured no better in the simulated world, the consensus term of x's motion chatters);
-- nothing for a neighbour whose next round has not come yet (it is coupled when it comes).
+- nothing for a neighbour whose next round is due now and has not come (it is coupled when
+  it comes); a round more than a tick overdue (a stalled delivery: a process that was not
+  running receives nothing either) is coupled once at the pair's value of the newest sample,
+  instead of nothing and a backlog made up later (a jolt measured in real runs).
 
 A catch-up publishes the rounds it computes on the way (the last :data:`CATCHUP_PUBLISH`
 of them), not only the last: its neighbours had none of them while it was late, and couple
@@ -427,6 +430,16 @@ class RealtimeCore:
         upto = min(k, max(hist))
         start = max(self.next_round.get(j, upto), upto - COMP_HISTORY + 1)
         upto = min(upto, start + MAX_PAIRS - 1)
+        if start > upto and start < k:
+            # a round more than a tick overdue (a stalled delivery, a paused neighbour): the
+            # pair of its newest sample, once for that round, rather than nothing and a
+            # backlog to make up later
+            m = max(hist)
+            self.next_round[j] = start + 1
+            self.comp["filled"] += 1
+            own = self.own.get(m)
+            xm = hist[m][0]
+            return [xm if own is None else xm + (xk - own)]
         if start > upto:
             self.comp["waiting"] += 1
             return []
