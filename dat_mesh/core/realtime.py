@@ -5,8 +5,45 @@ move the ones after it). At a poll, every tick due and not yet computed is compu
 loop catches up with several steps of the fixed h), each with the newest estimate of every
 neighbour whose token is up and which arrived no longer than the age limit ago, and with the
 newest control value while it is valid (``valid_for`` from its arrival, capped at
-:data:`CTRL_VALID_MAX`); then the estimate of the next tick is published. Age and validity
-are judged by arrival on the receiver's clock, never by the sender's timestamps.
+:data:`CTRL_VALID_MAX`); then the estimate of the next tick is published, with its backward
+difference ``xdot``. Whether a neighbour counts (its age) is judged by arrival on the
+receiver's clock, never by the sender's timestamps.
+
+Compensation (``run.compensate``, on by default). The simulator's round k couples every
+pair of neighbours through ``sigma(x_i(k) - x_j(k))`` at both ends, the same value with
+opposite signs, so the coupling adds up to nothing over the graph and the average of the x
+stays the average of the references. Taking each neighbour's newest estimate breaks that
+pairing: with clock offsets of a fraction of h, or a paused process, one end couples its
+neighbour's previous or next round, the other end the right one, and the average drifts. So
+each neighbour's sample of round r is coupled once, by its round (logical time: the round
+numbers of both ends count from the one epoch, so a clock offset or rate error changes when
+samples arrive, never what their round means), in our own tick's law:
+
+- at tick k the sample of round k, when in hand (a neighbour whose clock runs ahead has sent
+  round k + 1 already: it waits for tick k + 1);
+- a round r < k whose sample came after tick r (a neighbour behind us, or a pause) at the next
+  tick, as ``sigma(x_i(r) - x_j(r))``, the pair's value at its own round: the neighbour's x is
+  moved by our own motion since, ``x_j(r) + x_i(k) - x_i(r)`` (its age compensated exactly,
+  from our own history of :data:`COMP_HISTORY` rounds), at most :data:`MAX_PAIRS` rounds of a
+  neighbour a tick (a backlog after a pause is made up over the next ticks, not in one jolt);
+- a round that never came (lost) from the nearest sample held, moved first order by its
+  ``xdot`` with ``run.comp_ticks`` > 0 (bounded: at most comp_ticks ticks, xdot clipped to
+  :data:`XDOT_CLIP`), as is otherwise (``comp_ticks`` is 0 by default: the first-order step
+  measured no better in the simulated world, the consensus term of x's motion chatters);
+- nothing for a neighbour whose next round is due now and has not come (it is coupled when
+  it comes); a round more than a tick overdue (a stalled delivery: a process that was not
+  running receives nothing either) is coupled once at the pair's value of the newest sample,
+  instead of nothing and a backlog made up later (a jolt measured in real runs).
+
+A catch-up publishes the rounds it computes on the way (the last :data:`CATCHUP_PUBLISH`
+of them), not only the last: its neighbours had none of them while it was late, and couple
+each (the rest they fill from the nearest sample).
+
+Rounds further back than COMP_HISTORY are given up. Whether a neighbour counts at all is
+still its token and the age of its newest sample by arrival (``run.age_limit``). With
+compensation off a tick couples each neighbour's newest sample, whatever its round. A
+derivative that is not (p,) finite values within :data:`XDOT_MAX` is dropped
+(``derivative``) and never applied; the x it came with is taken.
 
 What the core decides besides: which estimates and control values are taken (a window of
 :data:`RT_WINDOW_S` around our own tick, :class:`~dat_mesh.wire.SequenceGuard`,
@@ -28,7 +65,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -51,15 +88,33 @@ MEMBERSHIP_COMMANDS = ("leave", "partition", "heal")
 #: A tick is due at a clock reading this close below epoch + k h too (in ticks): a driver
 #: woken exactly at the deadline must find the tick due, whatever the rounding of k h.
 DUE_EPS = 1e-6
+#: A neighbour's xdot beyond this [x per s] is absurd: dropped (``derivative``), never applied.
+XDOT_MAX = 1e6
+#: Compensation moves a sample by xdot clipped to this per component [x per s]: ~2.5x the
+#: fastest genuine transient in the paper's scenarios (~420 /s), so a correction is at most
+#: ``comp_ticks h XDOT_CLIP``.
+XDOT_CLIP = 1e3
+#: The published xdot is the backward difference smoothed over ~1 / XDOT_EMA ticks: x's
+#: consensus term chatters from tick to tick, and the raw difference extrapolated it.
+XDOT_EMA = 0.2
+#: Rounds of each neighbour's samples (and of our own x) kept for compensation.
+COMP_HISTORY = 8
+#: The most rounds of one neighbour coupled in one tick: its next one and one of a backlog.
+MAX_PAIRS = 2
+#: A catch-up publishes the rounds it computes on the way, at most this many (the last),
+#: besides its last: a starved process must not spend its few slices publishing a backlog.
+CATCHUP_PUBLISH = 2
 
 
 # ------------------------------------------------------------------------- actions
 @dataclass(frozen=True)
 class Publish:
-    """Publish this agent's estimate x (p,) of tick k."""
+    """Publish this agent's estimate x (p,) of tick k, with its backward difference
+    ``xdot = (x(k) - x(k-1)) / h`` (None with compensation off)."""
 
     k: int
     x: np.ndarray
+    xdot: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -143,6 +198,17 @@ class RealtimeCore:
         self.rt_window = max(EST_AHEAD, int(math.ceil(RT_WINDOW_S / self.h)))
         self.k = self.start_round if self.start_round is not None and self.start_round >= 0 else 0
         self.latest: dict[int, tuple[float, np.ndarray, int]] = {}  # j -> (arrived, x, k)
+        self.compensate = sc.run.compensate
+        self.comp_ticks = sc.run.comp_ticks
+        # j -> round -> (x, xdot or None): the last COMP_HISTORY rounds of each neighbour
+        self.hist: dict[int, dict[int, tuple[np.ndarray, np.ndarray | None]]] = {}
+        #: how neighbour samples were coupled (see the module's "Compensation"): at their
+        #: own tick (exact), at a later one (late), a lost round from the nearest sample
+        #: (filled), none this tick (waiting), the newest (as_is: compensation off)
+        self.comp = {"exact": 0, "late": 0, "filled": 0, "waiting": 0, "as_is": 0}
+        self._xdot: np.ndarray | None = None  # what we publish as our xdot (smoothed)
+        self.own: dict[int, np.ndarray] = {}  # round -> our x, the last COMP_HISTORY rounds
+        self.next_round: dict[int, int] = {}  # j -> the first of j's rounds not yet coupled
         self.est_inc: dict[int, int] = {}
         self.ctrl_latest: tuple[float, float, np.ndarray] | None = None  # (arrived, valid, d)
         self.alive: set[int] = set()  # 0-based agents whose token is up
@@ -206,9 +272,23 @@ class RealtimeCore:
             self.drops.drop("equivocation", f"agent {msg.sender} round {msg.k}", key)
             self.equivocators.add(msg.sender)
             return False
+        xdot = None
+        if msg.xdot is not None:
+            xdot = np.asarray(msg.xdot, float)
+            if xdot.shape != (self.p,) or not np.isfinite(xdot).all() or np.abs(xdot).max() > XDOT_MAX:
+                self.drops.drop("derivative", f"agent {msg.sender} round {msg.k}: xdot not "
+                                f"{self.p} finite values within {XDOT_MAX:g}", key)
+                xdot = None  # the x is taken, the derivative never applied
         self.msgs["est_in"] += 1
+        if self.est_inc.get(j) != msg.inc:
+            self.hist.pop(j, None)  # a new incarnation: its predecessor's rounds are no guide
+            self.next_round.pop(j, None)
         self.est_inc[j] = msg.inc
         self.latest[j] = (now, x, msg.k)  # age by arrival, on our clock
+        hist = self.hist.setdefault(j, {})
+        hist[msg.k] = (x, xdot)
+        if len(hist) > COMP_HISTORY:
+            del hist[min(hist)]
         return True
 
     def on_control(self, msg: wire.Control, now: float, key: str | None = None) -> bool:
@@ -237,6 +317,8 @@ class RealtimeCore:
         self.alive.discard(j)
         self.guard.forget(("est", j))
         self.latest.pop(j, None)
+        self.hist.pop(j, None)
+        self.next_round.pop(j, None)
 
     def refuse_command(self, cmd: str, t_run: float | None) -> str | None:
         """Why membership command ``cmd`` is not obeyed at run time ``t_run`` (None: not
@@ -255,6 +337,8 @@ class RealtimeCore:
         elif cmd == "partition" and not self.partitioned:
             self.partitioned = True  # cut the links: token withdrawn, estimates neither way
             self.latest.clear()
+            self.hist.clear()
+            self.next_round.clear()
             return [Token(False)]
         elif cmd == "heal" and self.partitioned:
             self.partitioned = False
@@ -292,7 +376,27 @@ class RealtimeCore:
                 arrived, valid, dv = self.ctrl_latest
                 if now - arrived <= valid:
                     d = dv
-            done = self._step(k, x, phi, [self.latest[j][1] for j in nbrs], d, nbrs)
+            if self.compensate:
+                xk = x[0]
+                if steps and due - k < CATCHUP_PUBLISH and not self.partitioned:
+                    # a catch-up: the rounds it computes on the way are published too, so
+                    # that the neighbours couple each of them (they had none while we were late)
+                    out.append(Publish(k, xk, None))
+                self.own[k] = xk
+                if len(self.own) > COMP_HISTORY:
+                    del self.own[min(self.own)]
+                vals: list[np.ndarray] = []
+                ids: list[int] = []
+                for j in nbrs:
+                    for v in self._pairs(j, k, xk):
+                        vals.append(v)
+                        ids.append(j)
+                done = self._step(k, x, phi, vals, d, ids)
+                if isinstance(done, StepDone) and len(ids) != len(set(ids)):
+                    done = replace(done, nbrs=tuple(sorted(set(ids))))
+            else:
+                self.comp["as_is"] += len(nbrs)
+                done = self._step(k, x, phi, [self.latest[j][1] for j in nbrs], d, nbrs)
             out.append(done)
             if isinstance(done, Failed):
                 self.phase = Phase.FINISHED
@@ -304,10 +408,61 @@ class RealtimeCore:
             out.append(Ticked(self.k, steps))
             if not self.partitioned:
                 xn, _ = self.phi_clock.x_phi(self.k, self.state.z)
-                out.append(Publish(self.k, xn[0]))
+                xdot = None
+                if self.compensate and self.comp_ticks:
+                    d = (xn[0] - x[0]) / h
+                    e = self._xdot
+                    xdot = self._xdot = d if e is None else e + XDOT_EMA * (d - e)
+                out.append(Publish(self.k, xn[0], xdot))
         if self.k >= self.K:
             return self._finish(out, Done(self.k))
         self.deadline = epoch + self.k * h
+        return out
+
+    def _pairs(self, j: int, k: int, xk: np.ndarray) -> list[np.ndarray]:
+        """The values of neighbour j to couple at tick k (our x is ``xk``), each the x_j
+        whose ``sigma(xk - x_j)`` is the pair's value at its own round (the module's
+        "Compensation"); an empty list while j's next round has not come."""
+        hist = self.hist.get(j)
+        if not hist:
+            self.comp["waiting"] += 1
+            return []
+        upto = min(k, max(hist))
+        start = max(self.next_round.get(j, upto), upto - COMP_HISTORY + 1)
+        upto = min(upto, start + MAX_PAIRS - 1)
+        if start > upto and start < k:
+            # a round more than a tick overdue (a stalled delivery, a paused neighbour): the
+            # pair of its newest sample, once for that round, rather than nothing and a
+            # backlog to make up later
+            m = max(hist)
+            self.next_round[j] = start + 1
+            self.comp["filled"] += 1
+            own = self.own.get(m)
+            xm = hist[m][0]
+            return [xm if own is None else xm + (xk - own)]
+        if start > upto:
+            self.comp["waiting"] += 1
+            return []
+        self.next_round[j] = upto + 1
+        out = []
+        for r in range(start, upto + 1):
+            got = hist.get(r)
+            if got is not None and r == k:
+                self.comp["exact"] += 1
+                out.append(got[0])
+                continue
+            if got is not None:
+                self.comp["late"] += 1
+                xr = got[0]
+            else:  # lost: the nearest sample held (a later one first), moved to round r
+                self.comp["filled"] += 1
+                m = min(hist, key=lambda q: (abs(q - r), -q))
+                xm, xdot = hist[m]
+                xr = xm
+                if xdot is not None and abs(r - m) <= self.comp_ticks:
+                    xr = xm + (r - m) * self.h * np.clip(xdot, -XDOT_CLIP, XDOT_CLIP)
+            own = self.own.get(r)
+            out.append(xr if own is None else xr + (xk - own))
         return out
 
     def _due(self, now: float) -> int:
