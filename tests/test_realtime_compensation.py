@@ -8,7 +8,7 @@ import pytest
 
 from tests.netutil import run_realtime, scenario_path
 
-pytestmark = [pytest.mark.network, pytest.mark.timeout(600)]
+pytestmark = [pytest.mark.network, pytest.mark.realtime, pytest.mark.timeout(600)]
 
 
 @pytest.mark.parametrize("sets", [(), ("run.comp_ticks=2",)], ids=["paired", "first-order"])
