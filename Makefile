@@ -24,7 +24,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	@echo "Running the test suite (about 10-15 minutes on 2 cores)."
-	$(BIN)/python -m pytest -q -p no:cacheprovider -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -q -p no:cacheprovider
 
 bench: $(STAMP)
 	$(BIN)/dat-mesh bench

@@ -32,23 +32,11 @@ def watch():
     assert not left, f"processes left behind: {left}"
 
 
-@pytest.hookimpl(tryfirst=True)
-def pytest_collection_modifyitems(config, items):
-    """Tests bound to the wall clock (``realtime``) share one xdist group: with ``-n 2 --dist
-    loadgroup`` (``make test``) they run one after another on one worker while the other
-    worker runs the rest, so a real-time run never competes with another real-time run and
-    their idle wall time is not spent waiting. Network namespaces share fixed names and
-    addresses, another reason to run those one at a time. Without xdist the mark is inert."""
-    for item in items:
-        if item.get_closest_marker("realtime") is not None:
-            item.add_marker(pytest.mark.xdist_group("realtime"))
-
 
 # ------------------------------------------------------------------ runs shared by tests
 #: `dat-mesh drill attack` runs that several tests read (each a pair of networked lock-step
-#: runs, secure by default, peer mode): made once per session (per xdist worker; the tests
-#: that read one share an xdist group, so it is made once). What each test asserts of them
-#: is its own.
+#: runs, secure by default, peer mode): made once per session, by the first test that reads
+#: one. What each test asserts of them is its own.
 DRILLS = {
     # 4 s: the simulator gives tails of 1.22 (Fig. 3) and 0.031 (Fig. 4) over [3, 4]
     "fig4": ("fig4_ad_dat", {"run.duration": 4.0, "expect.tail": [3.0, 4.0]}),
@@ -90,13 +78,11 @@ def _drill(name: str, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def fig4_drill(tmp_path_factory):
-    """Fig. 3 against Fig. 4 as networked runs (``DRILLS["fig4"]``); mark its readers
-    ``xdist_group("fig4-drill")``."""
+    """Fig. 3 against Fig. 4 as networked runs (``DRILLS["fig4"]``)."""
     return _drill("fig4", tmp_path_factory)
 
 
 @pytest.fixture(scope="session")
 def fig8_drill(tmp_path_factory):
-    """Fig. 7 against Fig. 8 as networked runs (``DRILLS["fig8"]``); mark its readers
-    ``xdist_group("fig8-drill")``."""
+    """Fig. 7 against Fig. 8 as networked runs (``DRILLS["fig8"]``)."""
     return _drill("fig8", tmp_path_factory)

@@ -51,7 +51,6 @@ def started(proc: subprocess.Popen, out: Path, watch: ProcessWatch, n_children: 
 # ------------------------------------------------------------------ attacks (issue: injector)
 
 
-@pytest.mark.xdist_group("fig4-drill")
 @pytest.mark.timeout(READER_TIMEOUT)
 def test_drill_fig3_vs_fig4_networked(fig4_drill):
     d = fig4_drill["drill"]
@@ -70,7 +69,6 @@ def test_drill_fig3_vs_fig4_networked(fig4_drill):
         assert s["simulator"]["max_abs_diff_x"] <= 1e-9
 
 
-@pytest.mark.xdist_group("fig8-drill")
 @pytest.mark.timeout(READER_TIMEOUT)
 def test_drill_fig7_vs_fig8_networked(fig8_drill):
     d = fig8_drill["drill"]

@@ -16,7 +16,7 @@ import pytest
 from dat_mesh.output import read_trajectory
 from dat_mesh.recorder import iter_messages
 from dat_mesh.runs import simulate_to_dir
-from tests.conftest import READER_TIMEOUT, ROOT
+from tests.conftest import READER_TIMEOUT, ROOT, scenario
 from tests.netutil import cli_argv, run_cli, scenario_path, summary
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(300)]
@@ -37,10 +37,8 @@ def assert_equal_to_simulator(out, sc, tmp_path, cols=("x_0", "z_0")):
 
 
 @pytest.mark.parametrize("drill, cols", [
-    pytest.param("fig4_drill", ("x_0", "z_0", "dhat_0", "u_0", "d_0"),
-                 marks=pytest.mark.xdist_group("fig4-drill")),
-    pytest.param("fig8_drill", ("x_0", "z_0", "deltahat_0", "xhat_0", "u_0", "d_0"),
-                 marks=pytest.mark.xdist_group("fig8-drill")),
+    pytest.param("fig4_drill", ("x_0", "z_0", "dhat_0", "u_0", "d_0")),
+    pytest.param("fig8_drill", ("x_0", "z_0", "deltahat_0", "xhat_0", "u_0", "d_0")),
 ])
 @pytest.mark.timeout(READER_TIMEOUT)
 def test_lockstep_equals_simulator(request, tmp_path, drill, cols):
@@ -163,7 +161,7 @@ def test_malformed_estimates_are_dropped_and_counted(tmp_path, watch):
         assert d.get("undecodable", 0) + d.get("schema", 0) + d.get("version", 0) > 0, d
     assert s["security"]["mode"] == "insecure"
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9  # and nothing of it was applied
-    assert_equal_to_simulator(out, "fig4_ad_dat", 1.0, tmp_path)
+    assert_equal_to_simulator(out, scenario("fig4_ad_dat", **{"run.duration": 1.0}), tmp_path)
 
 
 def test_bad_scenario_spawns_nothing(tmp_path, watch):

@@ -325,7 +325,6 @@ def _assert_secure_run(out: Path, rounds: int) -> None:
 
 
 @pytest.mark.network
-@pytest.mark.xdist_group("fig4-drill")
 @pytest.mark.timeout(READER_TIMEOUT)
 def test_run_is_secure_by_default_and_equals_the_simulator(fig4_drill):
     """Peer mode, no security option given: the robust run of the Fig. 4 drill."""
