@@ -23,7 +23,7 @@ demo: $(STAMP)
 	$(BIN)/dat-mesh run $(DEMO) --out runs/demo
 
 test: $(STAMP)
-	@echo "Running the test suite (about 10-15 minutes on 2 cores)."
+	@echo "Running the test suite (about 11 minutes on 2 quiet cores, 15 under load)."
 	$(BIN)/python -m pytest -q -p no:cacheprovider
 
 bench: $(STAMP)

@@ -53,9 +53,11 @@ def test_intrude_drill_secure_holds_and_insecure_shows_the_damage(tmp_path, watc
 
 
 # real time as in tests/test_netfault.py: a step a loaded machine keeps, a smooth switch, and a
-# bound that judges the network rather than the scheduler of a shared machine
+# bound that judges the network rather than the scheduler of a shared machine: under two CPU
+# burners the secure run's tail, with the attackers' traffic beside it, was 0.38-1.07 (the
+# warm-up 0.27-0.33); what the attack could do is checked below by what was applied
 RT = ["--set", 'run.clock="real-time"', "--set", "run.dt=0.005", "--set", 'law.switch="tanh"',
-      "--set", "law.width=0.05", "--set", "expect.error_bound=1.0",
+      "--set", "law.width=0.05", "--set", "expect.error_bound=1.5",
       "--set", "expect.tail=[2.0, 3.0]"]
 
 
