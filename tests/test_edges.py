@@ -369,7 +369,7 @@ def test_make_says_what_it_installs_and_how_long_tests_take(tmp_path):
     lines = r.stdout.splitlines()
     install = next(i for i, x in enumerate(lines) if "pip install" in x and "-e" in x)
     assert any("couple of minutes" in x for x in lines[:install])
-    assert any("10-15 minutes" in x for x in lines[install:])
+    assert any("11 minutes" in x for x in lines[install:])
 
 
 def test_pyproject_license_is_an_spdx_string_with_a_setuptools_that_reads_it():

@@ -95,6 +95,27 @@ def test_telemetry_and_status_beyond_the_runs_progress_are_refused() -> None:
     assert c.views[3].rounds == 150
 
 
+def test_a_supervisor_that_fell_behind_believes_telemetry_again() -> None:
+    """Its intake paused (a loaded machine) while the agents ran on: when the batches come in,
+    every agent's is past what the others' believed rows show. The others' claims bound the
+    limit, so the first batch taken in lifts it for the rest; with believed rows alone every
+    batch was refused from then on (a lock-step Fig. 6 run under load stopped believing at
+    its leave round, 2,539 batches refused)."""
+    c = live_core(fig4())
+    for a in c.views:
+        c.on_sample(c.keys.tel(a), tel(a, 0, 100), T0)
+    for s, k0 in enumerate(range(700, 1000, 100)):  # 600 rounds later, in sending order
+        for a in c.views:
+            c.on_sample(c.keys.tel(a), tel(a, k0, k0 + 100, seq=2 + s), T0)
+    assert c.drops.count("ahead") == 1  # the first batch after the pause, agent 1's
+    assert all(v.top == 999 for v in c.views.values())
+    assert sorted(c.views[2].rows) == [*range(100), *range(700, 1000)]
+    # an agent's own claim does not raise its own limit: alone, far ahead, it is refused
+    c.on_sample(c.keys.tel(3), tel(3, 5000, 5100, seq=9), T0)
+    c.on_sample(c.keys.tel(3), tel(3, 5100, 5200, seq=10), T0)
+    assert c.drops.count("ahead") == 3 and c.views[3].top == 999
+
+
 def test_real_time_telemetry_limit_is_the_tick_due_now_plus_a_second() -> None:
     sc = scenario("rt_dat_six")
     c = live_core(sc)

@@ -106,6 +106,7 @@ class HostBooks:
         self.arrays = {f: np.full((K, n, p), np.nan) for f in self.fields}
         self.running = np.zeros((K, n), bool)
         self.top = np.full(len(blocks), -1)  # newest round each host reported
+        self.claimed = np.full(len(blocks), -1)  # ... and claimed, believed or not
         self.tel_seq: list[list[int]] = [[] for _ in blocks]
         self.status: dict[int, dict] = {}
 
@@ -139,6 +140,9 @@ class AgentView:
     equivocators: set[int] = field(default_factory=set)  # senders it caught equivocating
     rows: dict[int, dict] = field(default_factory=dict)  # round -> telemetry row
     top: int = -1  # the newest round in rows (rows only grow): max(rows) per batch was quadratic
+    # the newest round its authenticated telemetry claimed, believed or not: it bounds how far
+    # the others can be (see telemetry_limit), never how far it can be itself
+    claimed: int = -1
     tel_seq: list[tuple[int, int]] = field(default_factory=list)  # (inc, seq) received
     incarnation: int = 0
     lateness_trace: list[tuple[float, float]] = field(default_factory=list)  # (t, p99 recent)
@@ -363,6 +367,7 @@ class SupervisorCore:
         """Telemetry rows; a batch for rounds the run cannot have reached yet is refused."""
         v = self.views[msg.sender]
         limit = self.telemetry_limit(msg.sender, now)
+        v.claimed = max(v.claimed, msg.rows[-1].k)
         if msg.rows[-1].k > limit:
             self.drops.drop("ahead", f"agent {msg.sender} rows up to round {msg.rows[-1].k}, "
                             f"the run can be at {limit} at most", key)
@@ -387,6 +392,7 @@ class SupervisorCore:
                                        dim=self.sc.signals.dim, law=self.sc.law.kind)
         last = f["k0"] + f["rounds"] - 1
         limit = self.telemetry_limit(block[0], now)
+        self.hosts.claimed[h] = max(self.hosts.claimed[h], last)
         if last > limit:
             self.drops.drop("ahead", f"host {h} rows up to round {last}, the run can be at "
                             f"{limit} at most", key)
@@ -436,13 +442,18 @@ class SupervisorCore:
         # progress as the telemetry rows show it (a status cannot raise the limit)
         if self.hosts is not None:  # hosts: no host runs more than n rounds ahead of another
             h = self.host_of[agent]
-            others = max((int(t) + 1 for g, t in enumerate(self.hosts.top) if g != h and t >= 0),
+            seen = np.maximum(self.hosts.top, self.hosts.claimed)  # as for agents, below
+            others = max((int(t) + 1 for g, t in enumerate(seen) if g != h and t >= 0),
                          default=0)
             if len(self.hosts.blocks) == 1:
                 return K
             return min(K, others + 2 * wire.TEL_MAX_ROWS + len(self.views))
-        others = max((v.top + 1 for a, v in self.views.items() if a != agent and v.rows),
-                     default=0)
+        # the others' claims count, not only what was believed: when this supervisor falls
+        # behind (a loaded machine: its intake paused for more than the allowance while the
+        # agents ran on), every agent's next batch is past what the others' believed rows
+        # show, and a limit from believed rows alone would refuse them all, for good
+        others = max((max(v.top, v.claimed) + 1 for a, v in self.views.items()
+                      if a != agent and (v.rows or v.claimed >= 0)), default=0)
         return min(K, others + 2 * self.tel_batch + len(self.views))
 
     def _on_own_message(self, kind: str, payload: bytes, key: str, now: float) -> None:
