@@ -97,10 +97,23 @@ def run_realtime(*args: str, out: Path, watch: ProcessWatch | None, limit: float
         s = summary(d)
         s["_dir"] = str(d)
         late = starved(s, limit)
-        if late is None:
+        lost = lost_record(s)
+        if late is None and lost is None:
             break
-        print(f"attempt {i + 1} starved (p99 tick lateness {late:.2f} s)")
+        print(f"attempt {i + 1} starved (p99 tick lateness {late:.2f} s)" if late is not None
+              else f"attempt {i + 1}: {lost:.0%} of the telemetry batches never arrived")
     return s
+
+
+def lost_record(s: dict, limit: float = 0.05) -> float | None:
+    """The share of telemetry batches that never reached the supervisor when it exceeds
+    ``limit``, else None. Measured under two CPU burners: a whole-machine stall made every
+    agent's token vanish and come back at once and lost a quarter of the batches; the phases
+    then have no rows to judge, which says nothing about the law or the runtime's decisions."""
+    sent = sum(m.get("tel_out", 0) for m in s.get("messages", {}).values())
+    gaps = sum(s.get("telemetry_gaps", {}).values())
+    share = gaps / max(sent + gaps, 1)
+    return share if share > limit else None
 
 
 def scenario_path(name: str) -> str:
