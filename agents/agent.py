@@ -31,7 +31,6 @@ dropped at once, and re-admitted when it comes back).
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import enum
 import gc
 import logging
@@ -39,13 +38,13 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, cast
 
 import numpy as np
 
+from agents.inbox import Combining
 from dat_mesh import laws, wire
 from dat_mesh.auth import INJECTOR, INSECURE, SUPERVISOR, Keyring, agent_identity
 from dat_mesh.core import lockstep as ls
@@ -161,7 +160,7 @@ class Lateness:
                 "p99_recent": float(np.percentile(recent, 99))}
 
 
-class Agent:
+class Agent(Combining):
     """The agent's state machine; :meth:`run` drives it until the horizon or a stop."""
 
     def __init__(self, cfg: AgentConfig, transport: Transport):
@@ -315,27 +314,6 @@ class Agent:
             self._inbox.append((self._drop_error, e, key))
         else:
             self._inbox.append((self._take_estimate, msg, key))
-        self._combine()
-
-    def _combine(self) -> None:
-        """Take the inbox in if the lock is free; else its holder does before letting go
-        (it checks again after releasing, so nothing is left behind)."""
-        inbox, lock = self._inbox, self._lock
-        while inbox:
-            if not lock.acquire(blocking=False):
-                return
-            try:
-                while inbox:
-                    fn, a, b = inbox.popleft()
-                    fn(a, b)
-            finally:
-                lock.release()
-
-    @contextlib.contextmanager
-    def _locked(self) -> Iterator[None]:
-        """The lock, and on release whatever the delivery threads left meanwhile."""
-        with self._lock:
-            yield
         self._combine()
 
     def _drop_error(self, e: WireError, key: str) -> None:

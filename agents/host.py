@@ -36,11 +36,11 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from agents.inbox import Combining
 from dat_mesh import wire
 from dat_mesh.auth import INSECURE, SUPERVISOR, Keyring, host_identity
 from dat_mesh.core import block as blk
@@ -83,7 +83,7 @@ def host_of_range(sc: Scenario, ids: list[int]) -> int:
     raise DatMeshError(f"--id {ids[0]}-{ids[-1]} is no host's block; the hosts hold {shown}")
 
 
-class Host:
+class Host(Combining):
     """The host process's driver of a :class:`BlockCore`; :meth:`run` until the horizon."""
 
     def __init__(self, cfg: HostConfig, transport: Transport):
@@ -157,24 +157,6 @@ class Host:
         else:
             msg = blk.BlockMsg(f["sender"], f["to"], f["k"], f["seq"], f["inc"], f["x"])
             self._inbox.append((self._take_block, msg, key))
-        self._combine()
-
-    def _combine(self) -> None:
-        inbox, lock = self._inbox, self._lock
-        while inbox:
-            if not lock.acquire(blocking=False):
-                return
-            try:
-                while inbox:
-                    fn, a, b = inbox.popleft()
-                    fn(a, b)
-            finally:
-                lock.release()
-
-    @contextlib.contextmanager
-    def _locked(self) -> Iterator[None]:
-        with self._lock:
-            yield
         self._combine()
 
     def _drop_error(self, e: WireError, key: str) -> None:
