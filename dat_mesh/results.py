@@ -10,6 +10,7 @@ of a recording that has no clean end (:func:`last_complete_round`, :func:`trunca
 from __future__ import annotations
 
 import json
+from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -168,13 +169,15 @@ def summary(core: SupervisorCore, rec: Record, wall: float, *, endpoint: str = "
     return s
 
 
-def reference_comparison(sc: Scenario, rec: Record) -> dict:
+def reference_comparison(sc: Scenario, rec: Record, ref: Record | None = None) -> dict:
     """The oracle next to the networked run: the simulator's verdict for the same scenario and,
-    over the rounds both have, the largest |x_net - x_sim| (round-off in lock-step)."""
+    over the rounds both have, the largest |x_net - x_sim| (round-off in lock-step). ``ref``
+    is the simulator's record of ``sc`` when it was made already (:func:`reference_in_background`)."""
     from dat_mesh import metrics
     from dat_mesh.simulator import simulate
 
-    ref = simulate(sc)
+    if ref is None:
+        ref = simulate(sc)
     v = metrics.judge(sc, ref.t, ref.error(), ref.live, ref.components)
     both = rec.running & ref.running[: rec.running.shape[0]]
     k = min(ref.x.shape[0], rec.x.shape[0])
@@ -189,6 +192,21 @@ def reference_comparison(sc: Scenario, rec: Record) -> dict:
             dd = np.abs(a[:k] - b[:k]).max(axis=-1)[both[:k]]
             out[f"max_abs_diff_{name}"] = float(dd.max()) if dd.size else None
     return out
+
+
+def reference_in_background(sc: Scenario) -> Future:
+    """The simulator's record of ``sc``, made in a thread while the networked run goes on: it
+    depends on the scenario alone, and loading the compiled kernels (numba, about half a second)
+    then overlaps the children's start instead of holding up the summary at the end."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from dat_mesh.simulator import simulate
+
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="reference")
+    try:
+        return pool.submit(simulate, sc)
+    finally:
+        pool.shutdown(wait=False)  # the thread ends with the simulation
 
 
 def rebuild_from_recording(run_dir: Path) -> dict:

@@ -25,6 +25,7 @@ import signal
 import sys
 import time
 import uuid
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -119,6 +120,7 @@ class Supervisor:
         self.wake = asyncio.Event()
         self.retired: list[Child] = []  # earlier incarnations' processes
         self._bg: list[asyncio.Future] = []
+        self.reference: Future | None = None  # the simulator's record, made meanwhile
         self.prespawned: dict[int, tuple[int, Child]] = {}
         self._meta_at = 0.0
         self.router: RouterHandle | None = None
@@ -565,7 +567,8 @@ class Supervisor:
         if self.hosts is not None:  # --netns: where each process ran
             s["netns"] = {"tag": self.hosts.tag,
                           "hosts": {h: self.hosts.addr(h) for h in self.hosts.everyone()}}
-        s["simulator"] = results.reference_comparison(self.sc, rec)
+        ref = self.reference.result() if self.reference is not None else None
+        s["simulator"] = results.reference_comparison(self.sc, rec, ref)
         if self.cpu_running:  # from the start command to the end of the rounds
             s["cpu_running_s"] = {k: round(v, 3) for k, v in self.cpu_running.items()}
         self.judge_integrity(s)
@@ -587,6 +590,7 @@ class Supervisor:
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, self._interrupt)
         wall = 0.0
+        self.reference = results.reference_in_background(self.sc)
         try:
             await self._open(loop)
             if opts.spawn:
