@@ -83,6 +83,13 @@ class RunSection(_Model):
         default_factory=list, description="agents open to `dat-mesh inject` besides injection targets")
     stall_timeout: PosFloat = Field(
         60.0, description="lock-step: a round waiting this long [s] fails the run, naming for whom")
+    #: 10 s by default: measured on shared 2-core VMs, the whole machine pauses for 1-1.7 s at
+    #: once, past the 1 s lease, and the links come back by themselves; counting that as a
+    #: death dropped a live neighbour's coupling term and left the simulator for good.
+    death_grace: float = Field(
+        10.0, ge=0.5, le=600.0, description=(
+            "lock-step: a due neighbour's (or the injector's) liveliness token gone this long [s] "
+            "counts as its death; a shorter absence is waited out (a paused machine)"))
     #: agent hosts: one OS process runs a block of agents. Unset: one process per agent (the
     #: default). An integer H splits agents 1..N into H contiguous blocks of near-equal size;
     #: a list gives each host's agent ids explicitly (every agent in exactly one host).

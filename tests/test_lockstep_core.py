@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 from dat_mesh import laws
-from dat_mesh.core.lockstep import DEATH_GRACE, LockstepCore, Publish, StepDone
+from dat_mesh.core.lockstep import LockstepCore, Publish, StepDone
 from dat_mesh.membership import initial_z
+from dat_mesh.scenario import RunSection
 from dat_mesh.wire import Estimate
 from tests.conftest import scenario
+
+DEATH_GRACE = RunSection().death_grace  # the default
 
 
 def _core(agent: int = 4) -> LockstepCore:

@@ -23,7 +23,7 @@ edge into the block are in (and the round-k control values of its running target
 come from outside); then all rows step at once. The protocol rules are the one-agent core's
 (:mod:`dat_mesh.core.lockstep`, shared from there): the estimate window, the sequence guard
 per sending host, equivocation, the re-send back-off, answers to a host left behind, the
-:data:`~dat_mesh.core.lockstep.DEATH_GRACE` rule on liveliness tokens (per external agent),
+``run.death_grace`` rule on liveliness tokens (per external agent),
 the stall timeout and its detail. A leave of one agent of the block drops its row from the
 coupling at its round and withdraws its token (``Token``); its rejoin brings the row back and
 declares the token again. A crash or freeze acts on the host process: the scenario refuses
@@ -39,7 +39,6 @@ import numpy as np
 from dat_mesh import injection as inj
 from dat_mesh import kernels, laws, wire
 from dat_mesh.core.lockstep import (
-    DEATH_GRACE,
     EST_AHEAD,
     EXIT_WAIT,
     INFINITY,
@@ -318,7 +317,7 @@ class BlockCore:
     def _bury(self, now: float) -> None:
         changed = False
         for j, since in list(self.gone.items()):
-            if now - since >= DEATH_GRACE:
+            if now - since >= self.sc.run.death_grace:
                 del self.gone[j]
                 if self.mem.live[j] and j not in self.alive:
                     self.dead.add(j)
@@ -354,7 +353,7 @@ class BlockCore:
         if self.phase is Phase.FINISHED:
             self.deadline = INFINITY
         elif self.gone:
-            self.deadline = min(self.deadline, min(self.gone.values()) + DEATH_GRACE)
+            self.deadline = min(self.deadline, min(self.gone.values()) + self.sc.run.death_grace)
         return out
 
     def _begin_round(self, now: float, out: list[BlockAction]) -> None:

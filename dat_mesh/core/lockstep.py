@@ -45,11 +45,6 @@ CTRL_AHEAD = 2048
 HISTORY = 4096
 #: A leaving agent waits at most this long for its neighbours to reach its round [s].
 EXIT_WAIT = 30.0
-#: A due neighbour's liveliness token gone this long counts as its death [s]; a shorter
-#: absence is waited out. Measured on shared 2-core VMs: the whole machine pauses for
-#: 1-1.7 s at once, past the 1 s lease, and the links come back by themselves; counting that
-#: as a death dropped a live neighbour's coupling term and left the simulator for good.
-DEATH_GRACE = 10.0
 #: Past the horizon, the last estimate is re-sent this often until the run stops [s].
 SERVE_EVERY = 0.1
 INFINITY = float("inf")
@@ -252,6 +247,7 @@ class LockstepCore:
         self.exit_rounds = _exit_rounds(self.schedule)
         self.targeted = any(self.i in r.targets for r in resolve_injections(sc))
         self.stall_timeout = sc.run.stall_timeout
+        self.death_grace = sc.run.death_grace
         self.k = self.start_round
         self.est: dict[int, dict[int, np.ndarray]] = {j: {} for j in self.all_nbrs}
         self.est_inc: dict[int, int] = {}
@@ -420,7 +416,7 @@ class LockstepCore:
 
     def on_token(self, j: int, alive: bool, now: float) -> None:
         """Agent j's (0-based) liveliness token appeared or vanished at time ``now``. A due
-        neighbour gone for :data:`DEATH_GRACE` died unexpectedly (see :meth:`_bury`)."""
+        neighbour gone for ``run.death_grace`` died unexpectedly (see :meth:`_bury`)."""
         if alive:
             self.alive.add(j)
             self.dead.discard(j)
@@ -437,10 +433,10 @@ class LockstepCore:
     def _bury(self, now: float) -> None:
         """Neighbours gone for the grace while still due are dead: rounds go on without
         them (an unexpected death, which no simulator run has); so does an injector."""
-        if self.injector_gone is not None and now - self.injector_gone >= DEATH_GRACE:
+        if self.injector_gone is not None and now - self.injector_gone >= self.death_grace:
             self.injector_gone = None
         for j, since in list(self.gone.items()):
-            if now - since >= DEATH_GRACE:
+            if now - since >= self.death_grace:
                 del self.gone[j]
                 if self.mem.live[j] and j not in self.alive:
                     self.dead.add(j)
@@ -455,7 +451,7 @@ class LockstepCore:
 
     def on_injector_token(self, alive: bool, now: float) -> None:
         """The injector's token appeared or vanished at ``now``: its control values are
-        awaited until it has been gone for :data:`DEATH_GRACE` (a pause is not a death)."""
+        awaited until it has been gone for ``run.death_grace`` (a pause is not a death)."""
         if alive:
             self.injector_gone = None
         elif self.injector_alive:
@@ -488,7 +484,7 @@ class LockstepCore:
         else:
             gone = [*self.gone.values(), *([] if self.injector_gone is None else [self.injector_gone])]
             if gone:
-                self.deadline = min(self.deadline, min(gone) + DEATH_GRACE)
+                self.deadline = min(self.deadline, min(gone) + self.death_grace)
         return out
 
     def _begin_round(self, now: float, out: list[Action]) -> None:
