@@ -77,35 +77,69 @@ def summary(out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
-def starved(s: dict, limit: float) -> float | None:
-    """The worst agent's p99 tick lateness [s] when it exceeds ``limit``, else None: a
+def starved(s: dict, limit: float) -> str | None:
+    """The worst agent's p99 tick lateness when it exceeds ``limit`` [s], else None: a
     real-time run whose ticks were that late used neighbour estimates past their age limit,
     and its verdicts judge the machine's scheduler, not the runtime."""
     worst = max((lat.get("p99", 0.0) for lat in s.get("lateness", {}).values()), default=0.0)
-    return worst if worst > limit else None
+    return f"starved: p99 tick lateness {worst:.2f} s" if worst > limit else None
 
 
 def run_realtime(*args: str, out: Path, watch: ProcessWatch | None, limit: float = 0.05,
-                 attempts: int = 2, timeout: float = 400) -> dict:
-    """``dat-mesh run ... --out OUT-i`` of a real-time scenario, once more when the machine
-    starved it (see :func:`starved`; measured on shared 2-core VMs under load 18: p99
-    lateness 0.3-0.6 s, every phase failing). The last attempt counts, whatever it is."""
+                 attempts: int = 3, timeout: float = 400, lost_limit: float | None = 0.05) -> dict:
+    """``dat-mesh run ... --out OUT-i`` of a real-time scenario, once more (up to ``attempts``)
+    when the machine did not give it its ticks: starved (:func:`starved`; measured on shared
+    2-core VMs under load 18: p99 lateness 0.3-0.6 s, every phase failing), stalled
+    (:func:`stalled`) or its telemetry lost (:func:`lost_record`, past ``lost_limit``; None
+    where the drill itself cuts an agent off the supervisor). The last attempt counts,
+    whatever it is; each attempt prints one line of diagnosis (shown when a test fails)."""
     for i in range(attempts):
         d = out.with_name(f"{out.name}-{i}")
         r = run_cli("run", *args, "--out", str(d), "--quiet", watch=watch, timeout=timeout)
         assert r.returncode == 0, r.stderr[-3000:]
         s = summary(d)
         s["_dir"] = str(d)
-        late = starved(s, limit)
-        lost = lost_record(s)
-        if late is None and lost is None:
+        print(f"attempt {i + 1}: {diagnosis(s)}")
+        lost = None if lost_limit is None else lost_record(s, lost_limit)
+        why = [w for w in (starved(s, limit), stalled(s), lost) if w]
+        if not why:
             break
-        print(f"attempt {i + 1} starved (p99 tick lateness {late:.2f} s)" if late is not None
-              else f"attempt {i + 1}: {lost:.0%} of the telemetry batches never arrived")
+        print(f"attempt {i + 1} judged the machine, not the runtime: {'; '.join(why)}")
     return s
 
 
-def lost_record(s: dict, limit: float = 0.05) -> float | None:
+def diagnosis(s: dict) -> str:
+    """One line of what a real-time run did: verdicts, tail errors, tick lateness, losses."""
+    phases = " ".join(f"{p.get('verdict')}:{p.get('tail_max_error') or float('nan'):.3g}"
+                      for p in s.get("phases", []))
+    lat = s.get("lateness", {})
+    p99 = max((v.get("p99", 0.0) for v in lat.values()), default=0.0)
+    worst = max((v.get("max", 0.0) for v in lat.values()), default=0.0)
+    gaps = sum(s.get("telemetry_gaps", {}).values())
+    return (f"verdict {s.get('verdict')}, tail {s.get('tail_max_error') or float('nan'):.3g} "
+            f"(simulator {s.get('simulator', {}).get('tail_max_error') or float('nan'):.3g}), "
+            f"phases [{phases}], lateness p99 {p99 * 1e3:.1f} ms max {worst * 1e3:.0f} ms, "
+            f"telemetry gaps {gaps}")
+
+
+#: a tick this late [s] means the process did not run for that long (SIGSTOP-like): at h = 5 ms
+#: that is 50 ticks computed in one catch-up from neighbour samples past their age limit. Quiet
+#: and beside two CPU burners the worst tick of a run measured 0.02-0.06 s; a 0.3 s pause of one
+#: agent, made on purpose, moved the tail error of rt_dat_six from 0.12 to 0.63, of every
+#: agent to 0.78, and 1 s of one agent to 1.0 (its bound).
+STALL_S = 0.25
+
+
+def stalled(s: dict, limit: float = STALL_S) -> str | None:
+    """Which agents had a tick later than ``limit`` (the process stood still), else None."""
+    late = {a: v.get("max", 0.0) for a, v in s.get("lateness", {}).items()}
+    bad = {a: m for a, m in late.items() if m > limit}
+    if not bad:
+        return None
+    return "stalled: " + ", ".join(f"agent {a} {m:.2f} s" for a, m in sorted(bad.items()))
+
+
+def lost_record(s: dict, limit: float = 0.05) -> str | None:
     """The share of telemetry batches that never reached the supervisor when it exceeds
     ``limit``, else None. Measured under two CPU burners: a whole-machine stall made every
     agent's token vanish and come back at once and lost a quarter of the batches; the phases
@@ -113,7 +147,7 @@ def lost_record(s: dict, limit: float = 0.05) -> float | None:
     sent = sum(m.get("tel_out", 0) for m in s.get("messages", {}).values())
     gaps = sum(s.get("telemetry_gaps", {}).values())
     share = gaps / max(sent + gaps, 1)
-    return share if share > limit else None
+    return f"{share:.0%} of the telemetry batches never arrived" if share > limit else None
 
 
 def scenario_path(name: str) -> str:
