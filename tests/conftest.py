@@ -38,12 +38,14 @@ def watch():
 #: runs, secure by default, peer mode): made once per session, by the first test that reads
 #: one. What each test asserts of them is its own.
 DRILLS = {
-    # 4 s: the simulator gives tails of 1.22 (Fig. 3) and 0.031 (Fig. 4) over [3, 4]
-    "fig4": ("fig4_ad_dat", {"run.duration": 4.0, "expect.tail": [3.0, 4.0]}),
+    # 3 s: the simulator gives tails of 1.12 (Fig. 3) and 0.032 (Fig. 4) over [2, 3], and
+    # |d-hat - d| under 4e-4 after 2 s (Fig. 5)
+    "fig4": ("fig4_ad_dat", {"run.duration": 3.0, "expect.tail": [2.0, 3.0]}),
     # h = 2 ms halves the rounds; the sign law's chattering grows with h, so the bound is 0.1
-    # (the simulator: Fig. 7 tail 2.73, Fig. 8 0.070; the paper's h is tested in-process)
-    "fig8": ("fig8_aa_dat", {"run.duration": 10.0, "run.dt": 0.002,
-                             "expect.error_bound": 0.1, "expect.tail": [8.0, 10.0]}),
+    # (the simulator over [6, 7]: Fig. 7 tail 2.73, Fig. 8 0.092, ESO errors 2.4e-3 and
+    # 7.6e-3; the paper's h and horizon are tested in-process)
+    "fig8": ("fig8_aa_dat", {"run.duration": 7.0, "run.dt": 0.002,
+                             "expect.error_bound": 0.1, "expect.tail": [6.0, 7.0]}),
 }
 
 
@@ -86,3 +88,31 @@ def fig4_drill(tmp_path_factory):
 def fig8_drill(tmp_path_factory):
     """Fig. 7 against Fig. 8 as networked runs (``DRILLS["fig8"]``)."""
     return _drill("fig8", tmp_path_factory)
+
+
+#: the partition drill in real time (agent 1's links cut at 2 s, healed at 5 s), read by the
+#: application-level checks (tests/test_drills.py) and as the reference of the same drill cut
+#: at the packet level (tests/test_netfault.py). A 10 s horizon: the phase after the heal must
+#: judge tracking, not how long the links take to come back on a loaded machine.
+#: h = 5 ms with the smooth switch of Remark 11 (the sign law chatters at a real-time step)
+RT_TANH = ["--set", "run.dt=0.005", "--set", 'law.switch="tanh"', "--set", "law.width=0.05",
+           "--set", "expect.error_bound=1.0"]
+RT_LONGER = ["--duration", "10", "--set", "expect.tail=[9.0, 10.0]"]
+RT_PARTITION = ["--clock", "real-time", *RT_TANH, *RT_LONGER]
+
+
+@pytest.fixture(scope="session")
+def rt_partition(tmp_path_factory):
+    """scenarios/partition_drill.toml in real time (``RT_PARTITION``), made once per session
+    (once more when the machine starved it: tests/netutil.run_realtime)."""
+    from tests.netutil import ProcessWatch, run_realtime, scenario_path
+
+    w = ProcessWatch()
+    try:
+        s = run_realtime(scenario_path("partition_drill"), *RT_PARTITION,
+                         out=tmp_path_factory.mktemp("rt-partition") / "run", watch=w)
+    finally:
+        left = w.leftovers()
+        w.kill_leftovers()
+    assert not left, f"processes left behind: {left}"
+    return s

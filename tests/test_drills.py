@@ -59,9 +59,9 @@ def test_drill_fig3_vs_fig4_networked(fig4_drill):
     assert d["baseline"]["tail_max_error"] > 1.0  # Fig. 3: fails
     assert d["robust"]["tail_max_error"] < 0.06  # Fig. 4: tracks
     assert d["robust_tracks_where_baseline_fails"]
-    # Fig. 5 from the networked run: |d-hat - d| < 1e-3 after 3 s, d being eq. 49 as injected
+    # Fig. 5 from the networked run: |d-hat - d| < 1e-3 after 2 s, d being eq. 49 as injected
     tr = read_trajectory(Path(d["robust"]["dir"]) / "trajectory.csv")
-    after = tr["t"] >= 3.0
+    after = tr["t"] >= 2.0
     np.testing.assert_allclose(tr["d_0"][after], eq49(tr["t"][after]), atol=1e-12)
     assert np.abs(tr["dhat_0"][after] - tr["d_0"][after]).max() < 1e-3
     for run in ("baseline", "robust"):
@@ -78,7 +78,7 @@ def test_drill_fig7_vs_fig8_networked(fig8_drill):
     assert d["robust"]["tail_max_error"] < 0.1  # Fig. 8: tracks
     # Fig. 9 from the networked run: the ESO errors decay below 1e-2
     tr = read_trajectory(Path(d["robust"]["dir"]) / "trajectory.csv")
-    late = tr["t"] >= 8.0
+    late = tr["t"] >= 6.0
     assert np.abs(tr["xhat_0"] - tr["x_0"])[late].max() < 1e-2
     assert np.abs(tr["deltahat_0"] - tr["d_0"])[late].max() < 1e-2
     for run in ("baseline", "robust"):
@@ -109,8 +109,10 @@ def test_injection_reaches_only_its_targets(tmp_path, watch):
 
 def test_injector_killed_mid_run_the_run_goes_on(tmp_path, watch):
     out = tmp_path / "kill-inj"
+    # a 3 s grace for the vanished injector token (10 s by default: a paused machine)
     proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--duration", "2",
-                                     "--out", str(out), "--quiet"), cwd=ROOT,
+                                     "--set", "run.death_grace=3", "--out", str(out), "--quiet"),
+                            cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         kids = started(proc, out, watch, 7)
@@ -126,7 +128,7 @@ def test_injector_killed_mid_run_the_run_goes_on(tmp_path, watch):
     s = summary(out)
     assert s["injector"]["lost"] is True and s["injector"]["lost_at"] is not None
     assert any(f["role"] == "injector" for f in s["failures"])
-    assert s["rounds"] == 2000  # the agents went on to the horizon (after the 10 s grace)
+    assert s["rounds"] == 2000  # the agents went on to the horizon (after the grace)
     assert not s["interrupted"]
 
 
@@ -140,26 +142,27 @@ def test_lockstep_fresh_rejoin_equals_simulator(tmp_path, watch):
     events = ('events=[{"t": 1.0, "kind": "leave", "agents": [6]}, '
               '{"t": 2.0, "kind": "rejoin", "agents": [6], "state": "fresh"}]')
     r = run_cli("run", scenario_path("fig6_leave_rejoin"), "--duration", "3", "--set", events,
-                "--out", str(out), "--quiet", watch=watch)
+                "--set", "run.dt=0.004", "--out", str(out), "--quiet", watch=watch)
     assert r.returncode == 0, r.stderr[-3000:]
     s = summary(out)
     assert [(e["kind"], e["state"]) for e in s["events"]] == [("leave", "preserved"),
                                                               ("rejoin", "fresh")]
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9 and s["simulator"]["max_abs_diff_z"] <= 1e-9
-    assert s["simulator"]["compared_rows"] > 2500 * 5
+    assert s["simulator"]["compared_rows"] > 600 * 5
 
 
 def test_lockstep_fig6_leave_rejoin_equals_simulator(tmp_path, watch):
     out = tmp_path / "fig6"
-    # h = 4 ms: equality with the simulator does not depend on h, and the sign law's
-    # chattering (alpha h) stays under a 0.25 bound (the simulator: 0.137, 0.128, 0.171)
-    r = run_cli("run", scenario_path("fig6_leave_rejoin"), "--set", "run.dt=0.004",
-                "--set", "expect.error_bound=0.25", "--duration", "18", "--out", str(out),
+    # h = 10 ms: equality with the simulator does not depend on h (the paper's h is tested
+    # in-process), and the sign law's chattering (alpha h) stays under a 0.5 bound (the
+    # simulator: 0.357, 0.280, 0.354)
+    r = run_cli("run", scenario_path("fig6_leave_rejoin"), "--set", "run.dt=0.01",
+                "--set", "expect.error_bound=0.5", "--duration", "18", "--out", str(out),
                 "--quiet", watch=watch)
     assert r.returncode == 0, r.stderr[-3000:]
     s = summary(out)
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9 and s["simulator"]["max_abs_diff_z"] <= 1e-9
-    assert s["simulator"]["compared_rows"] > 4500 * 5
+    assert s["simulator"]["compared_rows"] > 1700 * 5
     assert [p["verdict"] for p in s["phases"]] == ["track"] * 3  # (the rejoin is in the tail)
     kinds = [e["kind"] for e in s["events"]]
     assert kinds == ["leave", "rejoin"]
@@ -180,8 +183,9 @@ def test_lockstep_fig6_leave_rejoin_equals_simulator(tmp_path, watch):
 
 def test_hub_leaving_splits_the_graph_and_the_verdict_says_so(tmp_path, watch):
     out = tmp_path / "hub"
-    r = run_cli("run", scenario_path("hub_leave"), "--set", "run.dt=0.004", "--out", str(out),
-                "--quiet", watch=watch)
+    # h = 10 ms (the simulator's component errors: 0.19 and 0.29)
+    r = run_cli("run", scenario_path("hub_leave"), "--set", "run.dt=0.01",
+                "--set", "expect.error_bound=0.5", "--out", str(out), "--quiet", watch=watch)
     assert r.returncode == 0, r.stderr[-3000:]
     s = summary(out)
     assert s["disconnected"] is True
@@ -193,7 +197,12 @@ def test_hub_leaving_splits_the_graph_and_the_verdict_says_so(tmp_path, watch):
 
 @pytest.mark.realtime
 def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
-    s = run_realtime(scenario_path("fig6_crash_rt"), out=tmp_path / "crash", watch=watch)
+    # the rejoin 5 s after the crash, not 9 (the scenario's): 2 s after a fresh rejoin the
+    # tail error was back to 0.12 (a quiet run); the whole scenario runs in the simulated world
+    events = ('events=[{"t": 6.0, "kind": "crash", "agents": [6]}, '
+              '{"t": 11.0, "kind": "rejoin", "agents": [6], "state": "fresh"}]')
+    s = run_realtime(scenario_path("fig6_crash_rt"), "--set", events, "--duration", "16",
+                     "--set", "expect.tail=[13.0, 16.0]", out=tmp_path / "crash", watch=watch)
     out = Path(s["_dir"])
     det = s["detection"]
     print("\ndetection:", json.dumps(det), "phases:",
@@ -209,7 +218,7 @@ def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
     assert s["verdict"] == "pass"
     tr = read_trajectory(out / "trajectory.csv")
     six = tr["agent"] == 6
-    assert tr["running"][six & (tr["t"] > 16.0)].all()  # the new incarnation is there
+    assert tr["running"][six & (tr["t"] > 12.0)].all()  # the new incarnation is there
 
 
 @pytest.mark.realtime
@@ -277,14 +286,17 @@ def test_supervisor_sigkill_leaves_a_recoverable_recording(tmp_path, watch):
 @pytest.mark.parametrize("name", ["fig11_formation_ad_dat", "fig13_formation_aa_dat"])
 def test_formation_networked(tmp_path, watch, name):
     out = tmp_path / name
-    r = run_cli("run", scenario_path(name), "--set", "run.dt=0.002", "--duration", "10",
-                "--set", "expect.tail=[8.0, 10.0]", "--out", str(out), "--quiet", watch=watch)
+    # 4 s at h = 2 ms: the networked run equals the simulator, whose tracking over the paper's
+    # horizon is tested in-process (test_paper_figures); the simulator's tails over [3, 4]
+    # are 0.053 (Fig. 11) and 0.085 (Fig. 13)
+    r = run_cli("run", scenario_path(name), "--set", "run.dt=0.002", "--duration", "4",
+                "--set", "expect.tail=[3.0, 4.0]", "--out", str(out), "--quiet", watch=watch)
     assert r.returncode == 0, r.stderr[-3000:]
     s = summary(out)
-    assert s["tail_max_error"] < 0.1 and s["verdict"] == "pass"
+    assert s["tail_max_error"] < 0.1 and s["verdict"] == s["simulator"]["verdict"] == "pass"
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9
     tr = read_trajectory(out / "trajectory.csv")
-    late = tr["t"] >= 8.0
+    late = tr["t"] >= 3.0
     # UAV positions p_i = x_i + b_i sit on the rectangle around the UGV centroid
     for k in (0, 1):
         np.testing.assert_allclose(np.abs(tr[f"pos_{k}"] - tr[f"x_{k}"]), 4.0, atol=1e-12)
@@ -293,9 +305,9 @@ def test_formation_networked(tmp_path, watch, name):
 
 def test_lockstep_partition_equals_simulator(tmp_path, watch):
     out = tmp_path / "part"
-    # h = 4 ms (half the rounds); agent 1 alone keeps |z_1| under 0.33 (the simulator)
-    r = run_cli("run", scenario_path("partition_drill"), "--set", "run.dt=0.004",
-                "--set", "expect.error_bound=0.5", "--out", str(out), "--quiet", watch=watch)
+    # h = 10 ms (a fifth of the rounds; the simulator's phase errors 0.34, 0.48, 0.32)
+    r = run_cli("run", scenario_path("partition_drill"), "--set", "run.dt=0.01",
+                "--set", "expect.error_bound=0.6", "--out", str(out), "--quiet", watch=watch)
     assert r.returncode == 0, r.stderr[-3000:]
     s = summary(out)
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9
@@ -347,14 +359,8 @@ def test_inject_attaches_to_a_live_realtime_run(tmp_path, watch):
 
 
 @pytest.mark.realtime
-def test_realtime_partition_cuts_and_heals_links(tmp_path, watch):
-    # a 10 s horizon: the phase after the heal at 5 s must judge tracking, not how long the
-    # links take to come back on a loaded machine (tests/test_netfault.py, the same drill)
-    s = run_realtime(scenario_path("partition_drill"), "--clock", "real-time",
-                     "--set", "run.dt=0.005", "--set", 'law.switch="tanh"',
-                     "--set", "law.width=0.05", "--set", "expect.error_bound=1.0",
-                     "--duration", "10", "--set", "expect.tail=[9.0, 10.0]",
-                     out=tmp_path / "rtpart", watch=watch)
+def test_realtime_partition_cuts_and_heals_links(rt_partition):
+    s = rt_partition  # tests/conftest.RT_PARTITION
     out = Path(s["_dir"])
     print("phases:", [(p["start"], p["live"], p["verdict"], round(p["tail_max_error"], 3))
                       for p in s["phases"]])

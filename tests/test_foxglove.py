@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import shutil
 import signal
 import socket
 import struct
@@ -27,8 +28,8 @@ from dat_mesh.output import read_trajectory
 from dat_mesh.recorder import Recorder, iter_messages
 from dat_mesh.results import rebuild_from_recording
 from dat_mesh.scenario import load_scenario
-from tests.conftest import ROOT, SCENARIOS
-from tests.netutil import cli_argv, recorded_topics, run_cli, scenario_path, summary
+from tests.conftest import READER_TIMEOUT, ROOT, SCENARIOS
+from tests.netutil import cli_argv, recorded_topics, scenario_path, summary
 
 DERIVED = {"/derived/x", "/derived/centroid", "/derived/error", "/derived/membership",
            "/derived/events"}
@@ -87,12 +88,13 @@ def write_old_recording(path: Path, stream: list[tuple[str, bytes, str]]) -> Non
 
 
 @pytest.mark.network
-@pytest.mark.timeout(300)
-def test_recording_of_a_real_run_is_foxglove_ready(tmp_path, watch):
+@pytest.mark.timeout(READER_TIMEOUT)
+def test_recording_of_a_real_run_is_foxglove_ready(tmp_path, fig4_drill):
+    """The recording of the networked Fig. 4 run (the session's attack drill, secure by
+    default), copied: the test removes its trajectory to rebuild it."""
     out = tmp_path / "fig4"
-    r = run_cli("run", scenario_path("fig4_ad_dat"), "--duration", "1", "--out", str(out),
-                "--quiet", "--live-timeout", "120", watch=watch)
-    assert r.returncode == 0, r.stderr[-3000:]
+    shutil.copytree(fig4_drill["drill"]["robust"]["dir"], out)
+    n = fig4_drill["scenario"].n_rounds
     s = summary(out)
     msgs = check_foxglove_ready(out / "recording.mcap")
     run = f"dat/{s['run_id']}"
@@ -101,9 +103,9 @@ def test_recording_of_a_real_run_is_foxglove_ready(tmp_path, watch):
     assert {f"{run}/tel/{a}" for a in range(1, 7)} <= set(msgs)
     # one derived message per round, in order, equal to the trajectory the supervisor wrote
     err = msgs["/derived/error"]
-    assert [m["k"] for m in err] == list(range(1000))
+    assert [m["k"] for m in err] == list(range(n))
     tr = read_trajectory(out / "trajectory.csv")
-    for m in (err[0], err[500], err[-1]):
+    for m in (err[0], err[n // 2], err[-1]):
         sel = tr["round"] == m["k"]
         assert m["max"] == pytest.approx(float(np.max(tr["err"][sel])), rel=1e-12, abs=1e-15)
         for a in range(1, 7):
@@ -117,7 +119,7 @@ def test_recording_of_a_real_run_is_foxglove_ready(tmp_path, watch):
     # report and rebuild read the new file: the same rounds as the run itself
     (out / "trajectory.csv").unlink()
     rebuilt = rebuild_from_recording(out)
-    assert rebuilt["rounds"] == 1000 and rebuilt["interrupted"] is False
+    assert rebuilt["rounds"] == n and rebuilt["interrupted"] is False
 
 
 def test_aa_dat_recording_has_the_eso_errors(tmp_path):

@@ -19,17 +19,16 @@ import pytest
 from dat_mesh.errors import ScenarioError
 from dat_mesh.netns import ip, why_not
 from dat_mesh.scenario import loads_scenario
-from tests.conftest import SCENARIOS
+from tests.conftest import RT_LONGER, RT_TANH, SCENARIOS
 from tests.netutil import run_cli, run_realtime, summary
 
 #: packet-level faults in network namespaces: fixed names and addresses, one at a time
 pytestmark = [pytest.mark.realtime]
 
 #: real-time drills on a loaded 2-core machine: the law with a smooth switch and a coarser
-#: step, as tests/test_drills.py runs the application-level partition in real time
-LONGER = ["--duration", "10", "--set", "expect.tail=[9.0, 10.0]"]
-RT = ["--set", "run.dt=0.005", "--set", 'law.switch="tanh"', "--set", "law.width=0.05",
-      "--set", "expect.error_bound=1.0"]
+#: step, as the application-level partition is run in real time (tests/conftest.RT_PARTITION)
+LONGER = RT_LONGER
+RT = RT_TANH
 
 
 def _needs_netns() -> None:
@@ -64,9 +63,10 @@ def _run(path: Path, out: Path, *extra: str, watch) -> dict:
 
 
 def _run_rt(path: Path, out: Path, *extra: str, watch) -> dict:
-    """A real-time run, once more if the machine starved it (tests/netutil.run_realtime)."""
+    """A real-time run, once more if the machine starved it (tests/netutil.run_realtime). Not
+    for lost telemetry: a cut host's batches never arrive (6-7 % of them in these drills)."""
     t0 = time.monotonic()
-    s = run_realtime(str(path), *extra, out=out, watch=watch)
+    s = run_realtime(str(path), *extra, out=out, watch=watch, lost_limit=None)
     print(f"\n{path.stem}: {time.monotonic() - t0:.0f} s wall, {s['rounds']} rounds")
     return s
 
@@ -187,7 +187,7 @@ percent = 10
 
 @pytest.mark.network
 @pytest.mark.timeout(900)
-def test_packet_partition_gives_the_application_level_verdicts(tmp_path, watch):
+def test_packet_partition_gives_the_application_level_verdicts(tmp_path, watch, rt_partition):
     """scenarios/partition_drill.toml run the ordinary way (agent 1's links cut by command)
     against the same drill with agent 1's host cut off on the switch (netsplit, TCP answered
     with resets) and healed: the same phases, the same verdicts.
@@ -196,8 +196,7 @@ def test_packet_partition_gives_the_application_level_verdicts(tmp_path, watch):
     (zenoh's reconnect backoff), and a phase that ended 3 s after the heal judged agent 1's
     reconnection rather than its tracking (seen once under load: [track, track, fail])."""
     _needs_netns()
-    app = _run_rt(SCENARIOS / "partition_drill.toml", tmp_path / "app", "--clock", "real-time",
-                  *RT, *LONGER, watch=watch)
+    app = rt_partition  # the application-level run (tests/conftest.RT_PARTITION)
     path = _scenario(tmp_path, "partition_drill", "netsplit_drill", """
 [[events]]
 t = 2.0

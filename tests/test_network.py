@@ -17,7 +17,7 @@ from dat_mesh.output import read_trajectory
 from dat_mesh.recorder import iter_messages
 from dat_mesh.runs import simulate_to_dir
 from tests.conftest import READER_TIMEOUT, ROOT, scenario
-from tests.netutil import cli_argv, run_cli, scenario_path, summary
+from tests.netutil import cli_argv, run_cli, run_realtime, scenario_path, summary
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(300)]
 
@@ -64,13 +64,14 @@ def test_lockstep_equals_simulator(request, tmp_path, drill, cols):
 
 @pytest.mark.realtime
 def test_realtime_six_agents_converge(tmp_path, watch):
-    out = tmp_path / "rt"
-    # a generous bound: on a loaded machine late ticks cost tracking (0.35 quiet, 0.53 seen
-    # under load, against 0.5 in the scenario); the precise figures are in the benchmarks
-    r = run_cli("run", scenario_path("rt_dat_six"), "--out", str(out), "--quiet",
-                "--set", "expect.error_bound=1.5", watch=watch)
-    assert r.returncode == 0, r.stderr[-3000:]
-    s = summary(out)
+    """Six agent processes on their own clocks at h = 5 ms, with the real-time compensation
+    (``run.compensate``, on by default: neighbours' samples coupled by their round; the
+    first-order fill, ``run.comp_ticks`` > 0, is checked in the simulated world and its
+    ``xdot`` on the wire in test_wire). A generous bound: on a loaded machine late ticks cost
+    tracking (0.12-0.35 quiet, 0.47-0.53 seen under load, against 0.5 in the scenario); the
+    precise figures, with and without compensation, are in ``dat-mesh bench realtime``."""
+    s = run_realtime(scenario_path("rt_dat_six"), "--set", "expect.error_bound=1.5",
+                     out=tmp_path / "rt", watch=watch)
     assert s["clock"] == "real-time"
     print(f"\nreal-time tail error {s['tail_max_error']:.4f} (simulator at the same h: "
           f"{s['simulator']['tail_max_error']:.4f}); lateness agent 1: {s['lateness']['1']}")
@@ -78,6 +79,12 @@ def test_realtime_six_agents_converge(tmp_path, watch):
     assert s["simulator"]["tail_max_error"] < 0.2
     for a, lat in s["lateness"].items():
         assert lat["ticks"] > 0 and "p99" in lat, a
+    drops: dict[str, int] = {}
+    for per in s["drops"].values():
+        for reason, n in per.items():
+            drops[reason] = drops.get(reason, 0) + n
+    # nothing malformed came from a genuine agent
+    assert "derivative" not in drops and "non_finite" not in drops and "dimension" not in drops
 
 
 def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path, watch):

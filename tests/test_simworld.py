@@ -242,8 +242,14 @@ def test_realtime_world_persistent_skew_and_rounds_coupled_by_their_round(compen
     edge couples the other's previous round, the other end the next one: the coupling is no
     longer antisymmetric, the average drifts and AD-DAT on Fig. 6 leaves its bound (a finding
     of the campaign). Coupling each neighbour's sample by its round (``run.compensate``, the
-    default) keeps the pairing of the simulator: within the bound, as on one shared clock."""
-    sc = scenario("fig6_crash_rt", events=[], **{"run.compensate": compensate})
+    default) keeps the pairing of the simulator: within the bound, as on one shared clock.
+
+    12 s of the scenario's 22, against a bound of 0.5: the drift grows with time (newest
+    samples: tail error 0.66 after 12 s, 1.20 after 22; paired: 0.112 and 0.113; the
+    simulator 0.111)."""
+    sc = scenario("fig6_crash_rt", events=[], **{"run.compensate": compensate,
+                                                   "run.duration": 12.0, "expect.tail": [9.0, 12.0],
+                                                   "expect.error_bound": 0.5})
     rec = simulator.simulate(sc, record_every=1)
     shared = RealtimeWorld(sc, 2).run()
     skewed = RealtimeWorld(sc, 2, clocks=tuple(Clock(0.0008 * (i - 2.5)) for i in range(6))).run()
@@ -252,7 +258,7 @@ def test_realtime_world_persistent_skew_and_rounds_coupled_by_their_round(compen
     assert set(bad) == (set() if compensate else {"converges"}), bad
     if compensate:
         world, sim = chaos.tail_errors(sc, rec, skewed)
-        assert world < 1.5 * sim, (world, sim)  # 0.113 against the simulator's 0.111 (1.20 off)
+        assert world < 1.5 * sim, (world, sim)  # 0.112 against the simulator's 0.112 (0.66 off)
 
 
 def test_realtime_world_compensation_brings_the_tail_error_closer_to_the_simulator():
