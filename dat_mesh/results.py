@@ -194,13 +194,22 @@ def reference_comparison(sc: Scenario, rec: Record, ref: Record | None = None) -
     return out
 
 
-def reference_in_background(sc: Scenario) -> Future:
+#: agent-rounds up to which the reference is made beside the run (Fig. 4 whole: 180,000);
+#: a larger one would take a core from the run it is measured against (``bench scale``)
+BACKGROUND_REFERENCE = 250_000
+
+
+def reference_in_background(sc: Scenario) -> Future | None:
     """The simulator's record of ``sc``, made in a thread while the networked run goes on: it
     depends on the scenario alone, and loading the compiled kernels (numba, about half a second)
-    then overlaps the children's start instead of holding up the summary at the end."""
+    then overlaps the children's start instead of holding up the summary at the end. None for
+    a scenario over :data:`BACKGROUND_REFERENCE` agent-rounds (made at the end instead)."""
     from concurrent.futures import ThreadPoolExecutor
 
     from dat_mesh.simulator import simulate
+
+    if sc.n_rounds * sc.network.agents > BACKGROUND_REFERENCE:
+        return None
 
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="reference")
     try:
