@@ -31,13 +31,16 @@ demo: $(STAMP) bytecode
 # Two passes: the in-process tests on every core (xdist), then the ones that start real
 # processes or follow the wall clock one at a time: a lock-step run uses both cores while it
 # runs, and a real-time run beside anything CPU-bound is starved (docs/architecture.md, Tests).
+# Both passes run; either failing fails the target.
 TESTS_PARALLEL := -m "not network and not realtime" -n auto --maxprocesses 4
 TESTS_SERIAL := -m "network or realtime"
 
 test: $(STAMP) bytecode
 	@echo "Running the test suite (about 8 minutes on 2 quiet cores, 15 under load)."
-	$(BIN)/python -m pytest -q -p no:cacheprovider $(TESTS_PARALLEL)
-	$(BIN)/python -m pytest -q -p no:cacheprovider $(TESTS_SERIAL)
+	@rc=0; \
+	$(BIN)/python -m pytest -q -p no:cacheprovider $(TESTS_PARALLEL) || rc=1; \
+	$(BIN)/python -m pytest -q -p no:cacheprovider $(TESTS_SERIAL) || rc=1; \
+	exit $$rc
 
 bench: $(STAMP) bytecode
 	$(BIN)/dat-mesh bench
