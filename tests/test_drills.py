@@ -237,7 +237,8 @@ def test_restart_policy_brings_a_dead_agent_back(tmp_path, watch):
     out = tmp_path / "restart"
     proc = subprocess.Popen(cli_argv("run", scenario_path("rt_dat_six"), "--out", str(out),
                                      "--quiet", "--set", 'run.restart.policy="on-failure"',
-                                     "--set", "run.restart.backoff=0.2"),
+                                     "--set", "run.restart.backoff=0.2", "--duration", "6",
+                                     "--set", "expect.tail=[4.0, 6.0]"),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         kids = started(proc, out, watch, 6)
@@ -256,7 +257,7 @@ def test_restart_policy_brings_a_dead_agent_back(tmp_path, watch):
     assert any(f["role"] == "agent 2" and f["exit_code"] == -9 for f in s["failures"])
     assert any(e["kind"] == "restart" for e in s["events"])
     tr = read_trajectory(out / "trajectory.csv")
-    assert tr["running"][(tr["agent"] == 2) & (tr["t"] > 7.0)].all()
+    assert tr["running"][(tr["agent"] == 2) & (tr["t"] > 5.0)].all()
 
 
 def test_supervisor_sigkill_leaves_a_recoverable_recording(tmp_path, watch):

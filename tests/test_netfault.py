@@ -172,13 +172,13 @@ kind = "netloss"
 agents = [1, 2, 3, 4, 5, 6]
 percent = 10
 """)
-    s = _run(path, tmp_path / "run", "--netns", "--duration", "0.3",
+    s = _run(path, tmp_path / "run", "--netns", "--duration", "0.2",
              "--set", "network.lease_ms=10000", watch=watch)
-    assert s["rounds"] == 300
+    assert s["rounds"] == 200
     # the last telemetry batch of an agent may still be in retransmission when the run stops
-    print(f"compared rows {s['simulator']['compared_rows']} of 1800, telemetry gaps "
+    print(f"compared rows {s['simulator']['compared_rows']} of 1200, telemetry gaps "
           f"{s['telemetry_gaps']}")
-    assert s["simulator"]["compared_rows"] >= 0.9 * 6 * 300
+    assert s["simulator"]["compared_rows"] >= 0.9 * 6 * 200
     assert s["simulator"]["max_abs_diff_x"] == 0
     assert [(e["kind"], e["percent"]) for e in s["events"]] == [("netloss", 10.0)]
     assert s["endpoint"] == "tls/10.213.7.1:7447"

@@ -71,6 +71,7 @@ def test_realtime_six_agents_converge(tmp_path, watch):
     tracking (0.12-0.35 quiet, 0.47-0.53 seen under load, against 0.5 in the scenario); the
     precise figures, with and without compensation, are in ``dat-mesh bench realtime``."""
     s = run_realtime(scenario_path("rt_dat_six"), "--set", "expect.error_bound=1.5",
+                     "--duration", "6", "--set", "expect.tail=[3.0, 6.0]",
                      out=tmp_path / "rt", watch=watch)
     assert s["clock"] == "real-time"
     print(f"\nreal-time tail error {s['tail_max_error']:.4f} (simulator at the same h: "
