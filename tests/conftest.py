@@ -32,7 +32,6 @@ def watch():
     assert not left, f"processes left behind: {left}"
 
 
-
 # ------------------------------------------------------------------ runs shared by tests
 #: `dat-mesh drill attack` runs that several tests read (each a pair of networked lock-step
 #: runs, secure by default, peer mode): made once per session, by the first test that reads
@@ -90,14 +89,16 @@ def fig8_drill(tmp_path_factory):
     return _drill("fig8", tmp_path_factory)
 
 
-#: the partition drill in real time (agent 1's links cut at 2 s, healed at 5 s), read by the
-#: application-level checks (tests/test_drills.py) and as the reference of the same drill cut
-#: at the packet level (tests/test_netfault.py). A 10 s horizon: the phase after the heal must
-#: judge tracking, not how long the links take to come back on a loaded machine.
-#: h = 5 ms with the smooth switch of Remark 11 (the sign law chatters at a real-time step)
+#: real-time drills at h = 5 ms with the smooth switch of Remark 11 (the sign law chatters at
+#: a real-time step)
 RT_TANH = ["--set", "run.dt=0.005", "--set", 'law.switch="tanh"', "--set", "law.width=0.05",
            "--set", "expect.error_bound=1.0"]
+#: a 10 s horizon: the phase after a heal at 5 s must judge tracking, not how long the links
+#: take to come back on a loaded machine
 RT_LONGER = ["--duration", "10", "--set", "expect.tail=[9.0, 10.0]"]
+#: the partition drill in real time (agent 1's links cut at 2 s, healed at 5 s), read by the
+#: application-level checks (tests/test_drills.py) and as the reference of the same drill cut
+#: at the packet level (tests/test_netfault.py)
 RT_PARTITION = ["--clock", "real-time", *RT_TANH, *RT_LONGER]
 
 

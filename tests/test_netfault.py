@@ -25,10 +25,6 @@ from tests.netutil import run_cli, run_realtime, summary
 #: packet-level faults in network namespaces: fixed names and addresses, one at a time
 pytestmark = [pytest.mark.realtime]
 
-#: real-time drills on a loaded 2-core machine: the law with a smooth switch and a coarser
-#: step, as the application-level partition is run in real time (tests/conftest.RT_PARTITION)
-LONGER = RT_LONGER
-RT = RT_TANH
 
 
 def _needs_netns() -> None:
@@ -209,7 +205,7 @@ t = 5.0
 kind = "netheal"
 agents = [1]
 """, clock="real-time")
-    net = _run_rt(path, tmp_path / "net", "--netns", *RT, *LONGER, watch=watch)
+    net = _run_rt(path, tmp_path / "net", "--netns", *RT_TANH, *RT_LONGER, watch=watch)
     for name, run in (("application-level", app), ("packet-level", net)):
         print(f"{name:18}", [(p["start"], p["live"], p["verdict"], round(p["tail_max_error"], 3))
                              for p in run["phases"]])
@@ -238,7 +234,7 @@ def test_router_restart_in_client_mode_the_run_goes_on(tmp_path, watch):
     _needs_netns()
     path = _scenario(tmp_path, "partition_drill", "router_restart_drill",
                      '[[events]]\nt = 3.0\nkind = "router_restart"', clock="real-time")
-    s = _run_rt(path, tmp_path / "run", "--netns", "--mode", "client", *RT, watch=watch)
+    s = _run_rt(path, tmp_path / "run", "--netns", "--mode", "client", *RT_TANH, watch=watch)
     assert [e["kind"] for e in s["events"]] == ["router_restart"]
     print(f"new router accepting at t = {s['events'][0]['t_enacted']:.2f} s")
     assert s["rounds"] == 1600  # every agent reached the horizon

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -80,10 +81,9 @@ def test_realtime_six_agents_converge(tmp_path, watch):
     assert s["simulator"]["tail_max_error"] < 0.2
     for a, lat in s["lateness"].items():
         assert lat["ticks"] > 0 and "p99" in lat, a
-    drops: dict[str, int] = {}
+    drops: Counter[str] = Counter()
     for per in s["drops"].values():
-        for reason, n in per.items():
-            drops[reason] = drops.get(reason, 0) + n
+        drops.update(per)
     # nothing malformed came from a genuine agent
     assert "derivative" not in drops and "non_finite" not in drops and "dimension" not in drops
 
