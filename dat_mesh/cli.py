@@ -220,7 +220,7 @@ def cmd_run(a: argparse.Namespace) -> int:
                       progress=not a.quiet, overrides=_overrides(a), live_timeout=a.live_timeout,
                       insecure=a.insecure, creds=Path(a.creds) if a.creds else None,
                       identity=Path(a.identity) if a.identity else None,
-                      live=a.live, netns=a.netns)
+                      live=a.live, netns=a.netns, fork=not a.no_fork)
     summary = run_networked(opts)
     after = _record_warnings(out, sc, summary, before)
     _print_summary(out, a, summary, "summary.json, trajectory.csv and recording.mcap")
@@ -505,6 +505,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="each process in its own network namespace on a private bridge (root): "
                         "needed by the packet-level events netloss, netsplit, netheal, "
                         "router_restart")
+    r.add_argument("--no-fork", action="store_true",
+                   help="start every agent and the injector as its own interpreter instead of "
+                        "forking it from the run's fork server (which has imported them once)")
     r.add_argument("--live-timeout", type=float, default=120.0,
                    help="seconds to wait for every process to be live (default 120; a dead "
                    "child is reported at once)")

@@ -2,7 +2,8 @@
 
 Children get ``PR_SET_PDEATHSIG = SIGTERM`` on Linux, so a supervisor that is SIGKILLed does
 not leave agents behind. Each child's stderr goes to a log file whose last lines are reported
-when it dies.
+when it dies. Agents and the injector are forked by the run's fork server
+(:mod:`dat_mesh.forkserver`) when there is one, everything else is exec'd.
 """
 
 from __future__ import annotations
@@ -16,11 +17,17 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:
+    from dat_mesh.forkserver import ForkServer
 
 PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
+def die_with_parent() -> None:
+    """In a new child (between fork and exec, or in a forked one): SIGTERM when its parent
+    ends, and a process group of its own."""
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
@@ -29,12 +36,23 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
     os.setpgrp()  # Ctrl-C in the terminal reaches the supervisor only; it stops the children
 
 
+class Process(Protocol):
+    """What a run needs of a child process: an asyncio subprocess, or a forked one."""
+
+    @property
+    def pid(self) -> int: ...
+    @property
+    def returncode(self) -> int | None: ...
+    async def wait(self) -> int: ...
+    def send_signal(self, sig: int) -> None: ...
+
+
 @dataclass
 class Child:
     """One spawned process: its role ("agent 3", "injector"), its PID and its log."""
 
     role: str
-    proc: asyncio.subprocess.Process
+    proc: Process
     log_path: Path
     started: float = field(default_factory=time.monotonic)
     expected_exit: bool = False  # set when we asked it to stop or to leave
@@ -71,14 +89,25 @@ class Child:
 CHILD_ENV = {"MALLOC_ARENA_MAX": "2"}
 
 
-async def spawn(role: str, argv: list[str], log_path: Path, env: dict | None = None) -> Child:
+def child_env(env: dict | None = None) -> dict[str, str]:
+    return {**CHILD_ENV, **os.environ, **(env or {})}
+
+
+async def spawn(role: str, argv: list[str], log_path: Path, env: dict | None = None,
+                forks: ForkServer | None = None) -> Child:
+    """Start ``argv`` as ``role``: forked by ``forks`` when it can stand for the command
+    (``python -m agents ...``, ``python -m injector ...``), exec'd otherwise."""
+    from dat_mesh.forkserver import forkable
+
     log_path.parent.mkdir(parents=True, exist_ok=True)
+    if forks is not None and forkable(argv):
+        return Child(role, await forks.spawn(argv, log_path, child_env(env)), log_path)
     logf = log_path.open("ab")
     try:
         proc = await asyncio.create_subprocess_exec(
             *argv, stdin=asyncio.subprocess.DEVNULL, stdout=logf, stderr=logf,
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
-            env={**CHILD_ENV, **os.environ, **(env or {})})
+            preexec_fn=die_with_parent if sys.platform.startswith("linux") else None,
+            env=child_env(env))
     finally:
         logf.close()
     return Child(role, proc, log_path)

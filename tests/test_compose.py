@@ -33,7 +33,7 @@ import pytest
 import yaml
 
 from dat_mesh.keys import RunKeys
-from dat_mesh.procs import _die_with_parent
+from dat_mesh.procs import die_with_parent
 from dat_mesh.scenario import load_scenario
 from dat_mesh.zconf import free_port, tcp_endpoint
 from tests.conftest import ROOT, SCENARIOS
@@ -151,7 +151,7 @@ class Procs:
             p = subprocess.Popen(list(argv), stdin=subprocess.DEVNULL, stdout=log,
                                  stderr=subprocess.STDOUT, cwd=self.logs,
                                  env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                                 preexec_fn=_die_with_parent)
+                                 preexec_fn=die_with_parent)
         self.procs[name] = p
         return p
 

@@ -164,7 +164,7 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
         sub.undeclare()
         payloads, expected = _fuzz_payloads(list(seeds), 100_000, 3, sc.signals.dim)
         agents = {int(p.cmdline()[p.cmdline().index("--id") + 1]): p
-                  for p in psutil.Process(proc.pid).children()
+                  for p in psutil.Process(proc.pid).children(recursive=True)
                   if "agents" in p.cmdline() and "--id" in p.cmdline()}
         watch.scan()
         rss0 = {a: agents[a].memory_info().rss for a in nbrs}

@@ -63,6 +63,7 @@ LAYERS = {
     "injector": "runtime",
     "dat_mesh.supervisor": "runtime",
     "dat_mesh.procs": "runtime",
+    "dat_mesh.forkserver": "runtime",
     "dat_mesh.live": "runtime",
     "dat_mesh.rogue": "runtime",
     "dat_mesh.adhoc": "runtime",
