@@ -71,8 +71,8 @@ from dat_mesh.transport import Token, Transport
 
 log = logging.getLogger("dat_mesh.agent")
 
-#: lock-step re-sends (RESEND_AFTER doubling to RESEND_MAX) and windows (EST_AHEAD,
-#: CTRL_AHEAD): see dat_mesh.core.lockstep, where the decisions are made.
+#: lock-step re-sends (RESEND_AFTER doubling to RESEND_MAX, longer when rounds are: ResendTimer)
+#: and windows (EST_AHEAD, CTRL_AHEAD): see dat_mesh.core.lockstep, where the decisions are made.
 #: Telemetry rows per message (lock-step) and the longest a row waits to be sent [s].
 TEL_BATCH = wire.TEL_BATCH
 TEL_MAX_AGE = 0.05

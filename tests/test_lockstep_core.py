@@ -3,7 +3,15 @@
 from __future__ import annotations
 
 from dat_mesh import laws
-from dat_mesh.core.lockstep import LockstepCore, Publish, StepDone
+from dat_mesh.core.lockstep import (
+    RESEND_AFTER,
+    RESEND_CAP,
+    RESEND_MAX,
+    LockstepCore,
+    Publish,
+    ResendTimer,
+    StepDone,
+)
 from dat_mesh.membership import initial_z
 from dat_mesh.scenario import RunSection
 from dat_mesh.wire import Estimate
@@ -66,3 +74,65 @@ def test_an_injector_pause_is_waited_out_and_its_death_is_not():
     assert core.deadline <= 1.0 + DEATH_GRACE
     done = [a for a in core.poll(1.0 + DEATH_GRACE) if isinstance(a, StepDone)]
     assert done and done[0].k == 0 and not done[0].d.any()
+
+
+# ------------------------------------------------------------------ the re-send timer
+
+def test_resend_timer_follows_the_round_time_and_karns_rule():
+    t = ResendTimer()
+    b = t.begin(0.0, 0)
+    assert (b.gap, b.cap) == (RESEND_AFTER, RESEND_MAX)  # nothing measured yet
+    for k in range(1, 40):  # clean rounds of 50 ms
+        t.ended(b, b.start + 0.05)
+        b = t.begin(b.start + 0.05, k)
+    assert abs(b.gap - 0.1) < 1e-3 and abs(b.cap - 0.2) < 2e-3
+    b.sent(b.start + b.gap)  # a round that needed a re-send is no sample; its gap carries on
+    srtt = t.srtt
+    t.ended(b, b.start + 0.9)
+    assert t.srtt == srtt
+    nxt = t.begin(b.start + 0.9, 41)
+    assert nxt.gap == b.gap == nxt.cap
+    for k in range(42, 120):  # fast rounds again: back to the floor
+        t.ended(nxt, nxt.start + 0.001)
+        nxt = t.begin(nxt.start + 0.001, k)
+    assert (nxt.gap, nxt.cap) == (RESEND_AFTER, RESEND_MAX)
+    slow = ResendTimer(srtt=10.0)
+    assert slow.begin(0.0, 0).gap == slow.begin(0.0, 0).cap == RESEND_CAP
+
+
+def _round_trip(core: LockstepCore, now: float, wait: float, step: float = 0.001,
+                deliver: bool = True) -> tuple[float, int]:
+    """Round core.k: wait ``wait`` s polling every ``step``, then every neighbour's estimate
+    and the control value arrive. Returns the time and the re-sends of the round."""
+    k, resends = core.k, 0
+    end = now + wait
+    while now < end:
+        now = round(now + step, 9)
+        resends += sum(1 for a in core.poll(now) if isinstance(a, Publish) and a.resend
+                       and a.k == k)
+    if deliver:
+        for seq, j in enumerate(core.all_nbrs, start=1):
+            core.on_estimate(Estimate(sender=j + 1, k=k, t=k * 0.001, seq=k * 10 + seq, inc=0,
+                                      x=[0.0]))
+        core.on_control(k, core.state.z[0] * 0.0)
+    done = [a for a in core.poll(now) if isinstance(a, StepDone)]
+    assert not deliver or (done and done[0].k == k)
+    return now, resends
+
+
+def test_slow_lossless_rounds_stop_re_sending_and_a_lost_estimate_is_still_re_sent():
+    """Rounds that take 40 ms because the machine is busy (a hundred processes on two cores)
+    cost re-sends only until the timer has learnt the round time; an estimate that does not
+    come is still re-sent, within twice the round time."""
+    core = _core()
+    now = 0.0
+    core.poll(now)
+    per_round = []
+    for _ in range(30):
+        now, n = _round_trip(core, now, 0.04)
+        per_round.append(n)
+    assert per_round[0] >= 2  # 5, 15 and 35 ms: the fixed timer's re-sends
+    assert sum(per_round[10:]) == 0
+    k = core.k
+    now, n = _round_trip(core, now, 0.09, deliver=False)  # nothing arrives for 90 ms
+    assert core.k == k and n == 1  # at twice the 40 ms it learnt

@@ -29,9 +29,11 @@ from dat_mesh.scenario import Scenario
 from dat_mesh.signals import PhiClock
 
 #: Re-send the current estimate when a round has waited this long [s], then after twice as
-#: long each time up to RESEND_MAX.
+#: long each time up to RESEND_MAX. Both scale with how long rounds take (:class:`ResendTimer`)
+#: when that is longer: twice and four times the smoothed round time, up to RESEND_CAP.
 RESEND_AFTER = 0.005  # measured: 5 ms beats 8 and 30 ms; a stalled round costs less than a wait
 RESEND_MAX = 0.08
+RESEND_CAP = 1.0
 #: A neighbour is at most one round ahead (it cannot finish round k without our round-k
 #: estimate), so estimates beyond k + EST_AHEAD are dropped, never stored (a genuine one
 #: dropped is re-sent); control values come a window ahead (injector.WINDOW).
@@ -132,13 +134,48 @@ class Backoff:
     start: float
     last_send: float
     gap: float = RESEND_AFTER
+    cap: float = RESEND_MAX
+    resends: int = 0
+    round: int | None = None  # the round it times (None: an exit's or the serving phase's)
 
     def due(self, now: float) -> bool:
         return now >= self.last_send + self.gap
 
     def sent(self, now: float) -> None:
         self.last_send = now
-        self.gap = min(2 * self.gap, RESEND_MAX)
+        self.resends += 1
+        self.gap = min(2 * self.gap, self.cap)
+
+
+@dataclass
+class ResendTimer:
+    """When a waiting round first re-sends: twice the smoothed time of a round (at least
+    RESEND_AFTER), doubling up to four times it (at least RESEND_MAX, at most RESEND_CAP).
+
+    On a reliable link a re-send only recovers an estimate a neighbour dropped (out of its
+    window, or lost in a fault drill); when rounds are slow because a hundred processes share
+    two cores, a fixed 5 ms timer re-sent every round several times over, and the re-sends'
+    CPU slowed the rounds further (measured: 100 agent processes, 3.9 ms of CPU per
+    agent-round, 4.2 rounds/s). Karn's rule, as TCP's: only a round that needed no re-send
+    is a sample of the round time; after one that did, the next round starts from the gap it
+    had reached."""
+
+    srtt: float | None = None
+    carry: float = RESEND_AFTER
+
+    def begin(self, now: float, k: int) -> Backoff:
+        rto = RESEND_AFTER if self.srtt is None else min(RESEND_CAP, max(RESEND_AFTER,
+                                                                         2 * self.srtt))
+        cap = RESEND_MAX if self.srtt is None else min(RESEND_CAP, max(RESEND_MAX, 4 * self.srtt))
+        return Backoff(now, now, gap=min(cap, max(rto, self.carry)), cap=cap, round=k)
+
+    def ended(self, b: Backoff, now: float) -> None:
+        if b.resends:
+            self.carry = b.gap
+            return
+        d = now - b.start
+        self.srtt = d if self.srtt is None else self.srtt + (d - self.srtt) / 8
+        self.carry = RESEND_AFTER
 
 
 @dataclass
@@ -281,6 +318,7 @@ class LockstepCore:
         self.deadline = INFINITY
         self._x: tuple[np.ndarray, np.ndarray] | None = None
         self._back = Backoff(0.0, 0.0)
+        self.resend_timer = ResendTimer()
         self._exit: tuple[int, tuple[str, ...], float] | None = None
         self._sched_nbrs: list[int] = []
         self._advance_schedule(self.k, initial=True)
@@ -509,7 +547,9 @@ class LockstepCore:
         self.last_pub = (k, x0)
         self.history[k] = x0
         self._trim_history(k)
-        self._back = Backoff(now, now)
+        if self._back.round == k - 1:  # the round just completed: a sample of the round time
+            self.resend_timer.ended(self._back, now)
+        self._back = self.resend_timer.begin(now, k)
 
     def _answers(self, now: float) -> list[int]:
         """The rounds to publish again for neighbours behind us, each request answered at
