@@ -398,6 +398,7 @@ def bench_recorder(rounds: int = 2000, scenario: str = "fig4_ad_dat", repeats: i
 #: ``bench scale``: rounds per run by N (long enough to time, short enough to finish on a
 #: shared machine), for one agent per process and for agent hosts.
 SCALE_ROUNDS_PROCESS = {6: 2000, 30: 1000, 100: 300, 300: 200, 1000: 100}
+PEER_MAX = 30  # bench scale: agent processes past this many are zenoh clients of the router
 SCALE_ROUNDS_HOSTS = {6: 2000, 30: 2000, 100: 2000, 300: 2000, 1000: 1000}
 
 
@@ -433,6 +434,9 @@ def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
             sc = large_scenario(n, rounds)
             if mode == "hosts":
                 sc = with_overrides(sc, **{"run.hosts": min(hosts, n)})
+            # peers mesh (N (N - 1) / 2 TLS links): 100 peer processes did not come up within
+            # 5 min on two cores, so past PEER_MAX processes go through the router (client)
+            zmode: AgentMode = "peer" if mode == "hosts" or n <= PEER_MAX else "client"
             d = out / f"scale-{mode}-{n}"
             d.mkdir(parents=True, exist_ok=True)
             path = d / "scenario.toml"
@@ -440,7 +444,7 @@ def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
             c0, s0, t0 = (resource.getrusage(resource.RUSAGE_CHILDREN),
                           resource.getrusage(resource.RUSAGE_SELF), time.perf_counter())
             s = run_networked(RunOptions(scenario_path=path, out=d / "run", progress=progress,
-                                         live_timeout=900.0))
+                                         live_timeout=900.0, mode=zmode))
             c1, s1, wall = (resource.getrusage(resource.RUSAGE_CHILDREN),
                             resource.getrusage(resource.RUSAGE_SELF), time.perf_counter() - t0)
             kids = (c1.ru_utime + c1.ru_stime) - (c0.ru_utime + c0.ru_stime)
@@ -453,7 +457,7 @@ def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
             per = sorted(rss.values())
             rows.append({
                 "mode": "one agent per process" if mode == "process" else f"{min(hosts, n)} hosts",
-                "agents": n, "processes": len(rss), "rounds": s["rounds"],
+                "agents": n, "processes": len(rss), "zenoh_mode": zmode, "rounds": s["rounds"],
                 "rounds_per_s": s["rounds_per_second"],
                 # while the rounds ran (psutil, start command to the last round), and with the
                 # processes' start-up (imports, zenoh, TLS) and shutdown
