@@ -284,7 +284,12 @@ class ForkServer:
                     else:
                         child._ended(msg["code"])
                 elif self._pending:
-                    self._pending.pop(0).set_result(msg)
+                    fut = self._pending.pop(0)
+                    if not fut.done():
+                        fut.set_result(msg)
+                    elif "pid" in msg:  # its spawn was cancelled: a child nobody supervises
+                        with contextlib.suppress(ProcessLookupError):
+                            os.kill(msg["pid"], signal.SIGTERM)
         except (asyncio.IncompleteReadError, ConnectionError):
             pass
         finally:

@@ -114,3 +114,33 @@ def test_a_killed_supervisor_takes_the_server_and_its_children_along(tmp_path, w
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.timeout(120)
+def test_a_cancelled_spawn_leaves_no_child_and_the_next_answers_pair(tmp_path):
+    async def go() -> tuple[int, list[int], int]:
+        fs = await ForkServer.start(tmp_path / "forkserver.log", child_env())
+        try:
+            first = await spawn("help", [sys.executable, "-m", "agents", "--help"],
+                                tmp_path / "help.log", forks=fs)
+            await first.proc.wait()
+            t = asyncio.ensure_future(fs.spawn([*WAITING, "60"], tmp_path / "lost.log",
+                                               child_env()))
+            await asyncio.sleep(0)  # the request is out, its answer not yet read
+            t.cancel()
+            kept = await spawn("kept", [*WAITING, "60"], tmp_path / "kept.log", forks=fs)
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                kids = [p.pid for p in psutil.Process(fs.proc.pid).children()
+                        if p.status() != psutil.STATUS_ZOMBIE]
+                if kids == [kept.pid]:
+                    break
+                await asyncio.sleep(0.05)
+            await stop_all([kept], grace=20.0)
+            return kept.pid, kids, kept.returncode
+        finally:
+            await fs.close()
+
+    pid, kids, rc = asyncio.run(go())
+    assert (tmp_path / "lost.log").exists()  # the server did fork the cancelled one
+    assert kids == [pid] and rc == -signal.SIGTERM
