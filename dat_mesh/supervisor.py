@@ -608,6 +608,7 @@ class Supervisor:
                 await self.spawn_all()
             await self.spawn_companions()
             await self.wait_live()
+            await self._reference_made()
             await self.start_clock()
             cpu0 = self.cpu_times()
             await self._watch()
@@ -619,6 +620,21 @@ class Supervisor:
                 wall = (self.t_end or time.monotonic()) - self.t_start
             await self._shutdown()
         return self.summary(wall)
+
+    async def _reference_made(self, timeout: float = 60.0) -> None:
+        """Wait, before the start, for the simulator's reference made in the background.
+
+        Loading the compiled kernels holds the GIL for about a second. With the children
+        forked ready-imported they are live before that is over, and a run started then had
+        its supervisor's loop starved while the first rounds flew: the spool of estimates
+        waited seconds to be recorded (a recording cut by SIGKILL then lost them) and the
+        run's first second was measured on a core the reference took. The wait is what is
+        left of that second; a reference that takes longer than ``timeout`` goes on beside
+        the run, as before (its errors are reported at the end, where it is used)."""
+        if self.reference is None or self.reference.done():
+            return
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(self.reference)), timeout)
 
     async def _open(self, loop: asyncio.AbstractEventLoop) -> None:
         """Credentials, router, session, keys, recorder and subscriptions; run.json."""
