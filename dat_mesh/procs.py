@@ -2,8 +2,9 @@
 
 Children get ``PR_SET_PDEATHSIG = SIGTERM`` on Linux, so a supervisor that is SIGKILLed does
 not leave agents behind. Each child's stderr goes to a log file whose last lines are reported
-when it dies. Agents and the injector are forked by the run's fork server
-(:mod:`dat_mesh.forkserver`) when there is one, everything else is exec'd.
+when it dies. Agents, agent hosts, the injector and the intrusion drill's rogues are forked
+by the run's fork server (:mod:`dat_mesh.forkserver`) when there is one; everything else is
+exec'd.
 """
 
 from __future__ import annotations
@@ -96,7 +97,7 @@ def child_env(env: dict | None = None) -> dict[str, str]:
 async def spawn(role: str, argv: list[str], log_path: Path, env: dict | None = None,
                 forks: ForkServer | None = None) -> Child:
     """Start ``argv`` as ``role``: forked by ``forks`` when it can stand for the command
-    (``python -m agents ...``, ``python -m injector ...``), exec'd otherwise."""
+    (``python -m agents ...``, see :func:`dat_mesh.forkserver.forkable`), exec'd otherwise."""
     from dat_mesh.forkserver import forkable
 
     log_path.parent.mkdir(parents=True, exist_ok=True)

@@ -289,7 +289,7 @@ class Supervisor:
         for name, argv in self.opts.companions:
             role = Role.companion(name)
             c = await spawn(name, self._where("hub") + [a.format(**fill) for a in argv],
-                            self.opts.out / "logs" / f"{name}.log")
+                            self.opts.out / "logs" / f"{name}.log", forks=self.forks)
             c.expected_exit = True
             self._adopt(role, c)
 
