@@ -297,7 +297,9 @@ class ForkServer:
 
     def _gone(self) -> None:
         """The server ended: its children got SIGTERM; wait for each PID to disappear."""
-        why = RuntimeError(f"the fork server ended:\n{_tail(self.log_path)}")
+        from dat_mesh.procs import log_tail
+
+        why = RuntimeError(f"the fork server ended:\n{log_tail(self.log_path)}")
         if not self._ready.done():
             self._ready.set_exception(why)
         for f in self._pending:
@@ -348,13 +350,6 @@ async def _until_gone(child: ForkedProcess) -> None:
             child._ended(-signal.SIGTERM)
             return
         await asyncio.sleep(0.05)
-
-
-def _tail(path: Path, n: int = 15) -> str:
-    try:
-        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
-    except OSError:
-        return ""
 
 
 if __name__ == "__main__":

@@ -37,6 +37,14 @@ def die_with_parent() -> None:
     os.setpgrp()  # Ctrl-C in the terminal reaches the supervisor only; it stops the children
 
 
+def log_tail(path: Path, n: int = 15) -> str:
+    """The last ``n`` lines of a child's log ("" when it cannot be read)."""
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return ""
+
+
 class Process(Protocol):
     """What a run needs of a child process: an asyncio subprocess, or a forked one."""
 
@@ -68,11 +76,7 @@ class Child:
         return self.proc.returncode
 
     def tail(self, n: int = 15) -> str:
-        try:
-            lines = self.log_path.read_text(errors="replace").splitlines()
-        except OSError:
-            return ""
-        return "\n".join(lines[-n:])
+        return log_tail(self.log_path, n)
 
     def signal(self, sig: int) -> None:
         if self.proc.returncode is None:
