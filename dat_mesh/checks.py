@@ -110,3 +110,25 @@ def behind_warnings(sc: Scenario, summary: dict) -> list[str]:
     return [f"the run fell far behind real time ({'; '.join(slow)}): this machine did not keep "
             f"up with h = {sc.run.dt:g} s, so the run is not the scenario's; use a larger "
             "run.dt, fewer agents or the lock-step clock"]
+
+
+#: real-time: a membership or network event carried out this long after its time [s] makes
+#: the phases around it another run than the scenario's.
+LATE_EVENT_S = 0.5
+
+
+def late_event_warnings(sc: Scenario, summary: dict) -> list[str]:
+    """After a real-time run: events the supervisor enacted more than LATE_EVENT_S after
+    their time (``events``, ``t_enacted``). Seen under two CPU-bound processes on 2 cores: a
+    heal enacted 4.8 s late, so the phase after it was judged 0.2 s after the heal."""
+    if summary.get("clock") != "real-time":
+        return []
+    late = [f"{ev['kind']} of {ev.get('agents')} at {ev['t_enacted']:.2f} s, "
+            f"{ev['t_enacted'] - ev['t']:.2f} s late"
+            for ev in summary.get("events") or []
+            if isinstance(ev.get("t_enacted"), (int, float))
+            and ev["t_enacted"] - ev["t"] > LATE_EVENT_S]
+    if not late:
+        return []
+    return [f"events were enacted late ({'; '.join(late)}): the supervisor did not keep up "
+            "with real time, so the phases around them are not the scenario's"]

@@ -70,10 +70,11 @@ def _warn_before(a: argparse.Namespace, sc: Scenario) -> list[str]:
 def _record_warnings(out: Path, sc: Scenario, summary: dict, before: list[str]) -> list[str]:
     """Warnings about the finished run, added with ``before`` to the summary (field
     ``warnings``) and to summary.json; returns the new ones."""
-    from dat_mesh.checks import behind_warnings, error_warnings
+    from dat_mesh.checks import behind_warnings, error_warnings, late_event_warnings
     from dat_mesh.output import write_summary
 
-    after = error_warnings(sc, summary) + behind_warnings(sc, summary)
+    after = (error_warnings(sc, summary) + behind_warnings(sc, summary)
+             + late_event_warnings(sc, summary))
     summary["warnings"] = before + after
     if (out / "summary.json").exists():
         write_summary(out / "summary.json", summary)

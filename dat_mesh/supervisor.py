@@ -25,6 +25,7 @@ import signal
 import sys
 import time
 import uuid
+from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +62,9 @@ log = logging.getLogger("dat_mesh.supervisor")
 #: The spooled estimates and control values are recorded in a batch this often [s] (and at
 #: the end): a SIGKILLed supervisor loses at most that much of them.
 SPOOL_EVERY = 0.25
+#: ... in turns of at most this long [s] when a backlog has built up (see
+#: :meth:`Supervisor._record_spooled`).
+SPOOL_TURN = 0.02
 #: After the start command, every process must say it runs within this long [s].
 START_TIMEOUT = 30.0
 
@@ -133,6 +137,7 @@ class Supervisor:
         self.rec: Recorder | None = None
         self.spool = Spool()  # per-round messages, recorded in batches (_record_spooled)
         self._spool_task: asyncio.Future | None = None
+        self._spooled: deque[tuple[int, str, bytes]] = deque()  # taken, not yet recorded
         self.live: LiveView | None = None  # while --live serves
         self.t_start: float | None = None
         self.t_end: float | None = None
@@ -689,12 +694,19 @@ class Supervisor:
 
     async def _record_spooled_every(self) -> None:
         while True:
-            await asyncio.sleep(SPOOL_EVERY)
-            self._record_spooled()
+            # a backlog (the loop starved for a while) goes in turns of SPOOL_TURN, with the
+            # loop's other work between them: the drills' timers must fire on time
+            await asyncio.sleep(0 if self._spooled else SPOOL_EVERY)
+            self._record_spooled(SPOOL_TURN)
 
-    def _record_spooled(self) -> None:
-        """Check and record what the spool holds (the same :meth:`on_sample` path)."""
-        for t_ns, key, payload in self.spool.take():
+    def _record_spooled(self, budget: float | None = None) -> None:
+        """Check and record what the spool holds (the same :meth:`on_sample` path): all of
+        it, or what ``budget`` seconds allow, the rest kept for the next call, in order."""
+        pending = self._spooled
+        pending.extend(self.spool.take())
+        until = None if budget is None else time.perf_counter() + budget
+        while pending and (until is None or time.perf_counter() < until):
+            t_ns, key, payload = pending.popleft()
             self.on_sample(key, payload, "put", t_ns)
 
     async def _watch(self) -> None:

@@ -46,6 +46,7 @@ import asyncio
 import logging
 import queue
 import threading
+import time
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
@@ -70,6 +71,11 @@ LivelinessHandler = Callable[[str, bool], None]
 
 #: Items handed to handlers per loop turn before yielding to other tasks.
 MAX_BATCH = 512
+#: ... and the longest a turn of handlers may hold the loop [s]. On a starved machine a
+#: handler costs ten times what it does on a quiet one: 512 telemetry batches then held the
+#: supervisor's loop for half a second a turn, and its timers (a drill's heal) fired seconds
+#: late behind the backlog.
+TURN_BUDGET = 0.01
 
 
 class Received(NamedTuple):
@@ -142,7 +148,8 @@ class LoopBridge:
         self._scheduled = False
         dq = self._dq
         n = 0
-        while n < MAX_BATCH:
+        until = time.perf_counter() + TURN_BUDGET
+        while n < MAX_BATCH and time.perf_counter() < until:
             try:
                 sub, key, payload, kind = dq.popleft()
             except IndexError:

@@ -90,9 +90,11 @@ def fig8_drill(tmp_path_factory):
 
 
 #: real-time drills at h = 5 ms with the smooth switch of Remark 11 (the sign law chatters at
-#: a real-time step)
+#: a real-time step). The bound judges the runtime's membership handling, not the scheduler
+#: of a shared machine: the simulator's phases are 0.12-0.30; beside two CPU burners, runs
+#: not judged starved ended phases at 0.3-1.01; a heal not carried out leaves 3-3.7.
 RT_TANH = ["--set", "run.dt=0.005", "--set", 'law.switch="tanh"', "--set", "law.width=0.05",
-           "--set", "expect.error_bound=1.0"]
+           "--set", "expect.error_bound=1.5"]
 #: a 10 s horizon: the phase after a heal at 5 s must judge tracking, not how long the links
 #: take to come back on a loaded machine
 RT_LONGER = ["--duration", "10", "--set", "expect.tail=[9.0, 10.0]"]

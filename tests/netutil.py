@@ -90,8 +90,9 @@ def run_realtime(*args: str, out: Path, watch: ProcessWatch | None, limit: float
     """``dat-mesh run ... --out OUT-i`` of a real-time scenario, once more (up to ``attempts``)
     when the machine did not give it its ticks: starved (:func:`starved`; measured on shared
     2-core VMs under load 18: p99 lateness 0.3-0.6 s, every phase failing), stalled
-    (:func:`stalled`) or its telemetry lost (:func:`lost_record`, past ``lost_limit``; None
-    where the drill itself cuts an agent off the supervisor). The last attempt counts,
+    (:func:`stalled`), its telemetry lost (:func:`lost_record`, past ``lost_limit``; None
+    where the drill itself cuts an agent off the supervisor) or its events enacted late
+    (:func:`late_events`: the supervisor starved). The last attempt counts,
     whatever it is; each attempt prints one line of diagnosis (shown when a test fails)."""
     for i in range(attempts):
         d = out.with_name(f"{out.name}-{i}")
@@ -101,7 +102,7 @@ def run_realtime(*args: str, out: Path, watch: ProcessWatch | None, limit: float
         s["_dir"] = str(d)
         print(f"attempt {i + 1}: {diagnosis(s)}")
         lost = None if lost_limit is None else lost_record(s, lost_limit)
-        why = [w for w in (starved(s, limit), stalled(s), lost) if w]
+        why = [w for w in (starved(s, limit), stalled(s), lost, late_events(s)) if w]
         if not why:
             break
         print(f"attempt {i + 1} judged the machine, not the runtime: {'; '.join(why)}")
@@ -137,6 +138,13 @@ def stalled(s: dict, limit: float = STALL_S) -> str | None:
     if not bad:
         return None
     return "stalled: " + ", ".join(f"agent {a} {m:.2f} s" for a, m in sorted(bad.items()))
+
+
+def late_events(s: dict) -> str | None:
+    """The supervisor's warning that it enacted events late (dat_mesh.checks.LATE_EVENT_S),
+    else None: the phases around such an event are another run than the scenario's."""
+    return next((w for w in s.get("warnings") or [] if w.startswith("events were enacted late")),
+                None)
 
 
 def lost_record(s: dict, limit: float = 0.05) -> str | None:

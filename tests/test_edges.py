@@ -313,6 +313,19 @@ def test_an_agent_that_a_scenario_event_stops_is_not_behind():
     assert behind_warnings(sc, realtime_summary(sent)) == []
 
 
+def test_events_enacted_late_in_real_time_are_warned_about():
+    from dat_mesh.checks import late_event_warnings
+    from tests.conftest import scenario
+
+    sc = scenario("partition_drill")
+    ev = [{"t": 2.0, "kind": "partition", "agents": [1], "t_enacted": 2.14},
+          {"t": 5.0, "kind": "heal", "agents": [1], "t_enacted": 9.77}]
+    (w,) = late_event_warnings(sc, realtime_summary({}, events=ev))
+    assert "heal of [1] at 9.77 s, 4.77 s late" in w and "partition" not in w
+    assert late_event_warnings(sc, realtime_summary({}, events=ev[:1])) == []
+    assert late_event_warnings(sc, {**realtime_summary({}, events=ev), "clock": "lock-step"}) == []
+
+
 def test_the_behind_warning_reaches_summary_json(tmp_path):
     import json
 
