@@ -130,7 +130,10 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
     sc = scenario("fig4_ad_dat")
     nbrs = [j + 1 for j in sc.topology().neighbours(2)]
     out = tmp_path / "fuzz"
-    proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--duration", "6",
+    # 12 s of lock-step rounds, so the run outlasts the fuzz and the counting of its last
+    # messages: with 6 s, under two CPU burners, the run once ended while the last 0.35 % of
+    # them were still on their way through the router (undecodable 88,261 of 88,560)
+    proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--duration", "12",
                                      "--out", str(out), "--quiet", "--run-id", "fuzz"),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     session = None
@@ -175,6 +178,7 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
             time.sleep(0.05)
             assert proc.poll() is None, "the run ended before the fuzz did"
         time.sleep(2.0)  # let the last ones be counted
+        assert proc.poll() is None, "the run ended before the last of the fuzz was counted"
         rss1 = {a: agents[a].memory_info().rss for a in nbrs}
         _, err = proc.communicate(timeout=300)
         assert proc.returncode == 0, err[-3000:]
