@@ -39,7 +39,7 @@ test: $(STAMP) bytecode
 	@echo "Running the test suite (about 7 minutes on 2 quiet cores, 11 under load)."
 	@rc=0; \
 	$(BIN)/python -m pytest -q -p no:cacheprovider $(TESTS_PARALLEL) || rc=1; \
-	$(BIN)/python -m pytest -q -p no:cacheprovider $(TESTS_SERIAL) || rc=1; \
+	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=12 $(TESTS_SERIAL) || rc=1; \
 	exit $$rc
 
 bench: $(STAMP) bytecode
