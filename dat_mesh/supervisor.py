@@ -442,7 +442,11 @@ class Supervisor:
                 return  # not ours (attached): it leaves by itself
             self._expect_exit(role, child)
         if act.wait_paused:
-            await self._until(lambda: self.core.paused(a, k), 120.0)
+            # ... or until its process is gone: on a host, a block's agents pause one by one,
+            # and another agent's event may already have killed the host. Waiting on for the
+            # statuses that died with it held the drill 120 s (2 runs in 25 under load).
+            await self._until(lambda: self.core.paused(a, k)
+                              or (child is not None and child.returncode is not None), 120.0)
         if act.command is not None:
             self.send(act.command, a)
         if act.signal is not None and child is not None:

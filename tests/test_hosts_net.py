@@ -79,3 +79,6 @@ def test_crash_drill_on_a_host_kills_its_block(tmp_path, watch):
     s = summary(out)
     _equal_to_simulator(s, 600 * 3 + 300 * 3)
     assert [e["kind"] for e in s["events"]] == ["crash"]
+    # carried out within seconds, even on a loaded machine: a supervisor that waited for the
+    # statuses of agents 5 and 6 after it had killed their host took 120 s here
+    assert s["events"][0]["t_enacted"] < 30.0, s["events"]
