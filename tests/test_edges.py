@@ -384,10 +384,11 @@ def test_make_says_what_it_installs_and_how_long_tests_take(tmp_path):
     install = next(i for i, x in enumerate(lines) if "pip install" in x and "-e" in x)
     assert any("couple of minutes" in x for x in lines[:install])
     # the suite's time as the README states it
-    said = [m for x in lines[install:] if (m := re.search(r"about (\d+) minutes on 2 quiet cores", x))]
+    said = [m for x in lines[install:]
+            if (m := re.search(r"\((\d+(?:-\d+)?) minutes on 2 quiet cores", x))]
     assert said, lines[install:]
     readme = " ".join((ROOT / "README.md").read_text().split())
-    assert f"`make test` takes about {said[0].group(1)} minutes on 2 quiet cores" in readme
+    assert f"`make test` takes {said[0].group(1)} minutes on 2 quiet cores" in readme
 
 
 def test_pyproject_license_is_an_spdx_string_with_a_setuptools_that_reads_it():
