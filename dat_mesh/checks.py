@@ -123,11 +123,12 @@ def late_event_warnings(sc: Scenario, summary: dict) -> list[str]:
     heal enacted 4.8 s late, so the phase after it was judged 0.2 s after the heal."""
     if summary.get("clock") != "real-time":
         return []
-    late = [f"{ev['kind']} of {ev.get('agents')} at {ev['t_enacted']:.2f} s, "
-            f"{ev['t_enacted'] - ev['t']:.2f} s late"
+    # a network event's t_enacted is when it took effect (a restarted router accepting,
+    # seconds later by nature); t_begun is when the supervisor began it
+    late = [f"{ev['kind']} of {ev.get('agents')} at {t:.2f} s, {t - ev['t']:.2f} s late"
             for ev in summary.get("events") or []
-            if isinstance(ev.get("t_enacted"), (int, float))
-            and ev["t_enacted"] - ev["t"] > LATE_EVENT_S]
+            if isinstance(t := ev.get("t_begun", ev.get("t_enacted")), (int, float))
+            and t - ev["t"] > LATE_EVENT_S]
     if not late:
         return []
     return [f"events were enacted late ({'; '.join(late)}): the supervisor did not keep up "

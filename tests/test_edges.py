@@ -324,6 +324,10 @@ def test_events_enacted_late_in_real_time_are_warned_about():
     assert "heal of [1] at 9.77 s, 4.77 s late" in w and "partition" not in w
     assert late_event_warnings(sc, realtime_summary({}, events=ev[:1])) == []
     assert late_event_warnings(sc, {**realtime_summary({}, events=ev), "clock": "lock-step"}) == []
+    # a router restart takes effect seconds after it begins: judged by when it began
+    restart = [{"t": 3.0, "kind": "router_restart", "agents": [], "t_begun": 3.01,
+                "t_enacted": 4.65}]
+    assert late_event_warnings(sc, realtime_summary({}, events=restart)) == []
 
 
 def test_the_behind_warning_reaches_summary_json(tmp_path):
