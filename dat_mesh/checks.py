@@ -117,18 +117,26 @@ def behind_warnings(sc: Scenario, summary: dict) -> list[str]:
 LATE_EVENT_S = 0.5
 
 
-def late_event_warnings(sc: Scenario, summary: dict) -> list[str]:
-    """After a real-time run: events the supervisor enacted more than LATE_EVENT_S after
-    their time (``events``, ``t_enacted``). Seen under two CPU-bound processes on 2 cores: a
-    heal enacted 4.8 s late, so the phase after it was judged 0.2 s after the heal."""
+def late_events(summary: dict) -> list[tuple[dict, float]]:
+    """A real-time run's events carried out more than LATE_EVENT_S after their time, each
+    with when it was begun [s]: ``t_begun`` for a network event (its ``t_enacted`` is when it
+    took effect, a restarted router accepting seconds later by nature), else ``t_enacted``."""
     if summary.get("clock") != "real-time":
         return []
-    # a network event's t_enacted is when it took effect (a restarted router accepting,
-    # seconds later by nature); t_begun is when the supervisor began it
+    out = []
+    for ev in summary.get("events") or []:
+        t = ev.get("t_begun", ev.get("t_enacted"))
+        if isinstance(t, (int, float)) and t - ev["t"] > LATE_EVENT_S:
+            out.append((ev, float(t)))
+    return out
+
+
+def late_event_warnings(sc: Scenario, summary: dict) -> list[str]:
+    """After a real-time run: the events of :func:`late_events`. Seen under two CPU-bound
+    processes on 2 cores: a heal enacted 4.8 s late, so the phase after it was judged 0.2 s
+    after the heal."""
     late = [f"{ev['kind']} of {ev.get('agents')} at {t:.2f} s, {t - ev['t']:.2f} s late"
-            for ev in summary.get("events") or []
-            if isinstance(t := ev.get("t_begun", ev.get("t_enacted")), (int, float))
-            and t - ev["t"] > LATE_EVENT_S]
+            for ev, t in late_events(summary)]
     if not late:
         return []
     return [f"events were enacted late ({'; '.join(late)}): the supervisor did not keep up "

@@ -141,10 +141,14 @@ def stalled(s: dict, limit: float = STALL_S) -> str | None:
 
 
 def late_events(s: dict) -> str | None:
-    """The supervisor's warning that it enacted events late (dat_mesh.checks.LATE_EVENT_S),
-    else None: the phases around such an event are another run than the scenario's."""
-    return next((w for w in s.get("warnings") or [] if w.startswith("events were enacted late")),
-                None)
+    """Which events the supervisor enacted late (dat_mesh.checks.late_events), else None:
+    the phases around such an event are another run than the scenario's."""
+    from dat_mesh.checks import late_events as late
+
+    got = late(s)
+    if not got:
+        return None
+    return "events enacted late: " + ", ".join(f"{ev['kind']} {t - ev['t']:.2f} s" for ev, t in got)
 
 
 def lost_record(s: dict, limit: float = 0.05) -> str | None:
