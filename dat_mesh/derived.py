@@ -3,7 +3,7 @@
 The recorder feeds every message it writes through :class:`Derived`, which reads the scenario
 from ``meta/run`` and the per-round telemetry rows, and emits, for each complete round (every
 agent the schedule counts as live has reported it, has moved past it, or has lost its
-liveliness token):
+liveliness token ``run.death_grace`` ago, in recording time):
 
 - ``/derived/x``            x_i of every agent that reported the round (``a1``, ``a2``, ...)
 - ``/derived/centroid``     the centroid of the live agents' reference signals, the live set
@@ -99,7 +99,11 @@ class Derived:
         self.schemas: dict[str, tuple[str, dict]] = {}
         self.pending: dict[int, dict[int, dict]] = {}  # round -> agent -> row
         self.newest: dict[int, int] = {}  # agent -> newest round reported
-        self.gone: set[int] = set()  # agents whose token vanished
+        self.gone: set[int] = set()  # agents whose token vanished death_grace ago
+        # agent -> when its token vanished [ns]: the loss comes on another delivery thread than
+        # the telemetry and can overtake the agent's last batch (an agent's last rows, at the
+        # end of a run, came after its token's loss under load), so it counts only after a grace
+        self.vanished: dict[int, int] = {}
         self.done_k = -1  # newest round emitted
         self.late_rows = 0
         self.bad_rows = 0  # rows the supervisor would drop too (the recorder sees them unchecked)
@@ -159,18 +163,34 @@ class Derived:
 
     def on_liveliness(self, agent: int | None, name: str, alive: bool, wall_ns: int) -> None:
         if agent is not None:
-            (self.gone.discard if alive else self.gone.add)(agent)
+            if alive:
+                self.gone.discard(agent)
+                self.vanished.pop(agent, None)
+            elif agent not in self.gone:
+                self.vanished.setdefault(agent, wall_ns)
         if self.sc is None:
             return
         what = f"agent {agent}" if agent is not None else name
         self._log(wall_ns, f"{what} {'is live' if alive else 'lost its liveliness token'}",
                   LOG_INFO if alive else LOG_WARNING)
-        if not alive:
-            self.drain()
+        self._age(wall_ns)
+        self.drain()
 
-    def on_telemetry(self, obj: dict) -> None:
+    def _age(self, now_ns: int | None) -> None:
+        """Agents whose token has been gone for ``run.death_grace`` at ``now_ns`` are gone."""
+        if not self.vanished or now_ns is None:
+            return
+        grace = int(self.sc.run.death_grace * 1e9) if self.sc is not None else 0
+        for a, since in list(self.vanished.items()):
+            if now_ns - since >= grace:
+                del self.vanished[a]
+                self.gone.add(a)
+
+    def on_telemetry(self, obj: dict, now_ns: int | None = None) -> None:
+        """One telemetry message, recorded at ``now_ns`` (the clock a token's grace is read by)."""
         if self.sc is None:
             return
+        self._age(now_ns)
         a = obj.get("sender")
         rows = obj.get("rows")
         if not isinstance(a, int) or not 1 <= a <= self.n or not isinstance(rows, list):
@@ -191,6 +211,8 @@ class Derived:
     def finish(self) -> None:
         """Emit every round still pending (the end of the run or of the file)."""
         if self.sc is not None:
+            self.gone.update(self.vanished)
+            self.vanished.clear()
             self.drain(force=True)
 
     # ---------------------------------------------------------------- rounds

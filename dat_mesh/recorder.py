@@ -198,14 +198,14 @@ class Recorder:
             return
         self._write(ch, topic, data, now)
         if self.derived is not None and kind == "put" and k in ("tel", "meta"):
-            self._derive(k, obj)
+            self._derive(k, obj, now)
 
-    def _derive(self, k: str, obj: dict) -> None:
+    def _derive(self, k: str, obj: dict, now: int) -> None:
         """Feed the derived channels; a message they cannot use costs them, never the recording."""
         assert self.derived is not None
         try:
             if k == "tel":
-                self.derived.on_telemetry(obj)
+                self.derived.on_telemetry(obj, now)
             else:
                 self.derived.on_meta(obj)
         except Exception as e:  # noqa: BLE001 - unchecked input from the network

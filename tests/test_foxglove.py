@@ -357,3 +357,52 @@ def test_malformed_telemetry_costs_the_derived_channels_nothing_else(tmp_path):
             got.setdefault(ch.topic, []).append(json.loads(m.data))
     assert [m["k"] for m in got["/derived/error"]] == list(range(300))
     assert sum(1 for m in got["dat/bench/tel/2"] if m["seq"] == 9) == 3  # recorded as received
+
+
+def _stream_rounds(stream: list[tuple[str, bytes, str]], key: str) -> list[int]:
+    """Indices in ``stream`` of the telemetry messages on ``key``."""
+    return [i for i, (k, _, _) in enumerate(stream) if k == key]
+
+
+def test_a_token_loss_that_overtakes_the_last_telemetry_costs_no_row(tmp_path):
+    """At the end of a run an agent's token loss and its last telemetry batch come on different
+    delivery threads; under load the loss came first, and the last rounds were derived without
+    that agent's rows (a centroid of five agents: an error of 0.55 where the run had 0.02)."""
+    path = SCENARIOS / "fig4_ad_dat.toml"
+    stream = recorder_stream(load_scenario(path), path.read_text(), 300)
+    last = _stream_rounds(stream, "dat/bench/tel/6")[-1]
+    late = stream.pop(last)
+    stream.append(("dat/bench/alive/agent/6", b"", "delete"))
+    stream.append(late)
+    rec = Recorder(tmp_path / "recording.mcap")
+    for key, payload, kind in stream:
+        rec.record(key, payload, kind)
+    rec.close()
+    with (tmp_path / "recording.mcap").open("rb") as f:
+        err = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/derived/error"])]
+    assert [m["k"] for m in err] == list(range(300))
+    assert all(len(m["per_agent"]) == 6 for m in err), [m["k"] for m in err if len(m["per_agent"]) < 6]
+    assert rec.derived is not None and rec.derived.late_rows == 0
+
+
+def test_an_agent_gone_for_the_grace_no_longer_holds_rounds_back(tmp_path):
+    """A crashed agent sends no more rows: once its token has been gone for run.death_grace
+    (in recording time), the rounds it would have reported are emitted without it."""
+    path = SCENARIOS / "fig4_ad_dat.toml"
+    sc = load_scenario(path)
+    stream = recorder_stream(sc, path.read_text(), 1000)
+    cut = _stream_rounds(stream, "dat/bench/tel/6")[1]  # agent 6 reported rounds 0-399
+    stream = [s for i, s in enumerate(stream) if not (s[0] == "dat/bench/tel/6" and i > cut)]
+    rec = Recorder(tmp_path / "recording.mcap")
+    t0, grace = 1_000_000_000, int(sc.run.death_grace * 1e9)
+    lost = False
+    for i, (key, payload, kind) in enumerate(stream):
+        now = t0 + i * 1_000 + (grace if lost else 0)
+        if i == cut + 1:
+            rec.record("dat/bench/alive/agent/6", b"", "delete", log_time=now)
+            lost = True
+            assert rec.derived is not None and rec.derived.done_k == 399  # held for the grace
+            continue
+        rec.record(key, payload, kind, log_time=now)
+    assert rec.derived is not None and rec.derived.done_k == 999  # before the end of the file
+    rec.close()
