@@ -273,7 +273,7 @@ class Agent(Combining):
         return self.rt is not None and self.rt.leave_requested
 
     @property
-    def ctrl_latest(self) -> tuple[float, float, np.ndarray] | None:
+    def ctrl_latest(self) -> tuple[float, float, int, np.ndarray] | None:
         """Real-time: the newest control value (arrived, valid for, d)."""
         return None if self.rt is None else self.rt.ctrl_latest
 
@@ -333,8 +333,11 @@ class Agent(Combining):
         if not self.injectable:
             self.drops.drop("not_target", f"agent {self.cfg.agent} is no injection target", key)
             return
-        d = np.asarray(msg.d, float) if msg.active else np.zeros(self.p)
-        if self.core.on_control(msg.k, d, key):
+        rows = np.asarray(msg.d, float).reshape(msg.span, self.p)
+        took = False
+        for j in range(msg.span):  # a window: round by round, each judged on its own
+            took |= self.core.on_control(msg.k + j, rows[j] if msg.active else np.zeros(self.p), key)
+        if took:
             self._progress()
 
     def on_control(self, key: str, payload: bytes, kind: str) -> None:

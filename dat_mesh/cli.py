@@ -562,7 +562,8 @@ def build_parser() -> argparse.ArgumentParser:
     ij.add_argument("--param", action="append", metavar="NAME=VALUE",
                     help="signal parameter, e.g. value=1.5 or a=2 (JSON values)")
     ij.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
-    ij.add_argument("--period", type=float, default=0.005, help="sample period [s]")
+    ij.add_argument("--period", type=float, default=0.005,
+                    help="a window of control values leaves every PERIOD s (default 0.005)")
     ij.add_argument("--mode", choices=["peer", "client"], default="peer",
                     help="zenoh mode of this process (default peer)")
     ij.add_argument("--wait", type=float, default=10.0,

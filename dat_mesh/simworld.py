@@ -56,7 +56,7 @@ from dat_mesh.core.lockstep import (
     Stalled,
     StepDone,
 )
-from dat_mesh.core.pacing import PacingCore, Send, next_period
+from dat_mesh.core.pacing import RT_PERIOD, PacingCore, Send, next_period, rt_span
 from dat_mesh.core.realtime import RealtimeCore
 from dat_mesh.errors import WireError
 from dat_mesh.membership import Transition, initial_z, rejoin_z, schedule
@@ -656,7 +656,7 @@ class RealtimeWorld(_Network):
     """A real-time run of ``sc`` in virtual time: every agent a
     :class:`~dat_mesh.core.realtime.RealtimeCore` on its own :class:`Clock` (``clocks[i]``;
     the same clock for every incarnation of agent i), waking ``jitter`` late for each of its
-    ticks; the injector's real-time pacing (:meth:`PacingCore.samples` on the drift-free
+    ticks; the injector's real-time pacing (:meth:`PacingCore.window` every RT_PERIOD on the drift-free
     schedule of :func:`~dat_mesh.core.pacing.next_period`); links as :class:`Net` and
     ``faults`` say.
 
@@ -881,16 +881,20 @@ class RealtimeWorld(_Network):
     # ------------------------------------------------------------ the injector
     def _inject(self, n: int) -> None:
         """Period n of the injector's stream (its clock is the supervisor's)."""
-        period = self.h
+        period = max(RT_PERIOD, self.h)
+        span = rt_span(period, self.h)
         t = self.now - EPOCH
         if t > self.sc.run.duration:
             return
         valid = max(VALID_FOR, 5 * period)
-        for a, k, d in self.pacing.samples(t):
+        for a, k, d in self.pacing.window(t, span):
             self.ctrl_seq += 1
-            payload = _CTRL_PACK.pack({"v": wire.VERSION, "sender": "injector", "target": a + 1,
-                                       "k": k, "t": t, "seq": self.ctrl_seq, "d": d.tolist(),
-                                       "valid_for": valid, "active": True})
+            msg = {"v": wire.VERSION, "sender": "injector", "target": a + 1, "k": k,
+                   "t": k * self.h, "seq": self.ctrl_seq, "d": d.ravel().tolist(),
+                   "valid_for": valid, "active": True}
+            if span > 1:
+                msg["span"] = span
+            payload = _CTRL_PACK.pack(msg)
             self._send(INJ, a, self._deliver_ctrl, (a, payload))
         n = next_period(n, t, period)
         late = self.rng.expovariate(1.0 / self.jitter.mean) if self.jitter.mean else 0.0

@@ -28,7 +28,7 @@ Limits, cheapest first (a hostile payload must cost its receiver nothing):
 1. Size cap per kind, before unpacking (:meth:`Limits.max_bytes`; ``p`` = ``dim``, or
    :data:`MAX_DIM` = 1024 when the caller does not know it): est ``256 + 24p`` bytes (a real
    one is ``39 + 9p``, at most ``74 + 9p``; ``80 + 18p`` with the real-time ``xdot``); ctrl
-   ``512 + 16p`` (95 B for p = 2); tel
+   ``512 + 512p`` (95 B for p = 2 and one round, ~690 B for a window of 32); tel
    ``256 + 1024 * (512 + 128p)``, at most 4 MiB (up to :data:`TEL_MAX_ROWS` = 1024 rows, 5x the
    agents' batch of 200 rows, ~190 B per row for p = 2); cmd 16 KiB; meta 256 KiB (the scenario's
    TOML is ~1 KB); status 32 KiB.
@@ -137,6 +137,10 @@ _CONFIG: Final = ConfigDict(
 )
 
 
+#: Most rounds in one Control (a real-time window); span x p is at most max(MAX_DIM, p).
+CTRL_SPAN_MAX: Final = 32
+
+
 class _Msg(BaseModel):
     model_config = _CONFIG
     v: Literal[1] = VERSION
@@ -161,10 +165,13 @@ class Estimate(_Msg):
 
 
 class Control(_Msg):
-    """Additive actuation d_i (shape (p,)) from the injector to agent ``target``.
+    """Additive actuation d_i from the injector to agent ``target``, for ``span`` rounds
+    from ``k``: ``d`` holds span x p values, round by round (shape (p,) for one round).
 
     ``valid_for`` [s] is a real-time validity limit counted from arrival; ``active=False``
-    withdraws the injection (the agent applies zero).
+    withdraws the injection (the agent applies zero). A real-time injector sends a window of
+    rounds per message (``span`` > 1): one message where one per round cost every process on
+    the path a decode, a check and a record.
     """
 
     sender: Literal["injector"] = "injector"
@@ -175,6 +182,11 @@ class Control(_Msg):
     d: Vec
     valid_for: Annotated[float, Field(gt=0)]
     active: bool = True
+    span: Annotated[int, Field(ge=1, le=CTRL_SPAN_MAX)] = 1
+
+    def rows(self, p: int) -> list[list[float]]:
+        """``d`` as span rows of p values (round k, k + 1, ...)."""
+        return [self.d[j * p:(j + 1) * p] for j in range(self.span)]
 
 
 class TelemetryRow(BaseModel):
@@ -327,10 +339,13 @@ def _packer() -> msgpack.Packer:
 
 def encode(msg: BaseModel) -> bytes:
     """Encode a message (validated or built with ``model_construct``) as a msgpack map (an
-    Estimate without ``xdot`` leaves the field out, as :func:`encode_estimate` does)."""
+    Estimate without ``xdot`` leaves the field out, as :func:`encode_estimate` does; a Control
+    of one round its ``span``, as the injector does)."""
     d = msg.__dict__
     if type(msg) is Estimate and d.get("xdot", 0) is None:
         d = {k: v for k, v in d.items() if k != "xdot"}
+    elif type(msg) is Control and d.get("span", 0) == 1:
+        d = {k: v for k, v in d.items() if k != "span"}
     return _packer().pack(d)
 
 
@@ -400,7 +415,8 @@ _FIELD_MAP: Final = 16  # est, ctrl, a tel row: at most 11 fields
 #: the scenario files are ~1 KB of TOML; status and commands a few hundred bytes.
 LIMITS: Final[dict[str, Limits]] = {
     "est": Limits(256, 24, 64 * 1024 * _KiB, max_str=_FIELD_STR, max_array=MAX_DIM, max_map=_FIELD_MAP),
-    "ctrl": Limits(512, 16, 64 * 1024 * _KiB, max_str=_FIELD_STR, max_array=MAX_DIM, max_map=_FIELD_MAP),
+    "ctrl": Limits(512, 16 * CTRL_SPAN_MAX, 64 * 1024 * _KiB, max_str=_FIELD_STR, max_array=MAX_DIM,
+                   max_map=_FIELD_MAP),
     "tel": Limits(
         256 + 512 * TEL_MAX_ROWS,  # row keys, k, t and up to ~150 neighbour ids
         8 * 16 * TEL_MAX_ROWS,  # 8 vectors of <= 16 B per component
@@ -584,6 +600,10 @@ def _f_bool(v: object) -> tuple[int, Any]:
     return (_OK if type(v) is bool else _BAD), v
 
 
+def _f_span(v: object) -> tuple[int, Any]:
+    return (_OK if type(v) is int and 1 <= v <= CTRL_SPAN_MAX else _BAD), v
+
+
 def _f_injector(v: object) -> tuple[int, Any]:
     return (_OK if v == "injector" and type(v) is str else _BAD), v
 
@@ -618,6 +638,7 @@ _CTRL_SPEC: Final[tuple[Check, ...]] = (
     ("d", _f_vec, _REQUIRED, "a non-empty list of finite floats"),
     ("valid_for", _f_positive, _REQUIRED, "a finite float > 0"),
     ("active", _f_bool, True, "a bool"),
+    ("span", _f_span, 1, f"an int from 1 to {CTRL_SPAN_MAX}"),
 )
 
 
@@ -738,8 +759,9 @@ def decode_control(payload: bytes, *, key_agent: int | None = None, dim: int | N
         _check_size("ctrl", payload, cap)
     obj = _unpack_vector_msg(payload, MAX_DIM if dim is None or dim <= MAX_DIM else dim)
     d: Any = obj.get("d")
-    if dim is not None and type(d) is list and len(d) != dim:
-        _check_dim("d", d, dim)
+    span: Any = obj.get("span", 1)
+    if dim is not None and type(d) is list and type(span) is int and len(d) != dim * span:
+        _check_dim("d", d, dim * span)
     target, k, t, seq = obj.get("target"), obj.get("k"), obj.get("t"), obj.get("seq")
     valid_for, sender, active = obj.get("valid_for"), obj.get("sender", "injector"), obj.get("active", True)
     exact = (
@@ -750,8 +772,9 @@ def decode_control(payload: bytes, *, key_agent: int | None = None, dim: int | N
         and type(valid_for) is float and valid_for - valid_for == 0.0 and valid_for > 0
         and type(active) is bool
         and type(sender) is str and sender == "injector"
-        and type(d) is list and len(d) > 0
-        and len(obj) == 7 + ("sender" in obj) + ("active" in obj)
+        and type(span) is int and 1 <= span <= CTRL_SPAN_MAX
+        and type(d) is list and len(d) > 0 and len(d) % span == 0
+        and len(obj) == 7 + ("sender" in obj) + ("active" in obj) + ("span" in obj)
     )  # fmt: skip
     if exact:
         for e in d:
@@ -760,10 +783,12 @@ def decode_control(payload: bytes, *, key_agent: int | None = None, dim: int | N
                 break
     if exact:
         fields = {"v": VERSION, "sender": sender, "target": target, "k": k, "t": t, "seq": seq, "d": d,
-                  "valid_for": valid_for, "active": active}  # fmt: skip
+                  "valid_for": valid_for, "active": active, "span": span}  # fmt: skip
         m: Control = _build(Control, fields, set(obj))
     else:
         m = _check_fields(Control, obj, _CTRL_SPEC)
+        if len(m.d) % m.span:
+            raise WireError("dimension", f"d has length {len(m.d)}, not a multiple of span {m.span}")
     if key_agent is not None and m.target != key_agent:
         _check_key("target", m.target, key_agent)
     return m

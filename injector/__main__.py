@@ -21,8 +21,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["peer", "client"], default="peer")
     add_security_args(p)
     p.add_argument("--set", action="append", metavar="KEY=VALUE")
-    p.add_argument("--period", type=float, help="real-time sample period [s]")
-    p.add_argument("--valid-for", type=float, help="real-time validity of a sample [s]")
+    p.add_argument("--period", type=float,
+                   help="real-time: a window of control values leaves every PERIOD s (default 0.05)")
+    p.add_argument("--valid-for", type=float, help="real-time validity of a control value [s]")
     p.add_argument("--log-level", default="WARNING", help="Python logging level")
     return p
 

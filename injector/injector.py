@@ -11,8 +11,10 @@ this process is its zenoh driver.
   a target stalled on a missing value says so in its status and the value is sent again. The
   injector is off the per-round path: it receives one message per telemetry batch, not per
   round.
-- real-time: it streams timestamped samples at its own period; each is valid for
-  ``valid_for`` seconds, so a dead feed expires at the agent instead of holding its last value.
+- real-time: it streams a window of control values per target every period (RT_PERIOD,
+  50 ms: the period's ticks and one more, each evaluated at its tick's time); each is valid
+  for ``valid_for`` seconds, so a dead feed expires at the agent instead of holding its last
+  value.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import numpy as np
 
 from dat_mesh import wire
 from dat_mesh.auth import INSECURE, SUPERVISOR, Keyring, agent_identity
-from dat_mesh.core.pacing import RESEND, WINDOW, PacingCore, Send, next_period
+from dat_mesh.core.pacing import RESEND, RT_PERIOD, WINDOW, PacingCore, Send, next_period, rt_span
 from dat_mesh.errors import WireError
 from dat_mesh.keys import RunKeys
 from dat_mesh.scenario import Scenario
@@ -45,7 +47,7 @@ START_SKEW = 30.0  # a start epoch further than this from our clock is refused [
 class InjectorConfig:
     run: str
     scenario: Scenario
-    period: float | None = None  # real-time sample period [s]; default the scenario's h
+    period: float | None = None  # real-time: a window of values every period [s]; RT_PERIOD
     valid_for: float | None = None  # real-time validity of a sample [s]; default VALID_FOR
     only: list[int] | None = None  # 1-based agents to serve (default: every target in the plan)
     duration: float | None = None  # stop after this long (ad hoc injection)
@@ -77,11 +79,14 @@ class Injector:
         return f"<Injector targets={[a + 1 for a in self.targets]} sent={self.sent}>"
 
     def send(self, a: int, k: int, t: float, d: np.ndarray, valid_for: float) -> None:
+        """Agent a's control value(s) from round k: d of shape (p,), or (span, p) for a window."""
         self.seq += 1
         # the map encode(Control.model_construct(...)) gives, built directly: a lock-step
         # window is hundreds of these in one burst
         msg = {"v": wire.VERSION, "sender": "injector", "target": a + 1, "k": k, "t": t,
-               "seq": self.seq, "d": d.tolist(), "valid_for": valid_for, "active": True}
+               "seq": self.seq, "d": d.ravel().tolist(), "valid_for": valid_for, "active": True}
+        if d.ndim == 2 and len(d) > 1:
+            msg["span"] = len(d)
         key = self.keys.ctrl(a + 1)
         self.tr.put(key, self.auth.seal(key, self._pack(msg)))
         self.sent += 1
@@ -152,10 +157,11 @@ class Injector:
         self.tr.put(key, self.auth.seal(key, wire.encode(st)))
 
     async def stream(self) -> None:
-        """Real-time: one sample per target per period, on a drift-free schedule."""
+        """Real-time: a window of values per target per period, on a drift-free schedule."""
         await self.started.wait()
         assert self.epoch is not None
-        period = self.cfg.period or self.h
+        period = self.cfg.period or max(RT_PERIOD, self.h)
+        span = rt_span(period, self.h)
         valid = self.cfg.valid_for or max(VALID_FOR, 5 * period)
         n = 0
         end = self.sc.run.duration if self.cfg.duration is None else time.time() - self.epoch + \
@@ -168,8 +174,8 @@ class Injector:
             t = time.time() - self.epoch
             if t > end:
                 return
-            for a, k, d in self.pacing.samples(t):
-                self.send(a, k, t, d, valid)
+            for a, k, d in self.pacing.window(t, span):
+                self.send(a, k, k * self.h, d, valid)
             n = next_period(n, t, period)
 
     async def run(self) -> int:

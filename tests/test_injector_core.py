@@ -8,7 +8,7 @@ import asyncio
 import numpy as np
 
 from dat_mesh import injection, wire
-from dat_mesh.core.pacing import RESEND, WINDOW, PacingCore, next_period
+from dat_mesh.core.pacing import RESEND, WINDOW, PacingCore, next_period, rt_span
 from dat_mesh.keys import RunKeys
 from dat_mesh.transport import MemoryBus, MemoryTransport
 from injector.injector import Injector, InjectorConfig
@@ -74,9 +74,57 @@ def test_ad_hoc_targets_and_the_real_time_schedule() -> None:
     sc = scenario("fig4_ad_dat")
     assert PacingCore(sc).targets == list(range(6))  # every agent is a target there
     assert PacingCore(sc, only=[2, 5]).targets == [1, 4]
-    got = PacingCore(sc, only=[3]).samples(0.25)
+    got = PacingCore(sc, only=[3]).window(0.2505, 11)  # tick 250 and the ten after it
     assert [(a, k) for a, k, _ in got] == [(2, 250)]
     assert np.array_equal(got[0][2], injection.for_agent(injection.resolve(sc), 2,
-                                                         np.array([0.25]), 1)[0])
+                                                         np.arange(250, 261) * sc.run.dt, 1))
+    assert rt_span(0.05, 0.005) == 11 and rt_span(0.05, 0.02) == 3  # the period's ticks + 1
+    assert rt_span(0.05, 0.001) == wire.CTRL_SPAN_MAX and rt_span(0.001, 0.005) == 2
     assert next_period(3, 0.035, 0.01) == 4  # on time: the next one
     assert next_period(3, 0.071, 0.01) == 8  # late: the missed periods are skipped
+
+
+def test_the_real_time_injector_streams_windows_that_cover_every_tick() -> None:
+    """Real time: one message per target per RT_PERIOD holding the values of the period's
+    ticks and one more, each the plan's value at its tick's time."""
+    import time
+
+    from dat_mesh.core.pacing import RT_PERIOD
+
+    sc = scenario("fig6_crash_rt")
+    h, p = sc.run.dt, sc.signals.dim
+    span = rt_span(RT_PERIOD, h)
+
+    async def go() -> list[wire.Control]:
+        bus = MemoryBus()
+        got: list[wire.Control] = []
+        seen = MemoryTransport(bus)
+        seen.subscribe(f"dat/{RUN}/ctrl/*", lambda key, pl, kind: got.append(
+            wire.decode_control(pl, key_agent=K.agent_of(key), dim=p)))
+        inj = Injector(InjectorConfig(run=RUN, scenario=sc), MemoryTransport(bus))
+        inj.epoch = time.time()
+        inj.started.set()
+        task = asyncio.ensure_future(inj.stream())
+        for _ in range(400):  # bounded: until three windows per target arrived
+            await asyncio.sleep(0.01)
+            if len(got) >= 3 * len(inj.targets):
+                break
+        inj.stop.set()
+        task.cancel()
+        seen.close()
+        return got
+
+    got = asyncio.run(go())
+    plan = injection.resolve(sc)
+    by_target: dict[int, list[wire.Control]] = {}
+    for m in got:
+        by_target.setdefault(m.target, []).append(m)
+        assert m.span == span and m.t == m.k * h
+        want = injection.for_agent(plan, m.target - 1, np.arange(m.k, m.k + span) * h, p)
+        assert np.array_equal(np.array(m.rows(p)), want)
+    assert by_target, "no window arrived"
+    for ms in by_target.values():
+        assert len(ms) >= 2
+        # on time, each window starts within the one before (a loop late by more than a
+        # tick leaves a gap, where the agent keeps the window's last value: not asserted)
+        assert all(a.k < b.k for a, b in zip(ms, ms[1:], strict=False))

@@ -128,6 +128,22 @@ def test_control_valid_from_its_arrival_capped():
     assert not other.on_control(ctrl, EPOCH) and other.drops.count("not_target") == 1
 
 
+def test_a_window_of_control_values_is_applied_tick_by_tick():
+    """A real-time injector sends span rounds per message: tick k takes the value of round k,
+    a tick before the window its first, a tick past it the last (until the window expires)."""
+    core = _core("fig6_crash_rt")
+    ctrl = wire.Control(target=4, k=1, t=core.h, seq=1, d=[1.0, 2.0, 3.0], valid_for=0.2, span=3)
+    assert core.on_control(ctrl, EPOCH)
+    steps = _of(core.poll(EPOCH + 5.5 * core.h), StepDone)
+    assert [(s.k, s.d.tolist()) for s in steps] == [
+        (0, [1.0]), (1, [1.0]), (2, [2.0]), (3, [3.0]), (4, [3.0]), (5, [3.0])]
+    assert _of(core.poll(EPOCH + 0.25), StepDone)[-1].d.tolist() == [0.0]  # expired
+    withdrawn = wire.Control(target=4, k=50, t=0.25, seq=2, d=[9.0, 9.0], valid_for=0.2, span=2,
+                             active=False)
+    assert core.on_control(withdrawn, EPOCH + 0.25)
+    assert _of(core.poll(EPOCH + 0.26), StepDone)[-1].d.tolist() == [0.0]
+
+
 def test_partition_cuts_both_ways_and_heal_restores():
     core = _core("partition_drill", agent=_partitioned_agent())
     j = core.all_nbrs[0]

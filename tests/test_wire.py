@@ -205,6 +205,10 @@ REJECT = [
     ("short x", "est", _est(x=[0.5]), 3, P, "dimension"),
     ("long x", "est", _est(x=[0.5, 1.0, 2.0]), 3, P, "dimension"),
     ("ctrl dimension", "ctrl", _pack(_CTRL, d=[0.1]), 2, P, "dimension"),
+    ("ctrl window dimension", "ctrl", _pack(_CTRL, d=[0.1] * 5, span=2), 2, P, "dimension"),
+    ("ctrl window not rows", "ctrl", _pack(_CTRL, d=[0.1] * 5, span=2), 2, None, "dimension"),
+    ("ctrl span 0", "ctrl", _pack(_CTRL, d=[0.1, 0.2], span=0), 2, None, "schema"),
+    ("ctrl span too long", "ctrl", _pack(_CTRL, d=[0.1] * 66, span=33), 2, P, "schema"),
     ("tel row dimension", "tel", _tel_with(dhat=[0.1, 0.2, 0.3]), 3, P, "dimension"),
     ("unknown field", "est", _est(extra=1), 3, P, "schema"),
     ("missing field", "est", _est(x=_MISSING), 3, P, "schema"),
@@ -468,6 +472,7 @@ def _tel_rows(n: int, p: int, nbrs: int) -> bytes:
         ("est", encode_estimate(3, 1, 0.5, 1, [1.5] * 3000), 3, 3000),
         ("est", encode_estimate(3, 1, 0.5, 1, [1.5] * MAX_DIM, 0, [-1e300] * MAX_DIM), 3, None),
         ("ctrl", _pack(_CTRL, d=[0.25] * 3000), 2, 3000),
+        ("ctrl", _pack(_CTRL, d=[1e300] * 64, span=32), 2, 2),
         ("tel", _tel_rows(10, 3000, 6), 3, 3000),
         ("ctrl", _pack(_CTRL, target=2**63, seq=2**64 - 1, k=2**63, d=[0.25] * 64), None, 64),
         ("tel", _tel_rows(TEL_MAX_ROWS, 2, 150), 3, 2),
@@ -478,7 +483,7 @@ def _tel_rows(n: int, p: int, nbrs: int) -> bytes:
         ("status", _pack(SAMPLES["status"][0].__dict__, detail="e" * 8000), 3, None),
         ("cmd", _pack(_CMD, cmd="partition", args={"groups": list(range(1, 300)), "at": 1.0}), None, None),
     ],
-    ids=["est p=64", "est p=MAX_DIM", "est p=3000", "est xdot p=MAX_DIM", "ctrl p=3000",
+    ids=["est p=64", "est p=MAX_DIM", "est p=3000", "est xdot p=MAX_DIM", "ctrl p=3000", "ctrl window of 32",
          "tel p=3000", "ctrl p=64",
          "tel max rows", "tel p=8", "tel p=64", "meta 100 KB",
          "status long detail", "cmd partition"],
@@ -503,8 +508,11 @@ def _reference(kind: str, payload: bytes, key_agent: int | None, dim: int | None
         raise WireError("sender_mismatch")
     if kind == "hstatus" and len(m.out) != len(m.out_round):
         raise WireError("schema")
+    if isinstance(m, Control) and len(m.d) % m.span:
+        raise WireError("dimension", "d")
     for name, vec in _vectors(m):
-        if dim is not None and vec is not None and len(vec) != dim:
+        rows = m.span if isinstance(m, Control) else 1
+        if dim is not None and vec is not None and len(vec) != dim * rows:
             raise WireError("dimension", name)
     return m
 
@@ -550,6 +558,7 @@ def _fuzz_bases() -> list[tuple[str, dict[str, Any], int | None]]:
     bases += [
         ("est", msgpack.unpackb(encode_estimate(1, 0, 0, 0, [1, 2])), 1),
         ("ctrl", {**_CTRL, "active": False, "valid_for": 2}, 2),
+        ("ctrl", {**_CTRL, "d": [0.5] * 8, "span": 4}, 2),
         ("tel", msgpack.unpackb(encode(Telemetry(sender=5, seq=1, inc=2, rows=[aa]))), 5),
         ("status", msgpack.unpackb(encode(Status(sender="injector", seq=0, t=0.0, state="stopped"))), None),
         ("cmd", msgpack.unpackb(encode(Command(seq=2, t=0.0, cmd="start", args={"epoch": 1.7e9}))), None),
@@ -660,7 +669,8 @@ def _check_one(kind: str, payload: bytes, key_agent: int | None, dim: int | None
             raise AssertionError(f"rejected ({e.reason}: {e.detail}) what the reference accepts: {payload!r}")
         return e.reason
     assert _finite(m), payload
-    assert dim is None or all(v is None or len(v) == dim for _, v in _vectors(m)), payload
+    rows = m.span if isinstance(m, Control) else 1
+    assert dim is None or all(v is None or len(v) == dim * rows for _, v in _vectors(m)), payload
     try:
         ref = _reference(kind, payload, key_agent, dim)
     except WireError as e:

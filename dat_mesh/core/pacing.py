@@ -2,8 +2,10 @@
 
 Lock-step: WINDOW rounds in flight ahead of each target, sent when its token appears and
 topped up (in one evaluation) as its telemetry shows progress; a target that says it waits
-for round k gets RESEND rounds from k again. Real-time: one sample per target per period on
-the drift-free schedule epoch + n period, missed periods skipped rather than burst. Each
+for round k gets RESEND rounds from k again. Real-time: one window of control values per
+target per period (:data:`RT_PERIOD`, the ticks of the period and one more, each evaluated at
+its tick) on the drift-free schedule epoch + n period, missed periods skipped rather than
+burst. Each
 method returns the values to send as ``(agent, k, d)`` (0-based agent); a driver (the
 injector process :class:`injector.injector.Injector`, the simulated world) encodes and
 publishes them.
@@ -17,9 +19,14 @@ import numpy as np
 
 from dat_mesh import injection as inj
 from dat_mesh.scenario import Scenario
+from dat_mesh.wire import CTRL_SPAN_MAX
 
 WINDOW = 1024  # lock-step rounds sent ahead of each target (refilled at half)
 RESEND = 64  # rounds re-sent when an agent says it waits for a control value
+#: Real-time: a window of control values leaves every RT_PERIOD s (or every tick, if longer).
+#: One message per tick cost the injector, the agents and the supervisor a decode, a check and
+#: a record each, 1,200 a second in a six-agent run at h = 5 ms.
+RT_PERIOD = 0.05
 
 Send = tuple[int, int, np.ndarray]
 
@@ -85,11 +92,17 @@ class PacingCore:
         return self.resend(a, max(0, k0))
 
     # ------------------------------------------------------------ real time
-    def samples(self, t: float) -> list[Send]:
-        """Real-time: every target's control value at run time t (its tick int(t / h))."""
-        tt = np.array([max(t, 0.0)])
-        return [(a, int(t / self.h), inj.for_agent(self.plan, a, tt, self.p)[0])
-                for a in self.targets]
+    def window(self, t: float, span: int) -> list[tuple[int, int, np.ndarray]]:
+        """Real-time: every target's control values for the ``span`` ticks from the one of run
+        time t (tick int(t / h)), each evaluated at its tick's time: ``(agent, k0, (span, p))``."""
+        k0 = int(max(t, 0.0) / self.h)
+        return [(a, k0, self.values(a, k0, k0 + span)) for a in self.targets]
+
+
+def rt_span(period: float, h: float) -> int:
+    """Real-time: the ticks one control message covers when one leaves every ``period`` s:
+    the period's ticks and one more (the next message may be late by a tick)."""
+    return min(CTRL_SPAN_MAX, max(1, round(period / h)) + 1)
 
 
 def next_period(n: int, t: float, period: float) -> int:

@@ -4,10 +4,11 @@ Tick k is due at ``epoch + k h`` on the agent's own clock (drift-free: a late ti
 move the ones after it). At a poll, every tick due and not yet computed is computed (a late
 loop catches up with several steps of the fixed h), each with the newest estimate of every
 neighbour whose token is up and which arrived no longer than the age limit ago, and with the
-newest control value while it is valid (``valid_for`` from its arrival, capped at
-:data:`CTRL_VALID_MAX`); then the estimate of the next tick is published, with its backward
-difference ``xdot``. Whether a neighbour counts (its age) is judged by arrival on the
-receiver's clock, never by the sender's timestamps.
+control value for that tick from the newest window while it is valid (``valid_for`` from its
+arrival, capped at :data:`CTRL_VALID_MAX`; a tick past the window keeps its last value);
+then the estimate of the next tick is published, with its backward difference ``xdot``.
+Whether a neighbour counts (its age) is judged by arrival on the receiver's clock, never by
+the sender's timestamps.
 
 Compensation (``run.compensate``, on by default). The simulator's round k couples every
 pair of neighbours through ``sigma(x_i(k) - x_j(k))`` at both ends, the same value with
@@ -210,7 +211,8 @@ class RealtimeCore:
         self.own: dict[int, np.ndarray] = {}  # round -> our x, the last COMP_HISTORY rounds
         self.next_round: dict[int, int] = {}  # j -> the first of j's rounds not yet coupled
         self.est_inc: dict[int, int] = {}
-        self.ctrl_latest: tuple[float, float, np.ndarray] | None = None  # (arrived, valid, d)
+        # (arrived, valid, k0, d): the newest window of control values, d of shape (span, p)
+        self.ctrl_latest: tuple[float, float, int, np.ndarray] | None = None
         self.alive: set[int] = set()  # 0-based agents whose token is up
         self.partitioned = False
         self.leave_requested = False
@@ -303,8 +305,9 @@ class RealtimeCore:
         if refused is not None:
             self.drops.drop(refused, f"control round {msg.k}", key)
             return False
-        d = np.asarray(msg.d, float) if msg.active else np.zeros(self.p)
-        self.ctrl_latest = (now, min(msg.valid_for, CTRL_VALID_MAX), d)
+        d = (np.asarray(msg.d, float).reshape(msg.span, self.p) if msg.active
+             else np.zeros((1, self.p)))
+        self.ctrl_latest = (now, min(msg.valid_for, CTRL_VALID_MAX), msg.k, d)
         self.msgs["ctrl_in"] += 1
         return True
 
@@ -373,9 +376,9 @@ class RealtimeCore:
             x, phi = self.phi_clock.x_phi(k, self.state.z)
             d = np.zeros(self.p)
             if self.ctrl_latest is not None:
-                arrived, valid, dv = self.ctrl_latest
+                arrived, valid, k0, dv = self.ctrl_latest
                 if now - arrived <= valid:
-                    d = dv
+                    d = dv[min(max(k - k0, 0), len(dv) - 1)]
             if self.compensate:
                 xk = x[0]
                 if steps and due - k < CATCHUP_PUBLISH and not self.partitioned:
