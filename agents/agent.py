@@ -333,11 +333,9 @@ class Agent(Combining):
         if not self.injectable:
             self.drops.drop("not_target", f"agent {self.cfg.agent} is no injection target", key)
             return
-        rows = np.asarray(msg.d, float).reshape(msg.span, self.p)
-        took = False
-        for j in range(msg.span):  # a window: round by round, each judged on its own
-            took |= self.core.on_control(msg.k + j, rows[j] if msg.active else np.zeros(self.p), key)
-        if took:
+        rows = (np.asarray(msg.d, float).reshape(msg.span, self.p) if msg.active
+                else np.zeros((msg.span, self.p)))
+        if self.core.on_controls(msg.k, rows, key):
             self._progress()
 
     def on_control(self, key: str, payload: bytes, kind: str) -> None:

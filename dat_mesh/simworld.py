@@ -559,10 +559,12 @@ class World(_Network):
         for a, k, d in sends:
             self.ctrl_seq += 1
             # the map wire.encode(Control(...)) packs, without building a model each time
-            payload = _CTRL_PACK.pack({"v": wire.VERSION, "sender": "injector", "target": a + 1,
-                                       "k": k, "t": k * self.h, "seq": self.ctrl_seq,
-                                       "d": d.tolist(), "valid_for": 1.0, "active": True})
-            self._send(INJ, a, self._deliver_ctrl, (a, payload))
+            msg = {"v": wire.VERSION, "sender": "injector", "target": a + 1, "k": k,
+                   "t": k * self.h, "seq": self.ctrl_seq, "d": d.ravel().tolist(),
+                   "valid_for": 1.0, "active": True}
+            if len(d) > 1:
+                msg["span"] = len(d)
+            self._send(INJ, a, self._deliver_ctrl, (a, _CTRL_PACK.pack(msg)))
 
     def _deliver_ctrl(self, a: int, payload: bytes) -> None:
         nd = self._node(a)
@@ -582,11 +584,12 @@ class World(_Network):
                 core.drops.drop("not_target", f"agent {a + 1} is no injection target")
                 ok = False
             else:
-                d = np.asarray(msg.d, float) if msg.active else np.zeros(self.p)
-                ok = core.on_control(msg.k, d)
+                rows = (np.asarray(msg.d, float).reshape(msg.span, self.p) if msg.active
+                        else np.zeros((msg.span, self.p)))
+                ok = core.on_controls(msg.k, rows)
         if not ok and drops.n != before + 1:
             self.out.uncounted += 1
-        if ok and _may_act(core, msg.k):
+        if ok and _may_act(core, min(max(msg.k, core.k), msg.k + msg.span - 1)):
             self._poll(nd)
 
     def _progress(self, a: int, k_next: int) -> None:

@@ -28,7 +28,7 @@ Limits, cheapest first (a hostile payload must cost its receiver nothing):
 1. Size cap per kind, before unpacking (:meth:`Limits.max_bytes`; ``p`` = ``dim``, or
    :data:`MAX_DIM` = 1024 when the caller does not know it): est ``256 + 24p`` bytes (a real
    one is ``39 + 9p``, at most ``74 + 9p``; ``80 + 18p`` with the real-time ``xdot``); ctrl
-   ``512 + 512p`` (95 B for p = 2 and one round, ~690 B for a window of 32); tel
+   ``512 + 1024p`` (95 B for p = 2 and one round, ~1.3 KB for a window of 64); tel
    ``256 + 1024 * (512 + 128p)``, at most 4 MiB (up to :data:`TEL_MAX_ROWS` = 1024 rows, 5x the
    agents' batch of 200 rows, ~190 B per row for p = 2); cmd 16 KiB; meta 256 KiB (the scenario's
    TOML is ~1 KB); status 32 KiB.
@@ -138,7 +138,7 @@ _CONFIG: Final = ConfigDict(
 
 
 #: Most rounds in one Control (a real-time window); span x p is at most max(MAX_DIM, p).
-CTRL_SPAN_MAX: Final = 32
+CTRL_SPAN_MAX: Final = 64
 
 
 class _Msg(BaseModel):

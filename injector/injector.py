@@ -92,7 +92,7 @@ class Injector:
         self.sent += 1
 
     def send_rounds(self, sends: list[Send]) -> None:
-        """lock-step: the pacing core's values, each for its round (valid 1 s: moot there)."""
+        """lock-step: the pacing core's messages, each for its rounds (valid 1 s: moot there)."""
         for a, k, d in sends:
             self.send(a, k, k * self.h, d, 1.0)
 

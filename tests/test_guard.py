@@ -353,12 +353,17 @@ def test_injector_control_bytes_are_the_models() -> None:
     inj = Injector(InjectorConfig(run=RUN, scenario=sc), tr)
     sends = inj.pacing.on_token(2)  # the first window of agent 3
     inj.send_rounds(sends)
-    assert len(tr.sent) == len(sends) >= 512 and tr.sent[0][0] == K.ctrl(3)
+    assert len(tr.sent) == len(sends) == 1024 // wire.CTRL_SPAN_MAX and tr.sent[0][0] == K.ctrl(3)
     for j in (0, 1, len(sends) - 1):
         a, k, d = sends[j]
         want = wire.encode(wire.Control.model_construct(
             v=1, sender="injector", target=a + 1, k=k, t=k * sc.run.dt, seq=j + 1,
-            d=d.tolist(), valid_for=1.0, active=True))
+            d=d.ravel().tolist(), valid_for=1.0, active=True, span=len(d)))
         assert tr.sent[j][1] == want
-        assert wire.decode_control(tr.sent[j][1], key_agent=3, dim=1).k == k
+        got = wire.decode_control(tr.sent[j][1], key_agent=3, dim=1)
+        assert got.k == k and got.span == wire.CTRL_SPAN_MAX and got.rows(1) == d.tolist()
+    one = wire.Control.model_construct(v=1, sender="injector", target=3, k=0, t=0.0, seq=1,
+                                       d=[0.5], valid_for=1.0, active=True, span=1)
+    inj.send(2, 0, 0.0, np.array([0.5]), 1.0)  # one round: no span field, as before windows
+    assert tr.sent[-1][1] == wire.encode(one.model_copy(update={"seq": inj.seq}))
     tr.close()

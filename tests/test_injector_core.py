@@ -50,14 +50,17 @@ def test_the_injector_sends_what_the_pacing_core_decides() -> None:
                  lambda: core.resend(1, 5)),
                 (lambda: inj.on_status(K.status(2), _status(2, None), "put"), lambda: [])):
             event()
-            expected.extend((a + 1, k) for a, k, _ in sends())
+            expected.extend((a + 1, k + j) for a, k, d in sends() for j in range(len(d)))
             for _ in range(50):
                 await asyncio.sleep(0)
         seen.close()
         return got
 
     got = asyncio.run(go())
-    assert [(m.target, m.k) for m in got] == expected
+    # a message holds up to core.span rounds: a window of WINDOW rounds is WINDOW / span messages
+    assert core.span == wire.CTRL_SPAN_MAX and max(m.span for m in got) == core.span
+    assert len(got) < (WINDOW + 601 + RESEND) / 8
+    assert [(m.target, m.k + j) for m in got for j in range(m.span)] == expected
     # the first window at the token, a top-up from the telemetry, RESEND rounds from the wait
     assert [k for _, k in expected[:WINDOW]] == list(range(WINDOW))
     assert [k for _, k in expected[WINDOW:WINDOW + 601]] == list(range(WINDOW, 601 + WINDOW))
@@ -65,9 +68,9 @@ def test_the_injector_sends_what_the_pacing_core_decides() -> None:
     assert [k for _, k in expected[-RESEND:]] == list(range(5, 5 + RESEND))
     # the values are the injection plan's, as the simulator sums them
     plan = injection.resolve(sc)
-    ks = np.array([m.k for m in got])
+    ks = np.array([k for _, k in expected])
     want = injection.for_agent(plan, 1, ks * sc.run.dt, 1)
-    assert np.array_equal(np.array([m.d for m in got]), want)
+    assert np.array_equal(np.array([v for m in got for v in m.rows(1)]), want)
 
 
 def test_ad_hoc_targets_and_the_real_time_schedule() -> None:
@@ -79,7 +82,8 @@ def test_ad_hoc_targets_and_the_real_time_schedule() -> None:
     assert np.array_equal(got[0][2], injection.for_agent(injection.resolve(sc), 2,
                                                          np.arange(250, 261) * sc.run.dt, 1))
     assert rt_span(0.05, 0.005) == 11 and rt_span(0.05, 0.02) == 3  # the period's ticks + 1
-    assert rt_span(0.05, 0.001) == wire.CTRL_SPAN_MAX and rt_span(0.001, 0.005) == 2
+    assert rt_span(0.05, 0.001) == 51 and rt_span(0.05, 0.0001) == wire.CTRL_SPAN_MAX
+    assert rt_span(0.001, 0.005) == 2
     assert next_period(3, 0.035, 0.01) == 4  # on time: the next one
     assert next_period(3, 0.071, 0.01) == 8  # late: the missed periods are skipped
 

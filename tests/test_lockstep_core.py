@@ -136,3 +136,22 @@ def test_slow_lossless_rounds_stop_re_sending_and_a_lost_estimate_is_still_re_se
     k = core.k
     now, n = _round_trip(core, now, 0.09, deliver=False)  # nothing arrives for 90 ms
     assert core.k == k and n == 1  # at twice the 40 ms it learnt
+
+
+def test_a_window_of_control_values_takes_the_rounds_to_come_and_is_one_drop_at_most():
+    import numpy as np
+
+    from dat_mesh.core.lockstep import CTRL_AHEAD
+
+    core = _core()
+    core.k = 10  # as if rounds 0-9 were done
+    rows = np.arange(8.0).reshape(8, 1)
+    assert core.on_controls(6, rows)  # rounds 6-13: 10-13 still to come
+    assert sorted(core.ctrl) == [10, 11, 12, 13] and core.ctrl[12].tolist() == [6.0]
+    assert core.drops.total == 0 and core.msgs["ctrl_in"] == 1
+    assert not core.on_controls(0, rows)  # all done: one stale drop, not eight
+    assert core.drops.as_dict() == {"stale": 1}
+    assert not core.on_controls(10 + CTRL_AHEAD + 1, rows)  # all beyond the window: one
+    assert core.drops.count("window") == 1 and core.drops.total == 2
+    assert core.on_controls(10 + CTRL_AHEAD - 1, rows)  # the first two rounds within it
+    assert max(core.ctrl) == 10 + CTRL_AHEAD

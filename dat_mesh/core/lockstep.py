@@ -438,17 +438,24 @@ class LockstepCore:
         return newest is None or newest[1] <= k
 
     def on_control(self, k: int, d: np.ndarray, key: str | None = None) -> bool:
-        """A decoded control value of round k for this agent (already found injectable).
+        """A decoded control value of round k for this agent (already found injectable)."""
+        return self.on_controls(k, d[None, :], key)
+
+    def on_controls(self, k0: int, rows: np.ndarray, key: str | None = None) -> bool:
+        """A decoded message of control values for rounds k0, k0 + 1, ... (``rows``: (span, p)).
 
         Values arrive a window ahead and a stalled round's is re-sent: what counts is whether
-        the round is still to come, not the order of arrival."""
-        if k < self.k:
-            self.drops.drop("stale", f"control round {k}", key)
+        a round is still to come, not the order of arrival. The rounds still to come and within
+        CTRL_AHEAD are taken; a message none of whose rounds is taken is one drop."""
+        lo, hi = max(k0, self.k), min(k0 + len(rows), self.k + CTRL_AHEAD + 1)
+        if hi <= lo:
+            if k0 + len(rows) <= self.k:
+                self.drops.drop("stale", f"control rounds {k0}..{k0 + len(rows) - 1}", key)
+            else:
+                self.drops.drop("window", f"control round {k0} (at round {self.k})", key)
             return False
-        if k > self.k + CTRL_AHEAD:
-            self.drops.drop("window", f"control round {k} (at round {self.k})", key)
-            return False
-        self.ctrl[k] = d
+        for k in range(lo, hi):
+            self.ctrl[k] = rows[k - k0]
         self.msgs["ctrl_in"] += 1
         return True
 

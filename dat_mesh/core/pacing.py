@@ -5,10 +5,11 @@ topped up (in one evaluation) as its telemetry shows progress; a target that say
 for round k gets RESEND rounds from k again. Real-time: one window of control values per
 target per period (:data:`RT_PERIOD`, the ticks of the period and one more, each evaluated at
 its tick) on the drift-free schedule epoch + n period, missed periods skipped rather than
-burst. Each
-method returns the values to send as ``(agent, k, d)`` (0-based agent); a driver (the
-injector process :class:`injector.injector.Injector`, the simulated world) encodes and
-publishes them.
+burst. Each method returns the messages to send as ``(agent, k, d)`` (0-based agent; d of
+shape (span, p): the values of rounds k, k + 1, ..., up to ``wire.CTRL_SPAN_MAX`` of them,
+so that a lock-step window of 1,024 rounds is 16 messages, not 1,024); a driver (the
+injector process :class:`injector.injector.Injector`, the simulated world) encodes each as
+one Control and publishes it.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np
 
 from dat_mesh import injection as inj
 from dat_mesh.scenario import Scenario
-from dat_mesh.wire import CTRL_SPAN_MAX
+from dat_mesh.wire import CTRL_SPAN_MAX, MAX_DIM
 
 WINDOW = 1024  # lock-step rounds sent ahead of each target (refilled at half)
 RESEND = 64  # rounds re-sent when an agent says it waits for a control value
@@ -28,6 +29,7 @@ RESEND = 64  # rounds re-sent when an agent says it waits for a control value
 #: a record each, 1,200 a second in a six-agent run at h = 5 ms.
 RT_PERIOD = 0.05
 
+#: (0-based agent, first round k, values of rounds k, k + 1, ...: (span, p))
 Send = tuple[int, int, np.ndarray]
 
 
@@ -50,14 +52,17 @@ class PacingCore:
             targets = [a for a in targets if a + 1 in self.only] or [a - 1 for a in self.only]
         self.targets = targets  # 0-based
         self.sent_upto = {a: 0 for a in self.targets}
+        #: lock-step: rounds per message (a window of WINDOW rounds is WINDOW / span messages)
+        self.span = max(1, min(CTRL_SPAN_MAX, MAX_DIM // self.p))
 
     def values(self, a: int, k0: int, k1: int) -> np.ndarray:
         """Control input of agent a for rounds k0..k1-1: (k1 - k0, p)."""
         return inj.for_agent(self.plan, a, np.arange(k0, k1) * self.h, self.p)
 
     def _batch(self, a: int, k0: int, k1: int) -> list[Send]:
+        """Rounds k0..k1-1 of agent a as messages of up to ``span`` rounds each."""
         vals = self.values(a, k0, k1)
-        return [(a, kk, vals[j]) for j, kk in enumerate(range(k0, k1))]
+        return [(a, k, vals[k - k0:k - k0 + self.span]) for k in range(k0, k1, self.span)]
 
     def top_up(self, a: int, k: int) -> list[Send]:
         """Rounds up to k + WINDOW of agent a, unless more than half a window is in flight."""
