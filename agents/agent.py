@@ -686,9 +686,8 @@ class Agent(Combining):
                                  + [SUPERVISOR])
         for key in (keys.tel(a), keys.status(a)):
             self.auth.set_recipients(key, [SUPERVISOR, INJECTOR])
-        # lock-step: estimates and control values drive the core on the delivery threads
         # lock-step: a neighbour's estimate drives the core on its delivery thread. Control
-        # values stay on the loop: they come in bursts of a window (hundreds at once) and
+        # values stay on the loop: they come in bursts of a window (16 messages at once) and
         # well ahead of their rounds, and zenoh stops reading a link whose delivery thread
         # falls behind (a callback held up for 3 s here lost 97 % of a burst and the
         # sender's token); an estimate is one message per neighbour per round

@@ -7,8 +7,9 @@ sums, so a lock-step drill stays equal to the simulator. What to send when is de
 this process is its zenoh driver.
 
 - lock-step: the injector keeps WINDOW rounds of control values in flight ahead of each
-  target, sent when the target's token appears and topped up as its telemetry shows progress;
-  a target stalled on a missing value says so in its status and the value is sent again. The
+  target (in messages of up to 64 rounds), sent when the target's token appears and topped up
+  as its telemetry shows progress; a target stalled on a missing value says so in its status
+  and the value is sent again. The
   injector is off the per-round path: it receives one message per telemetry batch, not per
   round.
 - real-time: it streams a window of control values per target every period (RT_PERIOD,
@@ -81,8 +82,7 @@ class Injector:
     def send(self, a: int, k: int, t: float, d: np.ndarray, valid_for: float) -> None:
         """Agent a's control value(s) from round k: d of shape (p,), or (span, p) for a window."""
         self.seq += 1
-        # the map encode(Control.model_construct(...)) gives, built directly: a lock-step
-        # window is hundreds of these in one burst
+        # the map encode(Control.model_construct(...)) gives, built directly
         msg = {"v": wire.VERSION, "sender": "injector", "target": a + 1, "k": k, "t": t,
                "seq": self.seq, "d": d.ravel().tolist(), "valid_for": valid_for, "active": True}
         if d.ndim == 2 and len(d) > 1:
