@@ -172,11 +172,16 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
         watch.scan()
         rss0 = {a: agents[a].memory_info().rss for a in nbrs}
         pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-        for i in range(0, len(payloads), 1000):  # paced: a flood is another test's business
-            for p in payloads[i:i + 1000]:
+        # paced, 100 every 10 ms: a flood is another test's business. Bursts of 1,000 every
+        # 50 ms, beside two CPU burners, once lost 14 % of the fuzz on its way to agent 1
+        # (zenoh stops reading a link whose delivery thread falls behind), with the run going on
+        for i in range(0, len(payloads), 100):
+            for p in payloads[i:i + 100]:
                 pub.put(kr.seal(key, p))
-            time.sleep(0.05)
-            assert proc.poll() is None, "the run ended before the fuzz did"
+            time.sleep(0.01)
+            if i % 10_000 == 0:
+                assert proc.poll() is None, "the run ended before the fuzz did"
+        assert proc.poll() is None, "the run ended before the fuzz did"
         time.sleep(2.0)  # let the last ones be counted
         assert proc.poll() is None, "the run ended before the last of the fuzz was counted"
         rss1 = {a: agents[a].memory_info().rss for a in nbrs}
