@@ -274,7 +274,7 @@ class Agent(Combining):
 
     @property
     def ctrl_latest(self) -> tuple[float, float, int, np.ndarray] | None:
-        """Real-time: the newest control value (arrived, valid for, d)."""
+        """Real-time: the newest window of control values (arrived, valid for, k0, d)."""
         return None if self.rt is None else self.rt.ctrl_latest
 
     # ---------------------------------------------------------------- messages
@@ -333,9 +333,7 @@ class Agent(Combining):
         if not self.injectable:
             self.drops.drop("not_target", f"agent {self.cfg.agent} is no injection target", key)
             return
-        rows = (np.asarray(msg.d, float).reshape(msg.span, self.p) if msg.active
-                else np.zeros((msg.span, self.p)))
-        if self.core.on_controls(msg.k, rows, key):
+        if self.core.on_controls(msg.k, msg.values(self.p), key):
             self._progress()
 
     def on_control(self, key: str, payload: bytes, kind: str) -> None:

@@ -180,7 +180,7 @@ class Derived:
         """Agents whose token has been gone for ``run.death_grace`` at ``now_ns`` are gone."""
         if not self.vanished or now_ns is None:
             return
-        grace = int(self.sc.run.death_grace * 1e9) if self.sc is not None else 0
+        grace = int(self.sc.run.death_grace * 1e9)
         for a, since in list(self.vanished.items()):
             if now_ns - since >= grace:
                 del self.vanished[a]

@@ -37,7 +37,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import cast
 
-import msgpack
 import numpy as np
 
 from dat_mesh import laws, wire
@@ -88,8 +87,6 @@ class _Parcel:
         self.payload = payload
         self.msg: wire.Estimate | None = None
 
-
-_CTRL_PACK = msgpack.Packer(use_bin_type=True)
 
 _ENDS = (Phase.SERVING, Phase.FINISHED)
 INJ = -1  # the injector's node id on the network (agents are 0..N-1)
@@ -558,13 +555,8 @@ class World(_Network):
     def _sends(self, sends: list[Send]) -> None:
         for a, k, d in sends:
             self.ctrl_seq += 1
-            # the map wire.encode(Control(...)) packs, without building a model each time
-            msg = {"v": wire.VERSION, "sender": "injector", "target": a + 1, "k": k,
-                   "t": k * self.h, "seq": self.ctrl_seq, "d": d.ravel().tolist(),
-                   "valid_for": 1.0, "active": True}
-            if len(d) > 1:
-                msg["span"] = len(d)
-            self._send(INJ, a, self._deliver_ctrl, (a, _CTRL_PACK.pack(msg)))
+            payload = wire.encode_control(a + 1, k, k * self.h, self.ctrl_seq, d, 1.0)
+            self._send(INJ, a, self._deliver_ctrl, (a, payload))
 
     def _deliver_ctrl(self, a: int, payload: bytes) -> None:
         nd = self._node(a)
@@ -584,9 +576,7 @@ class World(_Network):
                 core.drops.drop("not_target", f"agent {a + 1} is no injection target")
                 ok = False
             else:
-                rows = (np.asarray(msg.d, float).reshape(msg.span, self.p) if msg.active
-                        else np.zeros((msg.span, self.p)))
-                ok = core.on_controls(msg.k, rows)
+                ok = core.on_controls(msg.k, msg.values(self.p))
         if not ok and drops.n != before + 1:
             self.out.uncounted += 1
         if ok and _may_act(core, min(max(msg.k, core.k), msg.k + msg.span - 1)):
@@ -892,12 +882,7 @@ class RealtimeWorld(_Network):
         valid = max(VALID_FOR, 5 * period)
         for a, k, d in self.pacing.window(t, span):
             self.ctrl_seq += 1
-            msg = {"v": wire.VERSION, "sender": "injector", "target": a + 1, "k": k,
-                   "t": k * self.h, "seq": self.ctrl_seq, "d": d.ravel().tolist(),
-                   "valid_for": valid, "active": True}
-            if span > 1:
-                msg["span"] = span
-            payload = _CTRL_PACK.pack(msg)
+            payload = wire.encode_control(a + 1, k, k * self.h, self.ctrl_seq, d, valid)
             self._send(INJ, a, self._deliver_ctrl, (a, payload))
         n = next_period(n, t, period)
         late = self.rng.expovariate(1.0 / self.jitter.mean) if self.jitter.mean else 0.0

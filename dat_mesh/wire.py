@@ -188,6 +188,14 @@ class Control(_Msg):
         """``d`` as span rows of p values (round k, k + 1, ...)."""
         return [self.d[j * p:(j + 1) * p] for j in range(self.span)]
 
+    def values(self, p: int) -> Any:
+        """What the target applies: a float array (span, p), zeros when withdrawn (``active``
+        false). ``d`` must hold span x p values: decoded with ``dim=p``, it does."""
+        import numpy as np
+
+        return (np.asarray(self.d, float).reshape(self.span, p) if self.active
+                else np.zeros((self.span, p)))
+
 
 class TelemetryRow(BaseModel):
     """One round of one agent: every vector has shape (p,)."""
@@ -347,6 +355,16 @@ def encode(msg: BaseModel) -> bytes:
     elif type(msg) is Control and d.get("span", 0) == 1:
         d = {k: v for k, v in d.items() if k != "span"}
     return _packer().pack(d)
+
+
+def encode_control(target: int, k: int, t: float, seq: int, d: Any, valid_for: float) -> bytes:
+    """Hot path: the bytes of ``encode(Control(...))`` without building a model; ``d`` is an
+    array of shape (p,) for round k or (span, p) for rounds k .. k + span - 1."""
+    m = {"v": VERSION, "sender": "injector", "target": target, "k": k, "t": t, "seq": seq,
+         "d": d.ravel().tolist(), "valid_for": valid_for, "active": True}
+    if d.ndim == 2 and len(d) > 1:
+        m["span"] = len(d)
+    return _packer().pack(m)
 
 
 def encode_estimate(sender: int, k: int, t: float, seq: int, x: Any, inc: int = 0,
@@ -1359,6 +1377,7 @@ __all__ = [
     "encode",
     "encode_block",
     "encode_host_telemetry",
+    "encode_control",
     "encode_estimate",
     "hostile_decode_bench",
     "hostile_payloads",

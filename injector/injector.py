@@ -25,7 +25,6 @@ import logging
 import time
 from dataclasses import dataclass, field
 
-import msgpack
 import numpy as np
 
 from dat_mesh import wire
@@ -74,7 +73,6 @@ class Injector:
         self.epoch: float | None = None
         self.auth = cfg.keyring
         self.cmd_seen: set[int] = set()
-        self._pack = msgpack.Packer(use_bin_type=True).pack
 
     def __repr__(self) -> str:
         return f"<Injector targets={[a + 1 for a in self.targets]} sent={self.sent}>"
@@ -82,13 +80,8 @@ class Injector:
     def send(self, a: int, k: int, t: float, d: np.ndarray, valid_for: float) -> None:
         """Agent a's control value(s) from round k: d of shape (p,), or (span, p) for a window."""
         self.seq += 1
-        # the map encode(Control.model_construct(...)) gives, built directly
-        msg = {"v": wire.VERSION, "sender": "injector", "target": a + 1, "k": k, "t": t,
-               "seq": self.seq, "d": d.ravel().tolist(), "valid_for": valid_for, "active": True}
-        if d.ndim == 2 and len(d) > 1:
-            msg["span"] = len(d)
         key = self.keys.ctrl(a + 1)
-        self.tr.put(key, self.auth.seal(key, self._pack(msg)))
+        self.tr.put(key, self.auth.seal(key, wire.encode_control(a + 1, k, t, self.seq, d, valid_for)))
         self.sent += 1
 
     def send_rounds(self, sends: list[Send]) -> None:

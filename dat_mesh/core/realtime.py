@@ -305,9 +305,7 @@ class RealtimeCore:
         if refused is not None:
             self.drops.drop(refused, f"control round {msg.k}", key)
             return False
-        d = (np.asarray(msg.d, float).reshape(msg.span, self.p) if msg.active
-             else np.zeros((1, self.p)))
-        self.ctrl_latest = (now, min(msg.valid_for, CTRL_VALID_MAX), msg.k, d)
+        self.ctrl_latest = (now, min(msg.valid_for, CTRL_VALID_MAX), msg.k, msg.values(self.p))
         self.msgs["ctrl_in"] += 1
         return True
 
