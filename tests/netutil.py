@@ -92,7 +92,8 @@ def run_realtime(*args: str, out: Path, watch: ProcessWatch | None, limit: float
     2-core VMs under load 18: p99 lateness 0.3-0.6 s, every phase failing), stalled
     (:func:`stalled`), its telemetry lost (:func:`lost_record`, past ``lost_limit``; None
     where the drill itself cuts an agent off the supervisor) or its events enacted late
-    (:func:`late_events`: the supervisor starved). The last attempt counts,
+    (:func:`late_events`: the supervisor starved), or, where a verdict was missed, the whole
+    machine stood still for several ticks (:func:`machine_stall`). The last attempt counts,
     whatever it is; each attempt prints one line of diagnosis (shown when a test fails)."""
     for i in range(attempts):
         d = out.with_name(f"{out.name}-{i}")
@@ -103,6 +104,8 @@ def run_realtime(*args: str, out: Path, watch: ProcessWatch | None, limit: float
         print(f"attempt {i + 1}: {diagnosis(s)}")
         lost = None if lost_limit is None else lost_record(s, lost_limit)
         why = [w for w in (starved(s, limit), stalled(s), lost, late_events(s)) if w]
+        if not why and missed(s):
+            why = [w for w in (machine_stall(s),) if w]
         if not why:
             break
         print(f"attempt {i + 1} judged the machine, not the runtime: {'; '.join(why)}")
@@ -138,6 +141,36 @@ def stalled(s: dict, limit: float = STALL_S) -> str | None:
     if not bad:
         return None
     return "stalled: " + ", ".join(f"agent {a} {m:.2f} s" for a, m in sorted(bad.items()))
+
+
+#: every agent's worst tick this late [s] at once: the machine, not one process, stood still
+MACHINE_STALL_S = 0.03
+
+
+def machine_stall(s: dict, limit: float = MACHINE_STALL_S) -> str | None:
+    """Most agents (at least two in three) had a tick later than ``limit``, else None.
+
+    Not a starved run (its p99 stayed small) nor one stalled process: the machine stood still
+    for some ticks, for every agent at once. Seen once in a quiet suite: five agents' worst
+    tick 38-47 ms (9 catch-up steps at h = 5 ms), at the same instant; their catch-ups coupled
+    neighbour rounds none of them had, the average took a kick of 0.4 that decays at gamma,
+    and a phase of Fig. 6 that tracks at 0.11 ended at 1.12 against its bound 1.0. The same
+    stall in the simulated world (all timers held for 45 ms at t = 5 s) gives 0.2-1.07 over 12
+    seeds. Judged only where a verdict was missed: under load such ticks are common (20-60
+    ms) and the runs pass; the runtime's answer to pauses is measured by ``dat-mesh chaos``
+    and the benchmarks, not here."""
+    late = {a: v.get("max", 0.0) for a, v in s.get("lateness", {}).items()}
+    bad = {a: m for a, m in late.items() if m > limit}
+    if not late or 3 * len(bad) < 2 * len(late):
+        return None
+    return "machine stalled: " + ", ".join(f"agent {a} {m * 1e3:.0f} ms"
+                                          for a, m in sorted(bad.items()))
+
+
+def missed(s: dict) -> bool:
+    """The run's verdict is not a pass, or one of its phases failed to track."""
+    return s.get("verdict") != "pass" or any(p.get("verdict") == "fail"
+                                             for p in s.get("phases", []))
 
 
 def late_events(s: dict) -> str | None:
