@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import psutil
@@ -86,14 +87,16 @@ def starved(s: dict, limit: float) -> str | None:
 
 
 def run_realtime(*args: str, out: Path, watch: ProcessWatch | None, limit: float = 0.05,
-                 attempts: int = 3, timeout: float = 400, lost_limit: float | None = 0.05) -> dict:
+                 attempts: int = 3, timeout: float = 400, lost_limit: float | None = 0.05,
+                 wanted: Callable[[dict], bool] | None = None) -> dict:
     """``dat-mesh run ... --out OUT-i`` of a real-time scenario, once more (up to ``attempts``)
     when the machine did not give it its ticks: starved (:func:`starved`; measured on shared
     2-core VMs under load 18: p99 lateness 0.3-0.6 s, every phase failing), stalled
     (:func:`stalled`), its telemetry lost (:func:`lost_record`, past ``lost_limit``; None
     where the drill itself cuts an agent off the supervisor) or its events enacted late
-    (:func:`late_events`: the supervisor starved), or, where a verdict was missed, the whole
-    machine stood still for several ticks (:func:`machine_stall`). The last attempt counts,
+    (:func:`late_events`: the supervisor starved), or, where the verdicts the test asserts
+    (``wanted``, given the summary) were missed, the whole machine stood still for several
+    ticks (:func:`machine_stall`). The last attempt counts,
     whatever it is; each attempt prints one line of diagnosis (shown when a test fails)."""
     for i in range(attempts):
         d = out.with_name(f"{out.name}-{i}")
@@ -104,7 +107,7 @@ def run_realtime(*args: str, out: Path, watch: ProcessWatch | None, limit: float
         print(f"attempt {i + 1}: {diagnosis(s)}")
         lost = None if lost_limit is None else lost_record(s, lost_limit)
         why = [w for w in (starved(s, limit), stalled(s), lost, late_events(s)) if w]
-        if not why and missed(s):
+        if not why and wanted is not None and not wanted(s):
             why = [w for w in (machine_stall(s),) if w]
         if not why:
             break
@@ -156,21 +159,16 @@ def machine_stall(s: dict, limit: float = MACHINE_STALL_S) -> str | None:
     neighbour rounds none of them had, the average took a kick of 0.4 that decays at gamma,
     and a phase of Fig. 6 that tracks at 0.11 ended at 1.12 against its bound 1.0. The same
     stall in the simulated world (all timers held for 45 ms at t = 5 s) gives 0.2-1.07 over 12
-    seeds. Judged only where a verdict was missed: under load such ticks are common (20-60
-    ms) and the runs pass; the runtime's answer to pauses is measured by ``dat-mesh chaos``
-    and the benchmarks, not here."""
+    seeds. Judged only where the verdicts a test asserts were missed: under load such ticks
+    are common (20-60 ms) and the runs pass, and some drills have a phase that fails by
+    design (the router restart's); the runtime's answer to pauses is measured by
+    ``dat-mesh chaos`` and the benchmarks, not here."""
     late = {a: v.get("max", 0.0) for a, v in s.get("lateness", {}).items()}
     bad = {a: m for a, m in late.items() if m > limit}
     if not late or 3 * len(bad) < 2 * len(late):
         return None
     return "machine stalled: " + ", ".join(f"agent {a} {m * 1e3:.0f} ms"
                                           for a, m in sorted(bad.items()))
-
-
-def missed(s: dict) -> bool:
-    """The run's verdict is not a pass, or one of its phases failed to track."""
-    return s.get("verdict") != "pass" or any(p.get("verdict") == "fail"
-                                             for p in s.get("phases", []))
 
 
 def late_events(s: dict) -> str | None:

@@ -202,7 +202,9 @@ def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
     events = ('events=[{"t": 6.0, "kind": "crash", "agents": [6]}, '
               '{"t": 11.0, "kind": "rejoin", "agents": [6], "state": "fresh"}]')
     s = run_realtime(scenario_path("fig6_crash_rt"), "--set", events, "--duration", "16",
-                     "--set", "expect.tail=[13.0, 16.0]", out=tmp_path / "crash", watch=watch)
+                     "--set", "expect.tail=[13.0, 16.0]", out=tmp_path / "crash", watch=watch,
+                     wanted=lambda s: s["verdict"] == "pass"
+                     and all(p["verdict"] == "track" for p in s["phases"]))
     out = Path(s["_dir"])
     det = s["detection"]
     print("\ndetection:", json.dumps(det), "phases:",
@@ -223,7 +225,8 @@ def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
 
 @pytest.mark.realtime
 def test_freeze_detected_through_the_lease(tmp_path, watch):
-    s = run_realtime(scenario_path("freeze_drill"), out=tmp_path / "freeze", watch=watch)
+    s = run_realtime(scenario_path("freeze_drill"), out=tmp_path / "freeze", watch=watch,
+                     wanted=lambda s: s["phases"][2]["verdict"] == "track")
     det = s["detection"][0]
     print("\nfreeze detection:", det)
     assert det["kind"] == "freeze" and det["agent"] == 3
