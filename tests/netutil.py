@@ -146,7 +146,7 @@ def stalled(s: dict, limit: float = STALL_S) -> str | None:
     return "stalled: " + ", ".join(f"agent {a} {m:.2f} s" for a, m in sorted(bad.items()))
 
 
-#: every agent's worst tick this late [s] at once: the machine, not one process, stood still
+#: two agents in three with a tick this late [s]: the machine, not one process, stood still
 MACHINE_STALL_S = 0.03
 
 
