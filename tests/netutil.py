@@ -137,10 +137,14 @@ def diagnosis(s: dict) -> str:
 STALL_S = 0.25
 
 
+def _worst_ticks(s: dict) -> dict[str, float]:
+    """Each agent's worst tick lateness in the run [s]."""
+    return {a: v.get("max", 0.0) for a, v in s.get("lateness", {}).items()}
+
+
 def stalled(s: dict, limit: float = STALL_S) -> str | None:
     """Which agents had a tick later than ``limit`` (the process stood still), else None."""
-    late = {a: v.get("max", 0.0) for a, v in s.get("lateness", {}).items()}
-    bad = {a: m for a, m in late.items() if m > limit}
+    bad = {a: m for a, m in _worst_ticks(s).items() if m > limit}
     if not bad:
         return None
     return "stalled: " + ", ".join(f"agent {a} {m:.2f} s" for a, m in sorted(bad.items()))
@@ -154,16 +158,17 @@ def machine_stall(s: dict, limit: float = MACHINE_STALL_S) -> str | None:
     """Most agents (at least two in three) had a tick later than ``limit``, else None.
 
     Not a starved run (its p99 stayed small) nor one stalled process: the machine stood still
-    for some ticks, for every agent at once. Seen once in a quiet suite: five agents' worst
-    tick 38-47 ms (9 catch-up steps at h = 5 ms), at the same instant; their catch-ups coupled
-    neighbour rounds none of them had, the average took a kick of 0.4 that decays at gamma,
+    for some ticks, for most agents at once. Seen once in a quiet suite: five agents' worst
+    tick 38-47 ms (9 catch-up steps at h = 5 ms), at the same instant; through their
+    catch-ups the two ends of an edge held its coupling at rounds a tick apart, which no
+    longer cancel, and the average took a kick of 0.4 that decays at gamma,
     and a phase of Fig. 6 that tracks at 0.11 ended at 1.12 against its bound 1.0. The same
     stall in the simulated world (all timers held for 45 ms at t = 5 s) gives 0.2-1.07 over 12
     seeds. Judged only where the verdicts a test asserts were missed: under load such ticks
     are common (20-60 ms) and the runs pass, and some drills have a phase that fails by
     design (the router restart's); the runtime's answer to pauses is measured by
     ``dat-mesh chaos`` and the benchmarks, not here."""
-    late = {a: v.get("max", 0.0) for a, v in s.get("lateness", {}).items()}
+    late = _worst_ticks(s)
     bad = {a: m for a, m in late.items() if m > limit}
     if not late or 3 * len(bad) < 2 * len(late):
         return None
