@@ -58,7 +58,15 @@ def record(core: SupervisorCore) -> Record:
                 EST[k, i] = r["dhat"] if kind == "ad-dat" else r["deltahat"]
             if XH is not None:
                 XH[k, i] = r["xhat"]
-    # membership: the scenario's schedule, intersected with who actually reported
+    # rows an agent ran but whose batch was lost: it was a member all the same, so its phi
+    # (the scenario's reference) counts in its component's centroid, and its own error there
+    # is unknown (NaN), not judged against a centroid without it
+    LOST = unrecorded_rounds(core, K)
+    if LOST.any():
+        ks, ids = np.nonzero(LOST)
+        PHI[ks, ids] = sc.reference_bank().value(ks * h)[np.arange(ks.size), ids]
+    # membership: the scenario's schedule, intersected with who actually reported (or ran
+    # rounds whose rows were lost)
     trans = schedule(sc)
     mem = Membership(np.ones(n, bool), np.ones(n, bool), np.zeros(n, int))
     topo = sc.topology()
@@ -70,7 +78,7 @@ def record(core: SupervisorCore) -> Record:
         while ti < len(trans) and trans[ti].k <= k:
             mem = apply_transition(mem, trans[ti])
             ti += 1
-        LIVE[k] = mem.live & RUN[k]
+        LIVE[k] = mem.live & (RUN[k] | LOST[k])
         key = LIVE[k].tobytes()
         if key != prev:
             comps.append((k, topo.components(LIVE[k])))
@@ -120,6 +128,28 @@ def lateness_drift(core: SupervisorCore) -> dict[str, dict[str, float]]:
     return out
 
 
+def unrecorded_rounds(core: SupervisorCore, K: int) -> np.ndarray:
+    """(K, N) bool: the rounds an agent ran whose rows never reached the supervisor, between
+    two batches of one incarnation whose sequence numbers are not consecutive (the batches in
+    between were lost on the way, or refused)."""
+    lost = np.zeros((K, core.sc.network.agents), bool)
+    for a, v in core.views.items():
+        by_inc: dict[int, list[tuple[int, int, int]]] = {}
+        for inc, s, k0, k1 in v.tel_seq:
+            by_inc.setdefault(inc, []).append((s, k0, k1))
+        for batches in by_inc.values():
+            batches.sort()
+            for (s0, _, end), (s1, start, _) in zip(batches[:-1], batches[1:], strict=True):
+                if s1 > s0 + 1 and start > end + 1:
+                    lost[max(0, end + 1):min(K, start), a - 1] = True
+    if lost.any():  # what did arrive is recorded, whatever the sequence says
+        for a, v in core.views.items():
+            if v.rows:
+                ks = np.fromiter((k for k in v.rows if 0 <= k < K), int)
+                lost[ks, a - 1] = False
+    return lost
+
+
 def telemetry_gaps(core: SupervisorCore) -> dict[str, int]:
     gaps = {}
     if core.hosts is not None:  # per host: its batches carry all its agents
@@ -130,7 +160,7 @@ def telemetry_gaps(core: SupervisorCore) -> dict[str, int]:
     for a, v in core.views.items():
         missing = 0
         by_inc: dict[int, list[int]] = {}
-        for inc, s in v.tel_seq:
+        for inc, s, _, _ in v.tel_seq:
             by_inc.setdefault(inc, []).append(s)
         for seqs in by_inc.values():
             seqs.sort()
@@ -159,6 +189,10 @@ def summary(core: SupervisorCore, rec: Record, wall: float, *, endpoint: str = "
                   recorded_messages=recorded_messages,
                   rss_mb=core.rss_mb, restarts=core.restarts)
     s["rounds"] = rounds_done
+    # rounds judged without the agent's own rows (it counted in the centroid as a member)
+    s["telemetry_unrecorded_rounds"] = {str(i + 1): int(c) for i, c in
+                                        enumerate(unrecorded_rounds(core, rec.rounds.size).sum(0))
+                                        if c}
     if core.hosts is not None:
         s["hosts"] = {"blocks": [f"{b[0]}..{b[-1]}" if b == list(range(b[0], b[-1] + 1)) else b
                                  for b in core.hosts.blocks],

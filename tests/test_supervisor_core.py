@@ -7,9 +7,10 @@ import signal
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 
-from dat_mesh import wire
+from dat_mesh import results, wire
 from dat_mesh.core.supervisor import (
     INJECTOR_ROLE,
     Abort,
@@ -381,7 +382,6 @@ def test_a_stop_by_command_before_the_horizon_and_a_lock_step_difference_fail_th
 def test_rebuild_from_a_recording_feeds_the_core_without_a_process(tmp_path: Path) -> None:
     """A recording written by the real recorder (no processes): the results layer rebuilds the
     summary and trajectory through the core; rows beyond reach are refused there too."""
-    from dat_mesh import results
     from dat_mesh.recorder import Recorder
 
     sc = fig4()
@@ -424,7 +424,6 @@ def test_rebuild_of_a_real_time_recording_keeps_its_telemetry(tmp_path: Path) ->
     """Real time: rows are judged against the recorded start epoch at their log time."""
     import time
 
-    from dat_mesh import results
     from dat_mesh.recorder import Recorder
 
     sc = scenario("rt_dat_six", **{"run.duration": 2.0})
@@ -453,3 +452,42 @@ def test_rebuild_of_a_real_time_recording_keeps_its_telemetry(tmp_path: Path) ->
         rec.close()
     s = results.rebuild_from_recording(tmp_path)
     assert s["rounds"] == K and s["supervisor_drops"] == {"ahead": 1}
+
+
+def test_a_lost_batch_leaves_its_agent_a_member_and_the_verdict_as_the_simulators() -> None:
+    """Two agents' batches over a stretch of the tail never reach the books. Their sequence
+    numbers say they ran those rounds: they stay members of the centroid (their phi is the
+    scenario's) and only their own error there is unknown. Judged by who reported instead,
+    those rounds had the centroid of the other four, and the tail was the error of that."""
+    from dat_mesh import metrics
+    from dat_mesh.simulator import simulate
+
+    sc = fig4(**{"run.duration": 3.0})
+    ref = simulate(sc)
+    K, B = sc.n_rounds, 100
+    lost_k = range(2300, 2500)  # in the tail window (2 s to 3 s)
+    c = live_core(sc)
+    for s, k0 in enumerate(range(0, K, B)):
+        for a in c.views:
+            if a in (1, 3) and k0 in lost_k:
+                continue
+            i = a - 1
+            rows = [wire.TelemetryRow.model_construct(
+                k=k, t=k * sc.run.dt, z=ref.z[k, i].tolist(), x=ref.x[k, i].tolist(),
+                phi=ref.phi[k, i].tolist(), u=ref.u[k, i].tolist(), d=ref.d[k, i].tolist(),
+                dhat=ref.est[k, i].tolist(), nbrs=[]) for k in range(k0, min(K, k0 + B))]
+            c.on_sample(c.keys.tel(a), wire.encode(wire.Telemetry.model_construct(
+                v=1, sender=a, seq=1 + s, inc=0, rows=rows)), T0)
+    rec = results.record(c)
+    assert rec.live.all() and not rec.running[lost_k.start:lost_k.stop, [0, 2]].any()
+    err, ref_err = rec.error(), ref.error()
+    known = np.isfinite(err)
+    assert (~known).sum() == 2 * len(lost_k)
+    assert np.abs(err[known] - ref_err[known]).max() < 1e-9
+    v = metrics.judge(sc, rec.t, err, rec.live, rec.components)
+    v_ref = metrics.judge(sc, ref.t, ref_err, ref.live, ref.components)
+    assert v["verdict"] == v_ref["verdict"] == "pass"
+    assert v["tail_max_error"] <= v_ref["tail_max_error"] + 1e-9
+    s = results.summary(c, rec, 1.0)
+    assert s["telemetry_unrecorded_rounds"] == {"1": 200, "3": 200}
+    assert s["telemetry_gaps"] == {"1": 2, "2": 0, "3": 2, "4": 0, "5": 0, "6": 0}

@@ -143,7 +143,9 @@ class AgentView:
     # the newest round its authenticated telemetry claimed, believed or not: it bounds how far
     # the others can be (see telemetry_limit), never how far it can be itself
     claimed: int = -1
-    tel_seq: list[tuple[int, int]] = field(default_factory=list)  # (inc, seq) received
+    # (inc, seq, first round, last round) of each batch believed: a gap in one incarnation's
+    # sequence is rows the agent ran and sent that never reached the books
+    tel_seq: list[tuple[int, int, int, int]] = field(default_factory=list)
     incarnation: int = 0
     lateness_trace: list[tuple[float, float]] = field(default_factory=list)  # (t, p99 recent)
 
@@ -374,7 +376,7 @@ class SupervisorCore:
             self._intrusion(key, "ahead", f"telemetry up to round {msg.rows[-1].k}",
                             applied=False, now=now)
             return
-        v.tel_seq.append((msg.inc, msg.seq))
+        v.tel_seq.append((msg.inc, msg.seq, msg.rows[0].k, msg.rows[-1].k))
         for row in msg.rows:
             v.rows[row.k] = row.model_dump()
             v.top = max(v.top, row.k)
