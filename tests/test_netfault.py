@@ -22,9 +22,9 @@ from dat_mesh.scenario import loads_scenario
 from tests.conftest import RT_LONGER, RT_TANH, SCENARIOS
 from tests.netutil import run_cli, run_realtime, summary
 
-#: packet-level faults in network namespaces: fixed names and addresses, one at a time
-pytestmark = [pytest.mark.realtime]
-
+#: packet-level faults in network namespaces: fixed names and addresses, one at a time (the
+#: schema tests start no run and go with the in-process pass)
+one_at_a_time = pytest.mark.realtime
 
 
 def _needs_netns() -> None:
@@ -121,6 +121,7 @@ def _probe(hosts, src: str, dst: str) -> str:
     return r.stdout.strip()
 
 
+@one_at_a_time
 def test_hosts_faults_are_added_and_removed(watch):
     """Splits (drop and reject) and loss on the switch, between chosen hosts only; healed and
     removed; every namespace gone at the end."""
@@ -150,6 +151,7 @@ def test_hosts_faults_are_added_and_removed(watch):
 
 
 # ------------------------------------------------------------------ networked, in namespaces
+@one_at_a_time
 @pytest.mark.network
 @pytest.mark.timeout(420)
 def test_lockstep_fig4_under_10pc_loss_equals_simulator(tmp_path, watch):
@@ -181,6 +183,7 @@ percent = 10
     _assert_cleaned_up(s)
 
 
+@one_at_a_time
 @pytest.mark.network
 @pytest.mark.timeout(900)
 def test_packet_partition_gives_the_application_level_verdicts(tmp_path, watch, rt_partition):
@@ -225,6 +228,7 @@ agents = [1]
     _assert_cleaned_up(net)
 
 
+@one_at_a_time
 @pytest.mark.network
 @pytest.mark.timeout(420)
 def test_router_restart_in_client_mode_the_run_goes_on(tmp_path, watch):
@@ -251,6 +255,7 @@ def test_router_restart_in_client_mode_the_run_goes_on(tmp_path, watch):
     _assert_cleaned_up(s)
 
 
+@one_at_a_time
 @pytest.mark.network
 @pytest.mark.timeout(420)
 def test_router_restart_in_lockstep(tmp_path, watch):
