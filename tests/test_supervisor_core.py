@@ -454,22 +454,23 @@ def test_rebuild_of_a_real_time_recording_keeps_its_telemetry(tmp_path: Path) ->
     assert s["rounds"] == K and s["supervisor_drops"] == {"ahead": 1}
 
 
-def test_a_lost_batch_leaves_its_agent_a_member_and_the_verdict_as_the_simulators() -> None:
-    """Two agents' batches over a stretch of the tail never reach the books. Their sequence
-    numbers say they ran those rounds: they stay members of the centroid (their phi is the
-    scenario's) and only their own error there is unknown. Judged by who reported instead,
-    those rounds had the centroid of the other four, and the tail was the error of that."""
+def test_lost_batches_leave_their_agents_members_and_the_verdict_as_the_simulators() -> None:
+    """Batches that never reach the books: agents 1 and 3 lose two in the tail, agent 5 its
+    last (its final status says it ran to the horizon), agent 6 its first. Their own books say
+    they ran those rounds: they stay members of the centroid (their phi is the scenario's) and
+    only their own error there is unknown. Judged by who reported instead, those rounds had
+    the centroid of the others, and the tail was the error of that."""
     from dat_mesh import metrics
     from dat_mesh.simulator import simulate
 
     sc = fig4(**{"run.duration": 3.0})
     ref = simulate(sc)
     K, B = sc.n_rounds, 100
-    lost_k = range(2300, 2500)  # in the tail window (2 s to 3 s)
+    lost = {1: range(2300, 2500), 3: range(2300, 2500), 5: range(K - B, K), 6: range(0, B)}
     c = live_core(sc)
     for s, k0 in enumerate(range(0, K, B)):
         for a in c.views:
-            if a in (1, 3) and k0 in lost_k:
+            if k0 in lost.get(a, ()):
                 continue
             i = a - 1
             rows = [wire.TelemetryRow.model_construct(
@@ -478,16 +479,18 @@ def test_a_lost_batch_leaves_its_agent_a_member_and_the_verdict_as_the_simulator
                 dhat=ref.est[k, i].tolist(), nbrs=[]) for k in range(k0, min(K, k0 + B))]
             c.on_sample(c.keys.tel(a), wire.encode(wire.Telemetry.model_construct(
                 v=1, sender=a, seq=1 + s, inc=0, rows=rows)), T0)
+    c.on_sample(c.keys.status(5), status(5, "stopped", rounds=K, seq=2), T0)  # at the horizon
     rec = results.record(c)
-    assert rec.live.all() and not rec.running[lost_k.start:lost_k.stop, [0, 2]].any()
+    assert rec.live.all()
+    assert all(not rec.running[ks.start:ks.stop, a - 1].any() for a, ks in lost.items())
     err, ref_err = rec.error(), ref.error()
     known = np.isfinite(err)
-    assert (~known).sum() == 2 * len(lost_k)
+    assert (~known).sum() == sum(len(ks) for ks in lost.values())
     assert np.abs(err[known] - ref_err[known]).max() < 1e-9
     v = metrics.judge(sc, rec.t, err, rec.live, rec.components)
     v_ref = metrics.judge(sc, ref.t, ref_err, ref.live, ref.components)
     assert v["verdict"] == v_ref["verdict"] == "pass"
     assert v["tail_max_error"] <= v_ref["tail_max_error"] + 1e-9
     s = results.summary(c, rec, 1.0)
-    assert s["telemetry_unrecorded_rounds"] == {"1": 200, "3": 200}
+    assert s["telemetry_unrecorded_rounds"] == {"1": 200, "3": 200, "5": 100, "6": 100}
     assert s["telemetry_gaps"] == {"1": 2, "2": 0, "3": 2, "4": 0, "5": 0, "6": 0}
