@@ -132,8 +132,9 @@ def unrecorded_rounds(core: SupervisorCore, K: int) -> np.ndarray:
     """(K, N) bool: the rounds an agent ran whose rows never reached the supervisor (lost on
     the way, or refused). Its own books say it ran them: within one incarnation, the rounds
     between two batches whose sequence numbers are not consecutive, before the first batch
-    when that is not the first (seq 1) of the agent's first incarnation, and after the last
-    up to the rounds its newest status of that incarnation says it has done."""
+    when that is not the first (seq 1) of the agent's first incarnation (no more batches
+    missing than rounds, in both cases), and after the last up to the rounds its newest
+    status of that incarnation says it has done."""
     lost = np.zeros((K, core.sc.network.agents), bool)
     for a, v in core.views.items():
         by_inc: dict[int, list[tuple[int, int, int]]] = {}
@@ -142,9 +143,11 @@ def unrecorded_rounds(core: SupervisorCore, K: int) -> np.ndarray:
         for inc, batches in by_inc.items():
             batches.sort()
             for (s0, _, end), (s1, start, _) in zip(batches[:-1], batches[1:], strict=True):
-                if s1 > s0 + 1 and start > end + 1:
+                # each lost batch held a row at least: a sequence that jumps further (a
+                # forged seq of 10^6, unauthenticated) says nothing of the rounds between
+                if 0 < s1 - s0 - 1 <= start - end - 1:
                     lost[max(0, end + 1):min(K, start), a - 1] = True
-            if inc == 0 and batches[0][0] > 1:  # the first incarnation starts at round 0
+            if inc == 0 and 0 < batches[0][0] - 1 <= batches[0][1]:  # it starts at round 0
                 lost[:min(K, batches[0][1]), a - 1] = True
             if v.status.get("inc") == inc:
                 end = max(k1 for _, _, k1 in batches)

@@ -494,3 +494,15 @@ def test_lost_batches_leave_their_agents_members_and_the_verdict_as_the_simulato
     s = results.summary(c, rec, 1.0)
     assert s["telemetry_unrecorded_rounds"] == {"1": 200, "3": 200, "5": 100, "6": 100}
     assert s["telemetry_gaps"] == {"1": 2, "2": 0, "3": 2, "4": 0, "5": 0, "6": 0}
+
+
+
+@pytest.mark.parametrize("seq, lost", [(3, 50), (52, 50), (53, 0), (10**6, 0)])
+def test_a_sequence_jump_no_lost_batches_can_explain_marks_no_round(seq: int, lost: int) -> None:
+    """Rounds 100-149 missing between batches 1 and ``seq``: up to 50 lost batches (a row
+    each at least) can explain them; a jump further (a forged seq, unauthenticated) cannot."""
+    c = live_core(fig4())
+    c.on_sample(c.keys.tel(1), tel(1, 0, 100, seq=1), T0)
+    c.on_sample(c.keys.tel(1), tel(1, 150, 200, seq=seq), T0)
+    marked = results.unrecorded_rounds(c, c.sc.n_rounds)[:, 0]
+    assert marked.sum() == lost and (lost == 0 or marked[100:150].all())
