@@ -201,8 +201,7 @@ def summary(core: SupervisorCore, rec: Record, wall: float, *, endpoint: str = "
     s["rounds"] = rounds_done
     # rounds judged without the agent's own rows (it counted in the centroid as a member)
     s["telemetry_unrecorded_rounds"] = {str(i + 1): int(c) for i, c in
-                                        enumerate(unrecorded_rounds(core, rec.rounds.size).sum(0))
-                                        if c}
+                                        enumerate((rec.live & ~rec.running).sum(0)) if c}
     if core.hosts is not None:
         s["hosts"] = {"blocks": [f"{b[0]}..{b[-1]}" if b == list(range(b[0], b[-1] + 1)) else b
                                  for b in core.hosts.blocks],

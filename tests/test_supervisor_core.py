@@ -496,7 +496,6 @@ def test_lost_batches_leave_their_agents_members_and_the_verdict_as_the_simulato
     assert s["telemetry_gaps"] == {"1": 2, "2": 0, "3": 2, "4": 0, "5": 0, "6": 0}
 
 
-
 @pytest.mark.parametrize("seq, lost", [(3, 50), (52, 50), (53, 0), (10**6, 0)])
 def test_a_sequence_jump_no_lost_batches_can_explain_marks_no_round(seq: int, lost: int) -> None:
     """Rounds 100-149 missing between batches 1 and ``seq``: up to 50 lost batches (a row
