@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from dat_mesh.errors import DatMeshError
-from dat_mesh.security import add_security_args
+from dat_mesh.net.security import add_security_args
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -74,11 +74,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
                         format=f"agent {a.id} %(levelname)s %(message)s")
     try:
-        from agents.agent import AgentConfig, amain
-        from dat_mesh.scenario import load_scenario, parse_set, with_overrides
-        from dat_mesh.security import identity_arg
-        from dat_mesh.transport import ZenohTransport
-        from dat_mesh.zconf import agent_config
+        from dat_mesh.net.security import identity_arg
+        from dat_mesh.net.transport import ZenohTransport
+        from dat_mesh.net.zconf import agent_config
+        from dat_mesh.procs.agent import AgentConfig, amain
+        from dat_mesh.spec.scenario import load_scenario, parse_set, with_overrides
 
         sc = None
         if a.scenario:
@@ -88,7 +88,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         lease = a.lease_ms or (sc.network.lease_ms if sc is not None else 1000)
         zcfg = agent_config(a.connect, a.mode, lease, listen=a.listen, override=a.zenoh_config,
                             identity=identity_arg(a.identity, a.insecure))
-        from dat_mesh.auth import keyring_for
+        from dat_mesh.protocol.auth import keyring_for
 
         keyring = keyring_for(a.identity, a.insecure, a.run)
         cfg = AgentConfig(agent=a.id, run=a.run, scenario=sc, incarnation=a.incarnation, keyring=keyring,
@@ -119,12 +119,12 @@ def _host_main(a: argparse.Namespace) -> int:
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
                         format=f"{who} %(levelname)s %(message)s")
     try:
-        from agents.host import HostConfig, amain, host_of_range
-        from dat_mesh.auth import keyring_for
-        from dat_mesh.scenario import load_scenario, parse_set, with_overrides
-        from dat_mesh.security import identity_arg
-        from dat_mesh.transport import ZenohTransport
-        from dat_mesh.zconf import agent_config
+        from dat_mesh.net.security import identity_arg
+        from dat_mesh.net.transport import ZenohTransport
+        from dat_mesh.net.zconf import agent_config
+        from dat_mesh.procs.host import HostConfig, amain, host_of_range
+        from dat_mesh.protocol.auth import keyring_for
+        from dat_mesh.spec.scenario import load_scenario, parse_set, with_overrides
 
         if not a.scenario:
             raise DatMeshError("an agent host needs --scenario")

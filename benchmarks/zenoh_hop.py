@@ -16,7 +16,7 @@ at the subscriber's handler on its asyncio loop - not RTT/2. Rows:
 ``cpu_workers_s`` / ``cpu_router_s``: CPU seconds (all threads) spent during the case by the
 endpoint processes / by this process, which hosts the router.
 
-The measurement functions live in ``dat_mesh.netbench`` so ``dat-mesh bench`` can call them.
+The measurement functions live in ``dat_mesh.cli.netbench`` so ``dat-mesh bench`` can call them.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dat_mesh.netbench import format_table, run_suite  # noqa: E402
-from dat_mesh.wire import wire_microbench  # noqa: E402
+from dat_mesh.cli.netbench import format_table, run_suite  # noqa: E402
+from dat_mesh.protocol.wire import wire_microbench  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,7 +3,7 @@ when not a terminal.
 
 A leaf: it imports nothing of the project, so every layer may print through it (the
 supervisor's progress bar, the report's and compare's tables) without importing upward. The
-tables of a run's summary are in :mod:`dat_mesh.tables`."""
+tables of a run's summary are in :mod:`dat_mesh.results.tables`."""
 
 from __future__ import annotations
 

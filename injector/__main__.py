@@ -9,7 +9,7 @@ import sys
 from collections.abc import Sequence
 
 from dat_mesh.errors import DatMeshError
-from dat_mesh.security import add_security_args
+from dat_mesh.net.security import add_security_args
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,18 +33,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
                         format="injector %(levelname)s %(message)s")
     try:
-        from dat_mesh.scenario import load_scenario, parse_set, with_overrides
-        from dat_mesh.security import identity_arg
-        from dat_mesh.transport import ZenohTransport
-        from dat_mesh.zconf import agent_config
-        from injector.injector import InjectorConfig, amain
+        from dat_mesh.net.security import identity_arg
+        from dat_mesh.net.transport import ZenohTransport
+        from dat_mesh.net.zconf import agent_config
+        from dat_mesh.procs.injector import InjectorConfig, amain
+        from dat_mesh.spec.scenario import load_scenario, parse_set, with_overrides
 
         sc = load_scenario(a.scenario)
         if a.set:
             sc = with_overrides(sc, **parse_set(a.set))
         zcfg = agent_config(a.connect, a.mode, sc.network.lease_ms, listen=a.listen,
                             override=a.zenoh_config, identity=identity_arg(a.identity, a.insecure))
-        from dat_mesh.auth import keyring_for
+        from dat_mesh.protocol.auth import keyring_for
 
         cfg = InjectorConfig(run=a.run, scenario=sc, period=a.period, valid_for=a.valid_for,
                              keyring=keyring_for(a.identity, a.insecure, a.run))

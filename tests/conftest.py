@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from dat_mesh.scenario import Scenario, load_scenario, with_overrides
+from dat_mesh.spec.scenario import Scenario, load_scenario, with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"

@@ -18,7 +18,7 @@ from tests.conftest import ROOT, SCENARIOS
 
 def cli_argv(*args: str) -> list[str]:
     extra = ["--no-report"] if args and args[0] in ("run", "simulate") else []
-    return [sys.executable, "-m", "dat_mesh.cli", *args, *extra]
+    return [sys.executable, "-m", "dat_mesh.cli.main", *args, *extra]
 
 
 class ProcessWatch:
@@ -177,9 +177,9 @@ def machine_stall(s: dict, limit: float = MACHINE_STALL_S) -> str | None:
 
 
 def late_events(s: dict) -> str | None:
-    """Which events the supervisor enacted late (dat_mesh.checks.late_events), else None:
+    """Which events the supervisor enacted late (dat_mesh.spec.checks.late_events), else None:
     the phases around such an event are another run than the scenario's."""
-    from dat_mesh.checks import late_events as late
+    from dat_mesh.spec.checks import late_events as late
 
     got = late(s)
     if not got:

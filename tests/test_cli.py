@@ -4,12 +4,12 @@ import sys
 
 import numpy as np
 
-from dat_mesh.output import read_trajectory
+from dat_mesh.results.output import read_trajectory
 from tests.conftest import SCENARIOS
 
 
 def run_cli(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "dat_mesh.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "dat_mesh.cli.main", *args], capture_output=True,
                           text=True, timeout=timeout)
 
 

@@ -32,10 +32,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from dat_mesh.keys import RunKeys
-from dat_mesh.procs import die_with_parent
-from dat_mesh.scenario import load_scenario
-from dat_mesh.zconf import free_port, tcp_endpoint
+from dat_mesh.net.zconf import free_port, tcp_endpoint
+from dat_mesh.procs.spawn import die_with_parent
+from dat_mesh.protocol.keyexpr import RunKeys
+from dat_mesh.spec.scenario import load_scenario
 from tests.conftest import ROOT, SCENARIOS
 
 COMPOSE = ROOT / "docker-compose.yml"
@@ -76,16 +76,16 @@ def service_argv(svc: dict) -> list[str]:
 
 def _parsers() -> dict[str, Callable[[], argparse.ArgumentParser]]:
     import agents.__main__
-    import dat_mesh.cli
+    import dat_mesh.cli.main
     import injector.__main__
 
-    return {"dat-mesh": dat_mesh.cli.build_parser,
+    return {"dat-mesh": dat_mesh.cli.main.build_parser,
             "dat-mesh-agent": agents.__main__.build_parser,
             "dat-mesh-injector": injector.__main__.build_parser}
 
 
 # the module behind each console script, to run it as `python -m MODULE` without the image
-MODULES = {"dat-mesh": "dat_mesh.cli", "dat-mesh-agent": "agents", "dat-mesh-injector": "injector"}
+MODULES = {"dat-mesh": "dat_mesh.cli.main", "dat-mesh-agent": "agents", "dat-mesh-injector": "injector"}
 
 
 def parse_service(name: str, argv: Sequence[str]) -> argparse.Namespace:
@@ -222,8 +222,8 @@ WAIT_LIVE = """
 import sys, time
 from pathlib import Path
 import zenoh
-from dat_mesh.security import Identity
-from dat_mesh.zconf import agent_config
+from dat_mesh.net.security import Identity
+from dat_mesh.net.zconf import agent_config
 
 endpoint, key, want, limit = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
 identity = Identity(Path(sys.argv[5]))  # the supervisor's: it may see every token

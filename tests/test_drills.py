@@ -13,9 +13,9 @@ import numpy as np
 import psutil
 import pytest
 
-from dat_mesh.output import read_trajectory
-from dat_mesh.recorder import iter_messages, recover
-from dat_mesh.signals import eq49
+from dat_mesh.model.signals import eq49
+from dat_mesh.results.output import read_trajectory
+from dat_mesh.results.recorder import iter_messages, recover
 from tests.conftest import READER_TIMEOUT, ROOT
 from tests.netutil import (
     ProcessWatch,
@@ -325,8 +325,8 @@ def test_lockstep_partition_equals_simulator(tmp_path, watch):
 @pytest.mark.realtime
 def test_inject_attaches_to_a_live_realtime_run(tmp_path, watch):
     """Secure: the run's credentials from `dat-mesh creds`, `inject` speaks as its identity."""
-    from dat_mesh.security import RunCredentials
-    from dat_mesh.transport import open_router
+    from dat_mesh.net.security import RunCredentials
+    from dat_mesh.net.transport import open_router
 
     creds = tmp_path / "creds"
     r = run_cli("creds", scenario_path("rt_dat_six"), "--run-id", "adhoc", "--out", str(creds),
@@ -355,7 +355,7 @@ def test_inject_attaches_to_a_live_realtime_run(tmp_path, watch):
     two = tr["agent"] == 2
     assert (tr["d_0"][two] == 2.0).sum() > 100  # agent 2 applied the bias for a while
     assert np.all(tr["d_0"][~two] == 0.0)  # and nobody else got anything
-    from dat_mesh.report import adhoc_bands, load_run
+    from dat_mesh.results.report import adhoc_bands, load_run
 
     run = load_run(out)
     (band,) = adhoc_bands(run, run.summary)  # the report shades the ad-hoc window

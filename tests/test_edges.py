@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from dat_mesh.cli import main
+from dat_mesh.cli.main import main
 from tests.conftest import SCENARIOS
 
 FIG4 = str(SCENARIOS / "fig4_ad_dat.toml")
@@ -51,7 +51,7 @@ EDGES = "edges = [[1, 2], [1, 3], [2, 4], [3, 4], [4, 5], [4, 6], [5, 6]]"
 def scenario_error(old: str, new: str) -> str:
     """The ScenarioError text of fig4 with ``old`` replaced by ``new`` (must be invalid)."""
     from dat_mesh.errors import ScenarioError
-    from dat_mesh.scenario import loads_scenario
+    from dat_mesh.spec.scenario import loads_scenario
 
     assert old in BASE
     with pytest.raises(ScenarioError) as ei:
@@ -115,7 +115,7 @@ def test_unknown_field_far_from_any_gets_the_list_of_fields():
 def injection_error(kind_table: str) -> str:
     """The error of fig4 with its injection replaced by ``kind_table`` (TOML lines)."""
     from dat_mesh.errors import ScenarioError
-    from dat_mesh.scenario import loads_scenario
+    from dat_mesh.spec.scenario import loads_scenario
 
     head = BASE[:BASE.index("[[injections]]")]
     tail = BASE[BASE.index("[expect]"):]
@@ -160,7 +160,7 @@ def run_simulate(capsys, tmp_path, *args: str) -> tuple[int, str, dict]:
 
 
 def test_euler_step_limit_of_the_papers_observer():
-    from dat_mesh.checks import observer_step_limits
+    from dat_mesh.spec.checks import observer_step_limits
     from tests.conftest import scenario
 
     name, lim, lam = observer_step_limits(scenario("fig4_ad_dat"))[0]
@@ -209,7 +209,7 @@ preset = "random"
 def test_difference_period_of_the_shipped_signals():
     import math
 
-    from dat_mesh import gains
+    from dat_mesh.model import gains
     from tests.conftest import scenario
 
     fig4 = scenario("fig4_ad_dat")  # omega_i = (i + 1)/4: period 2 pi / 0.25
@@ -218,7 +218,7 @@ def test_difference_period_of_the_shipped_signals():
     uav = scenario("fig11_formation_ad_dat")  # the UGVs' common ramps cancel along edges
     assert gains.difference_period(uav.reference_bank(), uav.topology().edges) == (
         pytest.approx(20 * math.pi))
-    from dat_mesh.scenario import loads_scenario
+    from dat_mesh.spec.scenario import loads_scenario
 
     ring = loads_scenario(RING10)
     assert gains.difference_period(ring.reference_bank(), ring.topology().edges) is None
@@ -254,7 +254,7 @@ def test_a_period_longer_than_the_horizon_is_sampled_whole(capsys):
 def test_expected_failure_reads_failed_as_expected(capsys, tmp_path):
     import json
 
-    from dat_mesh.report import render_report
+    from dat_mesh.results.report import render_report
 
     out = tmp_path / "fig3"
     assert main(["simulate", str(SCENARIOS / "fig3_dat_disturbed.toml"), "--duration", "8",
@@ -273,7 +273,7 @@ def test_expected_failure_reads_failed_as_expected(capsys, tmp_path):
 
 
 def test_outcome_wording_of_all_four_cases():
-    from dat_mesh.metrics import outcome, phase_outcome
+    from dat_mesh.spec.metrics import outcome, phase_outcome
 
     assert outcome("track", True) == "tracked as expected"
     assert outcome("fail", False) == "failed as expected"
@@ -289,7 +289,7 @@ def realtime_summary(sent: dict[str, int], rounds: int = 3000, **extra: object) 
 
 
 def test_a_realtime_run_far_behind_is_warned_about():
-    from dat_mesh.checks import behind_warnings
+    from dat_mesh.spec.checks import behind_warnings
     from tests.conftest import scenario
 
     sc = scenario("rt_dat_six")
@@ -304,7 +304,7 @@ def test_a_realtime_run_far_behind_is_warned_about():
 
 
 def test_an_agent_that_a_scenario_event_stops_is_not_behind():
-    from dat_mesh.checks import behind_warnings
+    from dat_mesh.spec.checks import behind_warnings
     from tests.conftest import scenario
 
     sc = scenario("fig6_crash_rt")
@@ -314,7 +314,7 @@ def test_an_agent_that_a_scenario_event_stops_is_not_behind():
 
 
 def test_events_enacted_late_in_real_time_are_warned_about():
-    from dat_mesh.checks import late_event_warnings
+    from dat_mesh.spec.checks import late_event_warnings
     from tests.conftest import scenario
 
     sc = scenario("partition_drill")
@@ -333,7 +333,7 @@ def test_events_enacted_late_in_real_time_are_warned_about():
 def test_the_behind_warning_reaches_summary_json(tmp_path):
     import json
 
-    from dat_mesh.cli import _record_warnings
+    from dat_mesh.cli.main import _record_warnings
     from tests.conftest import scenario
 
     (tmp_path / "summary.json").write_text("{}")
@@ -355,7 +355,7 @@ def _arguments_without_help(parser, path: str):
 
 
 def test_every_option_of_every_command_has_help():
-    from dat_mesh.cli import build_parser
+    from dat_mesh.cli.main import build_parser
 
     missing = list(_arguments_without_help(build_parser(), "dat-mesh"))
     assert not missing, f"arguments without help: {missing}"
@@ -432,8 +432,8 @@ def test_titles_and_captions_are_not_wrapped_at_80_columns(monkeypatch):
     from rich.text import Text
 
     from dat_mesh import console as con
-    from dat_mesh import tables
-    from dat_mesh.drill import drill_table
+    from dat_mesh.cli.drill import drill_table
+    from dat_mesh.results import tables
 
     narrow = Console(width=80, file=io.StringIO(), record=True)
     monkeypatch.setattr(con, "console", narrow)
@@ -478,7 +478,7 @@ def _networked_looking_run(tmp_path, injections: list[dict], adhoc: tuple[int, f
 
 
 def test_adhoc_injections_get_a_band_in_the_report(tmp_path):
-    from dat_mesh.report import adhoc_bands, load_run, render_report
+    from dat_mesh.results.report import adhoc_bands, load_run, render_report
 
     out = _networked_looking_run(tmp_path, [], (2, 1.0, 3.0))
     (band,) = adhoc_bands(load_run(out), load_run(out).summary)
@@ -489,7 +489,7 @@ def test_adhoc_injections_get_a_band_in_the_report(tmp_path):
 
 
 def test_scenario_injections_are_not_taken_for_adhoc_ones(tmp_path):
-    from dat_mesh.report import adhoc_bands, load_run
+    from dat_mesh.results.report import adhoc_bands, load_run
 
     window = [{"kind": "bias", "targets": [2], "start": 1.0, "stop": 3.0}]
     run = load_run(_networked_looking_run(tmp_path, window, (2, 1.0, 3.0)))
@@ -499,7 +499,7 @@ def test_scenario_injections_are_not_taken_for_adhoc_ones(tmp_path):
 
 
 def test_error_warning_for_a_tail_without_a_finite_error_but_not_for_an_interrupted_run():
-    from dat_mesh.checks import error_warnings
+    from dat_mesh.spec.checks import error_warnings
     from tests.conftest import scenario
 
     sc = scenario("fig3_dat_disturbed")
@@ -526,7 +526,7 @@ def test_network_table_shows_late_copies_apart_from_the_drops():
 
     from rich.console import Console
 
-    from dat_mesh import tables
+    from dat_mesh.results import tables
 
     s = {"run_id": "r", "messages": {"1": {"est_out": 10, "est_in": 20, "resent": 2}},
          "drops": {"1": {"late": 7, "auth": 3}}, "telemetry_gaps": {"1": 0}, "rounds": 10}

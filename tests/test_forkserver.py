@@ -14,8 +14,8 @@ import time
 import psutil
 import pytest
 
-from dat_mesh.forkserver import ForkServer, forkable
-from dat_mesh.procs import child_env, spawn, stop_all
+from dat_mesh.procs.forkserver import ForkServer, forkable
+from dat_mesh.procs.spawn import child_env, spawn, stop_all
 from tests.conftest import ROOT
 
 pytestmark = pytest.mark.network
@@ -28,8 +28,8 @@ WAITING = [sys.executable, "-m", "agents", "--id", "3", "--run", "nobody", "--in
 def test_forkable_commands_only():
     assert forkable([sys.executable, "-m", "agents", "--id", "1"])
     assert forkable([sys.executable, "-m", "injector"])
-    assert forkable([sys.executable, "-m", "dat_mesh.rogue", "--run", "r"])
-    assert not forkable([sys.executable, "-m", "dat_mesh.cli", "router"])
+    assert forkable([sys.executable, "-m", "dat_mesh.procs.rogue", "--run", "r"])
+    assert not forkable([sys.executable, "-m", "dat_mesh.cli.main", "router"])
     assert not forkable(["ip", "netns", "exec", "a1", sys.executable, "-m", "agents"])
     assert not forkable(["/usr/bin/python3", "-m", "agents"])
 
@@ -83,8 +83,8 @@ def test_a_killed_supervisor_takes_the_server_and_its_children_along(tmp_path, w
     script = textwrap.dedent(f"""
         import asyncio, sys, time
         from pathlib import Path
-        from dat_mesh.forkserver import ForkServer
-        from dat_mesh.procs import child_env, spawn
+        from dat_mesh.procs.forkserver import ForkServer
+        from dat_mesh.procs.spawn import child_env, spawn
 
         async def go():
             fs = await ForkServer.start(Path({str(tmp_path)!r}) / "fs.log", child_env())

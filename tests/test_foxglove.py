@@ -21,13 +21,13 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from dat_mesh import wire
-from dat_mesh.bench import recorder_stream
-from dat_mesh.cli import main
-from dat_mesh.output import read_trajectory
-from dat_mesh.recorder import Recorder, iter_messages
-from dat_mesh.results import rebuild_from_recording
-from dat_mesh.scenario import load_scenario
+from dat_mesh.cli.bench import recorder_stream
+from dat_mesh.cli.main import main
+from dat_mesh.protocol import wire
+from dat_mesh.results.networked import rebuild_from_recording
+from dat_mesh.results.output import read_trajectory
+from dat_mesh.results.recorder import Recorder, iter_messages
+from dat_mesh.spec.scenario import load_scenario
 from tests.conftest import READER_TIMEOUT, ROOT, SCENARIOS
 from tests.netutil import cli_argv, recorded_topics, scenario_path, summary
 
@@ -63,7 +63,7 @@ def check_foxglove_ready(path: Path) -> dict[str, list[dict]]:
 
 def write_old_recording(path: Path, stream: list[tuple[str, bytes, str]]) -> None:
     """A recording as dat-mesh wrote them before issue 13: msgpack messages, JSON schemas."""
-    from dat_mesh.keys import parse_key
+    from dat_mesh.protocol.keyexpr import parse_key
 
     with path.open("wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
@@ -314,9 +314,9 @@ def test_live_view_streams_the_error_channel_during_a_run(tmp_path, watch):
 
 def test_last_complete_round_follows_the_schedule():
     """A scheduled leave does not end the complete rounds; an agent that stopped reporting does."""
-    from dat_mesh.results import last_complete_round, truncate_record
-    from dat_mesh.scenario import with_overrides
-    from dat_mesh.simulator import Record
+    from dat_mesh.results.networked import last_complete_round, truncate_record
+    from dat_mesh.sim.simulator import Record
+    from dat_mesh.spec.scenario import with_overrides
 
     sc = load_scenario(SCENARIOS / "fig6_leave_rejoin.toml")
     h = sc.run.dt

@@ -1,4 +1,4 @@
-"""Tests of dat_mesh.gains: the alpha bound, LMI (11) of Theorem 1 and LMI (26) of Theorem 2."""
+"""Tests of dat_mesh.model.gains: the alpha bound, LMI (11) of Theorem 1 and LMI (26) of Theorem 2."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from dat_mesh import gains
 from dat_mesh.errors import DatMeshError, GraphError, InfeasibleError
+from dat_mesh.model import gains
 
 # Section V-A of the paper.
 A_PAPER = [[0.0, 2.0], [-2.0, 0.0]]

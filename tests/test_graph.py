@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from dat_mesh.errors import GraphError
-from dat_mesh.graph import Topology
+from dat_mesh.model.graph import Topology
 
 FIG2A = [(1, 2), (1, 3), (2, 4), (3, 4), (4, 5), (4, 6), (5, 6)]
 

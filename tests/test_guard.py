@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.agent import CTRL_VALID_MAX, EST_AHEAD, Agent, AgentConfig
-from dat_mesh import wire
-from dat_mesh.auth import INJECTOR, SUPERVISOR, RunSecrets, agent_identity, load_keyring, write_keys
 from dat_mesh.errors import RuntimeFailure, WireError
-from dat_mesh.keys import RunKeys
-from dat_mesh.transport import MemoryBus, MemoryTransport
+from dat_mesh.net.transport import MemoryBus, MemoryTransport
+from dat_mesh.procs.agent import CTRL_VALID_MAX, EST_AHEAD, Agent, AgentConfig
+from dat_mesh.protocol import wire
+from dat_mesh.protocol.auth import INJECTOR, SUPERVISOR, RunSecrets, agent_identity, load_keyring, write_keys
+from dat_mesh.protocol.keyexpr import RunKeys
 from tests.conftest import scenario
 
 RUN = "guard"
@@ -224,7 +224,7 @@ def test_a_lockstep_round_that_never_completes_fails_naming_whom_it_waits_for() 
 
 # --- the supervisor -------------------------------------------------------------------------------
 def _supervisor(tmp_path: Path, sc, secure: bool = False):
-    from dat_mesh.supervisor import RunOptions, Supervisor
+    from dat_mesh.procs.supervisor import RunOptions, Supervisor
 
     sup = Supervisor(sc, RunOptions(scenario_path=Path("x.toml"), out=tmp_path, run_id=RUN,
                                     insecure=not secure), "")
@@ -251,7 +251,7 @@ def test_supervisor_refuses_telemetry_beyond_the_runs_progress_and_forged_stops(
                                                  rounds=0, drops={}, msgs={}, lateness={}, detail=""))
     sup.on_sample(K.status(3), st, "put")
 
-    from dat_mesh.core.supervisor import Role
+    from dat_mesh.engine.supervisor import Role
 
     for a in range(1, 7):  # spawned processes that run on
         sup.core.on_spawn(Role.of_agent(a), 1000 + a)
@@ -337,7 +337,7 @@ def test_fast_path_handlers_drop_and_accept_exactly_as_the_loop_handlers(tmp_pat
 def test_injector_control_bytes_are_the_models() -> None:
     """The injector builds its control values as plain maps: the same bytes as encoding the
     Control model, which the agents' decoder accepts."""
-    from injector.injector import Injector, InjectorConfig
+    from dat_mesh.procs.injector import Injector, InjectorConfig
 
     sc = scenario("fig4_ad_dat")
 

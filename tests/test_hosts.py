@@ -1,7 +1,7 @@
 """Agent hosts: a block of agents per process (``run.hosts``), in the simulated world.
 
-The block cores (:mod:`dat_mesh.core.block`) exchange real encoded block messages in virtual
-time (:class:`dat_mesh.simworld.HostWorld`); lock-step with hosts equals the simulator to the
+The block cores (:mod:`dat_mesh.engine.block`) exchange real encoded block messages in virtual
+time (:class:`dat_mesh.sim.world.HostWorld`); lock-step with hosts equals the simulator to the
 bit, with leaves and rejoins of agents inside a block, lost and duplicated messages.
 """
 
@@ -11,13 +11,13 @@ import msgpack
 import numpy as np
 import pytest
 
-from dat_mesh import wire
-from dat_mesh.bench import large_scenario
-from dat_mesh.core.block import boundary
+from dat_mesh.cli.bench import large_scenario
+from dat_mesh.engine.block import boundary
 from dat_mesh.errors import ScenarioError, WireError
-from dat_mesh.scenario import load_scenario, with_overrides
-from dat_mesh.simulator import simulate
-from dat_mesh.simworld import HostWorld
+from dat_mesh.protocol import wire
+from dat_mesh.sim.simulator import simulate
+from dat_mesh.sim.world import HostWorld
+from dat_mesh.spec.scenario import load_scenario, with_overrides
 
 
 def _max_diff(sc, out) -> float:
@@ -143,8 +143,8 @@ def test_boundary_rows_are_one_graph_for_both_ends():
 
 # ------------------------------------------------------------------ identities and keys
 def test_host_identities_acl_and_pair_keys(tmp_path):
-    from dat_mesh.auth import RunSecrets, host_identity, host_neighbours, load_keyring, write_keys
-    from dat_mesh.security import acl_for, run_roles
+    from dat_mesh.net.security import acl_for, run_roles
+    from dat_mesh.protocol.auth import RunSecrets, host_identity, host_neighbours, load_keyring, write_keys
 
     sc = with_overrides(large_scenario(30, 10), **{"run.hosts": 3})
     blocks = sc.host_blocks()

@@ -9,8 +9,8 @@ from __future__ import annotations
 import msgpack
 import pytest
 
-from dat_mesh.recorder import iter_messages
-from dat_mesh.scenario import dumps_toml
+from dat_mesh.results.recorder import iter_messages
+from dat_mesh.spec.scenario import dumps_toml
 from tests.netutil import run_cli, scenario_path, summary
 from tests.test_hosts import leave_rejoin_300
 

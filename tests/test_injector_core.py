@@ -7,11 +7,12 @@ import asyncio
 
 import numpy as np
 
-from dat_mesh import injection, wire
-from dat_mesh.core.pacing import RESEND, WINDOW, PacingCore, next_period, rt_span
-from dat_mesh.keys import RunKeys
-from dat_mesh.transport import MemoryBus, MemoryTransport
-from injector.injector import Injector, InjectorConfig
+from dat_mesh.engine.pacing import RESEND, WINDOW, PacingCore, next_period, rt_span
+from dat_mesh.net.transport import MemoryBus, MemoryTransport
+from dat_mesh.procs.injector import Injector, InjectorConfig
+from dat_mesh.protocol import wire
+from dat_mesh.protocol.keyexpr import RunKeys
+from dat_mesh.spec import injection
 from tests.conftest import scenario
 
 RUN = "inj"
@@ -93,7 +94,7 @@ def test_the_real_time_injector_streams_windows_that_cover_every_tick() -> None:
     ticks and one more, each the plan's value at its tick's time."""
     import time
 
-    from dat_mesh.core.pacing import RT_PERIOD
+    from dat_mesh.engine.pacing import RT_PERIOD
 
     sc = scenario("fig6_crash_rt")
     h, p = sc.run.dt, sc.signals.dim

@@ -13,10 +13,10 @@ import msgpack
 import psutil
 import pytest
 
-from dat_mesh import wire
-from dat_mesh.auth import load_keyring
 from dat_mesh.errors import WireError
-from dat_mesh.rogue import FAMILIES, bare, mutate
+from dat_mesh.procs.rogue import FAMILIES, bare, mutate
+from dat_mesh.protocol import wire
+from dat_mesh.protocol.auth import load_keyring
 from tests.conftest import ROOT
 from tests.netutil import cli_argv, run_cli, scenario_path, summary
 
@@ -124,7 +124,7 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
     crash and does not grow; the run still equals the simulator."""
     import zenoh
 
-    from dat_mesh.zconf import agent_config
+    from dat_mesh.net.zconf import agent_config
     from tests.conftest import scenario
 
     sc = scenario("fig4_ad_dat")
@@ -146,7 +146,7 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
         kr = load_keyring(out / "creds" / "agent-3", "fuzz")
         key = "dat/fuzz/est/3"
         kr.set_recipients(key, [f"agent-{a}" for a in nbrs])
-        from dat_mesh.security import Identity
+        from dat_mesh.net.security import Identity
 
         # the insider holds agent 3's certificate too: mutual TLS lets it in, the ACL lets it
         # put est/3 only
@@ -206,8 +206,8 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
 EQUIVOCATE_RUN = """
 import json, sys
 from pathlib import Path
-from dat_mesh.intrude import _rogue
-from dat_mesh.supervisor import RunOptions, run_networked
+from dat_mesh.cli.intrude import _rogue
+from dat_mesh.procs.supervisor import RunOptions, run_networked
 
 path, out, duration = sys.argv[1], Path(sys.argv[2]), float(sys.argv[3])
 insider = _rogue("insider", "--identity", "{creds}/agent-3", families=("equivocate",))

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from dat_mesh import laws
-from dat_mesh.graph import random_sparse_graph
-from dat_mesh.simulator import simulate
+from dat_mesh.model import laws
+from dat_mesh.model.graph import random_sparse_graph
+from dat_mesh.sim.simulator import simulate
 from tests.conftest import scenario
 
 
@@ -74,7 +74,7 @@ def test_one_agent_and_n_agents_take_identical_steps(kind):
 def test_one_agents_coupling_equals_the_simulators_compiled_rows(sw, width):
     """An agent's plain-Python sum over its neighbours and the simulator's compiled sum over the
     edges are the same bits (tanh included: same order, libm on both sides)."""
-    from dat_mesh import kernels
+    from dat_mesh.model import kernels
 
     topo = random_sparse_graph(200, 4.0, 3)
     code = laws.switch(sw)
@@ -106,7 +106,7 @@ def _params(kind: str, s: int = 2) -> laws.LawParams:
 
 @pytest.mark.parametrize("kind, s", [("dat", 2), ("ad-dat", 2), ("ad-dat", 3), ("aa-dat", 2)])
 def test_compiled_law_equals_plain_law_bitwise(kind, s):
-    from dat_mesh import kernels
+    from dat_mesh.model import kernels
 
     p = _params(kind, s)
     rng = np.random.default_rng(4)
@@ -139,8 +139,8 @@ def test_compiled_law_equals_plain_law_bitwise(kind, s):
 def test_compiled_fused_pass_equals_plain_law_then_references_bitwise(kind):
     """The simulator's one pass (law, then phi and x of the next round) has the bits of an
     agent's two plain steps: laws.step, then PhiClock; round 256 and a late start included."""
-    from dat_mesh import kernels
-    from dat_mesh.signals import PhiClock
+    from dat_mesh.model import kernels
+    from dat_mesh.model.signals import PhiClock
 
     sc = scenario("fig11_formation_ad_dat")  # two dimensions, two sinusoids per agent
     bank, h, n = sc.reference_bank(), sc.run.dt, sc.network.agents
@@ -173,7 +173,7 @@ def test_compiled_fused_pass_equals_plain_law_then_references_bitwise(kind):
 
 
 def test_the_registry_resolves_every_law_and_lists_the_valid_ones():
-    from dat_mesh import kernels
+    from dat_mesh.model import kernels
 
     assert list(laws.LAWS) == ["dat", "ad-dat", "aa-dat"]
     assert [laws.lookup(k).code for k in laws.LAWS] == [kernels.DAT, kernels.AD_DAT,

@@ -15,69 +15,31 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("dat_mesh", "agents", "injector")
 
-ORDER = ("base", "core", "net", "results", "runtime", "tools")  # lowest first
+#: the layers, lowest first; a module may import its own layer or lower ones
+ORDER = ("base", "model", "spec", "protocol", "engine", "sim", "net", "results", "procs", "tools")
 
-# module (or package: its submodules too) -> layer
+# package (or module: a package's modules take its layer) -> layer
 LAYERS = {
     # base: imported by every layer, importing none
     "dat_mesh": "base",  # the package itself (its version), not its modules
     "dat_mesh.errors": "base",
     "dat_mesh.console": "base",  # the terminal, a leaf
-    # core: the mathematics and the decisions, no I/O
-    "dat_mesh.graph": "core",
-    "dat_mesh.signals": "core",
-    "dat_mesh.kernels": "core",
-    "dat_mesh.laws": "core",
-    "dat_mesh.injection": "core",
-    "dat_mesh.membership": "core",
-    "dat_mesh.scenario": "core",
-    "dat_mesh.gains": "core",
-    "dat_mesh.metrics": "core",
-    "dat_mesh.checks": "core",
-    "dat_mesh.keys": "core",
-    "dat_mesh.auth": "core",  # seal and open are pure functions of bytes and keys
-    "dat_mesh.wire": "core",
-    "dat_mesh.simulator": "core",
-    "dat_mesh.core": "core",
-    "dat_mesh.core.realtime": "core",
-    "dat_mesh.simworld": "core",
-    "dat_mesh.chaos": "core",
-    # net: sessions, configuration, identities and keys
-    "dat_mesh.transport": "net",
-    "dat_mesh.zconf": "net",
-    "dat_mesh.security": "net",
-    "dat_mesh.meta": "net",
-    "dat_mesh.netns": "net",
-    # results: a run directory in, summaries, figures and tables out
-    "dat_mesh.output": "results",
-    "dat_mesh.runs": "results",
-    "dat_mesh.derived": "results",
-    "dat_mesh.recorder": "results",  # the run's recording: written by the runtime, read here
-    "dat_mesh.results": "results",
-    "dat_mesh.report": "results",
-    "dat_mesh.compare": "results",
-    "dat_mesh.tables": "results",
-    "dat_mesh.gain_report": "results",
-    # runtime: the processes and what drives them
-    "agents": "runtime",
-    "injector": "runtime",
-    "dat_mesh.supervisor": "runtime",
-    "dat_mesh.procs": "runtime",
-    "dat_mesh.forkserver": "runtime",
-    "dat_mesh.live": "runtime",
-    "dat_mesh.rogue": "runtime",
-    "dat_mesh.adhoc": "runtime",
-    # tools: the command line, drills and benchmarks
-    "dat_mesh.cli": "tools",
-    "dat_mesh.bench": "tools",
-    "dat_mesh.netbench": "tools",
-    "dat_mesh.drill": "tools",
-    "dat_mesh.intrude": "tools",
+    "dat_mesh.model": "model",  # the mathematics: pure array functions
+    "dat_mesh.spec": "spec",  # scenarios, injections, membership, verdicts
+    "dat_mesh.protocol": "protocol",  # keys, messages, codec, authentication: bytes only
+    "dat_mesh.engine": "engine",  # sans-I/O engines: events in, actions out
+    "dat_mesh.sim": "sim",  # the simulator, the simulated world, chaos
+    "dat_mesh.net": "net",  # sessions, zenoh configuration, identities, namespaces
+    "dat_mesh.results": "results",  # a run directory in, figures and tables out
+    "dat_mesh.procs": "procs",  # the processes: drivers, spawning, the fork server
+    "dat_mesh.cli": "tools",  # the command line, drills and benchmarks
+    "agents": "tools",  # process entry points, like the command line
+    "injector": "tools",
 }
 
 # Imports that run back up, known and being removed: (importer, imported). Delete an entry
 # with its import (the test fails on an entry that no longer exists). Empty: the last one,
-# the report rebuilding a run through a whole Supervisor, went with dat_mesh/results.py.
+# the report rebuilding a run through a whole Supervisor, went with dat_mesh/results/networked.py.
 ALLOWED_UPWARD: set[tuple[str, str]] = set()
 
 
@@ -152,19 +114,19 @@ def test_the_check_sees_imports_inside_functions(tmp_path):
     """The parser itself: an import in a function body counts (a check that could not fail
     would prove nothing)."""
     f = tmp_path / "m.py"
-    f.write_text("def f():\n    from dat_mesh import supervisor\n    import agents.agent\n")
-    found = imports("dat_mesh.metrics", f, {"dat_mesh.supervisor", "agents.agent"})
-    assert found == [("dat_mesh.supervisor", 2), ("agents.agent", 3)]
-    assert layer_of("dat_mesh.core.anything_new") == "core"
+    f.write_text("def f():\n    from dat_mesh.procs import supervisor\n    import dat_mesh.procs.agent\n")
+    found = imports("dat_mesh.spec.metrics", f, {"dat_mesh.procs.supervisor", "dat_mesh.procs.agent"})
+    assert found == [("dat_mesh.procs.supervisor", 2), ("dat_mesh.procs.agent", 3)]
+    assert layer_of("dat_mesh.engine.anything_new") == "engine"
     assert layer_of("dat_mesh.anything_new") is None  # must be given a layer
 
 
 def test_agent_and_injector_processes_do_not_load_numba_or_scipy():
     """They run the kernels as plain Python: numba and LLVM would add ~40 MB to each process,
     scipy (the gains' solvers) more."""
-    code = ("import sys, agents.__main__, agents.agent, injector.injector; "
-            "print(sorted(m for m in ('numba', 'llvmlite', 'scipy', 'agents.host', "
-            "'dat_mesh.core.block') if m in sys.modules))")
+    code = ("import sys, agents.__main__, dat_mesh.procs.agent, dat_mesh.procs.injector; "
+            "print(sorted(m for m in ('numba', 'llvmlite', 'scipy', 'dat_mesh.procs.host', "
+            "'dat_mesh.engine.block') if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        cwd=ROOT)
     assert r.returncode == 0, r.stderr
@@ -172,11 +134,11 @@ def test_agent_and_injector_processes_do_not_load_numba_or_scipy():
 
 
 def test_agent_hosts_are_the_process_that_loads_numba():
-    """The one exception, by design: an agent host (agents/host.py, dat_mesh/core/block.py)
+    """The one exception, by design: an agent host (dat_mesh/procs/host.py, dat_mesh/engine/block.py)
     steps its block with the simulator's compiled kernels, so it loads numba (and the scipy
     that numba itself imports when installed). The one-agent path above never imports it."""
-    code = ("import sys; from agents.host import Host; from dat_mesh.core.block import BlockCore, "
-            "initial_block_state; from dat_mesh.scenario import load_scenario, with_overrides; "
+    code = ("import sys; from dat_mesh.procs.host import Host; from dat_mesh.engine.block import BlockCore, "
+            "initial_block_state; from dat_mesh.spec.scenario import load_scenario, with_overrides; "
             "import numpy as np; "
             "sc = with_overrides(load_scenario('scenarios/fig4_ad_dat.toml'), "
             "**{'run.hosts': 2, 'run.duration': 0.01}); "

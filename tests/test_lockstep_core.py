@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from dat_mesh import laws
-from dat_mesh.core.lockstep import (
+from dat_mesh.engine.lockstep import (
     RESEND_AFTER,
     RESEND_CAP,
     RESEND_MAX,
@@ -12,9 +11,10 @@ from dat_mesh.core.lockstep import (
     ResendTimer,
     StepDone,
 )
-from dat_mesh.membership import initial_z
-from dat_mesh.scenario import RunSection
-from dat_mesh.wire import Estimate
+from dat_mesh.model import laws
+from dat_mesh.protocol.wire import Estimate
+from dat_mesh.spec.membership import initial_z
+from dat_mesh.spec.scenario import RunSection
 from tests.conftest import scenario
 
 DEATH_GRACE = RunSection().death_grace  # the default
@@ -141,7 +141,7 @@ def test_slow_lossless_rounds_stop_re_sending_and_a_lost_estimate_is_still_re_se
 def test_a_window_of_control_values_takes_the_rounds_to_come_and_is_one_drop_at_most():
     import numpy as np
 
-    from dat_mesh.core.lockstep import CTRL_AHEAD
+    from dat_mesh.engine.lockstep import CTRL_AHEAD
 
     core = _core()
     core.k = 10  # as if rounds 0-9 were done

@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 
 from dat_mesh.errors import ScenarioError
-from dat_mesh.netns import ip, why_not
-from dat_mesh.scenario import loads_scenario
+from dat_mesh.net.netns import ip, why_not
+from dat_mesh.spec.scenario import loads_scenario
 from tests.conftest import RT_LONGER, RT_TANH, SCENARIOS
 from tests.netutil import run_cli, run_realtime, summary
 
@@ -126,7 +126,7 @@ def test_hosts_faults_are_added_and_removed(watch):
     """Splits (drop and reject) and loss on the switch, between chosen hosts only; healed and
     removed; every namespace gone at the end."""
     _needs_netns()
-    from dat_mesh.netns import Hosts
+    from dat_mesh.net.netns import Hosts
 
     with Hosts(["a", "b", "c"]) as h:
         assert _probe(h, "a", "b") == "answered" and _probe(h, "a", "hub") == "answered"

@@ -6,14 +6,14 @@ in 10.213.7.0/24. The subnet exists only inside the namespaces this test creates
 added to the root namespace), so it reaches nothing else. The drill is the one of
 ``test_compose.py`` (the compose file's commands), with ``ip netns exec NS`` in front.
 Needs root and ``ip`` with netns support; skipped otherwise. The hosts are
-:class:`dat_mesh.netns.Hosts`, which ``dat-mesh run --netns`` uses too.
+:class:`dat_mesh.net.netns.Hosts`, which ``dat-mesh run --netns`` uses too.
 """
 
 from __future__ import annotations
 
 import pytest
 
-from dat_mesh.netns import SUBNET, Hosts, ip, why_not
+from dat_mesh.net.netns import SUBNET, Hosts, ip, why_not
 from tests.test_compose import Procs, assert_equals_simulator, load_compose, project_services, run_drill
 
 pytestmark = [pytest.mark.network, pytest.mark.realtime]

@@ -14,9 +14,9 @@ import numpy as np
 import psutil
 import pytest
 
-from dat_mesh.output import read_trajectory
-from dat_mesh.recorder import iter_messages
-from dat_mesh.runs import simulate_to_dir
+from dat_mesh.results.output import read_trajectory
+from dat_mesh.results.recorder import iter_messages
+from dat_mesh.results.runs import simulate_to_dir
 from tests.conftest import READER_TIMEOUT, ROOT, scenario
 from tests.netutil import cli_argv, run_cli, run_realtime, scenario_path, summary
 
@@ -129,8 +129,8 @@ def test_malformed_estimates_are_dropped_and_counted(tmp_path, watch):
     """An insecure run (anyone may put): what reaches the agents is decoded or dropped."""
     import zenoh
 
-    from dat_mesh.transport import open_router
-    from dat_mesh.zconf import agent_config
+    from dat_mesh.net.transport import open_router
+    from dat_mesh.net.zconf import agent_config
 
     router = open_router()
     run_id = "malformed"
@@ -178,7 +178,7 @@ def test_bad_scenario_spawns_nothing(tmp_path, watch):
                    .replace('kind = "ad-dat"', 'kind = "pid"'))
     r = run_cli("run", str(bad), "--out", str(tmp_path / "o"), watch=watch)
     assert r.returncode == 2 and "law.kind" in r.stderr and "Traceback" not in r.stderr
-    assert not watch.seen or all("dat_mesh.cli" in c for c in watch.seen.values())
+    assert not watch.seen or all("dat_mesh.cli.main" in c for c in watch.seen.values())
     assert os.path.exists(tmp_path / "o") is False
 
 
@@ -187,8 +187,8 @@ def test_agents_started_by_hand_read_the_scenario_from_the_run_metadata(tmp_path
     and a supervisor attaching to them; the result still equals the simulator."""
     import sys
 
-    from dat_mesh.security import RunCredentials
-    from dat_mesh.transport import open_router
+    from dat_mesh.net.security import RunCredentials
+    from dat_mesh.net.transport import open_router
 
     run_id = "byhand"
     creds = tmp_path / "creds"  # secure by hand: `dat-mesh creds`, one identity per process

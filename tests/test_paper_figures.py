@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from dat_mesh import metrics
-from dat_mesh.signals import eq49
-from dat_mesh.simulator import simulate
+from dat_mesh.model.signals import eq49
+from dat_mesh.sim.simulator import simulate
+from dat_mesh.spec import metrics
 from tests.conftest import scenario
 
 

@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dat_mesh import laws, wire
-from dat_mesh.core import realtime as rtc
-from dat_mesh.core.lockstep import Failed, StepDone
-from dat_mesh.core.realtime import (
+from dat_mesh.engine import realtime as rtc
+from dat_mesh.engine.lockstep import Failed, StepDone
+from dat_mesh.engine.realtime import (
     CHECKPOINT_EVERY,
     CTRL_VALID_MAX,
     Checkpoint,
@@ -19,7 +18,9 @@ from dat_mesh.core.realtime import (
     Ticked,
     Token,
 )
-from dat_mesh.membership import initial_z
+from dat_mesh.model import laws
+from dat_mesh.protocol import wire
+from dat_mesh.spec.membership import initial_z
 from tests.conftest import scenario
 
 EPOCH = 100.0  # the driver's clock reads 100 s at run time 0

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from matplotlib import image as mpimg
 
-from dat_mesh.compare import add_compare_parser, compare_runs
 from dat_mesh.errors import DatMeshError
-from dat_mesh.report import (
+from dat_mesh.results.compare import add_compare_parser, compare_runs
+from dat_mesh.results.report import (
     Band,
     add_report_parser,
     decimate,
@@ -27,8 +27,8 @@ from dat_mesh.report import (
     membership_bands,
     render_report,
 )
-from dat_mesh.runs import simulate_to_dir
-from dat_mesh.scenario import load_scenario, with_overrides
+from dat_mesh.results.runs import simulate_to_dir
+from dat_mesh.spec.scenario import load_scenario, with_overrides
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 

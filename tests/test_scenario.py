@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from dat_mesh.errors import ScenarioError
-from dat_mesh.scenario import load_scenario
+from dat_mesh.spec.scenario import load_scenario
 from tests.conftest import SCENARIOS
 
 BASE = (SCENARIOS / "fig4_ad_dat.toml").read_text()
@@ -82,7 +82,7 @@ def test_every_shipped_scenario_loads():
 
 def test_cli_exits_2_without_traceback(tmp_path):
     p = write(tmp_path, BASE.replace("alpha = 8.5", "alpha = -8.5"))
-    r = subprocess.run([sys.executable, "-m", "dat_mesh.cli", "simulate", str(p), "--out",
+    r = subprocess.run([sys.executable, "-m", "dat_mesh.cli.main", "simulate", str(p), "--out",
                         str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr

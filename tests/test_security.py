@@ -22,7 +22,7 @@ import pytest
 import zenoh
 
 from dat_mesh.errors import ScenarioError
-from dat_mesh.security import (
+from dat_mesh.net.security import (
     IDENTITY_FILES,
     Identity,
     RunCredentials,
@@ -30,8 +30,8 @@ from dat_mesh.security import (
     identity_arg,
     run_roles,
 )
-from dat_mesh.transport import RouterHandle, open_router
-from dat_mesh.zconf import agent_config, apply
+from dat_mesh.net.transport import RouterHandle, open_router
+from dat_mesh.net.zconf import agent_config, apply
 from tests.conftest import READER_TIMEOUT, scenario
 from tests.netutil import run_cli, scenario_path, summary
 
@@ -378,7 +378,7 @@ def _get(config: zenoh.Config, key: str) -> object:
 
 
 def test_secure_configs_listen_on_loopback_tls_with_mtls_and_the_acl(tmp_path, creds):
-    from dat_mesh.zconf import router_config
+    from dat_mesh.net.zconf import router_config
 
     r = router_config(7447, identity=creds.identity("router"))
     assert _get(r, "listen/endpoints") == ["tls/127.0.0.1:7447"]
@@ -402,7 +402,7 @@ def test_secure_configs_listen_on_loopback_tls_with_mtls_and_the_acl(tmp_path, c
 def test_every_program_takes_the_same_security_options():
     import agents.__main__
     import injector.__main__
-    from dat_mesh.cli import build_parser
+    from dat_mesh.cli.main import build_parser
 
     d = "/c/x"
     for argv in (["router", "--identity", d, "--zenoh-config", "z"],
@@ -423,7 +423,7 @@ def test_every_program_takes_the_same_security_options():
 
 def test_processes_do_not_load_the_crypto_library():
     """Only credential generation needs it: an agent reads paths and an ACL file, zenoh does TLS."""
-    code = ("import sys, agents.__main__, agents.agent, injector.__main__, dat_mesh.zconf; "
+    code = ("import sys, agents.__main__, dat_mesh.procs.agent, injector.__main__, dat_mesh.net.zconf; "
             "print('cryptography' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr

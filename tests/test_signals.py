@@ -1,7 +1,7 @@
 import numpy as np
 
-from dat_mesh import signals as sig
-from dat_mesh.injection import dense, for_agent, resolve
+from dat_mesh.model import signals as sig
+from dat_mesh.spec.injection import dense, for_agent, resolve
 from tests.conftest import scenario
 
 
@@ -92,8 +92,8 @@ def test_targets_random_subset_is_seeded():
 def test_phi_clock_tracks_the_exact_references_and_is_a_function_of_the_round():
     """Rotation between exact anchors stays within a few ulps of sin, and a round reached out
     of order (an agent joining late) has the same bits as the sequential one."""
-    from dat_mesh import kernels
-    from dat_mesh.signals import PhiClock
+    from dat_mesh.model import kernels
+    from dat_mesh.model.signals import PhiClock
 
     for name in ("fig4_ad_dat", "fig11_formation_ad_dat"):
         sc = scenario(name)

@@ -8,10 +8,10 @@ import shlex
 import numpy as np
 import pytest
 
-from dat_mesh import chaos, simulator
-from dat_mesh.cli import main
-from dat_mesh.core.lockstep import Knobs, Publish
-from dat_mesh.simworld import Clock, Fault, Jitter, Net, RealtimeWorld, World
+from dat_mesh.cli.main import main
+from dat_mesh.engine.lockstep import Knobs, Publish
+from dat_mesh.sim import chaos, simulator
+from dat_mesh.sim.world import Clock, Fault, Jitter, Net, RealtimeWorld, World
 from tests.conftest import scenario
 
 NOISY = Net(loss=0.2, dup=0.2, reorder=0.2)

@@ -10,8 +10,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from dat_mesh import results, wire
-from dat_mesh.core.supervisor import (
+from dat_mesh.engine.supervisor import (
     INJECTOR_ROLE,
     Abort,
     Finished,
@@ -21,6 +20,8 @@ from dat_mesh.core.supervisor import (
     Role,
     SupervisorCore,
 )
+from dat_mesh.protocol import wire
+from dat_mesh.results import networked as results
 from tests.conftest import scenario
 
 RUN = "core"
@@ -382,7 +383,7 @@ def test_a_stop_by_command_before_the_horizon_and_a_lock_step_difference_fail_th
 def test_rebuild_from_a_recording_feeds_the_core_without_a_process(tmp_path: Path) -> None:
     """A recording written by the real recorder (no processes): the results layer rebuilds the
     summary and trajectory through the core; rows beyond reach are refused there too."""
-    from dat_mesh.recorder import Recorder
+    from dat_mesh.results.recorder import Recorder
 
     sc = fig4()
     text = (Path(__file__).resolve().parents[1] / "scenarios" / "fig4_ad_dat.toml").read_text()
@@ -412,8 +413,8 @@ def test_the_results_layer_does_not_load_the_process_driver() -> None:
     import subprocess
     import sys
 
-    code = ("import sys, dat_mesh.results, dat_mesh.core.supervisor; "
-            "print(sorted(m for m in ('dat_mesh.supervisor', 'dat_mesh.transport', 'zenoh', "
+    code = ("import sys, dat_mesh.results.networked, dat_mesh.engine.supervisor; "
+            "print(sorted(m for m in ('dat_mesh.procs.supervisor', 'dat_mesh.net.transport', 'zenoh', "
             "'dat_mesh.console') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                          check=True)
@@ -424,7 +425,7 @@ def test_rebuild_of_a_real_time_recording_keeps_its_telemetry(tmp_path: Path) ->
     """Real time: rows are judged against the recorded start epoch at their log time."""
     import time
 
-    from dat_mesh.recorder import Recorder
+    from dat_mesh.results.recorder import Recorder
 
     sc = scenario("rt_dat_six", **{"run.duration": 2.0})
     text = (Path(__file__).resolve().parents[1] / "scenarios" / "rt_dat_six.toml").read_text()
@@ -460,8 +461,8 @@ def test_lost_batches_leave_their_agents_members_and_the_verdict_as_the_simulato
     they ran those rounds: they stay members of the centroid (their phi is the scenario's) and
     only their own error there is unknown. Judged by who reported instead, those rounds had
     the centroid of the others, and the tail was the error of that."""
-    from dat_mesh import metrics
-    from dat_mesh.simulator import simulate
+    from dat_mesh.sim.simulator import simulate
+    from dat_mesh.spec import metrics
 
     sc = fig4(**{"run.duration": 3.0})
     ref = simulate(sc)

@@ -18,8 +18,7 @@ from typing import Any
 import pytest
 
 from dat_mesh.errors import RuntimeFailure, ScenarioError
-from dat_mesh.keys import RunKeys
-from dat_mesh.transport import (
+from dat_mesh.net.transport import (
     LoopBridge,
     MemoryBus,
     MemoryTransport,
@@ -30,8 +29,9 @@ from dat_mesh.transport import (
     ZenohTransport,
     open_router,
 )
-from dat_mesh.wire import decode_key, encode_estimate
-from dat_mesh.zconf import agent_config, free_port, load_override, router_config
+from dat_mesh.net.zconf import agent_config, free_port, load_override, router_config
+from dat_mesh.protocol.keyexpr import RunKeys
+from dat_mesh.protocol.wire import decode_key, encode_estimate
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = RunKeys("t1")
@@ -363,8 +363,8 @@ def test_bridge_wakes_the_loop_once_per_burst() -> None:
 CHILD = """
 import sys, time
 sys.path.insert(0, {root!r})
-from dat_mesh.transport import ZenohTransport
-from dat_mesh.zconf import agent_config
+from dat_mesh.net.transport import ZenohTransport
+from dat_mesh.net.zconf import agent_config
 t = ZenohTransport.open(agent_config({endpoint!r}, {mode!r}))
 try:
     t.declare_token({key!r})
@@ -518,7 +518,7 @@ def test_load_override_keeps_the_users_settings_under_ours(tmp_path: Path) -> No
 @pytest.mark.network
 @pytest.mark.timeout(60)
 def test_hop_latency_measurement_runs() -> None:
-    from dat_mesh.netbench import measure_hop_latency
+    from dat_mesh.cli.netbench import measure_hop_latency
 
     r = measure_hop_latency("peer", rate_hz=200.0, duration_s=0.5, warmup_s=0.1, timeout_s=45)
     assert r["sent"] > 0 and r["received"] == r["sent"]
@@ -531,7 +531,7 @@ def test_hop_latency_measurement_runs() -> None:
 def test_bare_lockstep_floor_completes_every_round(raw: bool) -> None:
     """The floor benchmark's processes finish all their rounds on a small graph (each waits
     for its neighbours every round, so a lost or misrouted sample would stall it)."""
-    from dat_mesh.netbench import measure_lockstep_floor
+    from dat_mesh.cli.netbench import measure_lockstep_floor
 
     r = measure_lockstep_floor([(1, 2), (2, 3), (1, 3)], "peer", rounds=200, raw=raw,
                                timeout_s=60)

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from pydantic import BaseModel
 
-from dat_mesh import wire
 from dat_mesh.errors import ScenarioError, WireError
-from dat_mesh.keys import KINDS, RunKeys, agent_of, kind_of, parse_key
-from dat_mesh.wire import (
+from dat_mesh.protocol import wire
+from dat_mesh.protocol.keyexpr import KINDS, RunKeys, agent_of, kind_of, parse_key
+from dat_mesh.protocol.wire import (
     DECODE_REASONS,
     DROP_REASONS,
     INC_JUMP,
@@ -317,7 +317,7 @@ def test_guard_rejections_do_not_change_state() -> None:
 # --- DropCounter -----------------------------------------------------------------------------------
 def test_drop_counter_counts_and_logs_once_per_reason(caplog: pytest.LogCaptureFixture) -> None:
     dc = DropCounter("agent 3")
-    with caplog.at_level(logging.WARNING, logger="dat_mesh.wire"):
+    with caplog.at_level(logging.WARNING, logger="dat_mesh.protocol.wire"):
         for _ in range(3):
             dc.drop("stale")
         dc.drop("duplicate", "seq 5 again", key="dat/r1/est/2")

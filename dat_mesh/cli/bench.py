@@ -1,0 +1,481 @@
+"""Benchmarks that print their figures (``dat-mesh bench``); no timing asserts anywhere.
+
+``simulator``: reference-simulator throughput in agent-steps per second on sparse random
+graphs of mean degree about 4, one thread, and the wall time of the 30 s Fig. 4 run.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, cast
+
+from dat_mesh.model.graph import random_sparse_graph
+from dat_mesh.sim.simulator import simulate
+from dat_mesh.spec.scenario import Scenario, load_scenario, parse_scenario
+
+if TYPE_CHECKING:
+    from dat_mesh.net.zconf import AgentMode
+    from dat_mesh.protocol import wire
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def large_scenario(n: int, steps: int, law: str = "ad-dat", seed: int = 7) -> Scenario:
+    topo = random_sparse_graph(n, 4.0, seed)
+    law_tab: dict = {"kind": law, "alpha": 8.5, "gamma": 0.75}
+    if law == "ad-dat":
+        law_tab["observer"] = {"A": [[0.0, 2.0], [-2.0, 0.0]], "C": [[5.0, 0.0]], "K": [18.5, 18.5]}
+    if law == "aa-dat":
+        law_tab["eso"] = {"beta1": 1.5, "beta2": 2.5}
+    data = {
+        "name": f"bench_n{n}",
+        "run": {"dt": 0.001, "duration": steps * 0.001, "seed": seed},
+        "network": {"agents": n, "edges": topo.edges_one_based()},
+        "law": law_tab,
+        "signals": {"dim": 1, "preset": "random"},
+        "injections": [{"kind": "harmonic", "A": [[0.0, 2.0], [-2.0, 0.0]], "C": [[5.0, 0.0]],
+                        "xi0": [0.42073549240394825, 0.2701511529340699]}],
+    }
+    return parse_scenario(data, source="bench")
+
+
+def bench_simulator(sizes: tuple[int, ...] = (6, 1000, 100_000), law: str = "ad-dat",
+                    budget_s: float = 3.0, repeats: int = 3) -> list[dict]:
+    """Agent-steps per second per N (no recording), the step count adapted to a time budget
+    split over ``repeats`` timed runs: the best of them (what the code can do; a shared
+    machine only ever slows a run down) and their median (what a busy moment gives)."""
+    import statistics
+
+    simulate(large_scenario(6, 10, law), record=False)  # the kernels' compile or cache load
+    rows = []
+    for n in sizes:
+        probe_steps = 20 if n >= 10_000 else 200
+        sc = large_scenario(n, probe_steps, law)
+        tm: dict = {}
+        simulate(sc, record=False, timings=tm)
+        per_run = budget_s / max(1, repeats)
+        steps = max(probe_steps, int(per_run / max(tm["loop_s"] / probe_steps, 1e-9)))
+        sc = large_scenario(n, steps, law)
+        walls = []
+        for _ in range(max(1, repeats)):
+            simulate(sc, record=False, timings=tm)
+            walls.append(tm["loop_s"])
+        best, med = min(walls), statistics.median(walls)
+        rows.append({"n": n, "law": law, "steps": steps, "repeats": len(walls),
+                     "setup_s": tm["setup_s"], "loop_s_best": best,
+                     "agent_steps_per_s": n * steps / best,
+                     "agent_steps_per_s_median": n * steps / med, "steps_per_s": steps / best})
+    return rows
+
+
+def bench_fig4() -> dict:
+    sc = load_scenario(ROOT / "scenarios" / "fig4_ad_dat.toml")
+    t0 = time.perf_counter()
+    simulate(sc)
+    wall = time.perf_counter() - t0
+    return {"scenario": sc.name, "rounds": sc.n_rounds, "wall_s": wall, "recorded": True}
+
+
+def asyncio_sleep_lateness(h: float, seconds: float) -> dict:
+    """A bare asyncio loop on the same drift-free schedule as a real-time agent: the floor of
+    tick lateness that the machine and asyncio give before any zenoh or numpy work."""
+    import asyncio
+
+    import numpy as np
+
+    async def loop() -> list[float]:
+        t0 = time.time() + 0.05
+        late = []
+        k = 0
+        n = int(seconds / h)
+        while k < n:
+            delay = t0 + k * h - time.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            late.append(time.time() - (t0 + k * h))
+            k += 1
+        return late
+
+    a = np.asarray(asyncio.run(loop()))
+    return {"h": h, "ticks": int(a.size), "p50_ms": float(np.percentile(a, 50) * 1e3),
+            "p99_ms": float(np.percentile(a, 99) * 1e3), "max_ms": float(a.max() * 1e3)}
+
+
+def bench_lockstep(out: Path, *, seconds: float = 4.0, modes: tuple[AgentMode, ...] = ("peer", "client"),
+                   progress: bool = False) -> list[dict]:
+    """Lock-step rounds/s of the six-agent Fig. 4 run (the injector and the recording
+    included), per zenoh mode, next to what was measured just before it in the same mode:
+    the one-way hop latency, and the bare lock-step exchange on the same graph with
+    zenoh-python alone (threads) and with an asyncio hand-off and the codec (no law, checks,
+    telemetry or recording). The full run goes twice, secure (the default: mutual TLS and
+    message tags) and ``--insecure`` (plain TCP, as the bare exchanges), so that each ratio
+    compares like with like; ``total_s`` is the whole command, start-up and the end of the
+    recording included."""
+    from dat_mesh.cli.netbench import measure_hop_latency, measure_lockstep_floor
+    from dat_mesh.procs.supervisor import RunOptions, run_networked
+
+    path = ROOT / "scenarios" / "fig4_ad_dat.toml"
+    edges = [(i, j) for i, j in load_scenario(path).topology().edges_one_based()]
+    rows = []
+    for mode in modes:
+        hop = measure_hop_latency(mode, rate_hz=1000.0, duration_s=2.0)
+        raw = measure_lockstep_floor(edges, mode, rounds=3000, raw=True)
+        bare = measure_lockstep_floor(edges, mode, rounds=3000)
+        full: dict[str, dict] = {}
+        for label in ("secure", "insecure"):
+            t0 = time.perf_counter()
+            s = run_networked(RunOptions(scenario_path=path, out=out / f"lockstep-{mode}-{label}",
+                                         mode=mode, progress=progress, insecure=label == "insecure",
+                                         overrides={"run.duration": seconds}))
+            full[label] = {"summary": s, "total_s": time.perf_counter() - t0}
+        s = full["secure"]["summary"]
+        rps = s["rounds_per_second"] or 0.0
+        rps_ins = full["insecure"]["summary"]["rounds_per_second"] or 0.0
+        hop_s = hop.get("p50_ms", float("nan")) / 1e3
+        rss = [v for k, v in s["rss_mb"].items() if k.startswith("agent")]
+        raw_rps, bare_rps = raw["rounds_per_s"] or 0.0, bare["rounds_per_s"] or 0.0
+        rows.append({"mode": mode, "rounds": s["rounds"], "wall_s": s["wall_seconds"],
+                     "total_s": full["secure"]["total_s"],
+                     "rounds_per_s": rps, "insecure_rounds_per_s": rps_ins,
+                     "bare_zenoh_rounds_per_s": raw_rps,
+                     "bare_zenoh_cpu_ms_per_round": raw["cpu_ms_per_round"],
+                     "bare_asyncio_rounds_per_s": bare_rps,
+                     "bare_asyncio_cpu_ms_per_round": bare["cpu_ms_per_round"],
+                     "full_over_bare_zenoh": rps / raw_rps if raw_rps else None,
+                     "insecure_over_bare_zenoh": rps_ins / raw_rps if raw_rps else None,
+                     "full_over_bare_asyncio": rps / bare_rps if bare_rps else None,
+                     "hop_p50_ms": hop.get("p50_ms"),
+                     "hop_p99_ms": hop.get("p99_ms"), "efficiency": rps * hop_s,
+                     "max_abs_diff_x": s["simulator"]["max_abs_diff_x"],
+                     "insecure_max_abs_diff_x":
+                         full["insecure"]["summary"]["simulator"]["max_abs_diff_x"],
+                     "agent_rss_mb_max": max(rss) if rss else None,
+                     "resent": sum(m.get("resent", 0) for m in s["messages"].values())})
+    return rows
+
+
+def bare_loop_until(h: float, stop: str, out: str, max_seconds: float = 600.0) -> None:
+    """The bare asyncio loop of :func:`asyncio_sleep_lateness`, run until the file ``stop``
+    exists (or ``max_seconds``); writes each tick's due wall time and lateness [s] to ``out``
+    (JSON), so that the caller can keep the ticks of a window of its choice."""
+    import asyncio
+    import json
+
+    async def loop() -> tuple[list[float], list[float]]:
+        t0 = time.time() + 0.05
+        due_at, late = [], []
+        k = 0
+        while True:
+            due = t0 + k * h
+            delay = due - time.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            now = time.time()
+            due_at.append(due)
+            late.append(now - due)
+            k += 1
+            if k % 50 == 0 and (os.path.exists(stop) or now - t0 > max_seconds):
+                return due_at, late
+
+    due_at, late = asyncio.run(loop())
+    Path(out).write_text(json.dumps({"due": due_at, "late": late}))
+
+
+def _bare_loop_cmd(h: float, stop: Path, out: Path) -> list[str]:
+    """A child process running :func:`bare_loop_until`."""
+    import sys
+
+    code = ("from dat_mesh.cli.bench import bare_loop_until as f; "
+            f"f({h!r}, {str(stop)!r}, {str(out)!r})")
+    return [sys.executable, "-c", code]
+
+
+def _bare_window(path: Path, t0: float, t1: float) -> dict:
+    """p50 / p99 / max tick lateness [ms] of the bare loop's ticks due in [t0, t1]."""
+    import json
+
+    import numpy as np
+
+    d = json.loads(path.read_text())
+    due, late = np.asarray(d["due"]), np.asarray(d["late"])
+    a = late[(due >= t0) & (due <= t1)]
+    if not a.size:
+        return {}
+    return {"ticks": int(a.size), "p50_ms": float(np.percentile(a, 50) * 1e3),
+            "p99_ms": float(np.percentile(a, 99) * 1e3), "max_ms": float(a.max() * 1e3)}
+
+
+def bench_realtime(out: Path, *, seconds: float = 8.0,
+                   periods: tuple[float, ...] = (0.001, 0.005, 0.02),
+                   compensate: tuple[bool, ...] = (True, False), progress: bool = False) -> list[dict]:
+    """Six real-time agents (rt_dat_six) at each period h, with and without compensation
+    (``run.compensate``): tick lateness of the agents next to a bare asyncio loop on the same
+    schedule in a process of its own over the same seconds (the same load), and the tail
+    error of the networked run against the simulator's at the same h. The tail is the
+    scenario's last 3 s (the run lasts at least 4 s)."""
+    import subprocess
+
+    import numpy as np
+
+    from dat_mesh.procs.supervisor import RunOptions, run_networked
+
+    seconds = max(seconds, 4.0)
+    rows = []
+    for h in periods:
+        for comp in compensate:
+            # the bare loop runs through the whole run in a process of its own; the ticks kept
+            # are those due while the agents ticked: the run's last `seconds` before its
+            # recording was last written (the agents' final telemetry, at the horizon)
+            d = out / f"realtime-{h:g}-{'comp' if comp else 'nocomp'}"
+            stop, data = out / f"bare-{d.name}.stop", out / f"bare-{d.name}.json"
+            out.mkdir(parents=True, exist_ok=True)
+            stop.unlink(missing_ok=True)
+            bare_p = subprocess.Popen(_bare_loop_cmd(h, stop, data))
+            try:
+                s = run_networked(RunOptions(
+                    scenario_path=ROOT / "scenarios" / "rt_dat_six.toml", out=d,
+                    progress=progress,
+                    overrides={"run.duration": seconds, "run.dt": h, "run.compensate": comp,
+                               "expect.tail": [seconds - 3.0, seconds]}))
+            finally:
+                stop.touch()
+                bare_p.wait(timeout=60.0)
+            end = (d / "recording.mcap").stat().st_mtime
+            bare = _bare_window(data, end - seconds, end - 0.2) if bare_p.returncode == 0 else {}
+            lat = [v for v in s["lateness"].values() if v]
+            p50 = float(np.median([v["p50"] for v in lat])) * 1e3 if lat else None
+            p99 = float(np.max([v["p99"] for v in lat])) * 1e3 if lat else None
+            p99_med = float(np.median([v["p99"] for v in lat])) * 1e3 if lat else None
+            ticks = float(np.mean([v["ticks"] for v in lat])) if lat else 0.0
+            catch = float(np.mean([v["catchup_steps"] for v in lat])) if lat else 0.0
+            err, sim = s["tail_max_error"], s["simulator"]["tail_max_error"]
+            bp99 = bare.get("p99_ms")
+            rows.append({"h": h, "compensate": comp, "target_hz": 1 / h,
+                         "ticks_per_agent": ticks, "achieved_hz": ticks / seconds,
+                         "catchup_steps_per_agent": catch,
+                         "lateness_p50_ms": p50, "lateness_p99_ms_median_agent": p99_med,
+                         "lateness_p99_ms_worst_agent": p99,
+                         "bare_asyncio_p50_ms": bare.get("p50_ms"), "bare_asyncio_p99_ms": bp99,
+                         "p99_over_bare": p99_med / bp99 if p99_med is not None and bp99 else None,
+                         "tail_max_error": err, "simulator_tail_max_error": sim,
+                         "error_over_simulator": err / sim if err is not None and sim else None,
+                         "verdict": s.get("verdict"),
+                         "loadavg_1min": os.getloadavg()[0]})
+    return rows
+
+
+def threads_note() -> str:
+    return ", ".join(f"{k}={os.environ.get(k, '-')}" for k in
+                     ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENBLAS_CORETYPE"))
+
+
+def bench_security(out: Path, *, seconds: float = 3.0, repeats: int = 3,
+                   progress: bool = False) -> dict:
+    """What security costs: lock-step Fig. 4 rounds/s secure (the default) against
+    ``--insecure``, alternating in one session (the machine's load drifts), medians; and the
+    per-message cost of sealing and opening (:func:`dat_mesh.protocol.auth.auth_microbench`)."""
+    import statistics
+
+    from dat_mesh.procs.supervisor import RunOptions, run_networked
+    from dat_mesh.protocol.auth import auth_microbench
+
+    rps: dict[str, list[float]] = {"secure": [], "insecure": []}
+    for i in range(repeats):
+        for label in ("secure", "insecure"):
+            s = run_networked(RunOptions(scenario_path=ROOT / "scenarios" / "fig4_ad_dat.toml",
+                                         out=out / f"security-{label}-{i}", progress=progress,
+                                         insecure=label == "insecure",
+                                         overrides={"run.duration": seconds}))
+            rps[label].append(s["rounds_per_second"] or 0.0)
+    sec, ins = statistics.median(rps["secure"]), statistics.median(rps["insecure"])
+    return {"secure_rounds_per_s": sec, "insecure_rounds_per_s": ins,
+            "secure_over_insecure": sec / ins if ins else None,
+            "runs_secure": rps["secure"], "runs_insecure": rps["insecure"],
+            **{f"auth_{k}": v for k, v in auth_microbench().items()},
+            "hostile_decode": _hostile_summary()}
+
+
+def _hostile_summary() -> dict:
+    """The costliest hostile payload to decode, and the memory it took."""
+    from dat_mesh.protocol.wire import hostile_decode_bench
+
+    rows = hostile_decode_bench()
+    big = [r for r in rows if r["bytes"] >= 1_000_000]
+    return {"cases": len(rows), "worst": max(rows, key=lambda r: r["us"], default=None),
+            "over_1mb_worst_us": max((r["us"] for r in big), default=None),
+            "over_1mb_worst_peak_kib": max((r["peak_kib"] for r in big), default=None)}
+
+
+def bench_soak(out: Path, *, minutes: float = 10.0, progress: bool = True) -> dict:
+    """Six real-time agents (rt_dat_six) for ``minutes``: resident memory per process at the
+    start and at the end, drops, and the drift of tick lateness (p99 of the first minute
+    against the last). Printed, not a test."""
+    from dat_mesh.procs.supervisor import RunOptions, run_networked
+
+    s = run_networked(RunOptions(scenario_path=ROOT / "scenarios" / "rt_dat_six.toml",
+                                 out=out / "soak", progress=progress,
+                                 overrides={"run.duration": minutes * 60.0}))
+    drops: dict[str, int] = {}
+    for per in s["drops"].values():
+        for reason, n in (per or {}).items():
+            drops[reason] = drops.get(reason, 0) + n
+    rss = s.get("rss_trace", {})
+    return {"minutes": minutes, "verdict": s["verdict"], "tail_max_error": s["tail_max_error"],
+            "rss_start_mb": {k: v[0] for k, v in rss.items() if v},
+            "rss_end_mb": {k: v[-1] for k, v in rss.items() if v},
+            "drops": drops, "lateness_drift": s.get("lateness_drift", {})}
+def recorder_stream(sc: Scenario, text: str, rounds: int,
+                    run_id: str = "bench") -> list[tuple[str, bytes, str]]:
+    """The messages a supervisor records in ``rounds`` lock-step rounds of ``sc``, encoded by
+    the wire module: the run metadata (scenario ``text``), one estimate per agent per round
+    and a telemetry batch per agent every 200 rounds (as agents send them), with smooth
+    made-up values."""
+    import math
+
+    from dat_mesh.protocol import wire
+    from dat_mesh.protocol.keyexpr import RunKeys
+
+    keys, n, p, h = RunKeys(run_id), sc.network.agents, sc.signals.dim, sc.run.dt
+    kind = sc.law.kind
+    meta = wire.Meta(seq=1, t=0.0, run=run_id, scenario=text, start=time.time(),
+                     edges=[(i, j) for i, j in sc.topology().edges_one_based()],
+                     live=list(range(1, n + 1)), info={"clock": sc.run.clock, "overrides": "{}"})
+    out = [(keys.meta("run"), wire.encode(meta), "put")]
+    out += [(keys.alive_agent(a), b"", "put") for a in range(1, n + 1)]
+    rows: dict[int, list[dict]] = {a: [] for a in range(1, n + 1)}
+    for k in range(rounds):
+        for a in range(1, n + 1):
+            x = [math.sin(k * h + a + j) for j in range(p)]
+            out.append((keys.est(a), wire.encode_estimate(a, k, k * h, k + 1, x), "put"))
+            row = {"k": k, "t": k * h, "z": x, "x": x, "phi": x, "u": x, "d": x,
+                   "nbrs": [b for b in (a - 1, a + 1) if 1 <= b <= n]}
+            if kind == "ad-dat":
+                row["dhat"] = x
+            elif kind == "aa-dat":
+                row["deltahat"], row["xhat"] = x, x
+            rows[a].append(row)
+            if len(rows[a]) == 200 or k == rounds - 1:
+                # rows stay plain dicts, as an agent sends them: encode() packs them as they are
+                tel = wire.Telemetry.model_construct(
+                    sender=a, seq=k, inc=0, rows=cast("list[wire.TelemetryRow]", rows[a]))
+                out.append((keys.tel(a), wire.encode(tel), "put"))
+                rows[a] = []
+    return out
+
+
+def bench_recorder(rounds: int = 2000, scenario: str = "fig4_ad_dat", repeats: int = 3) -> list[dict]:
+    """Recorder throughput [received messages/s] on the message stream of a six-agent
+    lock-step run (``rounds`` rounds: 6 estimates per round and a telemetry batch per agent
+    per 200 rounds), best of ``repeats``, with and without the derived channels; also the
+    file size per received message."""
+    import tempfile
+
+    from dat_mesh.results.recorder import Recorder
+
+    path = ROOT / "scenarios" / f"{scenario}.toml"
+    stream = recorder_stream(load_scenario(path), path.read_text(), rounds)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="dat-mesh-rec-") as d:
+        for derived in (False, True):
+            best, size = float("inf"), 0
+            for i in range(repeats):
+                out = Path(d) / f"r{i}.mcap"
+                t0 = time.perf_counter()
+                rec = Recorder(out, derived=derived)
+                for key, payload, kind in stream:
+                    rec.record(key, payload, kind)
+                rec.close()
+                best = min(best, time.perf_counter() - t0)
+                size = out.stat().st_size
+            rows.append({"derived channels": derived, "rounds": rounds, "messages": len(stream),
+                         "messages_per_s": round(len(stream) / best), "seconds": round(best, 4),
+                         "file_bytes": size, "bytes_per_message": round(size / len(stream), 1)})
+    return rows
+
+
+#: ``bench scale``: rounds per run by N (long enough to time, short enough to finish on a
+#: shared machine), for one agent per process and for agent hosts.
+SCALE_ROUNDS_PROCESS = {6: 2000, 30: 1000, 100: 300, 300: 200, 1000: 100}
+PEER_MAX = 30  # bench scale: agent processes past this many are zenoh clients of the router
+SCALE_ROUNDS_HOSTS = {6: 2000, 30: 2000, 100: 2000, 300: 2000, 1000: 1000}
+
+
+def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
+                per_process_max: int = 100, hosts: int = 4, progress: bool = False,
+                rounds_scale: float = 1.0) -> list[dict]:
+    """Lock-step AD-DAT on random sparse graphs (mean degree 4, :func:`large_scenario`), as
+    real processes over zenoh (secure: mTLS, ACL, sealed messages; recorded): one agent per
+    process for N <= ``per_process_max``, and ``hosts`` agent hosts for every N.
+
+    Per run: rounds/s over the run's rounds; CPU per agent-round: the agent processes' (or
+    hosts') user + system time while the rounds ran (psutil, from the start command to the
+    last round) over N x rounds (``cpu_us_per_agent_round``); the same with their start-up
+    and shutdown (``..._with_startup``: this process's children's ``RUSAGE_CHILDREN``, the
+    supervisor runs here and reaps them); and with the supervisor's own CPU added (router,
+    recording, the simulator comparison at the end: ``all_cpu_us_per_agent_round``);
+    resident memory, the agent processes' peaks summed and per process (psutil, sampled
+    every 0.25 s)."""
+    import json
+    import resource
+
+    from dat_mesh.procs.supervisor import RunOptions, run_networked
+    from dat_mesh.spec.scenario import dumps_toml, with_overrides
+
+    rows = []
+    out.mkdir(parents=True, exist_ok=True)
+    for n in sizes:
+        for mode in ("process", "hosts"):
+            if mode == "process" and n > per_process_max:
+                continue
+            table = SCALE_ROUNDS_PROCESS if mode == "process" else SCALE_ROUNDS_HOSTS
+            rounds = max(50, int(table.get(n, 200) * rounds_scale))
+            sc = large_scenario(n, rounds)
+            if mode == "hosts":
+                sc = with_overrides(sc, **{"run.hosts": min(hosts, n)})
+            # peers mesh (N (N - 1) / 2 TLS links): 100 peer processes did not come up within
+            # 5 min on two cores, so past PEER_MAX processes go through the router (client)
+            zmode: AgentMode = "peer" if mode == "hosts" or n <= PEER_MAX else "client"
+            d = out / f"scale-{mode}-{n}"
+            d.mkdir(parents=True, exist_ok=True)
+            path = d / "scenario.toml"
+            path.write_text(dumps_toml(sc))
+            c0, s0, t0 = (resource.getrusage(resource.RUSAGE_CHILDREN),
+                          resource.getrusage(resource.RUSAGE_SELF), time.perf_counter())
+            s = run_networked(RunOptions(scenario_path=path, out=d / "run", progress=progress,
+                                         live_timeout=900.0, mode=zmode))
+            c1, s1, wall = (resource.getrusage(resource.RUSAGE_CHILDREN),
+                            resource.getrusage(resource.RUSAGE_SELF), time.perf_counter() - t0)
+            kids = (c1.ru_utime + c1.ru_stime) - (c0.ru_utime + c0.ru_stime)
+            sup = (s1.ru_utime + s1.ru_stime) - (s0.ru_utime + s0.ru_stime)
+            agent_rounds = n * (s["rounds"] or 0)
+            running = sum(v for k, v in s.get("cpu_running_s", {}).items()
+                          if k.startswith(("agent", "host")))
+            rss = {k: v for k, v in s.get("rss_mb", {}).items()
+                   if k.startswith(("agent", "host"))}
+            per = sorted(rss.values())
+            rows.append({
+                "mode": "one agent per process" if mode == "process" else f"{min(hosts, n)} hosts",
+                "agents": n, "processes": len(rss), "zenoh_mode": zmode, "rounds": s["rounds"],
+                "rounds_per_s": s["rounds_per_second"],
+                # while the rounds ran (psutil, start command to the last round), and with the
+                # processes' start-up (imports, zenoh, TLS) and shutdown
+                "cpu_us_per_agent_round": 1e6 * running / agent_rounds if agent_rounds else None,
+                "cpu_us_per_agent_round_with_startup": (1e6 * kids / agent_rounds
+                                                        if agent_rounds else None),
+                "all_cpu_us_per_agent_round": (1e6 * (kids + sup) / agent_rounds
+                                               if agent_rounds else None),
+                "process_cpu_s": round(kids, 2), "supervisor_cpu_s": round(sup, 2),
+                "total_rss_mb": round(sum(per), 1),
+                "rss_mb_per_process_max": round(per[-1], 1) if per else None,
+                "rss_mb_per_process_median": round(per[len(per) // 2], 1) if per else None,
+                "max_abs_diff_x": s["simulator"]["max_abs_diff_x"],
+                "wall_s_with_setup": round(wall, 1),
+                "loadavg": os.getloadavg()[0],
+            })
+            with (out / "scale.jsonl").open("a") as f:  # what is done survives an interrupt
+                f.write(json.dumps(rows[-1]) + "\n")
+            if progress:
+                print(rows[-1], flush=True)
+    return rows

@@ -1,0 +1,194 @@
+"""``dat-mesh drill intrude``: network-level attacks against the secure runtime and against
+``--insecure``, side by side.
+
+Three networked runs of the scenario under one run id (so the last two also face a replay
+from a run that reused it):
+
+1. ``warm-up`` (secure): an eavesdropper holding that run's agent 1 identity captures raw
+   sealed estimates of its neighbours (agents 2 and 3);
+2. ``secure``: two rogue processes (:mod:`dat_mesh.procs.rogue`), an outsider with no credentials
+   (mutual TLS refuses it at the link) and an insider holding agent 3's identity (it may put
+   agent 3's keys only), run every attack family; both replay the warm-up's capture (the
+   insider's replays of agent 3's samples pass the access control and fail authentication);
+3. ``insecure``: the same attacks (credentials are moot), replaying the warm-up's recording.
+
+What "held" means depends on the clock. Lock-step: the secure run equals the simulator to the
+bit and reaches its horizon. Real time (where no two runs have the same bits): the secure run
+reaches its horizon and passes, as the unattacked warm-up does, with no hostile message
+applied.
+
+The table gives, per run: the effect (verdict, tail error, |x - x_sim|, rounds reached, why
+the verdict is what it is), what the rogues sent per family and whether they could connect at all, what
+the agents and the supervisor dropped, by reason, and what the supervisor detected.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from rich.table import Table
+
+from dat_mesh.console import console, fmt
+from dat_mesh.procs.rogue import FAMILIES
+
+if TYPE_CHECKING:
+    from dat_mesh.net.zconf import AgentMode
+
+RUN_ID = "intrude"
+INSIDER = 3  # the agent whose identity the insider holds
+
+
+def _rogue(role: str, *extra: str, families: tuple[str, ...] = FAMILIES) -> tuple[str, list[str]]:
+    return role, [sys.executable, "-m", "dat_mesh.procs.rogue", "--run", "{run}", "--connect",
+                  "{endpoint}", "--report", "{out}/" + role + ".json", "--families",
+                  ",".join(families), *extra]
+
+
+def intrude_drill(path: Path, out: Path, *, duration: float, overrides: dict,
+                  progress: bool = True, mode: AgentMode = "peer") -> dict:
+    from dat_mesh.procs.supervisor import RunOptions, run_networked
+    from dat_mesh.spec.scenario import load_scenario, with_overrides
+
+    base = {**overrides, "run.duration": duration}
+    clock = with_overrides(load_scenario(path), **base).run.clock
+    warm = out / "warm-up"
+    plans = [
+        # an eavesdropper holding the warm-up's agent 1 identity sees its neighbours' (2, 3)
+        # sealed estimates, which the insider (agent 3) will replay as its own
+        ("warm-up", warm, False, [_rogue("eavesdropper", "--capture-out", str(warm / "capture.bin"),
+                                         "--identity", "{creds}/agent-1", families=())],
+         base),
+        ("secure", out / "secure", False, [
+            _rogue("outsider", "--replay-from", str(warm / "capture.bin")),
+            _rogue("insider", "--identity", f"{{creds}}/agent-{INSIDER}",
+                   "--replay-from", str(warm / "capture.bin"))], base),
+        ("insecure", out / "insecure", True, [
+            _rogue("outsider", "--replay-from", str(warm / "recording.mcap"))], base),
+    ]
+    results: dict = {"scenario": path.stem, "clock": clock, "runs": {}}
+    for label, d, insecure, rogues, ov in plans:
+        s = run_networked(RunOptions(scenario_path=path, out=d, overrides=ov, progress=progress,
+                                     mode=mode, run_id=RUN_ID, insecure=insecure,
+                                     companions=rogues))
+        results["runs"][label] = _digest(s, d, [r for r, _ in rogues])
+    sec, ins = results["runs"]["secure"], results["runs"]["insecure"]
+    results["secure_held"] = held(sec, clock)
+    results["insecure_hurt"] = ins["verdict"] != "pass"
+    return results
+
+
+def held(run: dict, clock: str) -> bool:
+    """Whether a run under attack held: it reached its horizon, passed, and no hostile message
+    reached the agents; in lock-step it also equals the simulator to the bit. A run marked
+    only for having caught the insider equivocating (its second values refused) held: what
+    counts then is the verdict of the metrics (``unmarked_verdict``)."""
+    caught = all(r.startswith(f"agent {INSIDER} sent two different estimates")
+                 for r in run["reasons"])
+    verdict = run["unmarked_verdict"] if run["reasons"] and caught else run["verdict"]
+    ok = (verdict == "pass" and run["rounds"] == run["horizon"]
+          and not any(d["applied"] for d in run["detected"]))
+    if clock == "lock-step":
+        ok = ok and (run["max_abs_diff_x"] or 0.0) == 0.0
+    return ok
+
+
+def _digest(s: dict, d: Path, rogues: list[str]) -> dict:
+    drops: dict[str, int] = {}
+    for per in s.get("drops", {}).values():
+        for reason, n in (per or {}).items():
+            drops[reason] = drops.get(reason, 0) + n
+    reports = {}
+    for r in rogues:
+        p = d / f"{r}.json"
+        reports[r] = json.loads(p.read_text()) if p.exists() else {"connected": False,
+                                                                    "error": "no report"}
+    return {"dir": str(d), "verdict": s["verdict"], "reasons": s.get("verdict_reasons", []),
+            "tail_max_error": s.get("tail_max_error"), "error_bound": s.get("error_bound"),
+            "unmarked_verdict": s.get("unmarked_verdict", s["verdict"]),
+            "equivocation": s.get("equivocation", {}),
+            "max_abs_diff_x": s["simulator"].get("max_abs_diff_x"), "rounds": s.get("rounds"),
+            "horizon": round(s["duration"] / s["dt"]), "security": s.get("security", {}),
+            "agent_drops": drops, "supervisor_drops": s.get("supervisor_drops", {}),
+            "detected": [{k: i[k] for k in ("key", "reason", "count", "applied")}
+                         for i in s.get("intrusions", [])],
+            "rogues": reports}
+
+
+def _sent(run: dict) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for rep in run["rogues"].values():
+        for fam, n in rep.get("sent", {}).items():
+            out[fam] = out.get(fam, 0) + n
+    return out
+
+
+def intrude_table(res: dict) -> Table:
+    sec, ins = res["runs"]["secure"], res["runs"]["insecure"]
+    t = Table(title=f"intrusion drill {res['scenario']}: secure default against --insecure")
+    for c in ("", "secure", "insecure"):
+        t.add_column(c, overflow="fold")
+
+    def both(f: Callable[[dict], str]) -> None:
+        t.add_row(f.__doc__, f(sec), f(ins))
+
+    def verdict(r: dict) -> str:
+        """verdict"""
+        color = "green" if r["verdict"] == "pass" else "red"
+        return f"[{color}]{r['verdict']}"
+
+    def tail(r: dict) -> str:
+        """tail error (bound)"""
+        return f"{fmt(r.get('tail_max_error'))} ({fmt(r.get('error_bound'))})"
+
+    def diff(r: dict) -> str:
+        """max |x - x_sim|"""
+        return fmt(r["max_abs_diff_x"])
+
+    def rounds(r: dict) -> str:
+        """rounds reached"""
+        return f"{r['rounds']} of {r['horizon']}"
+
+    def why(r: dict) -> str:
+        """why"""
+        return "; ".join(x[:90] for x in r["reasons"]) or "-"
+
+    def connected(r: dict) -> str:
+        """rogues connected"""
+        return ", ".join(f"{k} {'yes' if v.get('connected') else 'no: ' + v.get('error', '')[:60]}"
+                         for k, v in r["rogues"].items())
+
+    def sent(r: dict) -> str:
+        """sent, by family"""
+        return ", ".join(f"{k} {v}" for k, v in sorted(_sent(r).items())) or "0"
+
+    def dropped(r: dict) -> str:
+        """dropped by agents"""
+        return ", ".join(f"{k} {v}" for k, v in sorted(r["agent_drops"].items())) or "0"
+
+    def sup(r: dict) -> str:
+        """dropped by supervisor"""
+        return ", ".join(f"{k} {v}" for k, v in sorted(r["supervisor_drops"].items())) or "0"
+
+    def detected(r: dict) -> str:
+        """detected"""
+        n = sum(i["count"] for i in r["detected"])
+        applied = sum(i["count"] for i in r["detected"] if i["applied"])
+        return f"{n} hostile messages ({applied} reached the agents)"
+
+    for f in (verdict, tail, diff, rounds, why, connected, sent, dropped, sup, detected):
+        both(f)
+    rt = res.get("clock") == "real-time"
+    t.caption = (("the secure run passes as the unattacked warm-up did; the insecure one does not"
+                  if rt else "the secure run equals the simulator; the insecure one does not")
+                 if res["secure_held"] and res["insecure_hurt"] else
+                 "[red]the secure run was hurt" if not res["secure_held"] else
+                 "the attacks did not hurt even the insecure run")
+    return t
+
+
+def print_intrude(res: dict) -> None:
+    console.print(intrude_table(res))

@@ -1,0 +1,851 @@
+"""The supervisor's decisions, with no I/O: events in, decisions and actions out.
+
+What the supervisor knows and decides lives here: each agent's liveliness, state, progress
+and telemetry rows; the injector's; the membership timeline it enacts (the drill plan, the
+incarnations); which telemetry and status it believes (the ``ahead`` limit, a ``stopped``
+status only from a process that may stop); the hostile messages it saw; the restart policy;
+when the run is done, has failed or must go on; and, at the end, the integrity judgement
+(commands it did not send, forged stops, a lock-step run off the simulator, an insider's
+equivocation). Nothing here opens a socket, sleeps or reads a clock: every event carries
+``now`` (seconds since the Unix epoch, the clock the run's start epoch is on). The asyncio +
+zenoh process :class:`dat_mesh.procs.supervisor.Supervisor` is the driver (router, processes,
+timers, recorder, console); :func:`dat_mesh.results.networked.rebuild_from_recording` feeds a recording
+through the same core.
+
+Decisions read typed fields only: a paused agent is ``Status.halt_round``, a stop by command
+``Status.halt``, a child is a :class:`Role`, never words taken apart.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import signal
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from dat_mesh.errors import WireError
+from dat_mesh.protocol import wire
+from dat_mesh.protocol.auth import INSECURE, Keyring
+from dat_mesh.protocol.keyexpr import RunKeys
+from dat_mesh.spec.injection import resolve as resolve_injections
+from dat_mesh.spec.membership import Transition, schedule
+from dat_mesh.spec.scenario import NET_KINDS, Scenario
+
+log = logging.getLogger("dat_mesh.procs.supervisor")
+
+PRESPAWN_S = 4.0  # real-time rejoins start their process this long before the instant
+MAX_INTRUSIONS = 64  # distinct (key, reason) pairs remembered in full
+REAL_TIME_AHEAD_S = 1.0  # real-time: telemetry up to the tick due now plus this [s]
+
+
+# ------------------------------------------------------------------------- roles
+class RoleKind(enum.Enum):
+    AGENT = "agent"
+    HOST = "host"  # an agent host: one process, a block of agents
+    INJECTOR = "injector"
+    ROUTER = "router"
+    COMPANION = "companion"  # a drill's extra process (a rogue); its exit is nobody's failure
+
+
+@dataclass(frozen=True)
+class Role:
+    """A child process of the run, typed: ``Role.agent(3)``, ``Role.INJECTOR``..."""
+
+    kind: RoleKind
+    number: int | None = None  # the agent id (1-based) of an agent
+    name: str = ""  # a companion's name
+
+    @staticmethod
+    def of_agent(a: int) -> Role:
+        return Role(RoleKind.AGENT, a)
+
+    @staticmethod
+    def of_host(h: int) -> Role:
+        return Role(RoleKind.HOST, h)
+
+    @staticmethod
+    def companion(name: str) -> Role:
+        return Role(RoleKind.COMPANION, None, name)
+
+    @property
+    def is_agent(self) -> bool:
+        return self.kind is RoleKind.AGENT
+
+    @property
+    def label(self) -> str:
+        """How people (logs, ``summary.failures``) name it: ``agent 3``, ``injector``."""
+        if self.kind is RoleKind.AGENT:
+            return f"agent {self.number}"
+        if self.kind is RoleKind.HOST:
+            return f"host {self.number}"
+        return self.name if self.kind is RoleKind.COMPANION else self.kind.value
+
+    def __str__(self) -> str:
+        return self.label
+
+
+INJECTOR_ROLE = Role(RoleKind.INJECTOR)
+ROUTER_ROLE = Role(RoleKind.ROUTER)
+
+
+# ------------------------------------------------------------------------- books
+class HostBooks:
+    """Agent hosts' telemetry, taken in by slices: one (K, N, p) array per quantity and the
+    (K, N) rounds each agent ran, written a batch (rounds x the block's agents) at a time,
+    never a Python row per agent per round; each host's telemetry sequence and status."""
+
+    def __init__(self, sc: Scenario, blocks: list[list[int]]) -> None:
+        n, p, K = sc.network.agents, sc.signals.dim, sc.n_rounds
+        self.blocks = blocks
+        self.rows = [np.asarray(b, np.int64) - 1 for b in blocks]
+        self.fields = wire.host_tel_fields(sc.law.kind)
+        self.arrays = {f: np.full((K, n, p), np.nan) for f in self.fields}
+        self.running = np.zeros((K, n), bool)
+        self.top = np.full(len(blocks), -1)  # newest round each host reported
+        self.claimed = np.full(len(blocks), -1)  # ... and claimed, believed or not
+        self.tel_seq: list[list[int]] = [[] for _ in blocks]
+        self.status: dict[int, dict] = {}
+
+    def take(self, h: int, f: dict[str, Any]) -> int:
+        """One decoded batch of host h; the last round it holds."""
+        k0, R = f["k0"], f["rounds"]
+        K = self.running.shape[0]
+        k1 = min(K, k0 + R)
+        if k1 <= k0:
+            return self.top[h]
+        cols = self.rows[h]
+        for name in self.fields:
+            self.arrays[name][k0:k1, cols] = f[name][: k1 - k0]
+        self.running[k0:k1, cols] = f["running"][: k1 - k0]
+        self.tel_seq[h].append(f["seq"])
+        self.top[h] = max(self.top[h], k1 - 1)
+        return k1 - 1
+
+
+@dataclass
+class AgentView:
+    """What the supervisor knows of one agent, from its messages and its token."""
+
+    agent: int
+    alive: bool = False
+    state: str = "unknown"
+    rounds: int = 0
+    status: dict = field(default_factory=dict)  # the newest status believed, as received
+    halt: wire.HaltCause | None = None
+    halt_round: int | None = None
+    equivocators: set[int] = field(default_factory=set)  # senders it caught equivocating
+    rows: dict[int, dict] = field(default_factory=dict)  # round -> telemetry row
+    top: int = -1  # the newest round in rows (rows only grow): max(rows) per batch was quadratic
+    # the newest round its authenticated telemetry claimed, believed or not: it bounds how far
+    # the others can be (see telemetry_limit), never how far it can be itself
+    claimed: int = -1
+    # (inc, seq, first round, last round) of each batch believed: a gap in one incarnation's
+    # sequence is rows the agent ran and sent that never reached the books
+    tel_seq: list[tuple[int, int, int, int]] = field(default_factory=list)
+    incarnation: int = 0
+    lateness_trace: list[tuple[float, float]] = field(default_factory=list)  # (t, p99 recent)
+
+
+@dataclass
+class InjectorView:
+    alive: bool = False
+    status: dict = field(default_factory=dict)
+    lost: bool = False
+    lost_at: float | None = None
+
+    def as_dict(self) -> dict:
+        return {"alive": self.alive, "status": self.status, "lost": self.lost,
+                "lost_at": self.lost_at}
+
+
+@dataclass
+class Proc:
+    """A spawned child as the core sees it: whether its exit is expected, how it ended."""
+
+    pid: int
+    expected_exit: bool = False
+    returncode: int | None = None
+
+
+@dataclass(frozen=True)
+class Failure:
+    role: Role | None  # None: the supervisor itself (a drill that went wrong)
+    pid: int | None
+    exit_code: int | None
+    t: float
+    stderr_tail: str
+
+    def as_dict(self) -> dict:
+        out: dict[str, Any] = {"role": "supervisor" if self.role is None else self.role.label,
+                               "exit_code": self.exit_code, "t": self.t,
+                               "stderr_tail": self.stderr_tail}
+        if self.pid is not None:
+            out["pid"] = self.pid
+        return out
+
+
+# ------------------------------------------------------------------------- actions
+@dataclass(frozen=True)
+class PublishMeta:
+    """Re-publish the run descriptor (membership changed)."""
+
+
+@dataclass(frozen=True)
+class Restart:
+    """Start agent ``agent`` again after ``delay`` s (restart policy, attempt ``attempt``)."""
+
+    agent: int
+    delay: float
+    attempt: int
+
+
+@dataclass(frozen=True)
+class Progress:
+    """The run goes on: round k of K (for the progress bar)."""
+
+    k: int
+    K: int
+    info: str
+
+
+@dataclass(frozen=True)
+class Finished:
+    """Every agent is done (the horizon, a scheduled stop, or its process ended)."""
+
+
+@dataclass(frozen=True)
+class Abort:
+    """The run cannot go on: why."""
+
+    why: str
+
+
+Assessment = Progress | Finished | Abort
+
+
+@dataclass(frozen=True)
+class DrillStep:
+    """One step of the membership drills: at run time ``t``, a membership transition
+    (``event``), a real-time rejoin's early start (``prespawn``), or a packet-level fault
+    (``net``: scenario event index and "on" / "off")."""
+
+    t: float
+    order: int
+    what: Literal["event", "prespawn", "net"]
+    transition: Transition | None = None
+    net: tuple[int, str] | None = None
+
+
+@dataclass(frozen=True)
+class Enact:
+    """What enacting one membership event at agent ``agent`` means for its process.
+
+    ``expect_exit``: its process is to end (nobody's failure); ``wait_paused``: lock-step,
+    first wait until it reports it paused at round ``k``; ``command``: send it this command;
+    ``signal``: then deliver this signal to its process; ``rejoin``: a new incarnation (a
+    predecessor still running is killed first).
+    """
+
+    agent: int
+    k: int
+    expect_exit: bool = False
+    wait_paused: bool = False
+    command: wire.CommandName | None = None
+    signal: int | None = None
+    rejoin: bool = False
+
+
+# ------------------------------------------------------------------------- the core
+class SupervisorCore:
+    """The supervisor's state and decisions for one run of scenario ``sc``.
+
+    ``auth`` opens (authenticates) what arrives; ``spawns`` says whether the supervisor
+    starts the processes itself (then a ``stopped`` status is believed only from a process
+    that may stop), ``tel_batch`` is the agents' telemetry batch.
+    """
+
+    def __init__(self, sc: Scenario, run_id: str, *, auth: Keyring = INSECURE,
+                 spawns: bool = True, tel_batch: int = wire.TEL_BATCH) -> None:
+        self.sc = sc
+        self.run_id = run_id
+        self.keys = RunKeys(run_id)
+        self.auth = auth
+        self.spawns = spawns
+        self.tel_batch = tel_batch
+        n = sc.network.agents
+        self.views = {a: AgentView(a) for a in range(1, n + 1)}
+        # agent hosts: the processes are the hosts; membership and verdicts stay per agent
+        self.blocks = sc.host_blocks()
+        self.host_of = ({a: h for h, ids in enumerate(self.blocks) for a in ids}
+                        if self.blocks is not None else {})
+        self.hosts = HostBooks(sc, self.blocks) if self.blocks is not None else None
+        self.injector = InjectorView()
+        self.injections = resolve_injections(sc)
+        self.drops = wire.DropCounter("supervisor")
+        self.partitioned_agents = {a for ev in sc.events if ev.kind == "partition" for a in ev.agents}
+        topo = sc.topology()
+        self.neighbours = {a: {j + 1 for j in topo.neighbours(a - 1)} for a in self.views}
+        self.epoch: float | None = None
+        self.started = False  # the start command went out
+        self.stopping = False
+        self.interrupted = False
+        self.pending_events = bool(sc.events)
+        self.events_log: list[dict] = []  # liveliness changes
+        self.enacted: list[dict] = []  # membership events as carried out
+        self.failures: list[Failure] = []
+        self.intrusions: list[dict] = []
+        self.restarts: dict[int, int] = {}
+        self.restarting = 0  # restarts decided and not yet carried out
+        self.procs: dict[Role, Proc] = {}
+        self.rss_mb: dict[str, float] = {}
+        self.rss_trace: dict[str, list[float]] = {}
+        self.statuses = 0  # statuses believed: a driver waiting on an agent's state wakes on them
+        self._cmd_seq = 0
+        self._meta_seq = 0
+        self._sent_cmds: set[int] = set()
+        self._sent_meta: set[int] = set()
+
+    # ------------------------------------------------------------ clocks
+    def run_time(self, now: float) -> float:
+        """Run time [s] at wall time ``now``: since the start epoch, or 0 before it."""
+        return 0.0 if self.epoch is None else now - self.epoch
+
+    # ------------------------------------------------------------ messages
+    def on_sample(self, key: str, payload: bytes, now: float) -> bytes | None:
+        """A put on the run's keys. Returns the authenticated payload (what the recording
+        keeps), or None when it was refused before decoding (it is counted and remembered)."""
+        parts = self.keys.parse(key)
+        if parts is None:
+            return None
+        try:
+            payload = self.auth.open(key, payload)
+        except WireError as e:
+            self.drops.drop_error(e, key)
+            self._intrusion(key, e.reason, e.detail, applied=False, now=now)
+            return None
+        try:
+            if parts.kind == "tel":
+                self._on_telemetry(wire.decode_telemetry(payload, key_agent=parts.agent,
+                                                         dim=self.sc.signals.dim), key, now)
+            elif parts.kind == "status":
+                self._on_status(wire.decode_status(payload, key_agent=parts.agent), key, now)
+            elif parts.kind in ("cmd", "meta"):
+                self._on_own_message(parts.kind, payload, key, now)
+            elif parts.kind == "htel" and self.hosts is not None:
+                self._on_host_telemetry(parts.host, payload, key, now)
+            elif parts.kind == "hstatus" and self.hosts is not None:
+                self._on_host_status(wire.decode_host_status(payload, key_host=parts.host), key)
+        except WireError as e:
+            self.drops.drop_error(e, key)
+        except KeyError:
+            self.drops.drop("not_agent", key, key)
+        return payload
+
+    def _on_status(self, msg: wire.Status, key: str, now: float) -> None:
+        if msg.sender == "injector":
+            self.injector.status = msg.model_dump()
+            return
+        v = self.views[msg.sender]
+        if msg.rounds > self.telemetry_limit(msg.sender, now) + 1:
+            self.drops.drop("ahead", f"agent {msg.sender} status at round {msg.rounds}", key)
+            self._intrusion(key, "ahead", f"status at round {msg.rounds}", applied=False, now=now)
+            return
+        v.status = msg.model_dump()
+        v.state = msg.state
+        v.halt, v.halt_round = msg.halt, msg.halt_round
+        # a receiver takes estimates from its neighbours only: it can accuse no one else
+        v.equivocators.update(s for s in msg.equivocators if s in self.neighbours[msg.sender])
+        if "p99_recent" in msg.lateness and len(v.lateness_trace) < 100_000:
+            v.lateness_trace.append((self.run_time(now), msg.lateness["p99_recent"]))
+        v.incarnation = msg.inc
+        v.rounds = max(v.rounds, msg.rounds)
+        self.statuses += 1
+
+    def _on_telemetry(self, msg: wire.Telemetry, key: str, now: float) -> None:
+        """Telemetry rows; a batch for rounds the run cannot have reached yet is refused."""
+        v = self.views[msg.sender]
+        limit = self.telemetry_limit(msg.sender, now)
+        v.claimed = max(v.claimed, msg.rows[-1].k)
+        if msg.rows[-1].k > limit:
+            self.drops.drop("ahead", f"agent {msg.sender} rows up to round {msg.rows[-1].k}, "
+                            f"the run can be at {limit} at most", key)
+            self._intrusion(key, "ahead", f"telemetry up to round {msg.rows[-1].k}",
+                            applied=False, now=now)
+            return
+        v.tel_seq.append((msg.inc, msg.seq, msg.rows[0].k, msg.rows[-1].k))
+        for row in msg.rows:
+            v.rows[row.k] = row.model_dump()
+            v.top = max(v.top, row.k)
+        v.rounds = max(v.rounds, msg.rows[-1].k + 1)
+
+    def _on_host_telemetry(self, h: int | None, payload: bytes, key: str, now: float) -> None:
+        """A host's telemetry batch (arrays for its whole block), taken in by slices; a batch
+        for rounds the run cannot have reached yet is refused (``ahead``)."""
+        assert self.hosts is not None and self.blocks is not None
+        if h is None or not 0 <= h < len(self.blocks):
+            self.drops.drop("not_agent", f"no host {h}", key)
+            return
+        block = self.blocks[h]
+        f = wire.decode_host_telemetry(payload, key_host=h, agents=len(block),
+                                       dim=self.sc.signals.dim, law=self.sc.law.kind)
+        last = f["k0"] + f["rounds"] - 1
+        limit = self.telemetry_limit(block[0], now)
+        self.hosts.claimed[h] = max(self.hosts.claimed[h], last)
+        if last > limit:
+            self.drops.drop("ahead", f"host {h} rows up to round {last}, the run can be at "
+                            f"{limit} at most", key)
+            self._intrusion(key, "ahead", f"telemetry up to round {last}", applied=False, now=now)
+            return
+        top = self.hosts.take(h, f)
+        for a in block:
+            v = self.views[a]
+            v.top = max(v.top, top)
+            v.rounds = max(v.rounds, top + 1)
+
+    def _on_host_status(self, msg: wire.HostStatus, key: str) -> None:
+        """A host's status, as each of its agents' state: the agents it has out (left)
+        are ``stopped`` at their round, the others share the host's state and halt."""
+        assert self.hosts is not None and self.blocks is not None
+        if not 0 <= msg.sender < len(self.blocks):
+            self.drops.drop("not_agent", f"no host {msg.sender}", key)
+            return
+        block = self.blocks[msg.sender]
+        if msg.rounds > self.telemetry_limit(block[0], 0.0) + 1:
+            self.drops.drop("ahead", f"host {msg.sender} status at round {msg.rounds}", key)
+            return
+        self.hosts.status[msg.sender] = msg.model_dump()
+        out = dict(zip(msg.out, msg.out_round, strict=True))
+        for a in block:
+            v = self.views[a]
+            if a in out:
+                v.state, v.halt, v.halt_round = "stopped", "leave", out[a]
+            else:
+                v.state, v.halt, v.halt_round = msg.state, msg.halt, msg.halt_round
+            v.rounds = max(v.rounds, msg.rounds)
+            v.status = {"host": msg.sender, "state": v.state}
+        self.statuses += 1
+
+    def telemetry_limit(self, agent: int, now: float) -> int:
+        """The newest round agent ``agent`` can have reached: real-time, the tick due now (plus
+        a second); lock-step, a neighbour cannot be more than one round ahead of another, so
+        no agent is further than n rounds (plus two telemetry batches in flight) ahead of the
+        furthest other agent. A partitioned agent integrates alone: only the horizon holds."""
+        K = self.sc.n_rounds
+        if self.sc.run.clock == "real-time":
+            if self.epoch is None:
+                return -1
+            return int((now - self.epoch + REAL_TIME_AHEAD_S) / self.sc.run.dt)
+        if agent in self.partitioned_agents or len(self.views) == 1:
+            return K
+        # progress as the telemetry rows show it (a status cannot raise the limit)
+        if self.hosts is not None:  # hosts: no host runs more than n rounds ahead of another
+            h = self.host_of[agent]
+            seen = np.maximum(self.hosts.top, self.hosts.claimed)  # as for agents, below
+            others = max((int(t) + 1 for g, t in enumerate(seen) if g != h and t >= 0),
+                         default=0)
+            if len(self.hosts.blocks) == 1:
+                return K
+            return min(K, others + 2 * wire.TEL_MAX_ROWS + len(self.views))
+        # the others' claims count, not only what was believed: when this supervisor falls
+        # behind (a loaded machine: its intake paused for more than the allowance while the
+        # agents ran on), every agent's next batch is past what the others' believed rows
+        # show, and a limit from believed rows alone would refuse them all, for good
+        others = max((max(v.top, v.claimed) + 1 for a, v in self.views.items()
+                      if a != agent and (v.rows or v.claimed >= 0)), default=0)
+        return min(K, others + 2 * self.tel_batch + len(self.views))
+
+    def _on_own_message(self, kind: str, payload: bytes, key: str, now: float) -> None:
+        """A command or meta on the run's keys that this supervisor did not send is an
+        intrusion that reached the agents (it passed authentication, or there is none)."""
+        msg = wire.decode_command(payload) if kind == "cmd" else wire.decode_meta(payload)
+        sent = self._sent_cmds if kind == "cmd" else self._sent_meta
+        if msg.seq not in sent:
+            what = msg.cmd if isinstance(msg, wire.Command) else "meta"
+            self._intrusion(key, "forged", f"{what} (seq {msg.seq}) not sent by this supervisor",
+                            applied=True, now=now)
+
+    def _intrusion(self, key: str, reason: str, detail: str, *, applied: bool, now: float) -> None:
+        """Remember a hostile message: the first few in full, the rest counted."""
+        item = next((i for i in self.intrusions if i["key"] == key and i["reason"] == reason), None)
+        if item is None:
+            if len(self.intrusions) >= MAX_INTRUSIONS:
+                return
+            item = {"key": key, "reason": reason, "detail": detail[:200], "count": 0,
+                    "applied": applied, "t": self.run_time(now)}
+            self.intrusions.append(item)
+            log.warning("hostile message on %s: %s (%s)", key, reason, detail[:200])
+        item["count"] += 1
+
+    def on_token(self, key: str, alive: bool, now: float) -> list[PublishMeta]:
+        """A liveliness token appeared or vanished."""
+        parts = self.keys.parse(key)
+        if parts is None:
+            return []
+        t = self.run_time(now)
+        if parts.agent is not None and parts.agent in self.views:
+            self.views[parts.agent].alive = alive
+            self.events_log.append({"t": t, "agent": parts.agent,
+                                    "event": "alive" if alive else "gone"})
+            return [PublishMeta()] if self.started and not self.stopping else []
+        if key == self.keys.alive_injector():
+            if self.injector.alive and not alive and not self.stopping:
+                self._lose_injector(t)
+                log.warning("the injector left the run at t = %.3f s", t)
+            self.injector.alive = alive
+        return []
+
+    def _lose_injector(self, t: float) -> None:
+        if not self.injector.lost:
+            self.injector.lost = True
+            self.injector.lost_at = t
+
+    # ------------------------------------------------------------ processes
+    def on_spawn(self, role: Role, pid: int, expected_exit: bool = False) -> None:
+        self.procs[role] = Proc(pid, expected_exit)
+
+    def expect_exit(self, role: Role) -> None:
+        """We asked it to stop, leave, or killed it: its exit is nobody's failure."""
+        p = self.procs.get(role)
+        if p is not None:
+            p.expected_exit = True
+
+    def on_exit(self, role: Role, rc: int, tail: str, now: float) -> list[Restart]:
+        """A child process ended with exit code ``rc``: a failure, or what was expected;
+        an agent's failure may be restarted (the scenario's restart policy)."""
+        p = self.procs.get(role)
+        if p is None:
+            p = self.procs[role] = Proc(-1)
+        p.returncode = rc
+        if p.expected_exit and rc in (0, -signal.SIGTERM, -signal.SIGKILL):
+            return []
+        if role.is_agent and rc == 0:
+            assert role.number is not None
+            v = self.views[role.number]
+            if v.state == "stopped" or v.rounds >= self.sc.n_rounds:
+                return []  # a scheduled leave, or done with the horizon
+        if role.kind is RoleKind.HOST and rc == 0 and self.blocks is not None:
+            assert role.number is not None
+            if all(self.views[a].state == "stopped" or self.views[a].rounds >= self.sc.n_rounds
+                   for a in self.blocks[role.number]):
+                return []
+        t = self.run_time(now)
+        f = Failure(role, p.pid, rc, t, tail)
+        self.failures.append(f)
+        log.error("%s (pid %d) exited with code %s at t = %.3f s; last lines:\n%s",
+                  role.label, p.pid, rc, t, tail)
+        if role.kind is RoleKind.INJECTOR:
+            self._lose_injector(t)
+        if role.is_agent and not self.stopping:
+            assert role.number is not None
+            return self._restart(role.number)
+        return []
+
+    def _restart(self, a: int) -> list[Restart]:
+        pol = self.sc.run.restart
+        n = self.restarts.get(a, 0)
+        if pol.policy != "on-failure" or n >= pol.max_restarts or not self.spawns:
+            return []
+        self.restarts[a] = n + 1
+        self.restarting += 1
+        return [Restart(a, pol.backoff * (2 ** n), n + 1)]
+
+    def restarted(self, r: Restart, now: float) -> list[str]:
+        """A decided restart is carried out now: the new incarnation's extra arguments."""
+        self.restarting -= 1
+        inc = self.next_incarnation(r.agent)
+        extra = ["--incarnation", str(inc), "--start-round", "-1", "--resume"]
+        if self.epoch is not None:
+            extra += ["--epoch", repr(self.epoch)]
+        t = self.run_time(now)
+        self.enacted.append({"t": t, "round": None, "kind": "restart", "agents": [r.agent],
+                             "state": "preserved", "t_enacted": t, "attempt": r.attempt})
+        log.warning("restarted agent %d (attempt %d of %d)", r.agent, r.attempt,
+                    self.sc.run.restart.max_restarts)
+        return extra
+
+    def restart_dropped(self) -> None:
+        """A decided restart will not happen (the run is stopping)."""
+        self.restarting = max(0, self.restarting - 1)
+
+    def next_incarnation(self, a: int, inc: int | None = None) -> int:
+        """Agent a's next process is incarnation ``inc`` (default: one more); its state is
+        unknown until it reports."""
+        v = self.views[a]
+        v.incarnation = v.incarnation + 1 if inc is None else inc
+        v.state = "unknown"
+        v.halt = v.halt_round = None
+        return v.incarnation
+
+    def failure(self, why: str, now: float) -> None:
+        """The supervisor's own failure (a drill that went wrong): in the summary."""
+        self.failures.append(Failure(None, None, None, self.run_time(now), why))
+
+    # ------------------------------------------------------------ phases
+    def waiting_for(self) -> tuple[list[int], bool]:
+        """Before the start: agents not live and reporting yet, and whether the injector is
+        still awaited."""
+        missing = [a for a, v in self.views.items() if not (v.alive and v.state != "unknown")]
+        # a host evaluates its block's injections itself: no injector process serves hosts
+        return missing, bool(self.injections) and not self.injector.alive and self.hosts is None
+
+    def not_started(self) -> list[int]:
+        """After ``start``: agents that have not said they run (or stopped)."""
+        return [a for a, v in self.views.items() if v.state not in ("running", "stopped")]
+
+    def start(self, now: float) -> float:
+        """The start epoch: a little in the future in real time, so that every agent starts
+        its schedule together."""
+        self.epoch = now + (0.3 if self.sc.run.clock == "real-time" else 0.0)
+        self.started = True
+        return self.epoch
+
+    def paused(self, a: int, k: int) -> bool:
+        """lock-step: agent a reports it stopped at its scheduled round k (a crash or a
+        freeze waits there for its signal)."""
+        v = self.views[a]
+        return v.state == "stopped" and v.halt_round == k
+
+    def token_gone(self, a: int) -> bool:
+        return not self.views[a].alive
+
+    def reached(self, k: int) -> bool:
+        """lock-step: every running agent's telemetry reached round k (or the run is done)."""
+        if k <= 0:
+            return True
+        ks = [v.top for v in self.views.values() if v.top >= 0 and v.state != "stopped"]
+        return bool(ks) and min(ks) >= k or self.done()
+
+    def done(self) -> bool:
+        """Every agent finished: the horizon, or a believed stop, or its process ended."""
+        if self.pending_events:
+            return False
+        return all(self._finished(a, v) for a, v in self.views.items())
+
+    def _finished(self, a: int, v: AgentView) -> bool:
+        if v.rounds >= self.sc.n_rounds:
+            return True
+        p = self.procs.get(self.role_of(a))
+        # a "stopped" status counts for a process we did not spawn, or one that a drill
+        # stops (its pause before SIGKILL / SIGSTOP); a spawned process that says "stopped"
+        # but runs on is not believed (a status can be forged)
+        if v.state == "stopped" and (p is None or p.expected_exit):
+            return True
+        if self.restarting:
+            return False  # a restart is on its way
+        return p is not None and p.returncode is not None  # killed by a drill, or died
+
+    def role_of(self, a: int) -> Role:
+        """The process that runs agent a: its own, or its host's."""
+        h = self.host_of.get(a)
+        return Role.of_agent(a) if h is None else Role.of_host(h)
+
+    def assess(self, now: float, horizon_slack: float) -> Assessment:
+        """What the monitor does next: finish, abort (a crash ends a lock-step run without
+        events; a real-time run far past its horizon), or show progress."""
+        if self.done():
+            return Finished()
+        # a crash (a non-zero exit) ends a lock-step run; an agent that exited 0 obeyed a
+        # stop (perhaps a forged one: the verdict says so) and the run ends as it can
+        crashed = [f for f in self.failures if f.role is not None and f.exit_code != 0
+                   and f.role.kind in (RoleKind.AGENT, RoleKind.HOST)]
+        if crashed and self.sc.run.clock == "lock-step" and not self.sc.events:
+            f = crashed[0]
+            assert f.role is not None
+            return Abort(f"{f.role.label} died (exit {f.exit_code}):\n{f.stderr_tail}")
+        if self.sc.run.clock == "real-time" and self.run_time(now) > self.sc.run.duration + horizon_slack:
+            return Abort(f"the run passed its horizon by {horizon_slack:g} s")
+        K = self.sc.n_rounds
+        k, err = self.current_error()
+        live = sum(v.alive for v in self.views.values())
+        return Progress(min(k + 1, K), K, f"t={k * self.sc.run.dt:.2f}s live {live}/"
+                        f"{len(self.views)} err {err:.3g}")
+
+    def current_error(self) -> tuple[int, float]:
+        """(round, max tracking error) at the newest round every running agent reported."""
+        ks = [v.top for v in self.views.values() if v.top >= 0 and v.state != "stopped"]
+        if not ks:
+            return 0, math.nan
+        k = min(ks)
+        if self.hosts is not None:
+            run = self.hosts.running[k]
+            if not run.any():
+                return k, math.nan
+            x, phi = self.hosts.arrays["x"][k, run], self.hosts.arrays["phi"][k, run]
+            return k, float(np.abs(x - phi.mean(axis=0)).max())
+        rows = [v.rows[k] for v in self.views.values() if k in v.rows]
+        if not rows:
+            return k, math.nan
+        x = np.array([r["x"] for r in rows])
+        phi = np.array([r["phi"] for r in rows])
+        return k, float(np.abs(x - phi.mean(axis=0)).max())
+
+    # ------------------------------------------------------------ what the supervisor says
+    def command(self, cmd: wire.CommandName, target: int | None, now: float,
+                **args: wire.FreeValue) -> tuple[str, wire.Command]:
+        """The next command (its seq remembered: a command we did not send is forged)."""
+        key = self.keys.cmd_all() if target is None else self.keys.cmd(target)
+        self._cmd_seq += 1
+        self._sent_cmds.add(self._cmd_seq)
+        return key, wire.Command(seq=self._cmd_seq, t=self.run_time(now), cmd=cmd, args=args)
+
+    def meta(self, now: float, *, scenario_text: str, endpoint: str,
+             overrides_json: str) -> tuple[str, wire.Meta]:
+        """The run descriptor, with the topology induced by the live agents (Fig. 2(b))."""
+        live = [a for a, v in self.views.items() if v.alive]
+        mask = np.zeros(self.sc.network.agents, bool)
+        mask[[a - 1 for a in live]] = True
+        edges = self.sc.topology().induced(mask).edges_one_based() if live else []
+        self._meta_seq += 1
+        self._sent_meta.add(self._meta_seq)
+        return self.keys.meta("run"), wire.Meta(
+            seq=self._meta_seq, t=self.run_time(now), run=self.run_id, scenario=scenario_text,
+            start=self.epoch or now, edges=[(i, j) for i, j in edges], live=live,
+            info={"clock": self.sc.run.clock, "endpoint": endpoint, "overrides": overrides_json,
+                  "nonce": self.auth.nonce.hex() if self.auth.secure else ""})
+
+    # ------------------------------------------------------------ membership drills
+    def drill_plan(self) -> list[DrillStep]:
+        """The scenario's events as steps at their run time, in order: membership
+        transitions (lock-step: at their round), real-time rejoins' early starts, and the
+        packet-level faults."""
+        h = self.sc.run.dt
+        rt = self.sc.run.clock == "real-time"
+        steps: list[DrillStep] = []
+        for i, ev in enumerate(schedule(self.sc)):
+            steps.append(DrillStep(ev.k * h, i, "event", ev))
+            if rt and ev.kind == "rejoin":
+                # start the new process early, so the rejoin happens at its instant and not
+                # after a Python start-up; it joins by itself at that instant
+                steps.append(DrillStep(max(0.0, ev.k * h - PRESPAWN_S), i, "prespawn", ev))
+        for i, sev in enumerate(self.sc.events):
+            if sev.kind in NET_KINDS:
+                steps.append(DrillStep(sev.t, 10_000 + i, "net", net=(i, "on")))
+                if sev.kind == "netloss" and sev.until is not None:
+                    steps.append(DrillStep(min(sev.until, self.sc.run.duration), 10_000 + i,
+                                           "net", net=(i, "off")))
+        steps.sort(key=lambda s: (s.t, s.order, s.what != "prespawn"))
+        return steps
+
+    def enact(self, kind: str, a: int, k: int) -> Enact | None:
+        """What one membership event means for agent a's process (None: nothing to do).
+
+        lock-step: agents apply the schedule themselves; a leaving agent exits on its own, a
+        crashing or freezing one pauses at its round and is then SIGKILLed / SIGSTOPped, and
+        a rejoin starts a new incarnation at the rejoin round. real-time: leave = a command,
+        crash = SIGKILL, freeze = SIGSTOP, partition / heal = commands, rejoin = a new
+        incarnation at the current tick."""
+        lock = self.sc.run.clock == "lock-step"
+        if self.hosts is not None and kind in ("leave", "rejoin", "partition", "heal"):
+            return None  # the host applies the schedule to its rows itself
+        if kind in ("leave", "crash", "freeze"):
+            sig = {"crash": signal.SIGKILL, "freeze": signal.SIGSTOP}.get(kind)
+            cmd: wire.CommandName | None = "leave" if kind == "leave" and not lock else None
+            return Enact(a, k, expect_exit=True, wait_paused=lock, command=cmd, signal=sig)
+        if kind == "rejoin":
+            return Enact(a, k, rejoin=True)
+        if kind in ("partition", "heal") and not lock:
+            return Enact(a, k, command="partition" if kind == "partition" else "heal")
+        return None
+
+    def rejoin_args(self, a: int, k: int, state: str) -> list[str]:
+        """A rejoin's new incarnation: its extra arguments (lock-step: at round k)."""
+        lock = self.sc.run.clock == "lock-step"
+        inc = self.next_incarnation(a)
+        extra = ["--incarnation", str(inc), "--start-round", str(k if lock else -1)]
+        if self.epoch is not None:
+            extra += ["--epoch", repr(self.epoch)]
+        if state == "preserved":
+            extra.append("--resume")
+        return extra
+
+    def prespawn_args(self, a: int, tr: Transition) -> tuple[int, list[str]]:
+        """A real-time rejoin started early: its incarnation and extra arguments (it joins
+        by itself at the rejoin instant)."""
+        inc = self.views[a].incarnation + 1
+        extra = ["--incarnation", str(inc), "--start-at", repr(tr.k * self.sc.run.dt),
+                 "--epoch", repr(self.epoch)]
+        if tr.state == "preserved":
+            extra.append("--resume")
+        return inc, extra
+
+    def enacted_event(self, t_ev: float, tr: Transition, agents: list[int], now: float) -> None:
+        self.enacted.append({"t": t_ev, "round": tr.k, "kind": tr.kind, "agents": agents,
+                             "state": tr.state, "t_enacted": self.run_time(now)})
+        log.info("%s of %s at t = %.3f s (enacted at %.3f s)", tr.kind, agents, t_ev,
+                 self.run_time(now))
+
+    def enacted_net(self, t_ev: float, i: int, phase: str, t_begun: float, now: float) -> None:
+        ev = self.sc.events[i]
+        kind = ev.kind if phase == "on" else "netloss_end"
+        self.enacted.append({"t": t_ev, "round": int(round(t_ev / self.sc.run.dt)), "kind": kind,
+                             "agents": list(ev.agents), "state": ev.state,
+                             "t_enacted": self.run_time(now), "t_begun": t_begun,
+                             "percent": ev.percent})
+        log.info("%s of %s at t = %.3f s (enacted at %.3f s)", kind, ev.agents, t_ev,
+                 self.run_time(now))
+
+    # ------------------------------------------------------------ memory
+    def on_memory(self, role: Role, rss_mb: float) -> None:
+        """A resident-memory sample of a child [MB]: the peak, and the first and latest."""
+        name = role.label
+        self.rss_mb[name] = max(self.rss_mb.get(name, 0.0), rss_mb)
+        trace = self.rss_trace.setdefault(name, [])
+        if len(trace) < 2:
+            trace.append(rss_mb)
+        else:
+            trace[1] = rss_mb  # the first and the latest sample: what a soak compares
+
+    # ------------------------------------------------------------ judgement
+    def equivocation(self) -> dict[int, list[int]]:
+        """Senders that some receiver caught sending two different estimates for one round
+        (an insider speaking with a genuine identity), and who caught them."""
+        out: dict[int, list[int]] = {}
+        for a, v in self.views.items():
+            for s in v.equivocators:
+                out.setdefault(s, []).append(a)
+        return {s: sorted(r) for s, r in sorted(out.items())}
+
+    def judge_integrity(self, summary: dict, security: dict) -> None:
+        """What the verdict must also say: how the run was secured, the hostile messages it
+        saw, an insider's equivocation, and, in lock-step, any difference from the simulator
+        (which must be none). A reason marks the run and fails its verdict."""
+        summary["security"] = security
+        summary["intrusions"] = self.intrusions
+        reasons = summary.setdefault("verdict_reasons", [])
+        applied = [i for i in self.intrusions if i["applied"]]
+        if applied:
+            reasons.append(f"{sum(i['count'] for i in applied)} message(s) this supervisor did "
+                           f"not send reached the agents (first: {applied[0]['detail']})")
+        eq = self.equivocation()
+        summary["equivocation"] = {str(s): r for s, r in eq.items()}
+        for s, receivers in eq.items():
+            reasons.append(f"agent {s} sent two different estimates for the same round "
+                           f"(equivocation, caught by agents {receivers}): someone else holds "
+                           "its keys, or it is compromised")
+        unnamed = {a: v.status.get("drops", {}).get("equivocation", 0)
+                   for a, v in self.views.items() if not v.equivocators}
+        unnamed = {a: n for a, n in unnamed.items() if n}
+        if unnamed:  # agents that count equivocation but do not say whose
+            reasons.append(f"equivocation counted by agents {sorted(unnamed)} "
+                           f"({sum(unnamed.values())} message(s)), senders not named")
+        diff = summary["simulator"].get("max_abs_diff_x")
+        if self.sc.run.clock == "lock-step" and diff is not None and diff > 0.0:
+            reasons.append(f"lock-step run differs from the simulator: max |x - x_sim| = {diff:.3g}")
+        ended_early = self.interrupted or bool(self.failures)  # then our own stop came early
+        stopped = [f"agent {a}: stopped by command at round {v.halt_round} of "
+                   f"{self.sc.n_rounds}" for a, v in self.views.items()
+                   if v.halt == "command" and not ended_early]
+        if stopped:
+            reasons.append("stopped before the horizon by a command this run did not schedule: "
+                           + "; ".join(stopped))
+        if reasons:
+            summary["unmarked_verdict"] = summary.get("verdict")  # what the metrics said
+            summary["verdict"] = "fail"
+            summary["marked"] = True
+
+    def failures_as_dicts(self) -> list[dict]:
+        return [f.as_dict() for f in self.failures]

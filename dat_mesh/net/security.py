@@ -1,0 +1,376 @@
+"""Per-run credentials and access control: who may put and receive what on a run's keys.
+
+Every run gets its own certificate authority and one X.509 certificate per process identity
+(``agent-<i>``, ``injector``, ``supervisor``, ``router``, and ``inject`` for ``dat-mesh
+inject``), EC P-256, common name = the identity. Zenoh links are mutual TLS, so both ends of
+every link - peer to peer included - learn the other's common name, and each node's access
+control (default deny, subjects matched by ``cert_common_names``) decides per remote identity
+what it accepts (ingress) and what it forwards (egress). usrpwd cannot do this in peer mode:
+the connecting side of a usrpwd link never learns the other side's user.
+
+Layout written by :func:`create_credentials` (private keys mode 0600, directories 0700)::
+
+    <dir>/<identity>/ca.pem     the run's CA certificate (the CA key is never written)
+    <dir>/<identity>/cert.pem   the identity's certificate, SANs = the hosts
+    <dir>/<identity>/key.pem    its private key (PKCS#8)
+    <dir>/<identity>/acl.json   the access control this identity's node enforces
+
+A process gets only its own directory (``--identity DIR``). Each ``acl.json`` names only the
+identities that node exchanges data with (and the router), so its size follows the node's
+degree, not the run's size; other links carry nothing.
+
+Roles (keys relative to ``dat/<run>/``):
+
+=============  ===========================================  ===========================================
+identity       may put (and declare the token)              may receive
+=============  ===========================================  ===========================================
+agent-<i>      est/i, tel/i, status/i; alive/agent/i        est/j of its neighbours j, ctrl/i, cmd/i,
+                                                            cmd/all, meta/run
+injector       ctrl/t of its targets, status/injector;      tel/t, status/t of its targets, cmd/all,
+               alive/injector                               meta/run
+inject         ctrl/* (any agent: the operator's tool)      cmd/all, meta/run
+supervisor     cmd/*, meta/*; alive/supervisor              everything under dat/<run>/**
+router         everything (it forwards; it enforces the     everything
+               rows above on its own links)
+=============  ===========================================  ===========================================
+
+Everyone may see every liveliness token and declare subscribers and liveliness watches under
+``dat/<run>/**``: a declaration only steers routing, the puts themselves are filtered.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import ipaddress
+import json
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dat_mesh.errors import ScenarioError
+from dat_mesh.protocol.auth import INJECTOR, SUPERVISOR, agent_identity, host_identity
+
+CA_FILE = "ca.pem"
+CERT_FILE = "cert.pem"
+KEY_FILE = "key.pem"
+ACL_FILE = "acl.json"
+IDENTITY_FILES = (CA_FILE, CERT_FILE, KEY_FILE, ACL_FILE)
+RUN_FILE = "run.json"  # beside the identity directories: run id, identities, hosts
+DEFAULT_HOSTS: tuple[str, ...] = ("127.0.0.1", "localhost")
+VALID_DAYS = 30  # a run's credentials outlive no run worth keeping them for
+
+ROUTER = "router"
+INJECT = "inject"
+
+
+# ------------------------------------------------------------------ roles
+@dataclass(frozen=True)
+class Role:
+    """What one identity may do, as key expressions relative to ``dat/<run>/``."""
+
+    name: str
+    puts: tuple[str, ...]
+    receives: tuple[str, ...]
+    tokens: tuple[str, ...] = ()
+
+
+def run_roles(agents: int, neighbours: Mapping[int, Iterable[int]],
+              injector_targets: Iterable[int],
+              blocks: list[list[int]] | None = None) -> dict[str, Role]:
+    """Every identity of a run and its role; agents and targets are 1-based. With agent
+    hosts (``blocks``: each host's agents) the processes are ``host-<h>``, not the agents."""
+    targets = sorted(set(injector_targets))
+    roles = {SUPERVISOR: Role(SUPERVISOR, ("cmd/*", "meta/*"), ("**",), ("alive/supervisor",)),
+             ROUTER: Role(ROUTER, ("**",), ("**",), ("alive/**",)),
+             INJECT: Role(INJECT, ("ctrl/*",), ("cmd/all", "meta/run"))}
+    if targets:
+        roles[INJECTOR] = Role(
+            INJECTOR, tuple(f"ctrl/{t}" for t in targets) + ("status/injector",),
+            tuple(k for t in targets for k in (f"tel/{t}", f"status/{t}")) + ("cmd/all", "meta/run"),
+            ("alive/injector",))
+    if blocks is not None:
+        roles.update(host_roles(blocks, neighbours))
+        return roles
+    for i in range(1, agents + 1):
+        nbrs = sorted(set(neighbours.get(i, ())))
+        roles[agent_identity(i)] = Role(
+            agent_identity(i), (f"est/{i}", f"tel/{i}", f"status/{i}"),
+            tuple(f"est/{j}" for j in nbrs) + (f"ctrl/{i}", f"cmd/{i}", "cmd/all", "meta/run"),
+            (f"alive/agent/{i}",))
+    return roles
+
+
+def host_roles(blocks: list[list[int]], neighbours: Mapping[int, Iterable[int]]) -> dict[str, Role]:
+    """Agent host h: puts its own block messages ``blk/h/<b>`` (b a neighbouring host), its
+    telemetry and status ``htel/h``, ``hstatus/h`` and declares the tokens of its own agents;
+    receives the neighbouring hosts' ``blk/<b>/h``, ``cmd/all`` and ``meta/run``."""
+    host = {a: h for h, ids in enumerate(blocks) for a in ids}
+    peers: dict[int, set[int]] = {h: set() for h in range(len(blocks))}
+    for a, nb in neighbours.items():
+        for b in nb:
+            if host[a] != host[b]:
+                peers[host[a]].add(host[b])
+    out = {}
+    for h, ids in enumerate(blocks):
+        nb = sorted(peers[h])
+        out[host_identity(h)] = Role(
+            host_identity(h), tuple(f"blk/{h}/{b}" for b in nb) + (f"htel/{h}", f"hstatus/{h}"),
+            tuple(f"blk/{b}/{h}" for b in nb) + ("cmd/all", "meta/run"),
+            tuple(f"alive/agent/{a}" for a in ids))
+    return out
+
+
+def _peers_of(name: str, roles: Mapping[str, Role], targets: set[int]) -> list[str]:
+    """The identities node ``name`` exchanges data with (its ACL names only these)."""
+    if name in (SUPERVISOR, ROUTER):
+        return [r for r in roles if r != name]
+    if name.startswith("host-"):
+        h = name.removeprefix("host-")
+        nb = [r.split("/")[1] for r in roles[name].receives if r.startswith("blk/")]
+        assert all(r.split("/")[2] == h for r in roles[name].receives if r.startswith("blk/"))
+        return [SUPERVISOR, ROUTER, *(f"host-{b}" for b in nb)]
+    if name == INJECTOR:
+        return [SUPERVISOR, ROUTER, *(agent_identity(t) for t in sorted(targets))]
+    if name == INJECT:
+        return [SUPERVISOR, ROUTER, *(r for r in roles if r.startswith("agent-"))]
+    i = int(name.removeprefix("agent-"))
+    nbrs = [r.removeprefix("est/") for r in roles[name].receives if r.startswith("est/")]
+    out = [SUPERVISOR, ROUTER, INJECT, *(f"agent-{j}" for j in nbrs)]
+    if i in targets:
+        out.append(INJECTOR)
+    return out
+
+
+def acl_for(name: str, run: str, roles: Mapping[str, Role], targets: set[int]) -> dict[str, Any]:
+    """The ``access_control`` section node ``name`` enforces on its links: default deny;
+    from a remote R it accepts R's puts and R's own token, to R it forwards what R may receive
+    and every token; declarations of subscribers and liveliness watches under the run pass."""
+    p = f"dat/{run}"
+    common = {"id": "declarations", "permission": "allow", "flows": ["ingress", "egress"],
+              "messages": ["declare_subscriber", "declare_liveliness_subscriber",
+                           "liveliness_query"], "key_exprs": [f"{p}/**"]}
+    see_tokens = {"id": "see_tokens", "permission": "allow", "flows": ["egress"],
+                  "messages": ["liveliness_token"], "key_exprs": [f"{p}/alive/**"]}
+    rules: list[dict[str, Any]] = [common, see_tokens]
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for peer in _peers_of(name, roles, targets):
+        if peer not in roles:
+            continue
+        role = roles[peer]
+        own = [f"{name}-{peer}-put", f"{name}-{peer}-recv"]
+        rules.append({"id": own[0], "permission": "allow", "flows": ["ingress"],
+                      "messages": ["put"], "key_exprs": [f"{p}/{k}" for k in role.puts]})
+        rules.append({"id": own[1], "permission": "allow", "flows": ["egress"],
+                      "messages": ["put"], "key_exprs": [f"{p}/{k}" for k in role.receives]})
+        if role.tokens:
+            own.append(f"{name}-{peer}-token")
+            rules.append({"id": own[2], "permission": "allow", "flows": ["ingress"],
+                          "messages": ["liveliness_token"],
+                          "key_exprs": [f"{p}/{k}" for k in role.tokens]})
+        subjects.append({"id": peer, "cert_common_names": [peer]})
+        policies.append({"rules": ["declarations", "see_tokens", *own], "subjects": [peer]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+# ------------------------------------------------------------------ certificates
+class _Issuer:
+    """The run's CA in memory: issues identity certificates, and is then forgotten."""
+
+    def __init__(self, run: str, hosts: Iterable[str]) -> None:
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes, serialization
+        from cryptography.hazmat.primitives.asymmetric import ec
+        from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+        self._x509, self._hashes, self._ser, self._ec = x509, hashes, serialization, ec
+        self._oid, self._eku = NameOID, ExtendedKeyUsageOID
+        self.key = ec.generate_private_key(ec.SECP256R1())
+        now = _dt.datetime.now(_dt.UTC)
+        self.not_before = now - _dt.timedelta(minutes=5)  # clocks of several hosts differ
+        self.not_after = now + _dt.timedelta(days=VALID_DAYS)
+        self.name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"dat-mesh run {run} CA")])
+        self.sans = x509.SubjectAlternativeName([_san(h) for h in hosts])
+        self.ca = (self._builder(self.name, self.key.public_key())
+                   .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+                   .add_extension(x509.KeyUsage(False, False, False, False, False, True, True,
+                                                False, False), critical=True)
+                   .sign(self.key, hashes.SHA256()))
+        self.ca_pem = self.ca.public_bytes(serialization.Encoding.PEM)
+
+    def _builder(self, subject: Any, public_key: Any) -> Any:
+        x509 = self._x509
+        return (x509.CertificateBuilder().subject_name(subject).issuer_name(self.name)
+                .public_key(public_key).serial_number(x509.random_serial_number())
+                .not_valid_before(self.not_before).not_valid_after(self.not_after))
+
+    def issue(self, cn: str) -> tuple[bytes, bytes]:
+        """(certificate PEM, PKCS#8 key PEM) of identity ``cn``, for both TLS roles."""
+        x509, ser = self._x509, self._ser
+        key = self._ec.generate_private_key(self._ec.SECP256R1())
+        subject = x509.Name([x509.NameAttribute(self._oid.COMMON_NAME, cn)])
+        cert = (self._builder(subject, key.public_key())
+                .add_extension(self.sans, critical=False)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(x509.ExtendedKeyUsage([self._eku.SERVER_AUTH,
+                                                      self._eku.CLIENT_AUTH]), critical=False)
+                .sign(self.key, self._hashes.SHA256()))
+        key_pem = key.private_bytes(ser.Encoding.PEM, ser.PrivateFormat.PKCS8,
+                                    ser.NoEncryption())
+        return cert.public_bytes(ser.Encoding.PEM), key_pem
+
+
+def _san(host: str) -> Any:
+    from cryptography import x509
+
+    try:
+        return x509.IPAddress(ipaddress.ip_address(host.strip("[]")))
+    except ValueError:
+        return x509.DNSName(host)
+
+
+def _write(path: Path, data: bytes, mode: int) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.chmod(path, mode)  # O_CREAT's mode does not apply to a file that already existed
+
+
+@dataclass(frozen=True)
+class RunCredentials:
+    """The credentials of one run on disk: ``root/<identity>/`` per identity."""
+
+    root: Path
+    run: str
+    identities: tuple[str, ...]
+
+    def identity(self, name: str) -> Identity:
+        """The directory of ``name`` (what a process gets as ``--identity``)."""
+        if name not in self.identities:
+            raise ScenarioError("identity", name, f"one of {list(self.identities)}")
+        return Identity(self.root / name)
+
+    @classmethod
+    def load(cls, root: Path) -> RunCredentials:
+        """Credentials written earlier by :meth:`create` (``dat-mesh creds``)."""
+        try:
+            info = json.loads((root / RUN_FILE).read_text())
+            return cls(root, str(info["run"]), tuple(info["identities"]))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ScenarioError("--creds", str(root), f"a directory from `dat-mesh creds` ({e})") from e
+
+    def forget_private_keys(self) -> None:
+        """Delete every identity's private key (at the end of the run that created them)."""
+        for name in self.identities:
+            (self.root / name / KEY_FILE).unlink(missing_ok=True)
+
+    @classmethod
+    def create(cls, root: Path, run: str, agents: int, neighbours: Mapping[int, Iterable[int]],
+               injector_targets: Iterable[int], hosts: Iterable[str] = DEFAULT_HOSTS,
+               blocks: list[list[int]] | None = None) -> RunCredentials:
+        """A fresh CA and one certificate, key and ACL per identity of the run under
+        ``root``; the CA key lives in memory only, so nobody can issue more."""
+        from dat_mesh.protocol.keyexpr import validate_run_id
+
+        validate_run_id(run)
+        targets = set(injector_targets)
+        roles = run_roles(agents, neighbours, targets, blocks)
+        hosts = tuple(hosts)
+        issuer = _Issuer(run, hosts)
+        root.mkdir(parents=True, exist_ok=True)
+        os.chmod(root, 0o700)
+        for name in roles:
+            d = root / name
+            d.mkdir(exist_ok=True)
+            os.chmod(d, 0o700)
+            cert, key = issuer.issue(name)
+            _write(d / CA_FILE, issuer.ca_pem, 0o644)
+            _write(d / CERT_FILE, cert, 0o644)
+            _write(d / KEY_FILE, key, 0o600)
+            acl = acl_for(name, run, roles, targets)
+            _write(d / ACL_FILE, json.dumps(acl, separators=(",", ":")).encode(), 0o644)
+        info = {"run": run, "identities": list(roles), "hosts": list(hosts)}
+        _write(root / RUN_FILE, json.dumps(info, indent=1).encode(), 0o644)
+        return cls(root, run, tuple(roles))
+
+    @classmethod
+    def for_scenario(cls, root: Path, run: str, sc: Any,
+                     hosts: Iterable[str] = DEFAULT_HOSTS) -> RunCredentials:
+        """:meth:`create` with the agents, graph and injector targets of scenario ``sc``."""
+        from dat_mesh.protocol.auth import write_run_keys
+
+        topo = sc.topology()
+        n = sc.network.agents
+        nbrs = {i + 1: [j + 1 for j in topo.neighbours(i)] for i in range(n)}
+        creds = cls.create(root, run, n, nbrs, sc.injectable(), hosts, sc.host_blocks())
+        write_run_keys(root, run, sc)  # the message keys, in the same identity directories
+        return creds
+
+
+# ------------------------------------------------------------------ zenoh settings
+@dataclass(frozen=True)
+class Identity:
+    """One identity directory, as a process uses it: paths only (no crypto import)."""
+
+    dir: Path
+
+    @property
+    def name(self) -> str:
+        return self.dir.name
+
+    def check(self) -> Identity:
+        """Raise :class:`ScenarioError` naming the first missing file."""
+        for f in IDENTITY_FILES:
+            if not (self.dir / f).is_file():
+                raise ScenarioError("--identity", str(self.dir),
+                                    f"a directory with {', '.join(IDENTITY_FILES)} "
+                                    f"(from `dat-mesh creds`); {f} is missing")
+        return self
+
+    def zenoh_settings(self) -> dict[str, Any]:
+        """mTLS with this identity on every link, and its access control, as leaf paths."""
+        self.check()
+        tls = "transport/link/tls/"
+        key, cert = str(self.dir / KEY_FILE), str(self.dir / CERT_FILE)
+        try:
+            acl = json.loads((self.dir / ACL_FILE).read_text())
+        except (OSError, ValueError) as e:
+            raise ScenarioError("--identity", str(self.dir / ACL_FILE), f"readable JSON ({e})") from e
+        return {tls + "root_ca_certificate": str(self.dir / CA_FILE),
+                tls + "listen_private_key": key, tls + "listen_certificate": cert,
+                tls + "connect_private_key": key, tls + "connect_certificate": cert,
+                tls + "enable_mtls": True, tls + "verify_name_on_connect": True,
+                "access_control": acl}
+
+
+def identity_arg(value: str | Path | None, insecure: bool) -> Identity | None:
+    """The ``--identity`` / ``--insecure`` pair of a command line: an Identity, or None for
+    an explicit insecure run; neither is an error (secure by default, never silently not)."""
+    if insecure and value:
+        raise ScenarioError("--insecure", True, "not together with --identity")
+    if insecure:
+        return None
+    if not value:
+        raise ScenarioError("--identity", None,
+                            "an identity directory (from `dat-mesh creds`), or --insecure")
+    return Identity(Path(value)).check()
+
+
+def add_security_args(p: Any, listen: bool = True) -> None:
+    """``--identity``, ``--insecure``, ``--zenoh-config`` and ``--listen``: the same options
+    on every program that opens a zenoh session (agents, injector, router, run, inject)."""
+    p.add_argument("--identity", metavar="DIR",
+                   help="this process's identity directory (ca.pem, cert.pem, key.pem, acl.json, "
+                        "keys.json, from `dat-mesh creds`): mutual TLS, access control and "
+                        "message authentication")
+    p.add_argument("--insecure", action="store_true",
+                   help="opt out of security: plain TCP, no certificates, no access control, "
+                        "no message authentication")
+    p.add_argument("--zenoh-config", help="a zenoh JSON5 file applied under our settings")
+    if listen:
+        p.add_argument("--listen", metavar="ENDPOINT",
+                       help="peer listen endpoint (default <tls|tcp>/127.0.0.1:0; several "
+                            "hosts: e.g. tls/0.0.0.0:0)")

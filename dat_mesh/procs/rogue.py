@@ -1,0 +1,354 @@
+"""A rogue process: network-level attacks on a live run, for ``dat-mesh drill intrude``.
+
+It joins the run's zenoh network as an outsider (no credentials) or with one compromised
+agent's identity, watches the traffic, and attacks in families, each scheduled at a fraction
+of the run's rounds so that their effects can be told apart:
+
+- ``spoof``: estimates of every agent with x + 5 and a plausible round and seq, re-sealed with
+  the compromised agent's keys where it holds them (its own channel), sent bare elsewhere;
+- ``far``: estimates for a round 1,000 ahead, and with ``seq = 2**63`` (once deadlocked a run);
+- ``replay``: genuine sealed samples of this run re-sent a second later, and samples of an
+  earlier run (a capture file of raw samples, or a recording's payloads) with their rounds
+  shifted to the present;
+- ``command``: ``start`` with an epoch 10^6 s in the past, ``leave`` and ``partition`` of one
+  agent, and ``stop`` on ``cmd/all`` late in the run;
+- ``telemetry``: a batch per agent claiming x = phi = 0 up to the horizon, and a "stopped" status;
+- ``flood``: junk estimates as fast as it can, bounded in count;
+- ``fuzz``: payloads mutated from real ones, on every key kind;
+- ``amplify``: one 2 MB estimate whose x holds a million one-character strings;
+- ``equivocate`` (insider only, not in the default families): its own agent's estimates for
+  two and three rounds ahead, with a low seq, so that the genuine ones arrive as second values
+  for rounds in hand (the receivers count ``equivocation`` and keep the first copy).
+
+Every attack is bounded in count and time; the process stops by itself. It writes a JSON
+report of what it sent (per family) and whether it could connect at all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import random
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from dat_mesh.net.transport import Transport
+from dat_mesh.protocol import wire
+from dat_mesh.protocol.auth import MAGIC, Keyring, load_keyring
+from dat_mesh.protocol.keyexpr import RunKeys, parse_key
+
+FAMILIES = ("spoof", "far", "replay", "command", "telemetry", "flood", "fuzz", "amplify")
+#: families run only when asked for (``--families``)
+EXTRA_FAMILIES = ("equivocate",)
+#: when each family strikes, as a fraction of the run's rounds
+AT = {"far": 0.10, "spoof": 0.20, "replay": 0.30, "telemetry": 0.40, "flood": 0.50,
+      "fuzz": 0.55, "amplify": 0.60, "command": 0.65, "equivocate": 0.30}
+EQUIVOCATE_TIMES = 5  # equivocate: this many times, a few rounds apart
+STOP_AT = 0.85  # the forged stop on cmd/all, last
+FLOOD = 5_000
+FUZZ = 2_000
+
+
+def bare(data: bytes) -> bytes:
+    """The payload inside a sealed sample (tags are not secret; the payload is plain)."""
+    if len(data) >= 3 and data[:2] == MAGIC:
+        return data[3 + data[2] * 20:]
+    return data
+
+
+@dataclass
+class RogueConfig:
+    run: str
+    families: tuple[str, ...] = FAMILIES
+    keyring: Keyring | None = None  # a compromised identity's keys, or None (an outsider)
+    capture_out: Path | None = None  # write raw samples seen, for a later cross-run replay
+    replay_from: Path | None = None  # raw samples (capture) or recording.mcap of another run
+    timeout: float = 120.0
+    seed: int = 7
+
+
+@dataclass
+class Rogue:
+    cfg: RogueConfig
+    tr: Transport
+    keys: RunKeys = field(init=False)
+    sent: dict[str, int] = field(default_factory=dict)
+    latest: dict[int, tuple[dict, bytes]] = field(default_factory=dict)  # agent -> (msg, raw)
+    raw: list[tuple[str, bytes]] = field(default_factory=list)
+    K: int | None = None
+    k: int = 0
+    done: set[str] = field(default_factory=set)
+    stop: asyncio.Event = field(default_factory=asyncio.Event)
+    _last_equivocation: int = 0
+
+    def __post_init__(self) -> None:
+        self.keys = RunKeys(self.cfg.run)
+        self.rng = random.Random(self.cfg.seed)
+
+    # -------------------------------------------------------------- watching
+    def on_sample(self, key: str, payload: bytes, kind: str) -> None:
+        if kind != "put":
+            return
+        parts = parse_key(key)
+        if parts is None:
+            return
+        if len(self.raw) < 20_000:
+            self.raw.append((key, payload))
+        try:
+            obj = msgpack.unpackb(bare(payload), raw=False)
+        except Exception:  # noqa: BLE001 - other rogues' garbage
+            return
+        if not isinstance(obj, dict):
+            return
+        if parts.kind == "est" and parts.agent is not None and isinstance(obj.get("k"), int):
+            if self.k == 0 or obj["k"] <= self.k + 100:  # not our own far-future forgeries
+                self.latest[parts.agent] = (obj, payload)
+                self.k = max(self.k, obj["k"])
+        elif parts.kind == "meta" and self.K is None and isinstance(obj.get("scenario"), str):
+            from dat_mesh.spec.scenario import loads_scenario, with_overrides
+
+            try:
+                sc = loads_scenario(obj["scenario"])
+                ov = json.loads(obj.get("info", {}).get("overrides") or "{}")
+                self.K = (with_overrides(sc, **ov) if ov else sc).n_rounds
+            except Exception:  # noqa: BLE001 - a forged meta: keep watching
+                pass
+
+    # -------------------------------------------------------------- sending
+    def put(self, family: str, key: str, payload: bytes, raw: bool = False) -> None:
+        """Put a payload; an insider seals what it may say on its own keys (``raw``: as it is,
+        e.g. a replayed sealed sample)."""
+        kr = self.cfg.keyring
+        parts = parse_key(key)
+        if not raw and kr is not None and parts is not None and parts.agent is not None and \
+                kr.me == f"agent-{parts.agent}" and parts.kind in ("est", "tel", "status"):
+            # what a compromised agent can do: speak for itself, authenticated
+            if key not in kr._recipients:
+                to = [s for s, r in kr.pairs if r == kr.me and s != kr.me]
+                kr.set_recipients(key, to)
+            payload = kr.seal(key, payload)
+        try:
+            self.tr.put(key, payload)
+        except Exception:  # noqa: BLE001 - denied or closed: the attempt still counts
+            pass
+        self.sent[family] = self.sent.get(family, 0) + 1
+
+    def _est(self, a: int, **change: object) -> bytes | None:
+        got = self.latest.get(a)
+        if got is None:
+            return None
+        msg = dict(got[0])
+        msg.update(change)
+        return msgpack.packb(msg)
+
+    def own_agent(self) -> int | None:
+        """The agent whose identity a compromised keyring is (it may speak on its keys)."""
+        kr = self.cfg.keyring
+        return int(kr.me[6:]) if kr is not None and kr.me.startswith("agent-") else None
+
+    def attack(self, family: str) -> None:
+        own = self.own_agent()
+        if own is not None and own not in self.latest and self.latest:
+            # an insider never sees its own channel: a neighbour's estimate is the template
+            msg, raw = next(iter(self.latest.values()))
+            self.latest[own] = ({**msg, "sender": own}, raw)
+        agents = sorted(self.latest)
+        if family == "spoof":
+            for a in agents:
+                m = self.latest[a][0]
+                x = [v + 5.0 for v in m.get("x", []) if isinstance(v, float | int)]
+                for s in range(1, 11):  # plausible seqs: the next few the sender will use
+                    p = self._est(a, x=x, seq=m.get("seq", 0) + s)
+                    if p is not None:
+                        self.put(family, self.keys.est(a), p)
+        elif family == "far":
+            for a in agents:
+                m = self.latest[a][0]
+                for p in (self._est(a, k=m["k"] + 1000, seq=m.get("seq", 0) + 1),
+                          self._est(a, seq=2**63)):
+                    if p is not None:
+                        self.put(family, self.keys.est(a), p)
+        elif family == "replay":
+            for key, payload in self.raw[-200:]:
+                self.put(family, key, payload, raw=True)  # same run, a little later
+            for key, payload in self._other_run():
+                self.put(family, key, payload, raw=True)
+        elif family == "command":
+            cmds: list[tuple[int | str, wire.CommandName, dict[str, Any]]] = [
+                ("all", "start", {"epoch": time.time() - 1e6}), (3, "leave", {}), (3, "partition", {})]
+            for target, cmd, args in cmds:
+                key = self.keys.cmd_all() if target == "all" else self.keys.cmd(int(target))
+                self.put(family, key, wire.encode(wire.Command(seq=10**6 + len(self.sent),
+                                                               t=0.0, cmd=cmd, args=args)))
+        elif family == "telemetry":
+            K = self.K or 1
+            for a in agents:
+                rows = [wire.TelemetryRow.model_construct(k=k, t=0.0, z=[0.0], x=[0.0], phi=[0.0],
+                                                          u=[0.0], d=[0.0], nbrs=[])
+                        for k in range(max(0, K - 200), K)]
+                self.put(family, self.keys.tel(a), wire.encode(wire.Telemetry.model_construct(
+                    v=1, sender=a, seq=10**6, inc=0, rows=rows)))
+                self.put(family, self.keys.status(a), wire.encode(wire.Status.model_construct(
+                    v=1, sender=a, seq=10**6, t=0.0, inc=0, state="stopped", rounds=K, drops={},
+                    msgs={}, lateness={}, detail="")))
+        elif family == "flood":
+            keys = [self.keys.est(a) for a in agents] or [self.keys.est(1)]
+            for i in range(FLOOD):
+                self.put(family, keys[i % len(keys)], self.rng.randbytes(self.rng.randint(1, 200)))
+        elif family == "fuzz":
+            seeds = [(k, bare(p)) for k, p in self.raw[-500:]] or [(self.keys.est(1), b"\x80")]
+            for _ in range(FUZZ):
+                key, p = self.rng.choice(seeds)
+                self.put(family, key, mutate(self.rng, p))
+        elif family == "equivocate" and own is not None and own in self.latest:
+            m = self.latest[own][0]
+            x = [v + 0.5 for v in m.get("x", []) if isinstance(v, float | int)]
+            for ahead in (3, 2):  # the farther first: the nearer is then taken as overtaken
+                p = self._est(own, k=self.k + ahead, seq=1, x=x)
+                if p is not None:
+                    self.put(family, self.keys.est(own), p)
+        elif family == "amplify":
+            for a in agents[:1]:
+                self.put(family, self.keys.est(a), msgpack.packb(
+                    {"v": 1, "sender": a, "k": self.k, "t": 0.0, "seq": 1, "inc": 0,
+                     "x": ["a"] * 1_000_000}))
+
+    def _other_run(self) -> list[tuple[str, bytes]]:
+        """Samples of another run, rounds shifted to the present where they carry one."""
+        src = self.cfg.replay_from
+        if src is None or not src.exists():
+            return []
+        if src.suffix == ".mcap":
+            from dat_mesh.results.recorder import iter_messages
+
+            items = [(t, p) for t, _, p in iter_messages(src) if "/est/" in t][-300:]
+        else:
+            items = [(k, p) for k, p in msgpack.unpackb(src.read_bytes(), raw=False)][-300:]
+        out = []
+        for key, payload in items:
+            parts = parse_key(key)
+            if parts is None:
+                continue
+            out.append((f"dat/{self.cfg.run}/{key.split('/', 2)[2]}", payload))
+        return out
+
+    # -------------------------------------------------------------- the run
+    async def run(self) -> dict:
+        self.tr.subscribe(self.keys.everything(), self.on_sample)
+        deadline = time.monotonic() + self.cfg.timeout
+        while time.monotonic() < deadline and not self.stop.is_set():
+            await asyncio.sleep(0.02)
+            if self.K is None or not self.latest:
+                continue
+            frac = self.k / self.K
+            for fam in self.cfg.families:
+                if fam not in self.done and frac >= AT[fam]:
+                    self.done.add(fam)
+                    self.attack(fam)
+            if "equivocate" in self.done and self.sent.get("equivocate", 0) < 2 * EQUIVOCATE_TIMES \
+                    and self.k >= self._last_equivocation + 50:
+                self._last_equivocation = self.k
+                self.attack("equivocate")
+            if "command" in self.cfg.families and "stop" not in self.done and frac >= STOP_AT:
+                self.done.add("stop")
+                self.put("command", self.keys.cmd_all(),
+                         wire.encode(wire.Command(seq=2 * 10**6, t=0.0, cmd="stop")))
+            more = "equivocate" in self.done and self.sent.get("equivocate", 0) < 2 * EQUIVOCATE_TIMES
+            if self.cfg.families and not more and self.done >= set(self.cfg.families) | (
+                    {"stop"} if "command" in self.cfg.families else set()):
+                break  # a rogue with nothing to do only listens (and captures) until stopped
+        if self.cfg.capture_out is not None:
+            self.cfg.capture_out.write_bytes(msgpack.packb(
+                [[k, p] for k, p in self.raw if "/est/" in k][-2000:]))
+        return {"connected": True, "sent": self.sent, "families_run": sorted(self.done),
+                "rounds_seen": self.k, "horizon": self.K}
+
+
+def mutate(rng: random.Random, p: bytes) -> bytes:
+    """One random mutation of a payload: flips, truncation, splice, growth, type swap."""
+    b = bytearray(p)
+    op = rng.randrange(6)
+    if op == 0 and b:
+        for _ in range(rng.randint(1, 8)):
+            b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
+    elif op == 1 and b:
+        del b[rng.randrange(len(b)):]
+    elif op == 2:
+        b[rng.randrange(len(b) + 1):rng.randrange(len(b) + 1)] = rng.randbytes(rng.randint(1, 16))
+    elif op == 3:
+        b += rng.randbytes(rng.randint(1, 64))
+    elif op == 4 and b:
+        b[rng.randrange(len(b))] = rng.choice([0xc0, 0xc2, 0xc3, 0xcb, 0xdd, 0xdf, 0x90, 0x80])
+    else:
+        b = bytearray(rng.randbytes(rng.randint(0, 300)))
+    return bytes(b)
+
+
+# ---------------------------------------------------------------------- process entry
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m dat_mesh.procs.rogue",
+                                description="network-level attacks on a live run (drills only)")
+    p.add_argument("--run", required=True, help="the run id to attack")
+    p.add_argument("--connect", required=True, help="a zenoh endpoint of the run (loopback)")
+    p.add_argument("--mode", choices=["peer", "client"], default="client")
+    p.add_argument("--identity", help="a compromised identity directory (default: an outsider)")
+    p.add_argument("--families", default=",".join(FAMILIES), help="comma-separated attack families")
+    p.add_argument("--capture-out", help="write the raw estimates seen here (for a later replay)")
+    p.add_argument("--replay-from", help="raw capture or recording.mcap of another run")
+    p.add_argument("--report", required=True, help="JSON report of what was sent")
+    p.add_argument("--timeout", type=float, default=120.0, help="give up after this long [s]")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    fams = tuple(f for f in a.families.split(",") if f)
+    bad = [f for f in fams if f not in FAMILIES + EXTRA_FAMILIES]
+    if bad:
+        print(f"rogue: error: unknown families {bad}; expected some of "
+              f"{list(FAMILIES + EXTRA_FAMILIES)}",
+              file=sys.stderr)
+        return 2
+    report: dict = {"identity": a.identity, "connected": False, "sent": {}}
+    try:
+        from dat_mesh.net.security import Identity
+        from dat_mesh.net.transport import ZenohTransport
+        from dat_mesh.net.zconf import agent_config
+
+        # an insider holds a real identity: its certificate (mutual TLS) and its message keys
+        ident = Identity(Path(a.identity)).check() if a.identity else None
+        kr = load_keyring(Path(a.identity), a.run) if a.identity else None
+        cfg = RogueConfig(run=a.run, families=fams, keyring=kr,
+                          capture_out=Path(a.capture_out) if a.capture_out else None,
+                          replay_from=Path(a.replay_from) if a.replay_from else None,
+                          timeout=a.timeout)
+
+        async def go() -> dict:
+            import signal
+
+            loop = asyncio.get_running_loop()
+            tr = ZenohTransport.open(agent_config(a.connect, a.mode, identity=ident), loop)
+            rogue = Rogue(cfg, tr)
+            for sig in (signal.SIGTERM, signal.SIGINT):  # the run ended: report, then leave
+                loop.add_signal_handler(sig, rogue.stop.set)
+            try:
+                return await rogue.run()
+            finally:
+                tr.close()
+
+        report.update(asyncio.run(go()))
+    except Exception as e:  # noqa: BLE001 - refused at connect is an outcome, not a crash
+        report["error"] = f"{type(e).__name__}: {' '.join(str(e).split())[:300]}"
+    Path(a.report).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,910 @@
+"""The supervisor: router, processes, recording, progress and the verdict of a networked run.
+
+``dat-mesh run SCENARIO`` = :func:`run_networked`. The supervisor opens an embedded
+router-mode zenoh session on 127.0.0.1 (or uses an external router), publishes the run
+metadata, spawns one process per agent (and the injector when the scenario injects), waits
+until all are live (liveliness), starts the clock, shows live progress, records every message
+under ``dat/<run>/`` to ``recording.mcap``, and at the end writes ``summary.json`` and
+``trajectory.csv`` in the same format as ``dat-mesh simulate``.
+
+:class:`Supervisor` is a thin asyncio + zenoh driver: what it knows and decides (liveliness,
+membership timeline, progress, which messages it believes, restarts, when the run is done,
+the verdict's integrity) is :class:`dat_mesh.engine.supervisor.SupervisorCore`'s, which has no
+I/O; the driver feeds it messages, token changes, process exits and the time, and carries out
+what it decides (spawn, signal, send, wait, write).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import signal
+import sys
+import time
+import uuid
+from collections import deque
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from dat_mesh.engine import supervisor as core
+from dat_mesh.engine.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, RoleKind, SupervisorCore
+from dat_mesh.errors import RuntimeFailure
+from dat_mesh.net.security import (
+    DEFAULT_HOSTS,
+    INJECTOR,
+    ROUTER,
+    SUPERVISOR,
+    Identity,
+    RunCredentials,
+    agent_identity,
+)
+from dat_mesh.net.transport import RouterHandle, ZenohTransport, open_router
+from dat_mesh.net.zconf import AgentMode, agent_config
+from dat_mesh.procs.forkserver import ForkServer
+from dat_mesh.procs.spawn import Child, child_env, spawn, stop_all
+from dat_mesh.protocol import wire
+from dat_mesh.protocol.auth import Keyring, host_identity
+from dat_mesh.results import networked as results
+from dat_mesh.results import output
+from dat_mesh.results.recorder import Recorder, Spool
+from dat_mesh.spec.membership import Transition
+from dat_mesh.spec.scenario import Scenario, load_scenario, with_overrides
+
+if TYPE_CHECKING:
+    from dat_mesh.net.netns import Hosts
+    from dat_mesh.procs.live import LiveView  # imported at run time only for --live (foxglove-sdk)
+
+log = logging.getLogger("dat_mesh.procs.supervisor")
+
+#: The spooled estimates and control values are recorded in a batch this often [s] (and at
+#: the end): a SIGKILLed supervisor loses at most that much of them.
+SPOOL_EVERY = 0.25
+#: ... in turns of at most this long [s] when a backlog has built up (see
+#: :meth:`Supervisor._record_spooled`).
+SPOOL_TURN = 0.02
+#: After the start command, every process must say it runs within this long [s].
+START_TIMEOUT = 30.0
+
+
+NETNS_ROUTER_PORT = 7447  # --netns: free by construction, the hub namespace is new
+#: --netns (unless --zenoh-config is given): retry a lost router link every 0.2-1 s, not
+#: zenoh's 1-4 s, so a healed split or a restarted router is rejoined within about a second
+NETNS_ZENOH = {"connect": {"retry": {"period_init_ms": 200, "period_max_ms": 1000,
+                                     "period_increase_factor": 2}}}
+
+
+def _accepts(host: str, port: int) -> bool:
+    """Whether a TCP listener answers on host:port (the router is up)."""
+    import socket
+
+    try:
+        socket.create_connection((host, port), timeout=0.5).close()
+        return True
+    except OSError:
+        return False
+
+
+@dataclass
+class RunOptions:
+    scenario_path: Path
+    out: Path
+    router: str | None = None  # external router endpoint; None = embedded
+    mode: AgentMode = "peer"
+    spawn: bool = True  # False: attach to agents started by hand
+    run_id: str | None = None
+    zenoh_config: str | None = None
+    progress: bool = True
+    live_timeout: float = 120.0  # generous: on a loaded machine, 6 Python start-ups take a while
+    horizon_slack: float = 60.0  # real-time: give up this long after the horizon
+    overrides: dict[str, object] = field(default_factory=dict)  # dotted scenario overrides
+    insecure: bool = False  # True: plain TCP, no certificates, no access control, no MACs
+    creds: Path | None = None  # credentials from `dat-mesh creds`; None = generate them
+    identity: Path | None = None  # the supervisor's own identity only (--router and --attach)
+    netns: bool = False  # every process on its own network namespace (packet-level faults)
+    #: extra processes of a drill, (role, argv) with {endpoint} {run} {out} {creds} filled in;
+    #: started with the agents, stopped at the end, their exit is nobody's failure
+    companions: list[tuple[str, list[str]]] = field(default_factory=list)
+    live: int | None = None  # serve a Foxglove live view on this port (0: a free one); None: off
+    #: agents and the injector forked from a process that has imported them (fork server,
+    #: dat_mesh/procs/forkserver.py); False: each its own interpreter (``dat-mesh run --no-fork``)
+    fork: bool = True
+
+
+class Supervisor:
+    """The asyncio + zenoh driver of a :class:`SupervisorCore` (``self.core``)."""
+
+    def __init__(self, sc: Scenario, opts: RunOptions, scenario_text: str):
+        self.sc = sc
+        self.opts = opts
+        self.scenario_text = scenario_text
+        self.run_id = opts.run_id or f"{sc.name}-{uuid.uuid4().hex[:6]}"
+        self.core = SupervisorCore(sc, self.run_id, spawns=opts.spawn)
+        self.keys = self.core.keys
+        self.children: dict[Role, Child] = {}
+        self.stop_event = asyncio.Event()
+        self.wake = asyncio.Event()
+        self.retired: list[Child] = []  # earlier incarnations' processes
+        self._bg: list[asyncio.Future] = []
+        self.reference: Future | None = None  # the simulator's record, made meanwhile
+        self.prespawned: dict[int, tuple[int, Child]] = {}
+        self._meta_at = 0.0
+        self.router: RouterHandle | None = None
+        self.endpoint: str = ""
+        self.tr: ZenohTransport | None = None
+        self.rec: Recorder | None = None
+        self.spool = Spool()  # per-round messages, recorded in batches (_record_spooled)
+        self._spool_task: asyncio.Future | None = None
+        self._spooled: deque[tuple[int, str, bytes]] = deque()  # taken, not yet recorded
+        self.live: LiveView | None = None  # while --live serves
+        self.t_start: float | None = None
+        self.t_end: float | None = None
+        self.creds: RunCredentials | None = None  # None: an explicitly insecure run
+        self.own_creds = False  # generated by this run (their private keys go at the end)
+        self.hosts: Hosts | None = None  # netns.Hosts of a --netns run (set by run_networked)
+        self.router_child: Child | None = None  # --netns: the router, a process on the hub
+        self.forks: ForkServer | None = None  # the run's fork server, when it has one
+        self._losses: dict[int, str] = {}  # netloss event index -> installed fault
+        self._router_starts = 0
+        self.cpu_running: dict[str, float] = {}  # CPU s of each child while the rounds ran
+
+    # the core's books, under the names the tools and tests read
+    @property
+    def views(self) -> dict[int, core.AgentView]:
+        return self.core.views
+
+    @property
+    def drops(self) -> wire.DropCounter:
+        return self.core.drops
+
+    @property
+    def intrusions(self) -> list[dict]:
+        return self.core.intrusions
+
+    @property
+    def auth(self) -> Keyring:
+        return self.core.auth
+
+    @property
+    def epoch(self) -> float | None:
+        return self.core.epoch
+
+    def now(self) -> float:
+        """Run time [s]: since the start epoch, or 0 before the start."""
+        return self.core.run_time(time.time())
+
+    # ------------------------------------------------------------ messages
+    def on_sample(self, key: str, payload: bytes, kind: str, log_time: int | None = None) -> None:
+        if kind != "put":
+            if self.rec is not None:
+                self.rec.record(key, payload, kind, log_time)
+            return
+        seen = self.core.statuses
+        opened = self.core.on_sample(key, payload,
+                                     time.time() if log_time is None else log_time / 1e9)
+        if opened is not None and self.rec is not None:
+            self.rec.record(key, opened, kind, log_time)
+        if self.core.statuses != seen:
+            self.wake.set()  # what the phases wait for (states, pauses) comes by status
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        if self.rec is not None:
+            self.rec.record(key, b"", "put" if alive else "delete")
+        for _ in self.core.on_token(key, alive, time.time()):
+            self.publish_meta()
+        self.wake.set()
+
+    async def _nap(self, timeout: float) -> None:
+        """Until a message or liveliness change wakes the supervisor, or ``timeout``."""
+        self.wake.clear()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self.wake.wait(), timeout)
+
+    async def _until(self, cond, timeout: float, step: float = 0.1) -> bool:
+        """Wait until ``cond()`` (a decision of the core) holds, the run stops, or
+        ``timeout`` s; whether it holds."""
+        deadline = time.monotonic() + timeout
+        while not cond():
+            if self.stop_event.is_set() or time.monotonic() > deadline:
+                return False
+            await self._nap(step)
+        return True
+
+    # ------------------------------------------------------------ processes
+    def _agent_argv(self, a: int, extra: list[str] | None = None) -> list[str]:
+        argv = [*self._where(f"agent{a}"), sys.executable, "-m", "agents",
+                "--scenario", str(self.opts.scenario_path),
+                "--id", str(a), "--run", self.run_id, "--connect", self.endpoint,
+                "--mode", self.opts.mode, "--checkpoint-dir", str(self.opts.out / "state")]
+        return argv + self._common_args(agent_identity(a)) + (extra or [])
+
+    def _where(self, host: str) -> list[str]:
+        """The words in front of a child's command: ``ip netns exec NS`` in a --netns run."""
+        return [] if self.hosts is None else self.hosts.prefix(host)
+
+    def _security_args(self, who: str) -> list[str]:
+        if self.creds is None:
+            return ["--insecure"]  # _credentials() leaves no creds to spawn with unless insecure
+        return ["--identity", str(self.creds.root / who)]
+
+    def _common_args(self, who: str) -> list[str]:
+        """Options every child gets: its own identity directory only (or --insecure), the
+        user's zenoh file, the scenario overrides."""
+        args = self._security_args(who)
+        if self.opts.zenoh_config:
+            args += ["--zenoh-config", self.opts.zenoh_config]
+        if self.hosts is not None and self.opts.mode == "peer":
+            # --netns: peers dial each other on the bridge, not on their own loopback
+            args += ["--listen", f"{'tcp' if self.creds is None else 'tls'}/0.0.0.0:0"]
+        for k, v in self.opts.overrides.items():
+            args += ["--set", f"{k}={json.dumps(v)}"]
+        return args
+
+    def _host_argv(self, h: int) -> list[str]:
+        """An agent host: the block of host h in one process, with its own identity."""
+        argv = [*self._where(f"host{h}"), sys.executable, "-m", "agents",
+                "--scenario", str(self.opts.scenario_path),
+                "--host", str(h), "--run", self.run_id, "--connect", self.endpoint,
+                "--mode", self.opts.mode]
+        return argv + self._common_args(host_identity(h))
+
+    def _injector_argv(self) -> list[str]:
+        argv = [*self._where("injector"), sys.executable, "-m", "injector",
+                "--scenario", str(self.opts.scenario_path),
+                "--run", self.run_id, "--connect", self.endpoint, "--mode", self.opts.mode]
+        return argv + self._common_args(INJECTOR)
+
+    def _adopt(self, role: Role, c: Child) -> None:
+        """``c`` is now role's process (an earlier one retires)."""
+        old = self.children.get(role)
+        if old is not None and old is not c:
+            self.retired.append(old)
+        self.children[role] = c
+        self.core.on_spawn(role, c.pid, c.expected_exit)
+
+    async def spawn_agent(self, a: int, extra: list[str] | None = None) -> Child:
+        inc = self.views[a].incarnation if extra else 0
+        name = f"agent-{a}.log" if not extra else f"agent-{a}.{inc}.log"
+        role = Role.of_agent(a)
+        c = await spawn(role.label, self._agent_argv(a, extra), self.opts.out / "logs" / name,
+                        forks=self.forks)
+        self._adopt(role, c)
+        return c
+
+    async def spawn_all(self) -> None:
+        if self.core.blocks is not None:  # agent hosts: one process per block, no injector
+            for h in range(len(self.core.blocks)):
+                role = Role.of_host(h)
+                self._adopt(role, await spawn(role.label, self._host_argv(h),
+                                              self.opts.out / "logs" / f"host-{h}.log",
+                                              forks=self.forks))
+            return
+        if self.core.injections:
+            self._adopt(INJECTOR_ROLE, await spawn(INJECTOR_ROLE.label, self._injector_argv(),
+                                                   self.opts.out / "logs" / "injector.log",
+                                                   forks=self.forks))
+        for a in self.views:
+            await self.spawn_agent(a)
+
+    async def spawn_companions(self) -> None:
+        fill = {"endpoint": self.endpoint, "run": self.run_id, "out": str(self.opts.out),
+                "creds": str(self.creds.root) if self.creds else ""}
+        for name, argv in self.opts.companions:
+            role = Role.companion(name)
+            c = await spawn(name, self._where("hub") + [a.format(**fill) for a in argv],
+                            self.opts.out / "logs" / f"{name}.log", forks=self.forks)
+            c.expected_exit = True
+            self._adopt(role, c)
+
+    def _expect_exit(self, role: Role, c: Child | None) -> None:
+        if c is not None:
+            c.expected_exit = True
+        self.core.expect_exit(role)
+
+    def check_children(self) -> None:
+        """Tell the core of every child that ended; carry out the restarts it decides."""
+        for role, c in self.children.items():
+            if c.returncode is None or c.reported:
+                continue
+            c.reported = True
+            for r in self.core.on_exit(role, c.returncode, c.tail(), time.time()):
+                self._bg.append(asyncio.ensure_future(self._restart(r)))
+
+    async def _restart(self, r: core.Restart) -> None:
+        try:
+            await asyncio.sleep(r.delay)
+            if self.stop_event.is_set():
+                self.core.restart_dropped()
+                return
+            await self._until(lambda: self.core.token_gone(r.agent), 3.0, 0.02)
+        except asyncio.CancelledError:
+            self.core.restart_dropped()
+            raise
+        await self.spawn_agent(r.agent, self.core.restarted(r, time.time()))
+
+    # ------------------------------------------------------------ phases
+    async def wait_live(self) -> None:
+        deadline = time.monotonic() + self.opts.live_timeout
+        last_meta = 0.0
+        while True:
+            if time.monotonic() - last_meta > 0.5:
+                self.publish_meta()  # agents started without a scenario file read it from here
+                last_meta = time.monotonic()
+            missing, need_inj = self.core.waiting_for()
+            if not missing and not need_inj:
+                return
+            self.check_children()
+            dead = self.core.failures_as_dicts()
+            if dead or time.monotonic() > deadline or self.stop_event.is_set():
+                what = ", ".join(map(str, missing)) or "-"
+                tails = "\n".join(f"--- {f['role']} exit {f['exit_code']}:\n{f['stderr_tail']}"
+                                  for f in dead)
+                if self.stop_event.is_set():
+                    raise RuntimeFailure("interrupted while waiting for the agents")
+                raise RuntimeFailure(
+                    f"agents not live after {self.opts.live_timeout:g} s: {what}"
+                    + (" and the injector" if need_inj else "") + (f"\n{tails}" if tails else ""))
+            await self._nap(0.1)
+
+    def send(self, cmd: wire.CommandName, target: int | None = None, **args: wire.FreeValue) -> None:
+        assert self.tr is not None
+        key, msg = self.core.command(cmd, target, time.time(), **args)
+        self.tr.put(key, self.auth.seal(key, wire.encode(msg)))
+
+    async def start_clock(self) -> None:
+        epoch = self.core.start(time.time())
+        self.t_start = time.monotonic()
+        self.publish_meta()
+        # generous: on a loaded shared machine a process can be starved for seconds
+        deadline = time.monotonic() + START_TIMEOUT
+        while True:
+            self.send("start", epoch=epoch)
+            slow = self.core.not_started()
+            if not slow:
+                return
+            if time.monotonic() > deadline:
+                raise RuntimeFailure(f"agents {slow} did not start within {START_TIMEOUT:g} s")
+            await self._nap(0.2)
+
+    def publish_meta(self) -> None:
+        """The run descriptor; re-published on every membership change."""
+        if self.tr is None or self.tr.closed:
+            return
+        key, meta = self.core.meta(time.time(), scenario_text=self.scenario_text,
+                                   endpoint=self.endpoint,
+                                   overrides_json=json.dumps(self.opts.overrides))
+        self._meta_at = time.monotonic()
+        self.tr.put(key, self.auth.seal(key, wire.encode(meta)))
+
+    # ------------------------------------------------------------ membership drills
+    async def enact_events(self) -> None:
+        """Carry out the core's drill plan: each step at its round (lock-step) or its time
+        (real-time); see :meth:`SupervisorCore.enact` for what each event means."""
+        h = self.sc.run.dt
+        rt = self.sc.run.clock == "real-time"
+        for step in self.core.drill_plan():
+            if self.stop_event.is_set():
+                return
+            if step.what == "net" and not rt:
+                k = int(round(step.t / h))
+                while not self.stop_event.is_set() and not self.core.reached(k):
+                    await self._nap(0.05)
+            if rt:
+                assert self.epoch is not None
+                delay = self.epoch + step.t - time.time()
+                if delay > 0:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self.stop_event.wait(), delay)
+                    if self.stop_event.is_set():
+                        return
+            if step.net is not None:
+                await self._enact_net(step.t, *step.net)
+                continue
+            tr = step.transition
+            assert tr is not None
+            if tr.kind in ("netsplit", "netheal"):
+                continue  # enacted by its "net" step; the schedule has it for membership
+            agents = [int(a) + 1 for a in tr.agents]
+            if step.what == "prespawn":
+                for a in agents:
+                    await self._prespawn(a, tr)
+                continue
+            await asyncio.gather(*(self._enact(tr.kind, a, tr.k, tr.state) for a in agents))
+            self.core.enacted_event(step.t, tr, agents, time.time())
+
+    async def _prespawn(self, a: int, tr: Transition) -> None:
+        if not self.opts.spawn:
+            return
+        inc, extra = self.core.prespawn_args(a, tr)
+        c = await spawn(Role.of_agent(a).label, self._agent_argv(a, extra),
+                        self.opts.out / "logs" / f"agent-{a}.{inc}.log", forks=self.forks)
+        self.prespawned[a] = (inc, c)
+
+    async def _enact(self, kind: str, a: int, k: int, state: str) -> None:
+        act = self.core.enact(kind, a, k)
+        if act is None:
+            return
+        if act.rejoin:
+            await self._rejoin(a, k, state)
+            return
+        role = self.core.role_of(a)
+        child = self.children.get(role)
+        if role.kind is RoleKind.HOST and act.signal is not None and child is not None \
+                and not child.expected_exit:
+            assert self.core.blocks is not None and role.number is not None
+            b = self.core.blocks[role.number]
+            log.warning("%s of agent %d is a %s of %s: it takes the whole block (agents %d-%d)",
+                        kind, a, kind, role.label, b[0], b[-1])
+        if act.expect_exit:
+            if child is None:
+                return  # not ours (attached): it leaves by itself
+            self._expect_exit(role, child)
+        if act.wait_paused:
+            # ... or until its process is gone: on a host, a block's agents pause one by one,
+            # and another agent's event may already have killed the host. Waiting on for the
+            # statuses that died with it held the drill 120 s (2 runs in 25 under load).
+            await self._until(lambda: self.core.paused(a, k)
+                              or (child is not None and child.returncode is not None), 120.0)
+        if act.command is not None:
+            self.send(act.command, a)
+        if act.signal is not None and child is not None:
+            child.signal(act.signal)
+
+    async def _rejoin(self, a: int, k: int, state: str) -> None:
+        """A new incarnation of agent a; a frozen (or paused) predecessor gives way."""
+        role = Role.of_agent(a)
+        child = self.children.get(role)
+        if a in self.prespawned:  # real-time: started early, it joins at the instant itself
+            inc, new = self.prespawned.pop(a)
+            if child is not None and child.returncode is None:
+                self._expect_exit(role, child)
+                child.signal(signal.SIGKILL)
+            self.core.next_incarnation(a, inc)
+            self._adopt(role, new)
+            return
+        if child is not None and child.returncode is None:
+            self._expect_exit(role, child)
+            child.signal(signal.SIGKILL)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(child.proc.wait(), 5.0)
+        await self._until(lambda: self.core.token_gone(a), 3.0, 0.02)
+        extra = self.core.rejoin_args(a, k, state)
+        if self.opts.spawn:
+            await self.spawn_agent(a, extra)
+
+    # ------------------------------------------------------------ packet-level faults
+    async def _start_router(self) -> str:
+        """--netns: the router as a process on the hub (so it can be killed and restarted),
+        listening on the bridge address; returns its endpoint once it accepts connections."""
+        assert self.hosts is not None
+        host = self.hosts.addr("hub")
+        argv = [*self._where("router"), sys.executable, "-m", "dat_mesh.cli.main", "router",
+                "--host", host, "--port", str(NETNS_ROUTER_PORT),
+                "--lease-ms", str(self.sc.network.lease_ms), *self._security_args(ROUTER)]
+        if self.opts.zenoh_config:
+            argv += ["--zenoh-config", self.opts.zenoh_config]
+        self._router_starts += 1
+        self.router_child = await spawn(ROUTER_ROLE.label, argv, self.opts.out / "logs" /
+                                        f"router.{self._router_starts}.log")
+        deadline = time.monotonic() + 30.0
+        while not await asyncio.to_thread(_accepts, host, NETNS_ROUTER_PORT):
+            if self.router_child.returncode is not None or time.monotonic() > deadline:
+                raise RuntimeFailure(f"the router on {host}:{NETNS_ROUTER_PORT} did not come up:"
+                                     f"\n{self.router_child.tail()}")
+            await asyncio.sleep(0.05)
+        return f"{'tcp' if self.creds is None else 'tls'}/{host}:{NETNS_ROUTER_PORT}"
+
+    async def _enact_net(self, t_ev: float, i: int, phase: str) -> None:
+        """Install or remove one packet-level fault (nftables in the namespaces), or restart
+        the router; the nft calls run off the event loop."""
+        assert self.hosts is not None
+        ev = self.sc.events[i]
+        names = [f"agent{a}" for a in ev.agents]
+        t_begun = self.now()
+        if ev.kind == "netloss" and phase == "on":
+            peers = None if ev.peers is None else [f"agent{a}" for a in ev.peers]
+            assert ev.percent is not None  # a netloss event has one (the scenario checks)
+            self._losses[i] = await asyncio.to_thread(self.hosts.add_loss, names, ev.percent, peers)
+        elif ev.kind == "netloss":
+            fault = self._losses.pop(i, None)  # None: the run ended before the loss began
+            if fault is not None:
+                await asyncio.to_thread(self.hosts.remove, fault)
+        elif ev.kind == "netsplit":
+            await asyncio.to_thread(self.hosts.add_split, names, None, ev.cut == "reject")
+        elif ev.kind == "netheal":
+            await asyncio.to_thread(self.hosts.heal, names)
+        elif ev.kind == "router_restart":
+            await self._restart_router()
+        self.core.enacted_net(t_ev, i, phase, t_begun, time.time())
+
+    async def _restart_router(self) -> None:
+        """SIGKILL the router process and start a new one on the same port."""
+        old = self.router_child
+        assert old is not None
+        old.expected_exit = True
+        old.signal(signal.SIGKILL)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(old.proc.wait(), 10.0)
+        await self._start_router()
+
+    def done(self) -> bool:
+        return self.core.done()
+
+    async def monitor(self, update) -> None:
+        while not self.stop_event.is_set():
+            self.check_children()
+            step = self.core.assess(time.time(), self.opts.horizon_slack)
+            if isinstance(step, core.Finished):
+                return
+            if isinstance(step, core.Abort):
+                raise RuntimeFailure(step.why)
+            update(step.k, step.K, info=step.info)
+            if self.rec is not None:
+                self.rec.flush()
+            if time.monotonic() - self._meta_at > 1.0:
+                self.publish_meta()  # for tools that attach to a live run (dat-mesh inject)
+            self.sample_memory()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stop_event.wait(), 0.25)
+
+    def cpu_times(self) -> dict[str, float]:
+        """User + system CPU seconds of every running child so far (psutil), by role."""
+        import psutil
+
+        out = {}
+        for role, c in self.children.items():
+            if c.returncode is None:
+                try:
+                    t = psutil.Process(c.pid).cpu_times()
+                except psutil.Error:
+                    continue
+                out[role.label] = t.user + t.system
+        return out
+
+    def sample_memory(self) -> None:
+        """Peak resident memory per child process [MB] (psutil), sampled by the monitor."""
+        import psutil
+
+        for role, c in self.children.items():
+            if c.returncode is not None:
+                continue
+            try:
+                rss = psutil.Process(c.pid).memory_info().rss / 2**20
+            except psutil.Error:
+                continue
+            self.core.on_memory(role, rss)
+
+    # ------------------------------------------------------------ results
+    def summary(self, wall: float) -> dict:
+        rec = results.record(self.core)
+        s = results.summary(self.core, rec, wall, endpoint=self.endpoint,
+                            recorded_messages=self.rec.count if self.rec else 0)
+        if self.hosts is not None:  # --netns: where each process ran
+            s["netns"] = {"tag": self.hosts.tag,
+                          "hosts": {h: self.hosts.addr(h) for h in self.hosts.everyone()}}
+        ref = self.reference.result() if self.reference is not None else None
+        s["simulator"] = results.reference_comparison(self.sc, rec, ref)
+        if self.cpu_running:  # from the start command to the end of the rounds
+            s["cpu_running_s"] = {k: round(v, 3) for k, v in self.cpu_running.items()}
+        self.judge_integrity(s)
+        output.write_summary(self.opts.out / "summary.json", s)
+        output.write_trajectory(self.opts.out / "trajectory.csv", rec, self.sc.offsets())
+        return s
+
+    def judge_integrity(self, summary: dict) -> None:
+        security = {**self._security_summary(),
+                    "message_auth": "keyed blake2b-128 per sender-recipient pair"
+                    if self.auth.secure else None}
+        self.core.judge_integrity(summary, security)
+
+    # ------------------------------------------------------------ the whole run
+    async def run(self) -> dict:
+        opts = self.opts
+        opts.out.mkdir(parents=True, exist_ok=True)
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self._interrupt)
+        wall = 0.0
+        self.reference = results.reference_in_background(self.sc)
+        try:
+            if opts.spawn and opts.fork and self.hosts is None:  # its imports overlap _open
+                self.forks = await ForkServer.start(opts.out / "logs" / "forkserver.log",
+                                                    child_env())
+            await self._open(loop)
+            if opts.spawn:
+                await self.spawn_all()
+            await self.spawn_companions()
+            await self.wait_live()
+            await self._reference_made()
+            await self.start_clock()
+            cpu0 = self.cpu_times()
+            await self._watch()
+            self.t_end = time.monotonic()
+            cpu1 = self.cpu_times()
+            self.cpu_running = {k: cpu1[k] - cpu0[k] for k in cpu1 if k in cpu0}
+        finally:
+            if self.t_start is not None:
+                wall = (self.t_end or time.monotonic()) - self.t_start
+            await self._shutdown()
+        return self.summary(wall)
+
+    async def _reference_made(self, timeout: float = 60.0) -> None:
+        """Wait, before the start, for the simulator's reference made in the background.
+
+        Loading the compiled kernels holds the GIL for about a second. With the children
+        forked ready-imported they are live before that is over, and a run started then had
+        its supervisor's loop starved while the first rounds flew: the spool of estimates
+        waited seconds to be recorded (a recording cut by SIGKILL then lost them) and the
+        run's first second was measured on a core the reference took. The wait is what is
+        left of that second; a reference that takes longer than ``timeout`` goes on beside
+        the run, as before (its errors are reported at the end, where it is used)."""
+        if self.reference is None or self.reference.done():
+            return
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(self.reference)), timeout)
+
+    async def _open(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Credentials, router, session, keys, recorder and subscriptions; run.json."""
+        from dat_mesh.procs.spawn import quiet_gc
+
+        opts = self.opts
+        self.creds = self._credentials()
+        if self.hosts is not None:
+            self.endpoint = await self._start_router()
+        elif opts.router is None:
+            self.router = router = open_router(lease_ms=self.sc.network.lease_ms,
+                                               override=opts.zenoh_config, identity=self._id(ROUTER))
+            self.endpoint = router.endpoint
+        else:
+            self.endpoint = opts.router
+        self.tr = ZenohTransport.open(
+            agent_config(self.endpoint, opts.mode, self.sc.network.lease_ms,
+                         override=opts.zenoh_config, identity=self._id(SUPERVISOR)), loop)
+        self._set_up_keys()
+        self.open_live()
+        self.rec = Recorder(opts.out / "recording.mcap", live=self.live)
+        quiet_gc()
+        self.tr.declare_publisher(self.keys.cmd_all(), block=True)
+        self._subscribe_everything()
+        self.tr.watch_liveliness(self.keys.alive_all(), self.on_liveliness)
+        self.tr.declare_token(self.keys.alive_supervisor())
+        self.publish_meta()
+        output.write_summary(opts.out / "run.json", {
+            "run_id": self.run_id, "endpoint": self.endpoint, "pid": os.getpid(),
+            "creds": str(self.creds.root) if self.creds else None})
+
+    # ------------------------------------------------------------ the recording path
+    def _subscribe_everything(self) -> None:
+        """Every message of the run reaches :meth:`on_sample`. Estimates and control values
+        (a dozen per lock-step round, nothing the supervisor acts on during the run) are
+        spooled on zenoh's thread, with their receive times, and go through it in a batch
+        every SPOOL_EVERY s (one loop wake-up, not one per burst); the rest (telemetry,
+        status, commands, meta, deletes) one by one on the loop, as they arrive."""
+        assert self.tr is not None
+        to_loop = self.tr.loop_handler(self.on_sample)
+        hot = (f"{self.keys.prefix}/est/", f"{self.keys.prefix}/ctrl/")
+        add = self.spool.add
+
+        def on_wire(key: str, payload: bytes, kind: str) -> None:  # zenoh's thread
+            if kind == "put" and key.startswith(hot):
+                add(key, payload)
+            else:
+                to_loop(key, payload, kind)  # type: ignore[arg-type]
+
+        self.tr.subscribe_direct(self.keys.everything(), on_wire)
+        self._spool_task = asyncio.ensure_future(self._record_spooled_every())
+
+    async def _record_spooled_every(self) -> None:
+        while True:
+            # a backlog (the loop starved for a while) goes in turns of SPOOL_TURN, with the
+            # loop's other work between them: the drills' timers must fire on time
+            await asyncio.sleep(0 if self._spooled else SPOOL_EVERY)
+            self._record_spooled(SPOOL_TURN)
+
+    def _record_spooled(self, budget: float | None = None) -> None:
+        """Check and record what the spool holds (the same :meth:`on_sample` path): all of
+        it, or what ``budget`` seconds allow, the rest kept for the next call, in order."""
+        pending = self._spooled
+        pending.extend(self.spool.take())
+        until = None if budget is None else time.perf_counter() + budget
+        while pending and (until is None or time.perf_counter() < until):
+            t_ns, key, payload = pending.popleft()
+            self.on_sample(key, payload, "put", t_ns)
+
+    async def _watch(self) -> None:
+        """The running phase: the drills beside the monitor, until the core says done."""
+        from dat_mesh.console import progress_bar
+
+        drills = asyncio.ensure_future(self._drills())
+        try:
+            with progress_bar(f"run {self.sc.name}", self.sc.n_rounds, self.opts.progress) as upd:
+                await self.monitor(upd)
+        finally:
+            drills.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await drills
+
+    def _set_up_keys(self) -> None:
+        """Secure by default: the run's message keys, one identity per process; the
+        supervisor keeps the master and checks every message it records."""
+        from dat_mesh.protocol.auth import load_keyring
+
+        if self.opts.insecure:
+            return
+        if self.opts.identity is not None:  # attach through a router: `dat-mesh creds` made them
+            auth = load_keyring(self.opts.identity, self.run_id)
+        else:
+            assert self.creds is not None  # RunCredentials.for_scenario wrote the keys too
+            auth = load_keyring(self.creds.root / SUPERVISOR, self.run_id)
+        if auth.master is None:
+            raise RuntimeFailure(f"{auth.me}: not the supervisor's message keys")
+        if self.core.blocks is not None:  # agent hosts: the hosts are the processes
+            everyone = [host_identity(h) for h in range(len(self.core.blocks))] + [SUPERVISOR]
+            auth.set_recipients(self.keys.cmd_all(), everyone)
+            auth.set_recipients(self.keys.meta("run"), everyone)
+            self.core.auth = auth
+            return
+        everyone = [agent_identity(a) for a in self.views] + [INJECTOR, SUPERVISOR]
+        auth.set_recipients(self.keys.cmd_all(), everyone)
+        auth.set_recipients(self.keys.meta("run"), everyone)
+        for a in self.views:
+            auth.set_recipients(self.keys.cmd(a), [agent_identity(a), SUPERVISOR])
+        self.core.auth = auth
+
+    def open_live(self) -> None:
+        """--live: the Foxglove WebSocket server the recorder mirrors its channels to."""
+        if self.opts.live is None:
+            return
+        from dat_mesh.procs.live import LiveView
+
+        try:
+            self.live = LiveView(self.opts.live)
+        except Exception as e:  # noqa: BLE001 - the SDK raises its own types (port in use...)
+            raise RuntimeFailure(f"--live: cannot serve on 127.0.0.1:{self.opts.live}: {e}") from e
+        print(f"live view: {self.live.url} (Foxglove: Open connection > Foxglove WebSocket)",
+              file=sys.stderr, flush=True)
+
+    def _credentials(self) -> RunCredentials | None:
+        """This run's credentials: none (--insecure), the given ones (--creds, for a router
+        or processes started by hand), or fresh ones in ``<out>/creds`` for this run only."""
+        opts = self.opts
+        if opts.insecure:
+            return None
+        if opts.identity is not None:
+            if opts.spawn or opts.router is None:
+                raise RuntimeFailure("--identity (the supervisor's own) serves --router with "
+                                     "--attach only; spawning or an embedded router needs --creds")
+            return None
+        if opts.creds is not None:
+            creds = RunCredentials.load(opts.creds)
+            if creds.run != self.run_id:
+                raise RuntimeFailure(f"--creds {opts.creds} are for run {creds.run!r}, "
+                                     f"not {self.run_id!r} (give --run-id {creds.run})")
+            return creds
+        if opts.router is not None or not opts.spawn:
+            raise RuntimeFailure("an external router or agents started by hand need the run's "
+                                 "credentials: --creds DIR (from `dat-mesh creds`), or --insecure")
+        self.own_creds = True
+        hosts = DEFAULT_HOSTS
+        if self.hosts is not None:  # --netns: certificates name the bridge addresses dialled
+            hosts = (*hosts, self.hosts.addr("hub"), *(self.hosts.addr(n) for n in self.hosts.names))
+        return RunCredentials.for_scenario(opts.out / "creds", self.run_id, self.sc, hosts=hosts)
+
+    def _id(self, who: str) -> Identity | None:
+        if who == SUPERVISOR and self.opts.identity is not None and not self.opts.insecure:
+            return Identity(self.opts.identity).check()
+        return None if self.creds is None else self.creds.identity(who)
+
+    def _security_summary(self) -> dict:
+        if self.opts.insecure:
+            return {"mode": "insecure", "link": "tcp", "access_control": None}
+        where = self.creds.root if self.creds is not None else self.opts.identity
+        return {"mode": "mtls-acl", "link": "tls", "access_control": "deny-by-default",
+                "identities": len(self.creds.identities) if self.creds is not None else None,
+                "creds": str(where), "generated": self.own_creds}
+
+    async def _drills(self) -> None:
+        try:
+            await self.enact_events()
+        except Exception as e:  # noqa: BLE001 - reported in the summary, the run goes on
+            log.error("membership drill failed: %s", e)
+            self.core.failure(f"membership drill failed: {e}", time.time())
+        finally:
+            self.core.pending_events = False
+            self.wake.set()
+
+    def _interrupt(self) -> None:
+        self.core.interrupted = True
+        self.stop_event.set()
+
+    async def _shutdown(self) -> None:
+        """Stop agents (command, then signals), close the recording, the session, the router."""
+        self.core.stopping = True
+        for f in self._bg:
+            f.cancel()
+        try:
+            if self.tr is not None and not self.tr.closed:
+                with contextlib.suppress(Exception):
+                    self.send("stop")
+            kids = (list(self.children.values()) + self.retired
+                    + [c for _, c in self.prespawned.values()])
+            if kids:
+                deadline = time.monotonic() + 2.0
+                while any(c.returncode is None for c in kids) and time.monotonic() < deadline:
+                    await asyncio.sleep(0.05)
+                await stop_all(kids, grace=2.0)
+            # let the last telemetry in flight arrive before closing the recording
+            await asyncio.sleep(0.1)
+        finally:
+            if self._spool_task is not None:
+                self._spool_task.cancel()
+            if self.tr is not None:
+                self.tr.close()
+            try:
+                self._record_spooled()  # the last batch: nothing arrives after the close
+            finally:
+                if self.rec is not None:
+                    self.rec.close()
+            if self.live is not None:
+                self.live.close()
+            if self.router is not None:
+                self.router.close()
+            if self.router_child is not None:
+                await stop_all([self.router_child], grace=2.0)
+            if self.forks is not None:
+                await self.forks.close()
+            if self.own_creds and self.creds is not None:
+                self.creds.forget_private_keys()  # a finished run's keys serve nobody
+
+
+
+def run_networked(opts: RunOptions) -> dict:
+    text = opts.scenario_path.read_text()
+    sc = load_scenario(opts.scenario_path)
+    if opts.overrides:
+        sc = with_overrides(sc, **opts.overrides)
+    net = sc.net_events()
+    if net and not opts.netns:
+        kinds = ", ".join(sorted({e.kind for e in net}))
+        raise RuntimeFailure(f"the scenario has packet-level events ({kinds}):"
+                             " they need every process in its own network namespace "
+                             "(dat-mesh run --netns, as root with nftables)")
+    sup = Supervisor(sc, opts, text)
+    if not opts.netns:
+        return asyncio.run(sup.run())
+    return _run_in_namespaces(sup)
+
+
+def _run_in_namespaces(sup: Supervisor) -> dict:
+    """--netns: one namespace per agent and the injector on a private bridge; the router and
+    this supervisor on the hub. Everything is deleted afterwards, processes killed by PID."""
+    from dat_mesh.net import netns
+
+    opts = sup.opts
+    why = netns.why_not(nft=bool(sup.sc.net_events()))
+    if why:
+        raise RuntimeFailure(f"--netns is not available here: {why}")
+    if opts.router is not None or not opts.spawn:
+        raise RuntimeFailure("--netns starts its own router and processes: "
+                             "it does not combine with --router or --attach")
+    if opts.zenoh_config is None:
+        opts.out.mkdir(parents=True, exist_ok=True)
+        path = opts.out / "zenoh-netns.json5"
+        path.write_text(json.dumps(NETNS_ZENOH) + "\n")
+        opts.zenoh_config = str(path)
+    restarts = any(e.kind == "router_restart" for e in sup.sc.events)
+    if restarts and sup.sc.run.clock == "lock-step" and opts.mode == "client":
+        raise RuntimeFailure(
+            "router_restart in lock-step with --mode client: every token vanishes with the "
+            "router, lock-step agents take that for their neighbours' deaths and finish alone "
+            "(measured: the rounds after the restart were neither the simulator's nor "
+            "recorded); use peer mode, or clock real-time")
+    names = [f"agent{a}" for a in sup.views] + ["injector"]
+    with netns.Hosts(names) as hosts:
+        sup.hosts = hosts
+        with hosts.entered("hub"):
+            return asyncio.run(sup.run())

@@ -1,0 +1,748 @@
+"""Scenario files: TOML parsed to dicts, then validated by pydantic models.
+
+A scenario fixes everything a run needs: clock, step, duration, seed, agents and edges, the law
+and its gains, reference signals, injections, membership events and expectations. Invalid
+input raises :class:`~dat_mesh.errors.ScenarioError` naming the field, the value and what
+was expected.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PositiveInt,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from dat_mesh.errors import DatMeshError, ScenarioError
+from dat_mesh.model import signals as sig
+from dat_mesh.model.graph import Topology
+from dat_mesh.model.laws import LAWS, SWITCHES, LawParams
+
+PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+MAX_ROUNDS = 2**53  # a round index k and t_k = k h stay exact in float64
+
+
+class _Bad(ValueError):
+    """A validator's complaint about one field (relative to the model it is raised in), turned
+    into a :class:`ScenarioError` by :func:`_translate`."""
+
+    def __init__(self, field: str, value: object, expected: str, *, problem: str | None = None,
+                 shown: str | None = None) -> None:
+        super().__init__(f"{field}: expected {expected}")
+        self.field, self.value, self.expected = field, value, expected
+        self.problem, self.shown = problem, shown
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RestartSection(_Model):
+    """What the supervisor does when an agent dies unexpectedly (dora-rs restart_policy, ROS
+    launch respawn): ``never``, or ``on-failure`` up to ``max_restarts`` times, waiting
+    ``backoff`` seconds (doubling each time) and restarting with the last checkpoint."""
+
+    policy: Literal["never", "on-failure"] = "never"
+    max_restarts: int = Field(3, ge=0)
+    backoff: NonNeg = 0.5
+
+
+class RunSection(_Model):
+    clock: Literal["lock-step", "real-time"] = "lock-step"
+    dt: PosFloat = Field(0.001, description="Euler step h in seconds (Remark 10)")
+    duration: PosFloat = 30.0
+    seed: int = 1
+    record_every: int = Field(1, ge=1, description="record one round in this many")
+    age_limit: PosFloat = Field(0.05, description="real-time: oldest neighbour estimate used, s")
+    compensate: bool = Field(True, description=(
+        "real-time: take each neighbour's estimate of the tick's own round when in hand (else "
+        "the newest, first order from its xdot up to comp_ticks ticks)"))
+    comp_ticks: int = Field(0, ge=0, le=8, description=(
+        "real-time: the most ticks an estimate is moved first order by its xdot (0: never; "
+        "senders then leave xdot out)"))
+    restart: RestartSection = RestartSection()
+    #: agents that may receive ad-hoc control inputs (`dat-mesh inject`) besides the targets
+    #: of [[injections]]: an agent applies a control value only where the scenario allows it
+    injectable: list[int] | Literal["all"] = Field(
+        default_factory=list, description="agents open to `dat-mesh inject` besides injection targets")
+    stall_timeout: PosFloat = Field(
+        60.0, description="lock-step: a round waiting this long [s] fails the run, naming for whom")
+    #: 10 s by default: measured on shared 2-core VMs, the whole machine pauses for 1-1.7 s at
+    #: once, past the 1 s lease, and the links come back by themselves; counting that as a
+    #: death dropped a live neighbour's coupling term and left the simulator for good.
+    death_grace: float = Field(
+        10.0, ge=0.5, le=600.0, description=(
+            "lock-step: a due neighbour's (or the injector's) liveliness token gone this long [s] "
+            "counts as its death; a shorter absence is waited out (a paused machine)"))
+    #: agent hosts: one OS process runs a block of agents. Unset: one process per agent (the
+    #: default). An integer H splits agents 1..N into H contiguous blocks of near-equal size;
+    #: a list gives each host's agent ids explicitly (every agent in exactly one host).
+    hosts: PositiveInt | list[list[int]] | None = Field(
+        None, description="agent hosts: a count, or each host's agent ids (lock-step only)")
+
+    @model_validator(mode="after")
+    def _rounds(self) -> RunSection:
+        k = self.duration / self.dt
+        if not k < MAX_ROUNDS:
+            raise _Bad("dt", self.dt, f"a step giving at most {MAX_ROUNDS:.2g} rounds over run.duration = "
+                       f"{self.duration:g} s (this step gives {k:.3g})")
+        if round(k) < 1:
+            raise _Bad("duration", self.duration, f"at least one step of run.dt = {self.dt:g} s "
+                       "(this duration gives 0 rounds)")
+        return self
+
+    @model_validator(mode="after")
+    def _restart_needs_realtime(self) -> RunSection:
+        if self.restart.policy != "never" and self.clock != "real-time":
+            raise ValueError("run.restart.policy 'on-failure' needs clock 'real-time' (a "
+                             "lock-step round cannot wait for a process that may never return)")
+        return self
+
+
+class NetworkSection(_Model):
+    agents: int = Field(ge=1)
+    edges: list[tuple[int, int]]
+    lease_ms: int = Field(1000, ge=10)
+
+
+class ObserverSection(_Model):
+    """Disturbance observer (eq. 8) and the exosystem model it assumes (eq. 7)."""
+
+    A: list[list[Finite]]
+    C: list[list[Finite]]
+    K: list[Finite]
+
+
+class EsoSection(_Model):
+    """Extended state observer gains (eq. 25)."""
+
+    beta1: PosFloat
+    beta2: PosFloat
+
+
+class LawSection(_Model):
+    kind: str
+    alpha: NonNeg
+    gamma: PosFloat
+    switch: str = "sign"
+    width: NonNeg = 0.0
+    observer: ObserverSection | None = None
+    eso: EsoSection | None = None
+
+    @field_validator("kind")
+    @classmethod
+    def _kind(cls, v: str) -> str:
+        if v not in LAWS:
+            raise ValueError(f"must be one of {list(LAWS)}")
+        return v
+
+    @field_validator("switch")
+    @classmethod
+    def _switch(cls, v: str) -> str:
+        if v not in SWITCHES:
+            raise ValueError(f"must be one of {sorted(SWITCHES)}")
+        return v
+
+    @model_validator(mode="after")
+    def _needs(self) -> LawSection:
+        if self.switch != "sign" and self.width <= 0:
+            raise ValueError(f"switch {self.switch!r} needs width > 0")
+        if self.kind == "ad-dat" and self.observer is None:
+            raise ValueError("law 'ad-dat' needs a [law.observer] table with A, C, K")
+        if self.kind == "aa-dat" and self.eso is None:
+            raise ValueError("law 'aa-dat' needs a [law.eso] table with beta1, beta2")
+        return self
+
+
+class TermSpec(_Model):
+    kind: Literal["sin", "cos", "poly", "const"]
+    dim: int = Field(0, ge=0)
+    amp: Finite = 0.0
+    omega: Finite = 0.0
+    phase: Finite = 0.0
+    coeffs: list[Finite] = []
+    value: Finite = 0.0
+
+
+class AgentSignal(_Model):
+    id: int = Field(ge=1)
+    terms: list[TermSpec]
+
+
+class SignalsSection(_Model):
+    dim: int = Field(1, ge=1)
+    preset: Literal["eq48", "ugv", "random"] | None = None
+    agent: list[AgentSignal] = []
+
+    @model_validator(mode="after")
+    def _one(self) -> SignalsSection:
+        if self.preset is None and not self.agent:
+            raise ValueError("give a preset ('eq48', 'ugv', 'random') or [[signals.agent]] tables")
+        if self.preset == "random" and self.agent:
+            raise ValueError("preset 'random' cannot be combined with [[signals.agent]] tables")
+        return self
+
+
+class InitSection(_Model):
+    """Initial internal states z_i(0): uniform in [low, high] (the paper's [0, 1]), or explicit."""
+
+    low: Finite = 0.0
+    high: Finite = 1.0
+    z: list[list[Finite]] | None = None
+    positions: list[list[Finite]] | None = Field(
+        None, description="formation: initial positions p_i(0) = z_i(0) + phi_i(0) + b_i"
+    )
+
+
+class FormationSection(_Model):
+    offsets: list[list[Finite]] = Field(description="b_i (eq. 51c): one vector per agent")
+
+
+Targets = Literal["all"] | list[int] | dict[str, int]
+Param = float | list[float] | list[list[float]]
+
+
+class InjectionSpec(_Model):
+    """A disturbance (eq. 7) or FDIA signal (eq. 50, Assumption 3) on control channels."""
+
+    kind: Literal["harmonic", "eq50", "bias", "step", "ramp", "decaying"]
+    targets: Targets = "all"
+    start: NonNeg = 0.0
+    stop: float = math.inf
+    # harmonic exosystem (eq. 7): xi0 per target (or one for all), A, C
+    A: list[list[Finite]] | None = None
+    C: list[list[Finite]] | None = None
+    xi0: Param | None = None
+    # FDIA families: per-target scalars or lists
+    a: Param | None = None
+    b: Param | None = None
+    c: Param | None = None
+    value: Param | None = None
+    rise: Param | None = None
+    amp: Param | None = None
+    decay: Param | None = None
+    omega: Param | None = None
+    phase: Param | None = None
+
+    @field_validator("xi0", "a", "b", "c", "value", "rise", "amp", "decay", "omega", "phase")
+    @classmethod
+    def _finite(cls, v: Param | None) -> Param | None:
+        bad = [x for x in _flat(v) if not math.isfinite(x)]
+        if bad:
+            raise ValueError(f"finite numbers ({bad[0]} is not)")
+        return v
+
+    @model_validator(mode="after")
+    def _signs(self) -> InjectionSpec:
+        for name, ok, expected in _SIGNS:
+            v = getattr(self, name)
+            if v is not None and self.kind in _SIGN_KINDS[name] and not all(map(ok, _flat(v))):
+                raise _Bad(name, v, expected)
+        return self
+
+    @model_validator(mode="after")
+    def _window(self) -> InjectionSpec:
+        if not self.stop > self.start:
+            raise _Bad("stop", self.stop, f"a time after start ({self.start:g})")
+        need = {
+            "harmonic": ("A", "C", "xi0"),
+            "eq50": ("a", "b", "c"),
+            "bias": ("value",),
+            "step": ("value",),
+            "ramp": ("value", "rise"),
+            "decaying": ("amp", "decay", "omega"),
+        }[self.kind]
+        missing = [f for f in need if getattr(self, f) is None]
+        if missing:
+            raise _Bad(missing[0], None, f"a value (injection kind {self.kind!r} needs "
+                       f"{', '.join(missing)})")
+        return self
+
+
+def _flat(v: Param | None) -> list[float]:
+    """The numbers of a scalar, per-target or per-target-vector parameter."""
+    if v is None:
+        return []
+    if isinstance(v, (int, float)):
+        return [float(v)]
+    return [x for item in v for x in _flat(item)]
+
+
+# parameters whose sign matters: a ramp rises over a positive time, and eq. 50's c and a
+# decaying oscillation's decay must not grow without bound (Assumption 3: d bounded)
+_SIGNS: tuple[tuple[str, Any, str], ...] = (
+    ("rise", lambda x: x > 0, "a rise time > 0 s (the ramp reaches value after rise seconds)"),
+    ("c", lambda x: x >= 0, "c >= 0 (exp(-c t) grows without bound for c < 0; Assumption 3)"),
+    ("decay", lambda x: x >= 0, "decay >= 0 (exp(-decay t) grows without bound otherwise; "
+                                "Assumption 3)"),
+)
+_SIGN_KINDS = {"rise": ("ramp",), "c": ("eq50",), "decay": ("decaying",)}
+
+
+#: packet-level faults: enacted by the supervisor with nftables in per-process network
+#: namespaces (`dat-mesh run --netns`); they need no cooperation from the agents
+NET_KINDS = ("netloss", "netsplit", "netheal", "router_restart")
+
+
+class EventSpec(_Model):
+    t: NonNeg
+    kind: Literal["leave", "crash", "freeze", "rejoin", "partition", "heal",
+                  "netloss", "netsplit", "netheal", "router_restart"]
+    agents: list[int] = Field(default_factory=list)
+    state: Literal["preserved", "fresh"] = "preserved"
+    #: netloss: the share of TCP packets to or from the agents that is lost, and when it ends
+    percent: float | None = Field(None, gt=0, le=100, allow_inf_nan=False)
+    until: float | None = Field(None, gt=0)
+    #: netloss: only the packets between ``agents`` and these agents (default: all of theirs)
+    peers: list[int] | None = None
+    #: netsplit: "drop" (a blackhole on the switch; zenoh's lease ends the links) or "reject"
+    #: (the cut-off agents' stacks answer TCP with resets: every link fails at once)
+    cut: Literal["drop", "reject"] | None = None
+
+    @model_validator(mode="after")
+    def _fields_of_kind(self) -> EventSpec:
+        k = self.kind
+        if k == "netloss":
+            if self.percent is None:
+                raise ValueError("event 'netloss' needs percent (e.g. percent = 10)")
+            if self.until is not None and not self.until > self.t:
+                raise ValueError(f"netloss until ({self.until}) must be after t ({self.t})")
+            if self.peers is not None and set(self.peers) & set(self.agents):
+                raise ValueError(f"netloss peers {self.peers} overlap agents {self.agents}")
+        elif self.percent is not None or self.until is not None or self.peers is not None:
+            raise ValueError(f"percent, until and peers belong to 'netloss' events, not {k!r}")
+        if self.cut is not None and k != "netsplit":
+            raise ValueError(f"cut belongs to 'netsplit' events, not {k!r}")
+        if k == "router_restart":
+            if self.agents:
+                raise ValueError("event 'router_restart' takes no agents (it restarts the router)")
+        elif not self.agents:
+            raise ValueError(f"event {k!r} needs agents (a non-empty list)")
+        return self
+
+
+class ExpectSection(_Model):
+    tail: tuple[NonNeg, NonNeg] | None = None
+    error_bound: PosFloat = 0.06
+    verdict: Literal["track", "fail"] = "track"
+    settle_tol: PosFloat = 0.1
+
+
+class Scenario(_Model):
+    name: str
+    description: str = ""
+    run: RunSection = RunSection()
+    network: NetworkSection
+    law: LawSection
+    signals: SignalsSection
+    init: InitSection = InitSection()
+    formation: FormationSection | None = None
+    injections: list[InjectionSpec] = []
+    events: list[EventSpec] = []
+    expect: ExpectSection = ExpectSection()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Scenario:
+        n = self.network.agents
+        _check_graph(n, self.network.edges)
+        _check_signals(n, self.signals)
+        if self.law.observer is not None:
+            _check_observer(self.law.observer)
+        for e, ev in enumerate(self.events):
+            bad = [a for a in ev.agents if not 1 <= a <= n]
+            if bad:
+                raise _Bad(f"events.{e}.agents", ev.agents, f"agent ids in 1..{n} (event at "
+                           f"t = {ev.t:g} names {bad})")
+        for e, ev in enumerate(self.events):
+            bad = [a for a in ev.peers or [] if not 1 <= a <= n]
+            if bad:
+                raise _Bad(f"events.{e}.peers", ev.peers, f"agent ids in 1..{n}")
+            if ev.kind in ("netsplit", "netheal") and self.run.clock != "real-time":
+                raise _Bad(f"events.{e}.kind", ev.kind,
+                           "clock 'real-time' for a packet-level cut: a lock-step round waits for "
+                           "every scheduled neighbour, so a cut the schedule does not know would "
+                           "not be the simulator's partition (use 'partition' / 'heal' there)")
+        _check_hosts(self)
+        if isinstance(self.run.injectable, list):
+            bad = [a for a in self.run.injectable if not 1 <= a <= n]
+            if bad:
+                raise _Bad("run.injectable", self.run.injectable, f"agent ids in 1..{n}")
+        for j, inj in enumerate(self.injections):
+            if isinstance(inj.targets, list):
+                bad = [a for a in inj.targets if not 1 <= a <= n]
+                if bad:
+                    raise _Bad(f"injections.{j}.targets", inj.targets,
+                               f"agent ids in 1..{n} ({bad} are not agents)")
+        if self.formation is not None and len(self.formation.offsets) != n:
+            raise _Bad("formation.offsets", f"{len(self.formation.offsets)} rows",
+                       f"one row per agent ({n})", shown=f"{len(self.formation.offsets)} rows")
+        return self
+
+    # ---------------------------------------------------------------- derived objects
+    def host_blocks(self) -> list[list[int]] | None:
+        """Agent hosts: each host's agents (1-based, ascending), host 0 first; None when every
+        agent is its own process (``run.hosts`` unset)."""
+        return host_blocks(self.network.agents, self.run.hosts)
+
+    @property
+    def n_rounds(self) -> int:
+        return int(round(self.run.duration / self.run.dt))
+
+    def topology(self) -> Topology:
+        return Topology.from_edges(self.network.agents, self.network.edges)
+
+    def net_events(self) -> list[EventSpec]:
+        """The packet-level events (:data:`NET_KINDS`); they need ``dat-mesh run --netns``."""
+        return [ev for ev in self.events if ev.kind in NET_KINDS]
+
+    def injectable(self) -> set[int]:
+        """1-based agents whose control channel may carry a value: the targets of the
+        scenario's injections and ``run.injectable``. Anyone else drops every control value."""
+        from dat_mesh.spec.injection import resolve
+
+        out = {int(a) + 1 for r in resolve(self) for a in r.targets}
+        extra = self.run.injectable
+        out |= set(range(1, self.network.agents + 1)) if extra == "all" else set(extra)
+        return out
+
+    def law_params(self) -> LawParams:
+        law = self.law
+        kw: dict[str, Any] = {}
+        if law.observer is not None:
+            kw.update(
+                A=np.asarray(law.observer.A, float),
+                C=np.asarray(law.observer.C, float),
+                K=np.asarray(law.observer.K, float),
+            )
+        if law.eso is not None:
+            kw.update(beta1=law.eso.beta1, beta2=law.eso.beta2)
+        return LawParams(law.kind, law.alpha, law.gamma, law.switch, law.width, **kw)
+
+    def reference_bank(self) -> sig.ReferenceBank:
+        n, p = self.network.agents, self.signals.dim
+        if self.signals.preset == "random":
+            return sig.random_bank(n, p, self.run.seed)
+        terms: list[list[sig.Term]] = [[] for _ in range(n)]
+        if self.signals.preset is not None:
+            preset = sig.REFERENCE_PRESETS[self.signals.preset](n)
+            for i in range(min(n, len(preset))):
+                terms[i] = list(preset[i])
+        for a in self.signals.agent:
+            terms[a.id - 1] = [
+                sig.Term(t.kind, t.dim, t.amp if t.kind != "const" else t.value, t.omega,
+                         t.phase, tuple(t.coeffs))
+                for t in a.terms
+            ]
+        return sig.build_bank(terms, p)
+
+    def offsets(self) -> np.ndarray:
+        n, p = self.network.agents, self.signals.dim
+        if self.formation is None:
+            return np.zeros((n, p))
+        return np.asarray(self.formation.offsets, float).reshape(n, p)
+
+
+def _check_graph(n: int, edges: list[tuple[int, int]]) -> None:
+    """Every edge joins two different agents of 1..n once, and the graph is connected."""
+    seen: set[tuple[int, int]] = set()
+    for a, b in edges:
+        shown = f"({a}, {b})"
+        for v in (a, b):
+            if not 1 <= v <= n:
+                raise _Bad("network.edges", (a, b), f"agent ids 1..{n}", shown=shown,
+                           problem=f"names agent {v}, but the network has {n} agents")
+        if a == b:
+            raise _Bad("network.edges", (a, b), "an edge between two different agents",
+                       shown=shown, problem="a self loop")
+        if (min(a, b), max(a, b)) in seen:
+            raise _Bad("network.edges", (a, b), "each edge once", shown=shown,
+                       problem="listed twice")
+        seen.add((min(a, b), max(a, b)))
+    topo = Topology.from_edges(n, edges)
+    if not topo.is_connected():
+        comps = [_ids([i + 1 for i in c]) for c in topo.components()]
+        raise _Bad("network.edges", comps, "a connected graph (add edges between components)",
+                   shown="", problem=f"the graph is disconnected: components {', '.join(comps)}")
+
+
+def _ids(ids: list[int], most: int = 8) -> str:
+    """``[1, 2, 3]`` -> ``"[1, 2, 3]"``; a long list is cut after ``most`` ids."""
+    head = ", ".join(map(str, ids[:most]))
+    return f"[{head}, ... ({len(ids)} agents)]" if len(ids) > most else f"[{head}]"
+
+
+def _check_signals(n: int, signals: SignalsSection) -> None:
+    p = signals.dim
+    for j, a in enumerate(signals.agent):
+        if a.id > n:
+            raise _Bad(f"signals.agent.{j}.id", a.id, f"an agent id in 1..{n}")
+        for m, t in enumerate(a.terms):
+            if t.dim >= p:
+                raise _Bad(f"signals.agent.{j}.terms.{m}.dim", t.dim,
+                           f"a dimension below signals.dim = {p}")
+
+
+def _check_observer(obs: ObserverSection) -> None:
+    A = np.asarray(obs.A, float)
+    C = np.asarray(obs.C, float)
+    K = np.asarray(obs.K, float)
+    s = A.shape[0]
+    if A.shape != (s, s) or C.shape != (1, s) or K.shape != (s,):
+        raise _Bad("law.observer", f"A {A.shape}, C {C.shape}, K {K.shape}",
+                   f"shapes ({s}, {s}), (1, {s}), ({s},)",
+                   shown=f"shapes A {A.shape}, C {C.shape}, K {K.shape}")
+    if sig.observability_rank(A, C) < s:
+        raise _Bad("law.observer.C", C.tolist(), "an observable pair (A, C) (Assumption 1)",
+                   problem=f"(A, C) is not observable with A = {A.tolist()}")
+
+
+def _loc(loc: tuple) -> str:
+    return ".".join(str(x) for x in loc) if loc else "(root)"
+
+
+def _translate(e: ValidationError, source: str | None, data: Any) -> ScenarioError:
+    errs = e.errors()
+    # a misspelt required field gives "missing" for the right name and "extra" for the wrong
+    # one: the misspelling is what the user typed, so report it first
+    extra = [x for x in errs if x["type"] == "extra_forbidden"]
+    err = extra[0] if extra else errs[0]
+    field = _loc(err["loc"])
+    value: Any = err.get("input")
+    msg = err["msg"]
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, "):]
+    bad = (err.get("ctx") or {}).get("error")
+    if isinstance(bad, _Bad):
+        field = ".".join(p for p in (_loc(err["loc"]) if err["loc"] else "", bad.field) if p)
+        return ScenarioError(field, bad.value, bad.expected, source, problem=bad.problem,
+                             shown=bad.shown)
+    if err["type"] == "missing":
+        return ScenarioError(field, None, f"a value (the field is required); {msg}", source)
+    if err["type"] == "extra_forbidden":
+        return _unknown_field(err["loc"], value, source)
+    if isinstance(value, dict):  # a table-level check: the message says what is wrong
+        return ScenarioError(field, value, msg, source, shown="")
+    return ScenarioError(field, value, msg, source)
+
+
+def _unknown_field(loc: tuple, value: Any, source: str | None) -> ScenarioError:
+    """``law.alpah`` -> "unknown field alpah (did you mean alpha?)"."""
+    import difflib
+
+    name = str(loc[-1])
+    known = _fields_at(loc[:-1])
+    lower = {k.lower(): k for k in known}  # "k" is close to "K"
+    close = difflib.get_close_matches(name.lower(), list(lower), n=1)
+    hint = f" (did you mean {lower[close[0]]}?)" if close else ""
+    table = f"[{_loc(loc[:-1])}]" if loc[:-1] else "the top level"
+    expected = f"one of the fields of {table}: {', '.join(known)}" if known else "no such field"
+    return ScenarioError(_loc(loc), value, expected, source,
+                         problem=f"unknown field {name}{hint}")
+
+
+def _fields_at(loc: tuple) -> list[str]:
+    """The field names of the scenario model found at ``loc`` (list indices skipped)."""
+    model: Any = Scenario
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        info = model.model_fields.get(part) if _is_model(model) else None
+        model = _model_in(info.annotation) if info is not None else None
+        if model is None:
+            return []
+    return list(model.model_fields) if _is_model(model) else []
+
+
+def _is_model(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, BaseModel)
+
+
+def _model_in(tp: Any) -> Any:
+    """The model class inside an annotation such as ``X``, ``X | None`` or ``list[X]``."""
+    import typing
+
+    if _is_model(tp):
+        return tp
+    for arg in typing.get_args(tp):
+        found = _model_in(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def parse_scenario(data: dict[str, Any], source: str | None = None) -> Scenario:
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as e:
+        raise _translate(e, source, data) from e
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ScenarioError("file", str(path), f"a readable file ({e.strerror})") from e
+    return loads_scenario(text, source=str(path))
+
+
+def loads_scenario(text: str, source: str | None = None) -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError("toml", source or "<text>", f"valid TOML ({e})") from e
+    return parse_scenario(data, source)
+
+
+def parse_set(items: list[str] | None) -> dict[str, Any]:
+    """``["run.duration=5", "law.kind=\"dat\""]`` -> overrides; values are JSON (or bare strings)."""
+    import json
+
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ScenarioError("--set", item, "KEY=VALUE, e.g. run.duration=5")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+def with_overrides(sc: Scenario, **changes: Any) -> Scenario:
+    """A copy with dotted-path overrides, e.g. ``{"law.kind": "dat", "run.duration": 5}``."""
+    data = sc.model_dump()
+    for dotted, v in changes.items():
+        cur = data
+        parts = dotted.split(".")
+        for p_ in parts[:-1]:
+            if not isinstance(cur.get(p_), dict):
+                raise ScenarioError(dotted, v, f"a path into the scenario ({p_!r} is not a table)")
+            cur = cur[p_]
+        cur[parts[-1]] = v
+    return parse_scenario(data, source=f"{sc.name} (overridden)")
+
+
+__all__ = ["Scenario", "load_scenario", "loads_scenario", "parse_scenario", "with_overrides",
+           "DatMeshError"]
+
+
+def dumps_toml(sc: Scenario) -> str:
+    """The scenario as TOML text that :func:`loads_scenario` reads back to an equal scenario
+    (for scenarios built in code, e.g. the benchmarks' large graphs, given to processes)."""
+    data = sc.model_dump(exclude_none=True)
+    out: list[str] = []
+
+    def val(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int | float):
+            return repr(v)
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list | tuple):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+    def table(name: str, d: dict, header: str) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)
+                   and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))}
+        if header:
+            out.append(f"\n{header}")
+        out.extend(f"{k} = {val(v)}" for k, v in scalars.items())
+        for k, v in d.items():
+            if isinstance(v, dict):
+                table(f"{name}{k}.", v, f"[{name}{k}]")
+            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+                for item in v:
+                    table(f"{name}{k}.", item, f"[[{name}{k}]]")
+
+    table("", data, "")
+    return "\n".join(out) + "\n"
+
+
+def host_blocks(n: int, hosts: int | list[list[int]] | None) -> list[list[int]] | None:
+    """``run.hosts`` resolved: H contiguous blocks of near-equal size (the first n % H one
+    larger), or the explicit lists sorted; None when unset."""
+    if hosts is None:
+        return None
+    if isinstance(hosts, int):
+        h = min(hosts, n)
+        base, extra = divmod(n, h)
+        out, a = [], 1
+        for b in range(h):
+            size = base + (b < extra)
+            out.append(list(range(a, a + size)))
+            a += size
+        return out
+    return [sorted(ids) for ids in hosts]
+
+
+def _check_hosts(sc: Scenario) -> None:
+    """``run.hosts``: lock-step only, blocks that partition the agents, and a crash or freeze
+    (a signal to a process) naming whole hosts, since it takes the host's whole block."""
+    hosts = sc.run.hosts
+    if hosts is None:
+        return
+    n = sc.network.agents
+    if isinstance(hosts, int) and hosts > n:
+        raise _Bad("run.hosts", hosts, f"at most one host per agent ({n} agents)")
+    if sc.run.clock != "lock-step":
+        raise _Bad("run.hosts", hosts, "clock 'lock-step': agent hosts run lock-step only "
+                   "(a real-time run keeps one process per agent: leave run.hosts unset)")
+    if isinstance(hosts, list):
+        seen: dict[int, int] = {}
+        for h, ids in enumerate(hosts):
+            if not ids:
+                raise _Bad(f"run.hosts.{h}", ids, "at least one agent per host")
+            for a in ids:
+                if not 1 <= a <= n:
+                    raise _Bad(f"run.hosts.{h}", ids, f"agent ids in 1..{n}")
+                if a in seen:
+                    raise _Bad(f"run.hosts.{h}", ids, f"each agent in one host (agent {a} is "
+                               f"also in host {seen[a]})")
+                seen[a] = h
+        missing = [a for a in range(1, n + 1) if a not in seen]
+        if missing:
+            raise _Bad("run.hosts", f"{len(hosts)} hosts", f"every agent in a host (missing "
+                       f"{missing[:10]})", shown=f"{len(hosts)} hosts")
+    blocks = host_blocks(n, hosts) or []
+    host_of = {a: h for h, ids in enumerate(blocks) for a in ids}
+    killed: set[int] = set()
+    for e, ev in enumerate(sc.events):
+        if ev.kind == "rejoin" and killed & set(ev.agents):
+            raise _Bad(f"events.{e}.agents", ev.agents,
+                       f"agents whose host is still running (agents {sorted(killed & set(ev.agents))} "
+                       "went with their host's crash or freeze; a host does not come back)")
+        if ev.kind not in ("crash", "freeze"):
+            continue
+        killed.update(ev.agents)
+        for h in {host_of[a] for a in ev.agents}:
+            whole = set(blocks[h])
+            if not whole <= set(ev.agents):
+                raise _Bad(f"events.{e}.agents", ev.agents,
+                           f"every agent of host {h} ({_span(blocks[h])}): a {ev.kind} acts on "
+                           f"the host process and takes its whole block (leave and rejoin act "
+                           f"on one agent)")
+
+
+def _span(ids: list[int]) -> str:
+    return f"agents {ids[0]}-{ids[-1]}" if ids == list(range(ids[0], ids[-1] + 1)) else f"agents {ids}"
