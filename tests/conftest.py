@@ -99,8 +99,8 @@ RT_TANH = ["--set", "run.dt=0.005", "--set", 'law.switch="tanh"', "--set", "law.
 #: take to come back on a loaded machine
 RT_LONGER = ["--duration", "10", "--set", "expect.tail=[9.0, 10.0]"]
 #: the partition drill in real time (agent 1's links cut at 2 s, healed at 5 s), read by the
-#: application-level checks (tests/test_drills.py) and as the reference of the same drill cut
-#: at the packet level (tests/test_netfault.py)
+#: application-level checks (tests/procs/test_drills.py) and as the reference of the same drill cut
+#: at the packet level (tests/net/test_netfault.py)
 RT_PARTITION = ["--clock", "real-time", *RT_TANH, *RT_LONGER]
 
 

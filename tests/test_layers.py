@@ -110,6 +110,70 @@ def test_no_module_imports_a_higher_layer():
     assert not stale, f"allowed upward imports that no longer exist (delete them): {stale}"
 
 
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the project modules it imports (at any depth of the file)."""
+    mods = modules()
+    return {mod: {t for t, _ in imports(mod, path, set(mods)) if t in mods and t != mod}
+            for mod, path in mods.items()}
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def test_no_import_cycles():
+    """Within a layer too: modules that import each other are one concept split in two (or a
+    lower one that should be), and a cycle is where an import order bites."""
+    found = cycles(import_graph())
+    assert not found, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in found)
+
+
+def test_the_cycle_check_finds_a_cycle():
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_tests_sit_in_folders_by_layer():
+    """tests/<folder>/ names a package of the layer it tests (cli for the tools)."""
+    folders = {p.name for p in (ROOT / "tests").iterdir()
+               if p.is_dir() and not p.name.startswith((".", "_"))}
+    packages = {name.split(".")[1] for name in LAYERS if name.count(".") == 1}
+    assert folders <= packages, f"test folders that are no package of dat_mesh: {folders - packages}"
+    loose = sorted(p.name for p in (ROOT / "tests").glob("test_*.py") if p.name != "test_layers.py")
+    assert not loose, f"tests outside the layer folders: {loose}"
+
+
 def test_the_check_sees_imports_inside_functions(tmp_path):
     """The parser itself: an import in a function body counts (a check that could not fail
     would prove nothing)."""

@@ -74,6 +74,7 @@ from dat_mesh.engine.lockstep import EST_AHEAD, INFINITY, Failed, StepDone, agen
 from dat_mesh.model import laws
 from dat_mesh.model.signals import PhiClock
 from dat_mesh.protocol import wire
+from dat_mesh.spec.injection import injectable
 from dat_mesh.spec.scenario import Scenario
 
 #: Estimates and control values for ticks further than this from ours are dropped [s].
@@ -196,7 +197,7 @@ class RealtimeCore:
         self.phi_clock = PhiClock(sc.reference_bank().subset([self.i]), self.h)
         self.all_nbrs: list[int] = sc.topology().neighbours(self.i)  # 0-based, ascending
         self.nbr_set = set(self.all_nbrs)
-        self.injectable = self.agent in sc.injectable()
+        self.injectable = self.agent in injectable(sc)
         self.rt_window = max(EST_AHEAD, int(math.ceil(RT_WINDOW_S / self.h)))
         self.k = self.start_round if self.start_round is not None and self.start_round >= 0 else 0
         self.latest: dict[int, tuple[float, np.ndarray, int]] = {}  # j -> (arrived, x, k)

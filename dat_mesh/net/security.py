@@ -301,11 +301,12 @@ class RunCredentials:
                      hosts: Iterable[str] = DEFAULT_HOSTS) -> RunCredentials:
         """:meth:`create` with the agents, graph and injector targets of scenario ``sc``."""
         from dat_mesh.protocol.auth import write_run_keys
+        from dat_mesh.spec.injection import injectable
 
         topo = sc.topology()
         n = sc.network.agents
         nbrs = {i + 1: [j + 1 for j in topo.neighbours(i)] for i in range(n)}
-        creds = cls.create(root, run, n, nbrs, sc.injectable(), hosts, sc.host_blocks())
+        creds = cls.create(root, run, n, nbrs, injectable(sc), hosts, sc.host_blocks())
         write_run_keys(root, run, sc)  # the message keys, in the same identity directories
         return creds
 

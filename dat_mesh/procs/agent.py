@@ -66,6 +66,7 @@ from dat_mesh.procs.inbox import Combining
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import INJECTOR, INSECURE, SUPERVISOR, Keyring, agent_identity
 from dat_mesh.protocol.keyexpr import RunKeys
+from dat_mesh.spec.injection import injectable
 from dat_mesh.spec.injection import resolve as resolve_injections
 from dat_mesh.spec.membership import initial_z, rejoin_z
 from dat_mesh.spec.scenario import Scenario
@@ -182,7 +183,7 @@ class Agent(Combining):
         self.all_nbrs = self.topo.neighbours(self.i)  # 0-based, ascending
         self.est_keys = {self.keys.est(j + 1): j + 1 for j in self.all_nbrs}
         self.targeted = any(self.i in inj.targets for inj in resolve_injections(sc))
-        self.injectable = cfg.agent in sc.injectable()  # may a control value be applied here
+        self.injectable = cfg.agent in injectable(sc)  # may a control value be applied here
         self.auth = cfg.keyring
         self.cmd_seen: set[int] = set()
         self.cmd_newest = 0
@@ -860,7 +861,7 @@ async def scenario_from_meta(tr: Transport, run: str, timeout: float,
 
 
 async def amain(cfg: AgentConfig, make_transport, meta_timeout: float = 60.0) -> int:
-    from dat_mesh.procs.spawn import serve
+    from dat_mesh.procs.child import serve
 
     async def build(tr: Transport) -> Agent:
         if cfg.scenario is None:

@@ -164,7 +164,7 @@ def _child(argv: list[str], env: dict, logfd: int, cwd: str | None, close: tuple
     sock.close()
     os.close(wake_r)
     os.close(wake_w)
-    from dat_mesh.procs.spawn import die_with_parent
+    from dat_mesh.procs.child import die_with_parent
 
     die_with_parent()  # SIGTERM when the server ends; a process group of its own
     if os.getppid() != server:
@@ -253,7 +253,7 @@ class ForkServer:
     @classmethod
     async def start(cls, log_path: Path, env: dict[str, str]) -> ForkServer:
         """Start the server; returns at once (its imports run while the caller goes on)."""
-        from dat_mesh.procs.spawn import die_with_parent
+        from dat_mesh.procs.child import die_with_parent
 
         log_path.parent.mkdir(parents=True, exist_ok=True)
         mine, theirs = socket.socketpair()
@@ -297,7 +297,7 @@ class ForkServer:
 
     def _gone(self) -> None:
         """The server ended: its children got SIGTERM; wait for each PID to disappear."""
-        from dat_mesh.procs.spawn import log_tail
+        from dat_mesh.procs.child import log_tail
 
         why = RuntimeError(f"the fork server ended:\n{log_tail(self.log_path)}")
         if not self._ready.done():

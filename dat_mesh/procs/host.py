@@ -443,6 +443,6 @@ def _resolve(fut: asyncio.Future) -> None:
 
 
 async def amain(cfg: HostConfig, make_transport) -> int:
-    from dat_mesh.procs.spawn import serve
+    from dat_mesh.procs.child import serve
 
     return await serve(make_transport, lambda tr: Host(cfg, tr), "stop_requested")

@@ -208,6 +208,6 @@ class Injector:
 
 
 async def amain(cfg: InjectorConfig, make_transport) -> int:
-    from dat_mesh.procs.spawn import serve
+    from dat_mesh.procs.child import serve
 
     return await serve(make_transport, lambda tr: Injector(cfg, tr), "stop")

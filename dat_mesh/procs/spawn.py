@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ctypes
 import os
 import signal
 import sys
@@ -20,29 +19,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
+from dat_mesh.procs.child import die_with_parent, log_tail
+
 if TYPE_CHECKING:
     from dat_mesh.procs.forkserver import ForkServer
-
-PR_SET_PDEATHSIG = 1
-
-
-def die_with_parent() -> None:
-    """In a new child (between fork and exec, or in a forked one): SIGTERM when its parent
-    ends, and a process group of its own."""
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
-    os.setpgrp()  # Ctrl-C in the terminal reaches the supervisor only; it stops the children
-
-
-def log_tail(path: Path, n: int = 15) -> str:
-    """The last ``n`` lines of a child's log ("" when it cannot be read)."""
-    try:
-        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
-    except OSError:
-        return ""
 
 
 class Process(Protocol):
@@ -133,32 +113,3 @@ async def stop_all(children: list[Child], grace: float = 3.0) -> None:
         for c in live:
             c.signal(signal.SIGKILL)
         await asyncio.gather(*(c.proc.wait() for c in live), return_exceptions=True)
-
-
-def quiet_gc() -> None:
-    """Long-lived processes of a run: move what start-up allocated out of the collector's
-    way and collect young objects less often, so that no round waits on a full collection."""
-    import gc
-
-    gc.collect()
-    gc.freeze()
-    gc.set_threshold(50_000, 20, 100)
-
-
-async def serve(make_transport, build, stop_attr: str) -> int:
-    """The body of an agent or injector process: open the transport on this loop, build the
-    role object, route SIGTERM/SIGINT to its stop event, run it, and close the session in
-    ``finally`` (a session left open keeps the process alive)."""
-    loop = asyncio.get_running_loop()
-    tr = make_transport(loop)
-    try:
-        obj = build(tr)
-        if asyncio.iscoroutine(obj):
-            obj = await obj  # e.g. an agent that first reads its scenario from the run metadata
-        quiet_gc()
-        stop = getattr(obj, stop_attr)
-        for s in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(s, stop.set)
-        return await obj.run()
-    finally:
-        tr.close()

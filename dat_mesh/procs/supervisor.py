@@ -649,7 +649,7 @@ class Supervisor:
 
     async def _open(self, loop: asyncio.AbstractEventLoop) -> None:
         """Credentials, router, session, keys, recorder and subscriptions; run.json."""
-        from dat_mesh.procs.spawn import quiet_gc
+        from dat_mesh.procs.child import quiet_gc
 
         opts = self.opts
         self.creds = self._credentials()

@@ -252,11 +252,13 @@ ALIASES: Final = {"inject": INJECTOR}
 
 def write_run_keys(creds: Path, run: str, sc: object) -> RunSecrets:
     """Fresh secrets for run ``run`` of scenario ``sc``, written by :func:`write_keys`."""
+    from dat_mesh.spec.injection import injectable
+
     topo = sc.topology()  # type: ignore[attr-defined]
     n = sc.network.agents  # type: ignore[attr-defined]
     sec = RunSecrets.new(run)
     nbrs = {a: [j + 1 for j in topo.neighbours(a - 1)] for a in range(1, n + 1)}
-    write_keys(creds, sec, nbrs, sc.injectable(), n,  # type: ignore[attr-defined]
+    write_keys(creds, sec, nbrs, injectable(sc), n,  # type: ignore[arg-type]
                host_neighbours(sc))
     return sec
 

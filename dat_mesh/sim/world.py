@@ -59,6 +59,7 @@ from dat_mesh.engine.realtime import RealtimeCore
 from dat_mesh.errors import WireError
 from dat_mesh.model import laws
 from dat_mesh.protocol import wire
+from dat_mesh.spec.injection import injectable
 from dat_mesh.spec.membership import Transition, initial_z, rejoin_z, schedule
 from dat_mesh.spec.scenario import Scenario
 
@@ -304,7 +305,7 @@ class World(_Network):
         self.max_time = max_time if max_time is not None else 10.0 + 0.1 * self.K * self.h * 1000
         self.max_events = 200 * self.K * self.n  # a clean run takes about 7 per agent a round
         self.sched = schedule(sc)
-        self.injectable = sc.injectable()
+        self.injectable = injectable(sc)
         self.nodes: dict[int, Node] = {}
         self.tokens: set[int] = set()  # agents whose token is up (as the router sees it)
         self.checkpoints: dict[int, laws.LawState] = {}

@@ -145,3 +145,12 @@ def for_agent(plan: list[ResolvedInjection], agent: int, t: np.ndarray, p: int) 
             v = np.broadcast_to(inj.values(t), (t.shape[0], inj.targets.size, p))
             out = out + v[:, hit[0], :]
     return out
+
+
+def injectable(sc: Scenario) -> set[int]:
+    """1-based agents whose control channel may carry a value: the targets of the scenario's
+    injections and ``run.injectable``. Anyone else drops every control value."""
+    out = {int(a) + 1 for r in resolve(sc) for a in r.targets}
+    extra = sc.run.injectable
+    out |= set(range(1, sc.network.agents + 1)) if extra == "all" else set(extra)
+    return out

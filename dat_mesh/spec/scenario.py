@@ -411,16 +411,6 @@ class Scenario(_Model):
         """The packet-level events (:data:`NET_KINDS`); they need ``dat-mesh run --netns``."""
         return [ev for ev in self.events if ev.kind in NET_KINDS]
 
-    def injectable(self) -> set[int]:
-        """1-based agents whose control channel may carry a value: the targets of the
-        scenario's injections and ``run.injectable``. Anyone else drops every control value."""
-        from dat_mesh.spec.injection import resolve
-
-        out = {int(a) + 1 for r in resolve(self) for a in r.targets}
-        extra = self.run.injectable
-        out |= set(range(1, self.network.agents + 1)) if extra == "all" else set(extra)
-        return out
-
     def law_params(self) -> LawParams:
         law = self.law
         kw: dict[str, Any] = {}

@@ -33,7 +33,7 @@ from dat_mesh.net.zconf import agent_config, free_port, load_override, router_co
 from dat_mesh.protocol.keyexpr import RunKeys
 from dat_mesh.protocol.wire import decode_key, encode_estimate
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 KEYS = RunKeys("t1")
 BACKENDS = ["memory", "zenoh-peer", "zenoh-client"]
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import pytest
 
 from dat_mesh.net.netns import SUBNET, Hosts, ip, why_not
-from tests.test_compose import Procs, assert_equals_simulator, load_compose, project_services, run_drill
+from tests.procs.test_compose import Procs, assert_equals_simulator, load_compose, project_services, run_drill
 
 pytestmark = [pytest.mark.network, pytest.mark.realtime]
 

@@ -52,7 +52,7 @@ def test_intrude_drill_secure_holds_and_insecure_shows_the_damage(tmp_path, watc
     assert set(ins["rogues"]["outsider"]["sent"]) == set(FAMILIES)
 
 
-# real time as in tests/test_netfault.py: a step a loaded machine keeps, a smooth switch, and a
+# real time as in tests/net/test_netfault.py: a step a loaded machine keeps, a smooth switch, and a
 # bound that judges the network rather than the scheduler of a shared machine: under two CPU
 # burners the secure run's tail, with the attackers' traffic beside it, was 0.38-1.07 (the
 # warm-up 0.27-0.33); what the attack could do is checked below by what was applied

@@ -9,7 +9,7 @@
   and the injector started by hand, and the supervisor attaching to them - equal to the
   simulator.
 
-The drill helpers here are shared with ``tests/test_netns.py`` (the same drill across network
+The drill helpers here are shared with ``tests/net/test_netns.py`` (the same drill across network
 namespaces).
 """
 
@@ -33,7 +33,7 @@ import pytest
 import yaml
 
 from dat_mesh.net.zconf import free_port, tcp_endpoint
-from dat_mesh.procs.spawn import die_with_parent
+from dat_mesh.procs.child import die_with_parent
 from dat_mesh.protocol.keyexpr import RunKeys
 from dat_mesh.spec.scenario import load_scenario
 from tests.conftest import ROOT, SCENARIOS
@@ -41,7 +41,7 @@ from tests.conftest import ROOT, SCENARIOS
 COMPOSE = ROOT / "docker-compose.yml"
 DOCKERFILE = ROOT / "Dockerfile"
 # CI clones the repository next to `shared/`, which holds the Compose Specification schema.
-SCHEMA = Path(__file__).resolve().parents[2] / "shared" / "schemas" / "compose-spec.json"
+SCHEMA = Path(__file__).resolve().parents[3] / "shared" / "schemas" / "compose-spec.json"
 DURATION = 1.0  # seconds of the drill (1000 lock-step rounds)
 
 

@@ -16,6 +16,7 @@ from dat_mesh.procs.agent import CTRL_VALID_MAX, EST_AHEAD, Agent, AgentConfig
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import INJECTOR, SUPERVISOR, RunSecrets, agent_identity, load_keyring, write_keys
 from dat_mesh.protocol.keyexpr import RunKeys
+from dat_mesh.spec.injection import injectable
 from tests.conftest import scenario
 
 RUN = "guard"
@@ -26,7 +27,7 @@ def _keys(tmp_path: Path, sc, run: str = RUN) -> tuple[RunSecrets, Path]:
     sec = RunSecrets.new(run)
     topo = sc.topology()
     nbrs = {a: [j + 1 for j in topo.neighbours(a - 1)] for a in range(1, sc.network.agents + 1)}
-    write_keys(tmp_path / "creds", sec, nbrs, sc.injectable(), sc.network.agents)
+    write_keys(tmp_path / "creds", sec, nbrs, injectable(sc), sc.network.agents)
     return sec, tmp_path / "creds"
 
 

@@ -12,7 +12,7 @@ import pytest
 from dat_mesh.results.recorder import iter_messages
 from dat_mesh.spec.scenario import dumps_toml
 from tests.netutil import run_cli, scenario_path, summary
-from tests.test_hosts import leave_rejoin_300
+from tests.sim.test_hosts import leave_rejoin_300
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(600)]
 

@@ -386,7 +386,7 @@ def test_rebuild_from_a_recording_feeds_the_core_without_a_process(tmp_path: Pat
     from dat_mesh.results.recorder import Recorder
 
     sc = fig4()
-    text = (Path(__file__).resolve().parents[1] / "scenarios" / "fig4_ad_dat.toml").read_text()
+    text = (Path(__file__).resolve().parents[2] / "scenarios" / "fig4_ad_dat.toml").read_text()
     core = SupervisorCore(sc, RUN)
     mkey, meta = core.meta(T0, scenario_text=text, endpoint="tcp/x",
                            overrides_json='{"run.duration": 2.0}')
@@ -428,7 +428,7 @@ def test_rebuild_of_a_real_time_recording_keeps_its_telemetry(tmp_path: Path) ->
     from dat_mesh.results.recorder import Recorder
 
     sc = scenario("rt_dat_six", **{"run.duration": 2.0})
-    text = (Path(__file__).resolve().parents[1] / "scenarios" / "rt_dat_six.toml").read_text()
+    text = (Path(__file__).resolve().parents[2] / "scenarios" / "rt_dat_six.toml").read_text()
     core = SupervisorCore(sc, RUN)
     core.epoch = time.time() - sc.run.duration - 0.5  # the run started that long ago
     mkey, meta = core.meta(time.time(), scenario_text=text, endpoint="tcp/x",

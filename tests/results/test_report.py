@@ -30,7 +30,7 @@ from dat_mesh.results.report import (
 from dat_mesh.results.runs import simulate_to_dir
 from dat_mesh.spec.scenario import load_scenario, with_overrides
 
-SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 
 # scenario file, overrides, figures expected in report/
 CASES: dict[str, tuple[str, dict[str, object], set[str]]] = {
