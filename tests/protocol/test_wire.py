@@ -15,7 +15,7 @@ import pytest
 from pydantic import BaseModel
 
 from dat_mesh.errors import ScenarioError, WireError
-from dat_mesh.protocol import wire
+from dat_mesh.protocol import codec
 from dat_mesh.protocol.keyexpr import KINDS, RunKeys, agent_of, kind_of, parse_key
 from dat_mesh.protocol.wire import (
     DECODE_REASONS,
@@ -317,7 +317,7 @@ def test_guard_rejections_do_not_change_state() -> None:
 # --- DropCounter -----------------------------------------------------------------------------------
 def test_drop_counter_counts_and_logs_once_per_reason(caplog: pytest.LogCaptureFixture) -> None:
     dc = DropCounter("agent 3")
-    with caplog.at_level(logging.WARNING, logger="dat_mesh.protocol.wire"):
+    with caplog.at_level(logging.WARNING, logger="dat_mesh.protocol.guard"):
         for _ in range(3):
             dc.drop("stale")
         dc.drop("duplicate", "seq 5 again", key="dat/r1/est/2")
@@ -501,7 +501,7 @@ def _reference(kind: str, payload: bytes, key_agent: int | None, dim: int | None
         obj = msgpack.unpackb(payload, raw=False, use_list=True, strict_map_key=True)
     except Exception as e:
         raise WireError("undecodable") from e
-    m = wire._validate(MODELS[kind], wire._top(obj))
+    m = codec._validate(MODELS[kind], codec._top(obj))
     who = {"est": "sender", "tel": "sender", "status": "sender", "ctrl": "target",
            "hstatus": "sender"}.get(kind)
     if who is not None and key_agent is not None and getattr(m, who) != key_agent:
@@ -523,7 +523,7 @@ def _vectors(m: Any) -> list[tuple[str, list[float] | None]]:
     if isinstance(m, Control):
         return [("d", m.d)]
     if isinstance(m, Telemetry):
-        return [(n, getattr(r, n)) for r in m.rows for n in wire._ROW_VECS]
+        return [(n, getattr(r, n)) for r in m.rows for n in codec._ROW_VECS]
     return []
 
 
