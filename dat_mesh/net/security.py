@@ -19,20 +19,9 @@ A process gets only its own directory (``--identity DIR``). Each ``acl.json`` na
 identities that node exchanges data with (and the router), so its size follows the node's
 degree, not the run's size; other links carry nothing.
 
-Roles (keys relative to ``dat/<run>/``):
-
-=============  ===========================================  ===========================================
-identity       may put (and declare the token)              may receive
-=============  ===========================================  ===========================================
-agent-<i>      est/i, tel/i, status/i; alive/agent/i        est/j of its neighbours j, ctrl/i, cmd/i,
-                                                            cmd/all, meta/run
-injector       ctrl/t of its targets, status/injector;      tel/t, status/t of its targets, cmd/all,
-               alive/injector                               meta/run
-inject         ctrl/* (any agent: the operator's tool)      cmd/all, meta/run
-supervisor     cmd/*, meta/*; alive/supervisor              everything under dat/<run>/**
-router         everything (it forwards; it enforces the     everything
-               rows above on its own links)
-=============  ===========================================  ===========================================
+What each identity may put, receive and declare is read from the run's one table of
+channels, :class:`dat_mesh.protocol.channels.RunChannels` (its docstring has the table); the
+message keys of :mod:`dat_mesh.protocol.auth` are read from the same table.
 
 Everyone may see every liveliness token and declare subscribers and liveliness watches under
 ``dat/<run>/**``: a declaration only steers routing, the puts themselves are filtered.
@@ -44,13 +33,14 @@ import datetime as _dt
 import ipaddress
 import json
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from dat_mesh.errors import ScenarioError
-from dat_mesh.protocol.auth import INJECTOR, SUPERVISOR, agent_identity, host_identity
+from dat_mesh.protocol.channels import EVERYTHING, RunChannels
+from dat_mesh.protocol.identity import ROUTER
 
 CA_FILE = "ca.pem"
 CERT_FILE = "cert.pem"
@@ -61,92 +51,25 @@ RUN_FILE = "run.json"  # beside the identity directories: run id, identities, ho
 DEFAULT_HOSTS: tuple[str, ...] = ("127.0.0.1", "localhost")
 VALID_DAYS = 30  # a run's credentials outlive no run worth keeping them for
 
-ROUTER = "router"
-INJECT = "inject"
 
 
-# ------------------------------------------------------------------ roles
-@dataclass(frozen=True)
-class Role:
-    """What one identity may do, as key expressions relative to ``dat/<run>/``."""
-
-    name: str
-    puts: tuple[str, ...]
-    receives: tuple[str, ...]
-    tokens: tuple[str, ...] = ()
-
-
-def run_roles(agents: int, neighbours: Mapping[int, Iterable[int]],
-              injector_targets: Iterable[int],
-              blocks: list[list[int]] | None = None) -> dict[str, Role]:
-    """Every identity of a run and its role; agents and targets are 1-based. With agent
-    hosts (``blocks``: each host's agents) the processes are ``host-<h>``, not the agents."""
-    targets = sorted(set(injector_targets))
-    roles = {SUPERVISOR: Role(SUPERVISOR, ("cmd/*", "meta/*"), ("**",), ("alive/supervisor",)),
-             ROUTER: Role(ROUTER, ("**",), ("**",), ("alive/**",)),
-             INJECT: Role(INJECT, ("ctrl/*",), ("cmd/all", "meta/run"))}
-    if targets:
-        roles[INJECTOR] = Role(
-            INJECTOR, tuple(f"ctrl/{t}" for t in targets) + ("status/injector",),
-            tuple(k for t in targets for k in (f"tel/{t}", f"status/{t}")) + ("cmd/all", "meta/run"),
-            ("alive/injector",))
-    if blocks is not None:
-        roles.update(host_roles(blocks, neighbours))
-        return roles
-    for i in range(1, agents + 1):
-        nbrs = sorted(set(neighbours.get(i, ())))
-        roles[agent_identity(i)] = Role(
-            agent_identity(i), (f"est/{i}", f"tel/{i}", f"status/{i}"),
-            tuple(f"est/{j}" for j in nbrs) + (f"ctrl/{i}", f"cmd/{i}", "cmd/all", "meta/run"),
-            (f"alive/agent/{i}",))
-    return roles
+# ------------------------------------------------------------------ access control
+def _meet(a: tuple[str, ...], b: tuple[str, ...]) -> list[str]:
+    """The keys in both lists (``**``: every key)."""
+    if EVERYTHING in a:
+        return list(b)
+    if EVERYTHING in b:
+        return list(a)
+    keep = set(b)
+    return [k for k in a if k in keep]
 
 
-def host_roles(blocks: list[list[int]], neighbours: Mapping[int, Iterable[int]]) -> dict[str, Role]:
-    """Agent host h: puts its own block messages ``blk/h/<b>`` (b a neighbouring host), its
-    telemetry and status ``htel/h``, ``hstatus/h`` and declares the tokens of its own agents;
-    receives the neighbouring hosts' ``blk/<b>/h``, ``cmd/all`` and ``meta/run``."""
-    host = {a: h for h, ids in enumerate(blocks) for a in ids}
-    peers: dict[int, set[int]] = {h: set() for h in range(len(blocks))}
-    for a, nb in neighbours.items():
-        for b in nb:
-            if host[a] != host[b]:
-                peers[host[a]].add(host[b])
-    out = {}
-    for h, ids in enumerate(blocks):
-        nb = sorted(peers[h])
-        out[host_identity(h)] = Role(
-            host_identity(h), tuple(f"blk/{h}/{b}" for b in nb) + (f"htel/{h}", f"hstatus/{h}"),
-            tuple(f"blk/{b}/{h}" for b in nb) + ("cmd/all", "meta/run"),
-            tuple(f"alive/agent/{a}" for a in ids))
-    return out
-
-
-def _peers_of(name: str, roles: Mapping[str, Role], targets: set[int]) -> list[str]:
-    """The identities node ``name`` exchanges data with (its ACL names only these)."""
-    if name in (SUPERVISOR, ROUTER):
-        return [r for r in roles if r != name]
-    if name.startswith("host-"):
-        h = name.removeprefix("host-")
-        nb = [r.split("/")[1] for r in roles[name].receives if r.startswith("blk/")]
-        assert all(r.split("/")[2] == h for r in roles[name].receives if r.startswith("blk/"))
-        return [SUPERVISOR, ROUTER, *(f"host-{b}" for b in nb)]
-    if name == INJECTOR:
-        return [SUPERVISOR, ROUTER, *(agent_identity(t) for t in sorted(targets))]
-    if name == INJECT:
-        return [SUPERVISOR, ROUTER, *(r for r in roles if r.startswith("agent-"))]
-    i = int(name.removeprefix("agent-"))
-    nbrs = [r.removeprefix("est/") for r in roles[name].receives if r.startswith("est/")]
-    out = [SUPERVISOR, ROUTER, INJECT, *(f"agent-{j}" for j in nbrs)]
-    if i in targets:
-        out.append(INJECTOR)
-    return out
-
-
-def acl_for(name: str, run: str, roles: Mapping[str, Role], targets: set[int]) -> dict[str, Any]:
-    """The ``access_control`` section node ``name`` enforces on its links: default deny;
-    from a remote R it accepts R's puts and R's own token, to R it forwards what R may receive
-    and every token; declarations of subscribers and liveliness watches under the run pass."""
+def acl_for(name: str, run: str, channels: RunChannels) -> dict[str, Any]:
+    """The ``access_control`` section node ``name`` enforces on its links: default deny; from
+    a remote R it accepts what R may put and this node may take (the router and the supervisor
+    take everything) and R's own tokens; to R it forwards what R may take and this node may put
+    (the router forwards everything) and every token; declarations of subscribers and
+    liveliness watches under the run pass."""
     p = f"dat/{run}"
     common = {"id": "declarations", "permission": "allow", "flows": ["ingress", "egress"],
               "messages": ["declare_subscriber", "declare_liveliness_subscriber",
@@ -156,18 +79,21 @@ def acl_for(name: str, run: str, roles: Mapping[str, Role], targets: set[int]) -
     rules: list[dict[str, Any]] = [common, see_tokens]
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    for peer in _peers_of(name, roles, targets):
-        if peer not in roles:
-            continue
-        role = roles[peer]
-        own = [f"{name}-{peer}-put", f"{name}-{peer}-recv"]
-        rules.append({"id": own[0], "permission": "allow", "flows": ["ingress"],
-                      "messages": ["put"], "key_exprs": [f"{p}/{k}" for k in role.puts]})
-        rules.append({"id": own[1], "permission": "allow", "flows": ["egress"],
-                      "messages": ["put"], "key_exprs": [f"{p}/{k}" for k in role.receives]})
+    me = channels.role(name)
+    for peer in channels.acl_peers(name):
+        role = channels.role(peer)
+        takes = _meet(role.puts, me.receives)
+        sends = _meet(role.receives, (EVERYTHING,) if name == ROUTER else me.puts)
+        own = []
+        for rid, flow, keys in ((f"{name}-{peer}-put", "ingress", takes),
+                                (f"{name}-{peer}-recv", "egress", sends)):
+            if keys:
+                own.append(rid)
+                rules.append({"id": rid, "permission": "allow", "flows": [flow],
+                              "messages": ["put"], "key_exprs": [f"{p}/{k}" for k in keys]})
         if role.tokens:
             own.append(f"{name}-{peer}-token")
-            rules.append({"id": own[2], "permission": "allow", "flows": ["ingress"],
+            rules.append({"id": own[-1], "permission": "allow", "flows": ["ingress"],
                           "messages": ["liveliness_token"],
                           "key_exprs": [f"{p}/{k}" for k in role.tokens]})
         subjects.append({"id": peer, "cert_common_names": [peer]})
@@ -268,21 +194,19 @@ class RunCredentials:
             (self.root / name / KEY_FILE).unlink(missing_ok=True)
 
     @classmethod
-    def create(cls, root: Path, run: str, agents: int, neighbours: Mapping[int, Iterable[int]],
-               injector_targets: Iterable[int], hosts: Iterable[str] = DEFAULT_HOSTS,
-               blocks: list[list[int]] | None = None) -> RunCredentials:
-        """A fresh CA and one certificate, key and ACL per identity of the run under
-        ``root``; the CA key lives in memory only, so nobody can issue more."""
+    def create(cls, root: Path, run: str, channels: RunChannels,
+               hosts: Iterable[str] = DEFAULT_HOSTS) -> RunCredentials:
+        """A fresh CA and one certificate, key and ACL per identity of the run's table of
+        ``channels`` under ``root``; the CA key lives in memory only, so nobody can issue more."""
         from dat_mesh.protocol.keyexpr import validate_run_id
 
         validate_run_id(run)
-        targets = set(injector_targets)
-        roles = run_roles(agents, neighbours, targets, blocks)
+        names = channels.identities()
         hosts = tuple(hosts)
         issuer = _Issuer(run, hosts)
         root.mkdir(parents=True, exist_ok=True)
         os.chmod(root, 0o700)
-        for name in roles:
+        for name in names:
             d = root / name
             d.mkdir(exist_ok=True)
             os.chmod(d, 0o700)
@@ -290,24 +214,21 @@ class RunCredentials:
             _write(d / CA_FILE, issuer.ca_pem, 0o644)
             _write(d / CERT_FILE, cert, 0o644)
             _write(d / KEY_FILE, key, 0o600)
-            acl = acl_for(name, run, roles, targets)
+            acl = acl_for(name, run, channels)
             _write(d / ACL_FILE, json.dumps(acl, separators=(",", ":")).encode(), 0o644)
-        info = {"run": run, "identities": list(roles), "hosts": list(hosts)}
+        info = {"run": run, "identities": names, "hosts": list(hosts)}
         _write(root / RUN_FILE, json.dumps(info, indent=1).encode(), 0o644)
-        return cls(root, run, tuple(roles))
+        return cls(root, run, tuple(names))
 
     @classmethod
     def for_scenario(cls, root: Path, run: str, sc: Any,
                      hosts: Iterable[str] = DEFAULT_HOSTS) -> RunCredentials:
-        """:meth:`create` with the agents, graph and injector targets of scenario ``sc``."""
+        """:meth:`create` and the message keys for scenario ``sc``'s table of channels."""
         from dat_mesh.protocol.auth import write_run_keys
-        from dat_mesh.spec.injection import injectable
 
-        topo = sc.topology()
-        n = sc.network.agents
-        nbrs = {i + 1: [j + 1 for j in topo.neighbours(i)] for i in range(n)}
-        creds = cls.create(root, run, n, nbrs, injectable(sc), hosts, sc.host_blocks())
-        write_run_keys(root, run, sc)  # the message keys, in the same identity directories
+        channels = RunChannels.of_scenario(sc)
+        creds = cls.create(root, run, channels, hosts)
+        write_run_keys(root, run, channels)  # the message keys, in the same identity directories
         return creds
 
 

@@ -63,8 +63,10 @@ from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.model import laws
 from dat_mesh.net.transport import Token, Transport
 from dat_mesh.procs.inbox import Combining
+from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
-from dat_mesh.protocol.auth import INJECTOR, INSECURE, SUPERVISOR, Keyring, agent_identity
+from dat_mesh.protocol.auth import INSECURE, Keyring
+from dat_mesh.protocol.channels import RunChannels
 from dat_mesh.protocol.keyexpr import RunKeys
 from dat_mesh.spec.injection import injectable
 from dat_mesh.spec.injection import resolve as resolve_injections
@@ -680,12 +682,9 @@ class Agent(Combining):
         tr.declare_publisher(keys.status(a), block=True)
         # BLOCK: no estimate is dropped locally (the recording must show none lost)
         tr.declare_publisher(keys.est(a), block=True)
-        # who checks what we send: neighbours our estimates, the supervisor everything, the
-        # injector our progress (it paces its control values by it)
-        self.auth.set_recipients(keys.est(a), [agent_identity(j + 1) for j in self.all_nbrs]
-                                 + [SUPERVISOR])
-        for key in (keys.tel(a), keys.status(a)):
-            self.auth.set_recipients(key, [SUPERVISOR, INJECTOR])
+        # who checks what we send (the run's table): neighbours our estimates, the supervisor
+        # everything, the injector our progress when it serves us (it paces by it)
+        self.auth.declare_puts(RunChannels.of_scenario(self.sc))
         # lock-step: a neighbour's estimate drives the core on its delivery thread. Control
         # values stay on the loop: they come in bursts of a window (16 messages at once) and
         # well ahead of their rounds, and zenoh stops reading a link whose delivery thread
@@ -818,7 +817,7 @@ def _wire_state(s: AgentStatus) -> wire.AgentState:
 
 # -------------------------------------------------------------------- checkpoints
 def _ck_path(d: Path, agent: int) -> Path:
-    return d / f"agent-{agent}.npz"
+    return d / f"{ident.agent(agent)}.npz"
 
 
 def save_checkpoint(d: Path, agent: int, st: laws.LawState, k: int) -> None:

@@ -46,7 +46,8 @@ from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.net.transport import Token, Transport
 from dat_mesh.procs.inbox import Combining
 from dat_mesh.protocol import wire
-from dat_mesh.protocol.auth import INSECURE, SUPERVISOR, Keyring, host_identity
+from dat_mesh.protocol.auth import INSECURE, Keyring
+from dat_mesh.protocol.channels import RunChannels
 from dat_mesh.protocol.keyexpr import RunKeys
 from dat_mesh.spec.scenario import Scenario
 
@@ -359,12 +360,11 @@ class Host(Combining):
     # ---------------------------------------------------------------- lifecycle
     async def run(self) -> int:
         tr, keys, h = self.tr, self.keys, self.h
-        for b, key in self.blk_keys.items():
+        for key in self.blk_keys.values():
             tr.declare_publisher(key, block=True)
-            self.auth.set_recipients(key, [host_identity(b), SUPERVISOR])
         for key in (keys.htel(h), keys.hstatus(h)):
             tr.declare_publisher(key, block=True)
-            self.auth.set_recipients(key, [SUPERVISOR])
+        self.auth.declare_puts(RunChannels.of_scenario(self.sc))
         for key in self.in_keys:
             tr.subscribe_direct(key, self.on_block_direct)
         tr.subscribe(keys.cmd_all(), self.on_command)

@@ -31,7 +31,8 @@ from dat_mesh.engine.pacing import RESEND, RT_PERIOD, WINDOW, PacingCore, Send, 
 from dat_mesh.errors import WireError
 from dat_mesh.net.transport import Transport
 from dat_mesh.protocol import wire
-from dat_mesh.protocol.auth import INSECURE, SUPERVISOR, Keyring, agent_identity
+from dat_mesh.protocol.auth import INSECURE, Keyring
+from dat_mesh.protocol.channels import RunChannels
 from dat_mesh.protocol.keyexpr import RunKeys
 from dat_mesh.spec.scenario import Scenario
 
@@ -180,12 +181,11 @@ class Injector:
             # link (a packet-level partition fills its queue until the lease closes it, ~1 s)
             # would starve every other target: DROP
             tr.declare_publisher(keys.ctrl(a + 1), block=lock)
-            self.auth.set_recipients(keys.ctrl(a + 1), [agent_identity(a + 1), SUPERVISOR])
             tr.subscribe(keys.tel(a + 1), self.on_telemetry)
             tr.subscribe(keys.status(a + 1), self.on_status)
         tr.watch_liveliness(keys.alive_agents(), self.on_liveliness)
         tr.declare_publisher(keys.status_injector(), block=True)
-        self.auth.set_recipients(keys.status_injector(), [SUPERVISOR])
+        self.auth.declare_puts(RunChannels.of_scenario(self.sc))
         tr.subscribe(keys.cmd_all(), self.on_command)
         if self.cfg.token:
             tr.declare_token(keys.alive_injector())

@@ -40,6 +40,7 @@ from typing import Any
 import msgpack
 
 from dat_mesh.net.transport import Transport
+from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import MAGIC, Keyring, load_keyring
 from dat_mesh.protocol.keyexpr import RunKeys, parse_key
@@ -128,7 +129,7 @@ class Rogue:
         kr = self.cfg.keyring
         parts = parse_key(key)
         if not raw and kr is not None and parts is not None and parts.agent is not None and \
-                kr.me == f"agent-{parts.agent}" and parts.kind in ("est", "tel", "status"):
+                ident.agent_of(kr.me) == parts.agent and parts.kind in ("est", "tel", "status"):
             # what a compromised agent can do: speak for itself, authenticated
             if key not in kr._recipients:
                 to = [s for s, r in kr.pairs if r == kr.me and s != kr.me]
@@ -151,7 +152,7 @@ class Rogue:
     def own_agent(self) -> int | None:
         """The agent whose identity a compromised keyring is (it may speak on its keys)."""
         kr = self.cfg.keyring
-        return int(kr.me[6:]) if kr is not None and kr.me.startswith("agent-") else None
+        return None if kr is None else ident.agent_of(kr.me)
 
     def attack(self, family: str) -> None:
         own = self.own_agent()

@@ -34,21 +34,16 @@ from typing import TYPE_CHECKING
 from dat_mesh.engine import supervisor as core
 from dat_mesh.engine.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, RoleKind, SupervisorCore
 from dat_mesh.errors import RuntimeFailure
-from dat_mesh.net.security import (
-    DEFAULT_HOSTS,
-    INJECTOR,
-    ROUTER,
-    SUPERVISOR,
-    Identity,
-    RunCredentials,
-    agent_identity,
-)
+from dat_mesh.net.security import DEFAULT_HOSTS, Identity, RunCredentials
 from dat_mesh.net.transport import RouterHandle, ZenohTransport, open_router
 from dat_mesh.net.zconf import AgentMode, agent_config
 from dat_mesh.procs.forkserver import ForkServer
 from dat_mesh.procs.spawn import Child, child_env, spawn, stop_all
+from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
-from dat_mesh.protocol.auth import Keyring, host_identity
+from dat_mesh.protocol.auth import Keyring
+from dat_mesh.protocol.channels import RunChannels
+from dat_mesh.protocol.identity import INJECTOR, ROUTER, SUPERVISOR
 from dat_mesh.results import networked as results
 from dat_mesh.results import output
 from dat_mesh.results.recorder import Recorder, Spool
@@ -220,7 +215,7 @@ class Supervisor:
                 "--scenario", str(self.opts.scenario_path),
                 "--id", str(a), "--run", self.run_id, "--connect", self.endpoint,
                 "--mode", self.opts.mode, "--checkpoint-dir", str(self.opts.out / "state")]
-        return argv + self._common_args(agent_identity(a)) + (extra or [])
+        return argv + self._common_args(ident.agent(a)) + (extra or [])
 
     def _where(self, host: str) -> list[str]:
         """The words in front of a child's command: ``ip netns exec NS`` in a --netns run."""
@@ -250,7 +245,7 @@ class Supervisor:
                 "--scenario", str(self.opts.scenario_path),
                 "--host", str(h), "--run", self.run_id, "--connect", self.endpoint,
                 "--mode", self.opts.mode]
-        return argv + self._common_args(host_identity(h))
+        return argv + self._common_args(ident.host(h))
 
     def _injector_argv(self) -> list[str]:
         argv = [*self._where("injector"), sys.executable, "-m", "injector",
@@ -268,7 +263,7 @@ class Supervisor:
 
     async def spawn_agent(self, a: int, extra: list[str] | None = None) -> Child:
         inc = self.views[a].incarnation if extra else 0
-        name = f"agent-{a}.log" if not extra else f"agent-{a}.{inc}.log"
+        name = f"{ident.agent(a)}.log" if not extra else f"{ident.agent(a)}.{inc}.log"
         role = Role.of_agent(a)
         c = await spawn(role.label, self._agent_argv(a, extra), self.opts.out / "logs" / name,
                         forks=self.forks)
@@ -280,7 +275,7 @@ class Supervisor:
             for h in range(len(self.core.blocks)):
                 role = Role.of_host(h)
                 self._adopt(role, await spawn(role.label, self._host_argv(h),
-                                              self.opts.out / "logs" / f"host-{h}.log",
+                                              self.opts.out / "logs" / f"{ident.host(h)}.log",
                                               forks=self.forks))
             return
         if self.core.injections:
@@ -421,7 +416,7 @@ class Supervisor:
             return
         inc, extra = self.core.prespawn_args(a, tr)
         c = await spawn(Role.of_agent(a).label, self._agent_argv(a, extra),
-                        self.opts.out / "logs" / f"agent-{a}.{inc}.log", forks=self.forks)
+                        self.opts.out / "logs" / f"{ident.agent(a)}.{inc}.log", forks=self.forks)
         self.prespawned[a] = (inc, c)
 
     async def _enact(self, kind: str, a: int, k: int, state: str) -> None:
@@ -742,17 +737,7 @@ class Supervisor:
             auth = load_keyring(self.creds.root / SUPERVISOR, self.run_id)
         if auth.master is None:
             raise RuntimeFailure(f"{auth.me}: not the supervisor's message keys")
-        if self.core.blocks is not None:  # agent hosts: the hosts are the processes
-            everyone = [host_identity(h) for h in range(len(self.core.blocks))] + [SUPERVISOR]
-            auth.set_recipients(self.keys.cmd_all(), everyone)
-            auth.set_recipients(self.keys.meta("run"), everyone)
-            self.core.auth = auth
-            return
-        everyone = [agent_identity(a) for a in self.views] + [INJECTOR, SUPERVISOR]
-        auth.set_recipients(self.keys.cmd_all(), everyone)
-        auth.set_recipients(self.keys.meta("run"), everyone)
-        for a in self.views:
-            auth.set_recipients(self.keys.cmd(a), [agent_identity(a), SUPERVISOR])
+        auth.declare_puts(RunChannels.of_scenario(self.sc))
         self.core.auth = auth
 
     def open_live(self) -> None:

@@ -35,66 +35,22 @@ import os
 import secrets
 import struct
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final
 
 from dat_mesh.errors import DatMeshError, WireError
-from dat_mesh.protocol.keyexpr import KeyParts, parse_key
+from dat_mesh.protocol import identity as ident
+from dat_mesh.protocol.channels import RunChannels, sender_of
+from dat_mesh.protocol.identity import INJECTOR, SUPERVISOR, code_of
+from dat_mesh.protocol.keyexpr import parse_key
 
 MAGIC: Final = b"\xdaM"
 TAG_LEN: Final = 16
 _REC: Final = struct.Struct("<I16s")
 MAX_TAGS: Final = 255
 KEYS_FILE: Final = "keys.json"
-
-SUPERVISOR: Final = "supervisor"
-INJECTOR: Final = "injector"
-#: Recipient codes on the wire: agents by id, the two services by reserved codes.
-_CODES: Final = {SUPERVISOR: 0, INJECTOR: 0xFFFFFFFF}
-
-
-def agent_identity(agent: int) -> str:
-    """The identity name of agent ``agent`` (1-based): ``agent-3``."""
-    return f"agent-{agent}"
-
-
-def host_identity(host: int) -> str:
-    """The identity name of agent host ``host`` (0-based): ``host-0``."""
-    return f"host-{host}"
-
-
-#: Hosts' recipient codes: HOST_CODE + host (agent ids stay below it).
-HOST_CODE: Final = 0x80000000
-
-
-def code_of(identity: str) -> int:
-    """The u32 recipient code of an identity on the wire."""
-    c = _CODES.get(identity)
-    if c is not None:
-        return c
-    if identity.startswith("agent-"):
-        return int(identity[6:])
-    if identity.startswith("host-"):
-        return HOST_CODE + int(identity[5:])
-    raise DatMeshError(f"unknown identity {identity!r}")
-
-
-def sender_of(parts: KeyParts) -> str | None:
-    """The identity that alone may publish on a key (None: nobody publishes there)."""
-    if parts.kind in ("est", "tel") and parts.agent is not None:
-        return agent_identity(parts.agent)
-    if parts.kind == "status":
-        return agent_identity(parts.agent) if parts.agent is not None else INJECTOR
-    if parts.kind == "ctrl":
-        return INJECTOR
-    if parts.kind in ("cmd", "meta"):
-        return SUPERVISOR
-    if parts.kind in ("blk", "htel", "hstatus") and parts.host is not None:
-        return host_identity(parts.host)
-    return None
-
 
 def _tag(key: bytes, msg: bytes) -> bytes:
     """The 16-byte tag of ``msg`` under a 32-byte pair key."""
@@ -140,6 +96,12 @@ class Keyring:
         if len(out) > MAX_TAGS:
             raise DatMeshError(f"{key}: {len(out)} recipients, at most {MAX_TAGS}")
         self._recipients[key] = out
+
+    def declare_puts(self, channels: RunChannels) -> None:
+        """Declare the recipients of every key this identity puts, from the run's table."""
+        for f in channels.flows:
+            if not f.token and ident.on_wire(f.sender) == self.me:
+                self.set_recipients(f"dat/{self.run}/{f.key}", channels.recipients(f.key))
 
     def seal(self, key: str, payload: bytes) -> bytes:
         """The envelope of ``payload`` for the recipients declared for ``key``."""
@@ -199,6 +161,9 @@ class _Insecure(Keyring):
     def set_recipients(self, key: str, recipients: Iterable[str]) -> None:
         pass
 
+    def declare_puts(self, channels: RunChannels) -> None:
+        pass
+
     def seal(self, key: str, payload: bytes) -> bytes:
         return payload
 
@@ -226,79 +191,26 @@ class RunSecrets:
         return Keyring(self.run, me, self.nonce, master=self.master)
 
 
-def peers_of(identity: str, neighbours: Mapping[int, Iterable[int]], injectable: Iterable[int],
-             agents: int, host_peers: Mapping[int, Iterable[int]] | None = None) -> set[str]:
-    """Everyone ``identity`` exchanges messages with, both ways (the pairs its file holds);
-    ``host_peers``: agent hosts (0-based) and their neighbouring hosts, when the run has them."""
-    inj = set(injectable)
-    hosts = {host_identity(h) for h in host_peers or {}}
-    if identity == SUPERVISOR:
-        return {agent_identity(a) for a in range(1, agents + 1)} | {INJECTOR} | hosts
-    if identity.startswith("host-"):
-        h = int(identity[5:])
-        return {host_identity(b) for b in (host_peers or {}).get(h, ())} | {SUPERVISOR, INJECTOR}
-    if identity == INJECTOR:
-        return {agent_identity(a) for a in inj} | {SUPERVISOR}
-    a = code_of(identity)
-    out = {agent_identity(b) for b in neighbours.get(a, ())} | {SUPERVISOR}
-    out.add(INJECTOR)  # cmd/all and meta reach the injector too; it may serve this agent
-    return out
-
-
-#: identity directories that speak as another identity on the wire: `dat-mesh inject` sends
-#: control values as the injector does
-ALIASES: Final = {"inject": INJECTOR}
-
-
-def write_run_keys(creds: Path, run: str, sc: object) -> RunSecrets:
-    """Fresh secrets for run ``run`` of scenario ``sc``, written by :func:`write_keys`."""
-    from dat_mesh.spec.injection import injectable
-
-    topo = sc.topology()  # type: ignore[attr-defined]
-    n = sc.network.agents  # type: ignore[attr-defined]
+def write_run_keys(creds: Path, run: str, channels: RunChannels) -> RunSecrets:
+    """Fresh secrets for run ``run``, written by :func:`write_keys` for its table of channels."""
     sec = RunSecrets.new(run)
-    nbrs = {a: [j + 1 for j in topo.neighbours(a - 1)] for a in range(1, n + 1)}
-    write_keys(creds, sec, nbrs, injectable(sc), n,  # type: ignore[arg-type]
-               host_neighbours(sc))
+    write_keys(creds, sec, channels)
     return sec
 
 
-def host_neighbours(sc: object) -> dict[int, list[int]] | None:
-    """Agent hosts (0-based) -> the hosts their agents have neighbours in; None without hosts."""
-    blocks = sc.host_blocks()  # type: ignore[attr-defined]
-    if blocks is None:
-        return None
-    host = {a: h for h, ids in enumerate(blocks) for a in ids}
-    out: dict[int, set[int]] = {h: set() for h in range(len(blocks))}
-    for a, b in sc.network.edges:  # type: ignore[attr-defined]
-        if host[a] != host[b]:
-            out[host[a]].add(host[b])
-            out[host[b]].add(host[a])
-    return {h: sorted(v) for h, v in out.items()}
-
-
-def write_keys(creds: Path, sec: RunSecrets, neighbours: Mapping[int, Iterable[int]],
-               injectable: Iterable[int], agents: int,
-               host_peers: Mapping[int, Iterable[int]] | None = None) -> dict[str, Path]:
-    """Write ``<creds>/<identity>/keys.json`` for every identity of the run (mode 0600).
-
-    Children get only their own pairs; the supervisor's file holds the master. With agent
-    hosts (``host_peers``) the processes are the hosts: ``host-<h>`` instead of the agents.
-    """
-    injectable = sorted(set(injectable))
-    ids = [SUPERVISOR, INJECTOR]
-    if host_peers is None:
-        ids += [agent_identity(a) for a in range(1, agents + 1)]
-    else:
-        ids += [host_identity(h) for h in host_peers]
-    ids += list(ALIASES)
+def write_keys(creds: Path, sec: RunSecrets, channels: RunChannels) -> dict[str, Path]:
+    """Write ``<creds>/<identity>/keys.json`` for every identity of the run that seals or
+    opens messages (mode 0600): the pairs of each one's :meth:`RunChannels.wire_peers`, both
+    ways. Only the supervisor's file holds the master."""
     paths: dict[str, Path] = {}
-    for name in ids:
-        me = ALIASES.get(name, name)
+    for name in channels.identities():
+        if name == ident.ROUTER:
+            continue  # the router forwards; it seals and opens nothing
+        me = ident.on_wire(name)
         d = creds / name
         d.mkdir(parents=True, exist_ok=True)
         pairs = {}
-        for other in sorted(peers_of(me, neighbours, injectable, agents, host_peers)):
+        for other in sorted(channels.wire_peers(name)):
             pairs[f"{me}>{other}"] = pair_key(sec.master, me, other).hex()
             pairs[f"{other}>{me}"] = pair_key(sec.master, other, me).hex()
         doc: dict[str, object] = {"run": sec.run, "identity": me, "nonce": sec.nonce.hex(),
@@ -348,10 +260,10 @@ def keyring_for(identity: str | Path | None, insecure: bool, run: str) -> Keyrin
 def auth_microbench(n: int = 20_000, recipients: int = 4) -> dict[str, float]:
     """Microseconds to seal an estimate-sized payload for ``recipients`` and to open it."""
     sec = RunSecrets.new("bench")
-    tx = sec.keyring("agent-1")
-    rx = sec.keyring("agent-2")
+    tx = sec.keyring(ident.agent(1))
+    rx = sec.keyring(ident.agent(2))
     key = "dat/bench/est/1"
-    tx.set_recipients(key, [agent_identity(a) for a in range(2, 2 + recipients)])
+    tx.set_recipients(key, [ident.agent(a) for a in range(2, 2 + recipients)])
     payload = bytes(70)
     sealed = tx.seal(key, payload)
 
@@ -369,6 +281,5 @@ def auth_microbench(n: int = 20_000, recipients: int = 4) -> dict[str, float]:
             "open_us": per_call(lambda: rx.open(key, sealed))}
 
 
-__all__ = ["INSECURE", "INJECTOR", "SUPERVISOR", "Keyring", "RunSecrets", "agent_identity",
-           "auth_microbench", "keyring_for", "load_keyring", "pair_key", "sender_of", "write_keys",
-           "write_run_keys"]
+__all__ = ["INSECURE", "INJECTOR", "SUPERVISOR", "Keyring", "RunSecrets", "auth_microbench",
+           "keyring_for", "load_keyring", "pair_key", "sender_of", "write_keys", "write_run_keys"]

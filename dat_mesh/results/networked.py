@@ -17,6 +17,7 @@ import numpy as np
 
 from dat_mesh.engine.supervisor import SupervisorCore
 from dat_mesh.errors import RuntimeFailure
+from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.keyexpr import parse_key
 from dat_mesh.results import output
@@ -166,7 +167,7 @@ def telemetry_gaps(core: SupervisorCore) -> dict[str, int]:
     if core.hosts is not None:  # per host: its batches carry all its agents
         for h, seqs in enumerate(core.hosts.tel_seq):
             got = sorted(set(seqs))
-            gaps[f"host-{h}"] = (got[-1] - got[0] + 1 - len(got)) if got else 0
+            gaps[ident.host(h)] = (got[-1] - got[0] + 1 - len(got)) if got else 0
         return gaps
     for a, v in core.views.items():
         missing = 0

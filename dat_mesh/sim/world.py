@@ -58,6 +58,7 @@ from dat_mesh.engine.pacing import RT_PERIOD, PacingCore, Send, next_period, rt_
 from dat_mesh.engine.realtime import RealtimeCore
 from dat_mesh.errors import WireError
 from dat_mesh.model import laws
+from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.spec.injection import injectable
 from dat_mesh.spec.membership import Transition, initial_z, rejoin_z, schedule
@@ -982,7 +983,7 @@ class HostWorld:
         self.heap: list[tuple[float, int, Callable[..., None], tuple]] = []
         self.seq = 0
         self.cores = [blk.BlockCore(sc, h, blocks, blk.initial_block_state(
-            sc, np.asarray(ids) - 1), drops=_Drops(f"host-{h}")) for h, ids in enumerate(blocks)]
+            sc, np.asarray(ids) - 1), drops=_Drops(ident.host(h))) for h, ids in enumerate(blocks)]
         self.out_seq = [0] * len(blocks)
         n, p, K = sc.network.agents, sc.signals.dim, sc.n_rounds
         self.X = np.full((K, n, p), np.nan)

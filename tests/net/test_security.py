@@ -28,10 +28,10 @@ from dat_mesh.net.security import (
     RunCredentials,
     acl_for,
     identity_arg,
-    run_roles,
 )
 from dat_mesh.net.transport import RouterHandle, open_router
 from dat_mesh.net.zconf import agent_config, apply
+from dat_mesh.protocol.channels import RunChannels
 from tests.conftest import READER_TIMEOUT, scenario
 from tests.netutil import run_cli, scenario_path, summary
 
@@ -46,7 +46,7 @@ SETTLE = 1.5  # seconds for links and declarations to propagate on a loaded mach
 @pytest.fixture(scope="module")
 def creds(tmp_path_factory) -> RunCredentials:
     """Six agents; the injector targets agent 2 only."""
-    return RunCredentials.create(tmp_path_factory.mktemp("creds"), RUN, 6, NBRS, {2})
+    return RunCredentials.create(tmp_path_factory.mktemp("creds"), RUN, RunChannels(6, NBRS, {2}, {2}))
 
 
 @pytest.fixture
@@ -132,7 +132,7 @@ def _k(key: str) -> str:
 # ------------------------------------------------------------------ credentials on disk
 def test_credentials_layout_and_modes(tmp_path):
     t0 = time.perf_counter()
-    c = RunCredentials.create(tmp_path / "c", "r", 6, NBRS, {2})
+    c = RunCredentials.create(tmp_path / "c", "r", RunChannels(6, NBRS, {2}, {2}))
     dt = time.perf_counter() - t0
     print(f"\n6 agents: {len(c.identities)} identities in {dt * 1000:.0f} ms")
     assert set(c.identities) == {"supervisor", "router", "injector", "inject",
@@ -154,16 +154,25 @@ def test_credentials_layout_and_modes(tmp_path):
 
 
 def test_acl_names_only_the_peers_a_node_deals_with():
-    roles = run_roles(6, NBRS, {2})
-    subjects = {s["id"] for s in acl_for("agent-3", RUN, roles, {2})["subjects"]}
-    assert subjects == {"supervisor", "router", "inject", "agent-1", "agent-4"}
-    sup = {s["id"] for s in acl_for("supervisor", RUN, roles, {2})["subjects"]}
-    assert sup == set(roles) - {"supervisor"}
-    acl = acl_for("agent-4", RUN, roles, {2})
+    ch = RunChannels(6, NBRS, {2}, {2})
+    subjects = {s["id"] for s in acl_for("agent-3", RUN, ch)["subjects"]}
+    assert subjects == {"supervisor", "router", "agent-1", "agent-4"}
+    # agent 2 is the injector's target: the injector and `inject` may reach it
+    subjects = {s["id"] for s in acl_for("agent-2", RUN, ch)["subjects"]}
+    assert subjects == {"supervisor", "router", "agent-1", "agent-4", "injector", "inject"}
+    sup = {s["id"] for s in acl_for("supervisor", RUN, ch)["subjects"]}
+    assert sup == set(ch.identities()) - {"supervisor"}
+    acl = acl_for("agent-4", RUN, ch)
     assert acl["default_permission"] == "deny"
     puts = {r["id"]: r["key_exprs"] for r in acl["rules"]}
-    assert puts["agent-4-agent-3-put"] == [_k("est/3"), _k("tel/3"), _k("status/3")]
-    assert _k("est/5") in puts["agent-4-agent-6-recv"] and _k("est/3") not in puts["agent-4-agent-6-recv"]
+    # from a neighbour, only its estimate; to a neighbour, only ours (peers forward nothing)
+    assert puts["agent-4-agent-3-put"] == [_k("est/3")]
+    assert puts["agent-4-agent-6-recv"] == [_k("est/4")]
+    # from the router what agent 4 takes, to it what agent 4 puts
+    assert set(puts["agent-4-router-put"]) == {_k(k) for k in ("est/2", "est/3", "est/5",
+                                                                "est/6", "cmd/4", "cmd/all",
+                                                                "meta/run")}
+    assert puts["agent-4-router-recv"] == [_k("est/4"), _k("tel/4"), _k("status/4")]
 
 
 def test_identity_argument_is_required_or_explicitly_insecure(tmp_path, creds):
@@ -183,7 +192,7 @@ def test_identity_argument_is_required_or_explicitly_insecure(tmp_path, creds):
 def test_thousand_agents_credentials_are_practical(tmp_path):
     nbrs = {i: [j for j in (i - 1, i + 1) if 1 <= j <= 1000] for i in range(1, 1001)}
     t0 = time.perf_counter()
-    c = RunCredentials.create(tmp_path / "c", "big", 1000, nbrs, {1})
+    c = RunCredentials.create(tmp_path / "c", "big", RunChannels(1000, nbrs, {1}, {1}))
     dt = time.perf_counter() - t0
     size = sum(f.stat().st_size for f in (tmp_path / "c").rglob("acl.json"))
     print(f"\n1000 agents: {len(c.identities)} identities in {dt:.2f} s, ACLs {size / 1e6:.1f} MB")
@@ -194,7 +203,7 @@ def test_thousand_agents_credentials_are_practical(tmp_path):
 @pytest.mark.network
 @pytest.mark.timeout(120)
 def test_no_certificate_or_another_cas_cannot_connect(tmp_path, creds, router):
-    other = RunCredentials.create(tmp_path / "other", RUN, 6, NBRS, {2})
+    other = RunCredentials.create(tmp_path / "other", RUN, RunChannels(6, NBRS, {2}, {2}))
     with sessions() as ss:
         sup = ss.add(honest(creds, "supervisor", router.endpoint, "client"))
         ss.subscribe(sup, "sup", [_k("**")])
@@ -274,18 +283,24 @@ def test_the_injector_identity_puts_only_its_targets_control(creds, router, mode
 
 @pytest.mark.network
 @pytest.mark.timeout(120)
-def test_the_inject_identity_reaches_any_agents_control_and_nothing_else(creds, router):
+def test_the_inject_identity_reaches_the_injectable_agents_control_and_nothing_else(creds, router):
+    """`inject` may put the control channel of the agents the scenario opens to it (agent 2
+    here) and nothing else: not another agent's control, estimates or commands."""
     with sessions() as ss:
+        a2 = ss.add(honest(creds, "agent-2", router.endpoint, "peer"))
+        ss.subscribe(a2, "agent-2", [_k("ctrl/2"), _k("est/1"), _k("cmd/all")])
         a3 = ss.add(honest(creds, "agent-3", router.endpoint, "peer"))
-        ss.subscribe(a3, "agent-3", [_k("ctrl/3"), _k("est/1"), _k("cmd/all")])
+        ss.subscribe(a3, "agent-3", [_k("ctrl/3")])
         op = ss.add(rogue(creds, "inject", router.endpoint, "peer"))
         time.sleep(SETTLE)
         op.put(_k("est/1"), b"forged")
         op.put(_k("cmd/all"), b"forged")
-        op.put(_k("ctrl/3"), b"operator")
-        ss.wait_for("agent-3", (_k("ctrl/3"), b"operator"))
+        op.put(_k("ctrl/3"), b"not open to inject")
+        op.put(_k("ctrl/2"), b"operator")
+        ss.wait_for("agent-2", (_k("ctrl/2"), b"operator"))
         time.sleep(0.5)
-        assert ss.received("agent-3") == [(_k("ctrl/3"), b"operator")]
+        assert ss.received("agent-2") == [(_k("ctrl/2"), b"operator")]
+        assert ss.received("agent-3") == []
 
 
 @pytest.mark.network

@@ -13,10 +13,11 @@ import pytest
 from dat_mesh.errors import RuntimeFailure, WireError
 from dat_mesh.net.transport import MemoryBus, MemoryTransport
 from dat_mesh.procs.agent import CTRL_VALID_MAX, EST_AHEAD, Agent, AgentConfig
+from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
-from dat_mesh.protocol.auth import INJECTOR, SUPERVISOR, RunSecrets, agent_identity, load_keyring, write_keys
+from dat_mesh.protocol.auth import INJECTOR, SUPERVISOR, RunSecrets, load_keyring, write_keys
+from dat_mesh.protocol.channels import RunChannels
 from dat_mesh.protocol.keyexpr import RunKeys
-from dat_mesh.spec.injection import injectable
 from tests.conftest import scenario
 
 RUN = "guard"
@@ -25,9 +26,7 @@ K = RunKeys(RUN)
 
 def _keys(tmp_path: Path, sc, run: str = RUN) -> tuple[RunSecrets, Path]:
     sec = RunSecrets.new(run)
-    topo = sc.topology()
-    nbrs = {a: [j + 1 for j in topo.neighbours(a - 1)] for a in range(1, sc.network.agents + 1)}
-    write_keys(tmp_path / "creds", sec, nbrs, injectable(sc), sc.network.agents)
+    write_keys(tmp_path / "creds", sec, RunChannels.of_scenario(sc))
     return sec, tmp_path / "creds"
 
 
@@ -161,17 +160,17 @@ def test_authenticated_agent_drops_forgeries_before_decoding(tmp_path: Path) -> 
     ag = _agent(sc, keyring=load_keyring(creds / "agent-4", RUN))
     nb = ag.all_nbrs[0] + 1
     key = K.est(nb)
-    genuine = _sealed(sec, agent_identity(nb), key, _est(nb, 0, 1), ["agent-4", SUPERVISOR])
+    genuine = _sealed(sec, ident.agent(nb), key, _est(nb, 0, 1), ["agent-4", SUPERVISOR])
     bare = _est(nb, 0, 2, x=9.0)
     # agent 3's own keys cannot speak for another agent: it has no key agent-5>agent-4
     other = 5 if nb == 3 else 3
-    rogue = load_keyring(creds / agent_identity(other), RUN)
-    assert rogue.key(agent_identity(nb), "agent-4") is None
-    spoof_kr = load_keyring(creds / agent_identity(other), RUN)
+    rogue = load_keyring(creds / ident.agent(other), RUN)
+    assert rogue.key(ident.agent(nb), "agent-4") is None
+    spoof_kr = load_keyring(creds / ident.agent(other), RUN)
     spoof_kr.set_recipients(key, ["agent-4"])  # seals with agent-<other>'s pair key
     spoof = spoof_kr.seal(key, _est(nb, 0, 3, x=9.0))
     old_sec = RunSecrets.new(RUN)  # a run that reused the run id: replay its messages
-    replay = _sealed(old_sec, agent_identity(nb), key, _est(nb, 0, 4, x=9.0), ["agent-4"])
+    replay = _sealed(old_sec, ident.agent(nb), key, _est(nb, 0, 4, x=9.0), ["agent-4"])
     tampered = bytearray(genuine)
     tampered[-3] ^= 0x01
     hostile = [bare, spoof, replay, bytes(tampered), b"\xdaM\x05", b"\xdaM\xff" + bytes(40),
@@ -302,7 +301,7 @@ def test_fast_path_handlers_drop_and_accept_exactly_as_the_loop_handlers(tmp_pat
     key = K.est(nb)
 
     def seal(p: bytes) -> bytes:
-        return _sealed(sec, agent_identity(nb), key, p, ["agent-4", SUPERVISOR])
+        return _sealed(sec, ident.agent(nb), key, p, ["agent-4", SUPERVISOR])
 
     ctrl_key = K.ctrl(4)
     inj = sec.keyring(INJECTOR)

@@ -143,26 +143,26 @@ def test_boundary_rows_are_one_graph_for_both_ends():
 
 # ------------------------------------------------------------------ identities and keys
 def test_host_identities_acl_and_pair_keys(tmp_path):
-    from dat_mesh.net.security import acl_for, run_roles
-    from dat_mesh.protocol.auth import RunSecrets, host_identity, host_neighbours, load_keyring, write_keys
+    from dat_mesh.net.security import acl_for
+    from dat_mesh.protocol.auth import RunSecrets, load_keyring, write_keys
+    from dat_mesh.protocol.channels import RunChannels
 
     sc = with_overrides(large_scenario(30, 10), **{"run.hosts": 3})
     blocks = sc.host_blocks()
-    nbrs = {i + 1: [j + 1 for j in sc.topology().neighbours(i)] for i in range(30)}
-    roles = run_roles(30, nbrs, [], blocks)
-    assert not any(r.startswith("agent-") for r in roles)
-    peers = host_neighbours(sc)
-    h0 = roles["host-0"]
+    ch = RunChannels.of_scenario(sc)
+    assert not any(r.startswith("agent-") for r in ch.identities())
+    peers = ch.host_peers()
+    h0 = ch.role("host-0")
     assert set(h0.puts) == {f"blk/0/{b}" for b in peers[0]} | {"htel/0", "hstatus/0"}
     assert set(h0.tokens) == {f"alive/agent/{a}" for a in blocks[0]}
     assert set(h0.receives) == {f"blk/{b}/0" for b in peers[0]} | {"cmd/all", "meta/run"}
-    acl = acl_for("host-0", "r1", roles, set())
+    acl = acl_for("host-0", "r1", ch)
     assert acl["default_permission"] == "deny"
     assert {s["id"] for s in acl["subjects"]} == {"supervisor", "router",
-                                                  *(host_identity(b) for b in peers[0])}
+                                                  *(f"host-{b}" for b in peers[0])}
     # pair keys: host 1 opens host 0's block message; another host's key cannot forge it
     sec = RunSecrets.new("r1")
-    write_keys(tmp_path, sec, nbrs, [], 30, peers)
+    write_keys(tmp_path, sec, ch)
     k0, k1 = load_keyring(tmp_path / "host-0", "r1"), load_keyring(tmp_path / "host-1", "r1")
     assert peers[0] and 1 in peers[0]
     key = "dat/r1/blk/0/1"
