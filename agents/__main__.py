@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-at", type=float,
                    help="real-time rejoin: set up now, join at this run time [s]")
     p.add_argument("--checkpoint-dir", help="where leave writes / rejoin reads the state")
+    p.add_argument("--segments", metavar="DIR",
+                   help="write this process's record (its segment) into DIR, as the supervisor's "
+                        "run does (default: stream it to the supervisor over zenoh)")
     p.add_argument("--resume", action="store_true", help="rejoin with the checkpointed state")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="scenario override, e.g. run.duration=5 (as given to the supervisor)")
@@ -94,7 +97,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = AgentConfig(agent=a.id, run=a.run, scenario=sc, incarnation=a.incarnation, keyring=keyring,
                           start_round=a.start_round, epoch=a.epoch, start_at=a.start_at,
                           checkpoint_dir=Path(a.checkpoint_dir) if a.checkpoint_dir else None,
-                          resume=a.resume)
+                          resume=a.resume, segments=Path(a.segments) if a.segments else None)
         coro = amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop), a.meta_timeout)
         prof_dir = os.environ.get("DAT_MESH_PROFILE")
         if prof_dir:  # performance work: one cProfile dump per agent process
@@ -136,7 +139,8 @@ def _host_main(a: argparse.Namespace) -> int:
         zcfg = agent_config(a.connect, a.mode, lease, listen=a.listen, override=a.zenoh_config,
                             identity=identity_arg(a.identity, a.insecure))
         keyring = keyring_for(a.identity, a.insecure, a.run)
-        cfg = HostConfig(host=h, run=a.run, scenario=sc, keyring=keyring)
+        cfg = HostConfig(host=h, run=a.run, scenario=sc, keyring=keyring,
+                         segments=Path(a.segments) if a.segments else None)
         coro = amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop))
         prof_dir = os.environ.get("DAT_MESH_PROFILE")
         if prof_dir:

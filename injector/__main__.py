@@ -7,6 +7,7 @@ import asyncio
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from dat_mesh.errors import DatMeshError
 from dat_mesh.net.security import add_security_args
@@ -24,6 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--period", type=float,
                    help="real-time: a window of control values leaves every PERIOD s (default 0.05)")
     p.add_argument("--valid-for", type=float, help="real-time validity of a control value [s]")
+    p.add_argument("--segments", metavar="DIR",
+                   help="write this process's record (its segment) into DIR (default: stream it "
+                        "to the supervisor over zenoh)")
     p.add_argument("--log-level", default="WARNING", help="Python logging level")
     return p
 
@@ -47,7 +51,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from dat_mesh.protocol.auth import keyring_for
 
         cfg = InjectorConfig(run=a.run, scenario=sc, period=a.period, valid_for=a.valid_for,
-                             keyring=keyring_for(a.identity, a.insecure, a.run))
+                             keyring=keyring_for(a.identity, a.insecure, a.run),
+                             segments=Path(a.segments) if a.segments else None)
         return asyncio.run(amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop)))
     except DatMeshError as e:
         print(f"injector: error: {e}", file=sys.stderr)

@@ -82,14 +82,11 @@ def intrude_drill(path: Path, out: Path, *, duration: float, overrides: dict,
 
 
 def held(run: dict, clock: str) -> bool:
-    """Whether a run under attack held: it reached its horizon, passed, and no hostile message
-    reached the agents; in lock-step it also equals the simulator to the bit. A run marked
-    only for having caught the insider equivocating (its second values refused) held: what
-    counts then is the verdict of the metrics (``unmarked_verdict``)."""
-    caught = all(r.startswith(f"agent {INSIDER} sent two different estimates")
-                 for r in run["reasons"])
-    verdict = run["unmarked_verdict"] if run["reasons"] and caught else run["verdict"]
-    ok = (verdict == "pass" and run["rounds"] == run["horizon"]
+    """Whether a run under attack held: it reached its horizon, passed, and nothing hostile
+    changed what the agents computed; in lock-step it also equals the simulator to the bit.
+    An insider caught (its forged values named, refused by the receivers) leaves a held run's
+    verdict alone: the evidence fails a verdict only for what was computed with."""
+    ok = (run["verdict"] == "pass" and run["rounds"] == run["horizon"]
           and not any(d["applied"] for d in run["detected"]))
     if clock == "lock-step":
         ok = ok and (run["max_abs_diff_x"] or 0.0) == 0.0
@@ -109,11 +106,12 @@ def _digest(s: dict, d: Path, rogues: list[str]) -> dict:
     return {"dir": str(d), "verdict": s["verdict"], "reasons": s.get("verdict_reasons", []),
             "tail_max_error": s.get("tail_max_error"), "error_bound": s.get("error_bound"),
             "unmarked_verdict": s.get("unmarked_verdict", s["verdict"]),
-            "equivocation": s.get("equivocation", {}),
+            "equivocation": sorted({i["sender"] for i in s.get("intrusions", [])
+                                    if i["reason"] == "equivocation"}),
             "max_abs_diff_x": s["simulator"].get("max_abs_diff_x"), "rounds": s.get("rounds"),
             "horizon": round(s["duration"] / s["dt"]), "security": s.get("security", {}),
             "agent_drops": drops, "supervisor_drops": s.get("supervisor_drops", {}),
-            "detected": [{k: i[k] for k in ("key", "reason", "count", "applied")}
+            "detected": [{k: i.get(k) for k in ("sender", "key", "reason", "count", "applied")}
                          for i in s.get("intrusions", [])],
             "rogues": reports}
 

@@ -420,6 +420,15 @@ def cmd_recover(a: argparse.Namespace) -> int:
     from dat_mesh.results.recorder import recover
 
     src = Path(a.recording)
+    if src.is_dir() and (src / "segments").is_dir() and not (src / "summary.json").exists():
+        # a networked run whose supervisor died: judge it from its processes' records
+        from dat_mesh.results.networked import rebuild_from_segments
+
+        s = rebuild_from_segments(src)
+        print(f"rebuilt {src} from its segments: {s['rounds']} rounds, verdict {s['verdict']} "
+              f"(unverified: the run's secret went with its supervisor); recorded "
+              f"{s['recorded_messages']} messages")
+        return 0
     if src.is_dir():
         src = src / "recording.mcap"
     if not src.exists():
@@ -602,8 +611,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="print the figures as JSON too")
     b.set_defaults(func=cmd_bench)
 
-    rc = sub.add_parser("recover", help="make a cut-short recording.mcap readable again")
-    rc.add_argument("recording", help="a recording.mcap or the run directory holding one")
+    rc = sub.add_parser("recover", help="a run whose supervisor died: judge it from its "
+                        "segments; or make a cut-short recording.mcap readable again")
+    rc.add_argument("recording", help="a run directory, or a recording.mcap")
     rc.add_argument("--out", help="default: recording.recovered.mcap beside it")
     rc.set_defaults(func=cmd_recover)
 

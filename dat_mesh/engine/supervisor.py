@@ -27,9 +27,11 @@ from typing import Any, Literal
 
 import numpy as np
 
+from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import WireError
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import INSECURE, Keyring
+from dat_mesh.protocol.channels import sender_of
 from dat_mesh.protocol.keyexpr import RunKeys
 from dat_mesh.spec.injection import resolve as resolve_injections
 from dat_mesh.spec.membership import Transition, schedule
@@ -94,36 +96,25 @@ ROUTER_ROLE = Role(RoleKind.ROUTER)
 
 # ------------------------------------------------------------------------- books
 class HostBooks:
-    """Agent hosts' telemetry, taken in by slices: one (K, N, p) array per quantity and the
-    (K, N) rounds each agent ran, written a batch (rounds x the block's agents) at a time,
-    never a Python row per agent per round; each host's telemetry sequence and status."""
+    """Agent hosts as the supervisor follows them live: each host's newest sampled round
+    (its block's x and phi there) and status. The record of the run is the hosts' segments'."""
 
     def __init__(self, sc: Scenario, blocks: list[list[int]]) -> None:
-        n, p, K = sc.network.agents, sc.signals.dim, sc.n_rounds
         self.blocks = blocks
         self.rows = [np.asarray(b, np.int64) - 1 for b in blocks]
-        self.fields = wire.host_tel_fields(sc.law.kind)
-        self.arrays = {f: np.full((K, n, p), np.nan) for f in self.fields}
-        self.running = np.zeros((K, n), bool)
+        self.latest: dict[int, tuple[int, np.ndarray, np.ndarray, np.ndarray]] = {}
         self.top = np.full(len(blocks), -1)  # newest round each host reported
         self.claimed = np.full(len(blocks), -1)  # ... and claimed, believed or not
-        self.tel_seq: list[list[int]] = [[] for _ in blocks]
         self.status: dict[int, dict] = {}
 
     def take(self, h: int, f: dict[str, Any]) -> int:
-        """One decoded batch of host h; the last round it holds."""
-        k0, R = f["k0"], f["rounds"]
-        K = self.running.shape[0]
-        k1 = min(K, k0 + R)
-        if k1 <= k0:
-            return self.top[h]
-        cols = self.rows[h]
-        for name in self.fields:
-            self.arrays[name][k0:k1, cols] = f[name][: k1 - k0]
-        self.running[k0:k1, cols] = f["running"][: k1 - k0]
-        self.tel_seq[h].append(f["seq"])
-        self.top[h] = max(self.top[h], k1 - 1)
-        return k1 - 1
+        """One decoded sample of host h (its last round kept); the last round it holds."""
+        R = f["rounds"]
+        last = f["k0"] + R - 1
+        if last > self.top[h]:
+            self.latest[h] = (last, f["x"][R - 1], f["phi"][R - 1], f["running"][R - 1])
+            self.top[h] = last
+        return int(self.top[h])
 
 
 @dataclass
@@ -137,15 +128,12 @@ class AgentView:
     status: dict = field(default_factory=dict)  # the newest status believed, as received
     halt: wire.HaltCause | None = None
     halt_round: int | None = None
-    equivocators: set[int] = field(default_factory=set)  # senders it caught equivocating
-    rows: dict[int, dict] = field(default_factory=dict)  # round -> telemetry row
-    top: int = -1  # the newest round in rows (rows only grow): max(rows) per batch was quadratic
-    # the newest round its authenticated telemetry claimed, believed or not: it bounds how far
+    equivocators: set[int] = field(default_factory=set)  # senders it says it caught (a claim)
+    latest: dict | None = None  # its newest sampled row (progress and the console's error)
+    top: int = -1  # the newest round it sampled
+    # the newest round its authenticated samples claimed, believed or not: it bounds how far
     # the others can be (see telemetry_limit), never how far it can be itself
     claimed: int = -1
-    # (inc, seq, first round, last round) of each batch believed: a gap in one incarnation's
-    # sequence is rows the agent ran and sent that never reached the books
-    tel_seq: list[tuple[int, int, int, int]] = field(default_factory=list)
     incarnation: int = 0
     lateness_trace: list[tuple[float, float]] = field(default_factory=list)  # (t, p99 recent)
 
@@ -304,6 +292,7 @@ class SupervisorCore:
         self.rss_mb: dict[str, float] = {}
         self.rss_trace: dict[str, list[float]] = {}
         self.statuses = 0  # statuses believed: a driver waiting on an agent's state wakes on them
+        self.tokens = TokenBook()  # the agents' tokens, by session, and those declared stale
         self._cmd_seq = 0
         self._meta_seq = 0
         self._sent_cmds: set[int] = set()
@@ -351,13 +340,14 @@ class SupervisorCore:
             return
         v = self.views[msg.sender]
         if msg.rounds > self.telemetry_limit(msg.sender, now) + 1:
+            # not believed for progress; whether it lies is the evidence's to say
             self.drops.drop("ahead", f"agent {msg.sender} status at round {msg.rounds}", key)
-            self._intrusion(key, "ahead", f"status at round {msg.rounds}", applied=False, now=now)
             return
         v.status = msg.model_dump()
         v.state = msg.state
         v.halt, v.halt_round = msg.halt, msg.halt_round
-        # a receiver takes estimates from its neighbours only: it can accuse no one else
+        # an accusation is a claim (the evidence checks it); a receiver takes estimates from
+        # its neighbours only, so it can accuse no one else
         v.equivocators.update(s for s in msg.equivocators if s in self.neighbours[msg.sender])
         if "p99_recent" in msg.lateness and len(v.lateness_trace) < 100_000:
             v.lateness_trace.append((self.run_time(now), msg.lateness["p99_recent"]))
@@ -366,21 +356,20 @@ class SupervisorCore:
         self.statuses += 1
 
     def _on_telemetry(self, msg: wire.Telemetry, key: str, now: float) -> None:
-        """Telemetry rows; a batch for rounds the run cannot have reached yet is refused."""
+        """A sampled row (progress, the live view); one for rounds the run cannot have reached
+        yet is not believed for progress (the evidence judges it)."""
         v = self.views[msg.sender]
         limit = self.telemetry_limit(msg.sender, now)
-        v.claimed = max(v.claimed, msg.rows[-1].k)
-        if msg.rows[-1].k > limit:
-            self.drops.drop("ahead", f"agent {msg.sender} rows up to round {msg.rows[-1].k}, "
+        last = msg.rows[-1]
+        v.claimed = max(v.claimed, last.k)
+        if last.k > limit:
+            self.drops.drop("ahead", f"agent {msg.sender} rows up to round {last.k}, "
                             f"the run can be at {limit} at most", key)
-            self._intrusion(key, "ahead", f"telemetry up to round {msg.rows[-1].k}",
-                            applied=False, now=now)
             return
-        v.tel_seq.append((msg.inc, msg.seq, msg.rows[0].k, msg.rows[-1].k))
-        for row in msg.rows:
-            v.rows[row.k] = row.model_dump()
-            v.top = max(v.top, row.k)
-        v.rounds = max(v.rounds, msg.rows[-1].k + 1)
+        if last.k >= v.top:
+            v.latest = last.model_dump()
+            v.top = last.k
+        v.rounds = max(v.rounds, last.k + 1)
 
     def _on_host_telemetry(self, h: int | None, payload: bytes, key: str, now: float) -> None:
         """A host's telemetry batch (arrays for its whole block), taken in by slices; a batch
@@ -398,7 +387,6 @@ class SupervisorCore:
         if last > limit:
             self.drops.drop("ahead", f"host {h} rows up to round {last}, the run can be at "
                             f"{limit} at most", key)
-            self._intrusion(key, "ahead", f"telemetry up to round {last}", applied=False, now=now)
             return
         top = self.hosts.take(h, f)
         for a in block:
@@ -455,7 +443,7 @@ class SupervisorCore:
         # agents ran on), every agent's next batch is past what the others' believed rows
         # show, and a limit from believed rows alone would refuse them all, for good
         others = max((max(v.top, v.claimed) + 1 for a, v in self.views.items()
-                      if a != agent and (v.rows or v.claimed >= 0)), default=0)
+                      if a != agent and (v.top >= 0 or v.claimed >= 0)), default=0)
         return min(K, others + 2 * self.tel_batch + len(self.views))
 
     def _on_own_message(self, kind: str, payload: bytes, key: str, now: float) -> None:
@@ -487,9 +475,17 @@ class SupervisorCore:
             return []
         t = self.run_time(now)
         if parts.agent is not None and parts.agent in self.views:
-            self.views[parts.agent].alive = alive
-            self.events_log.append({"t": t, "agent": parts.agent,
-                                    "event": "alive" if alive else "gone"})
+            a = parts.agent
+            others = self.tokens.live_keys(a) - {key}
+            if alive and others:  # the same identity's token from a second session
+                self._intrusion(key, "token", f"a second session holds agent {a}'s token "
+                                f"(besides {sorted(k.rsplit('/', 1)[-1] for k in others)})",
+                                applied=False, now=now)
+            changed = self.tokens.on_token(a, key, alive)
+            if changed is None:
+                return []
+            self.views[a].alive = changed
+            self.events_log.append({"t": t, "agent": a, "event": "alive" if changed else "gone"})
             return [PublishMeta()] if self.started and not self.stopping else []
         if key == self.keys.alive_injector():
             if self.injector.alive and not alive and not self.stopping:
@@ -497,6 +493,34 @@ class SupervisorCore:
                 log.warning("the injector left the run at t = %.3f s", t)
             self.injector.alive = alive
         return []
+
+    def tokens_of(self, role: Role) -> dict[int, set[str]]:
+        """The live tokens of the agents a process runs (an agent's, or a host's block)."""
+        if role.kind is RoleKind.AGENT and role.number is not None:
+            agents = [role.number]
+        elif role.kind is RoleKind.HOST and role.number is not None and self.blocks is not None:
+            agents = self.blocks[role.number]
+        else:
+            return {}
+        return {a: self.tokens.live_keys(a) for a in agents}
+
+    def outlived(self, left: dict[int, set[str]], now: float) -> list[tuple[int, list[str]]]:
+        """Tokens still up a grace after their process ended (``left``: what was up when it
+        ended): someone else's session holds them. Each is an intrusion naming the agent, is
+        no longer counted, and goes out as a ``gone`` notice: (agent, keys) to send."""
+        out = []
+        for a, keys in left.items():
+            still = sorted(keys & self.tokens.live_keys(a))
+            if not still:
+                continue
+            self._intrusion(still[0], "token", f"agent {a}'s token outlived its process: "
+                            "another session holds its identity", applied=False, now=now)
+            changed = self.tokens.declare_stale(a, still)
+            if changed is not None:
+                self.views[a].alive = changed
+                self.events_log.append({"t": self.run_time(now), "agent": a, "event": "gone"})
+            out.append((a, still))
+        return out
 
     def _lose_injector(self, t: float) -> None:
         if not self.injector.lost:
@@ -665,18 +689,22 @@ class SupervisorCore:
                         f"{len(self.views)} err {err:.3g}")
 
     def current_error(self) -> tuple[int, float]:
-        """(round, max tracking error) at the newest round every running agent reported."""
+        """(round, tracking error) for the console: the oldest newest sample of the running
+        agents, and the spread of their sampled x around the mean of their sampled phi (the
+        samples are of nearby rounds, not one: a live view, not the verdict's figure)."""
         ks = [v.top for v in self.views.values() if v.top >= 0 and v.state != "stopped"]
         if not ks:
             return 0, math.nan
         k = min(ks)
         if self.hosts is not None:
-            run = self.hosts.running[k]
-            if not run.any():
+            xs = [x[run] for _, x, _, run in self.hosts.latest.values() if run.any()]
+            phis = [phi[run] for _, _, phi, run in self.hosts.latest.values() if run.any()]
+            if not xs:
                 return k, math.nan
-            x, phi = self.hosts.arrays["x"][k, run], self.hosts.arrays["phi"][k, run]
+            x, phi = np.concatenate(xs), np.concatenate(phis)
             return k, float(np.abs(x - phi.mean(axis=0)).max())
-        rows = [v.rows[k] for v in self.views.values() if k in v.rows]
+        rows = [v.latest for v in self.views.values() if v.latest is not None
+                and v.state != "stopped"]
         if not rows:
             return k, math.nan
         x = np.array([r["x"] for r in rows])
@@ -800,48 +828,42 @@ class SupervisorCore:
             trace[1] = rss_mb  # the first and the latest sample: what a soak compares
 
     # ------------------------------------------------------------ judgement
-    def equivocation(self) -> dict[int, list[int]]:
-        """Senders that some receiver caught sending two different estimates for one round
-        (an insider speaking with a genuine identity), and who caught them."""
-        out: dict[int, list[int]] = {}
-        for a, v in self.views.items():
-            for s in v.equivocators:
-                out.setdefault(s, []).append(a)
-        return {s: sorted(r) for s, r in sorted(out.items())}
+    def live_intrusions(self) -> list[dict]:
+        """What this supervisor refused or caught on its own subscriptions, in the form of
+        the evidence's findings (the key's sender is who the message claims to be)."""
+        out = []
+        for i in self.intrusions:
+            parts = self.keys.parse(i["key"])
+            sender = (sender_of(parts) if parts is not None else None) or "?"
+            out.append({"sender": sender, "reason": i["reason"], "key": i["key"],
+                        "detail": i["detail"], "count": i["count"], "applied": i["applied"],
+                        "t": i["t"], "receivers": ["supervisor"]})
+        return out
 
-    def judge_integrity(self, summary: dict, security: dict) -> None:
-        """What the verdict must also say: how the run was secured, the hostile messages it
-        saw, an insider's equivocation, and, in lock-step, any difference from the simulator
+    def judge_integrity(self, summary: dict, security: dict, findings: list[dict],
+                        reasons: list[str], command_halts: list[tuple[int, int]]) -> None:
+        """What the verdict must also say: how the run was secured, what the evidence shows
+        (``findings``: intrusions by sender, ``reasons``: those that changed what agents
+        computed), the agents that stopped early by a command (``command_halts``: (agent,
+        round) from their own records), and, in lock-step, any difference from the simulator
         (which must be none). A reason marks the run and fails its verdict."""
         summary["security"] = security
-        summary["intrusions"] = self.intrusions
-        reasons = summary.setdefault("verdict_reasons", [])
+        summary["intrusions"] = self.live_intrusions() + findings
+        reasons = summary.setdefault("verdict_reasons", []) + list(reasons)
         applied = [i for i in self.intrusions if i["applied"]]
         if applied:
             reasons.append(f"{sum(i['count'] for i in applied)} message(s) this supervisor did "
                            f"not send reached the agents (first: {applied[0]['detail']})")
-        eq = self.equivocation()
-        summary["equivocation"] = {str(s): r for s, r in eq.items()}
-        for s, receivers in eq.items():
-            reasons.append(f"agent {s} sent two different estimates for the same round "
-                           f"(equivocation, caught by agents {receivers}): someone else holds "
-                           "its keys, or it is compromised")
-        unnamed = {a: v.status.get("drops", {}).get("equivocation", 0)
-                   for a, v in self.views.items() if not v.equivocators}
-        unnamed = {a: n for a, n in unnamed.items() if n}
-        if unnamed:  # agents that count equivocation but do not say whose
-            reasons.append(f"equivocation counted by agents {sorted(unnamed)} "
-                           f"({sum(unnamed.values())} message(s)), senders not named")
         diff = summary["simulator"].get("max_abs_diff_x")
         if self.sc.run.clock == "lock-step" and diff is not None and diff > 0.0:
             reasons.append(f"lock-step run differs from the simulator: max |x - x_sim| = {diff:.3g}")
         ended_early = self.interrupted or bool(self.failures)  # then our own stop came early
-        stopped = [f"agent {a}: stopped by command at round {v.halt_round} of "
-                   f"{self.sc.n_rounds}" for a, v in self.views.items()
-                   if v.halt == "command" and not ended_early]
+        stopped = [f"agent {a}: stopped by command at round {k} of {self.sc.n_rounds}"
+                   for a, k in command_halts if not ended_early and k < self.sc.n_rounds]
         if stopped:
             reasons.append("stopped before the horizon by a command this run did not schedule: "
                            + "; ".join(stopped))
+        summary["verdict_reasons"] = reasons
         if reasons:
             summary["unmarked_verdict"] = summary.get("verdict")  # what the metrics said
             summary["verdict"] = "fail"

@@ -224,6 +224,10 @@ class Transport(ABC):
     @abstractmethod
     def _close_impl(self) -> None: ...
 
+    @abstractmethod
+    def session_id(self) -> str:
+        """This session's id (zenoh's zid): what a liveliness token says about whose it is."""
+
     # -- common ------------------------------------------------------------------------------
     @property
     def closed(self) -> bool:
@@ -532,6 +536,9 @@ class ZenohTransport(Transport):
         except zenoh.ZError as e:
             raise _zenoh_error(f"liveliness query {keyexpr!r}", e) from e
 
+    def session_id(self) -> str:
+        return str(self.session.info.zid())
+
     def _close_impl(self) -> None:
         for tok in self._tokens:
             tok.close()
@@ -787,6 +794,9 @@ class MemoryTransport(Transport):
     def alive_now(self, keyexpr: str, timeout: float = 1.0) -> set[str]:
         self._check_open()
         return self.bus.alive(keyexpr)
+
+    def session_id(self) -> str:
+        return f"mem{id(self):x}"
 
     def _close_impl(self) -> None:
         for tok in self._tokens:

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 from dat_mesh.errors import RuntimeFailure, ScenarioError
 from dat_mesh.net.security import identity_arg
+from dat_mesh.protocol.identity import INJECT
 from dat_mesh.spec.scenario import load_scenario, with_overrides
 
 if TYPE_CHECKING:
@@ -66,7 +67,7 @@ def inject_adhoc(*, scenario: Path, run_id: str, router: str, agents: list[int],
             plan = plan_at(max(0.0, time.time() - epoch))
             cfg = InjectorConfig(run=run_id, scenario=plan, period=period, valid_for=5 * period,
                                  only=sorted(agents), duration=duration, token=False,
-                                 keyring=keyring)
+                                 keyring=keyring, identity=INJECT)
             inj = Injector(cfg, tr)
             for s in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(s, inj.stop.set)

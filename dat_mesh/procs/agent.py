@@ -46,6 +46,7 @@ import numpy as np
 
 from dat_mesh.engine import lockstep as ls
 from dat_mesh.engine import realtime as rtc
+from dat_mesh.engine.journal import Journal
 from dat_mesh.engine.lockstep import (  # noqa: F401  (the windows and re-sends, re-exported)
     CTRL_AHEAD,
     EST_AHEAD,
@@ -59,10 +60,12 @@ from dat_mesh.engine.realtime import (  # noqa: F401  (the real-time windows, re
     RT_WINDOW_S,
     RealtimeCore,
 )
+from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.model import laws
 from dat_mesh.net.transport import Token, Transport
 from dat_mesh.procs.inbox import Combining
+from dat_mesh.procs.segments import SegmentSink, pumping
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import INSECURE, Keyring
@@ -77,9 +80,9 @@ log = logging.getLogger("dat_mesh.agent")
 
 #: lock-step re-sends (RESEND_AFTER doubling to RESEND_MAX, longer when rounds are: ResendTimer)
 #: and windows (EST_AHEAD, CTRL_AHEAD): see dat_mesh.engine.lockstep, where the decisions are made.
-#: Telemetry rows per message (lock-step) and the longest a row waits to be sent [s].
-TEL_BATCH = wire.TEL_BATCH
-TEL_MAX_AGE = 0.05
+#: Every round's row goes into the journal; the supervisor's progress, the live view and the
+#: injector's pacing get one sampled row on ``tel/<i>`` at most this often [s].
+SAMPLE_EVERY = 1 / 30
 #: real-time windows (RT_WINDOW_S, CTRL_VALID_MAX, EVENT_SLACK): see dat_mesh.engine.realtime.
 #: a start epoch further than this from the receiver's clock is refused [s].
 START_SKEW = 30.0
@@ -128,6 +131,9 @@ class AgentConfig:
     finish_timeout: float = 30.0  # after the horizon, wait this long for "stop"
     start_at: float | None = None  # real-time rejoin: join at this run time [s], set up before
     keyring: Keyring = field(default_factory=lambda: INSECURE)  # this identity's message keys
+    #: where the journal's segment goes (the run's segments/ folder); None: streamed to the
+    #: supervisor on seg/<identity> (a process started by hand on another host)
+    segments: Path | None = None
 
 
 @dataclass
@@ -190,6 +196,7 @@ class Agent(Combining):
         self.cmd_seen: set[int] = set()
         self.cmd_newest = 0
         self.stall_timeout = sc.run.stall_timeout
+        self.control_limit = sc.run.control_limit
         self.status = AgentStatus.STARTING
         self.drops = wire.DropCounter(f"agent {cfg.agent}")
         self.guard = wire.SequenceGuard()
@@ -203,13 +210,17 @@ class Agent(Combining):
         self.est: dict[int, dict[int, np.ndarray]] = {j: {} for j in self.all_nbrs}
         self.ctrl: dict[int, np.ndarray] = {}  # lock-step: round -> d
         self.alive: set[int] = set()  # 0-based agents whose token is up
+        self.tokens = TokenBook()  # every token seen, by agent, and those declared stale
         self.token: Token | None = None
         self.injector_alive = False
         self._waiter: asyncio.Future | None = None  # what message handlers wake
         self.started = asyncio.Event()
         self.stop_requested = asyncio.Event()
-        self.tel_rows: list[dict] = []
-        self.tel_first = 0.0
+        # the record of what this incarnation sent, took and refused (its segment)
+        self.journal = Journal(cfg.run, ident.agent(cfg.agent), cfg.incarnation)
+        self.sample_at = -SAMPLE_EVERY  # monotonic time of the last sampled row
+        self._pending: tuple | None = None  # the newest row not yet sampled (its arrays)
+        self.sink: SegmentSink | None = None  # where the journal goes, while the process runs
         self.lateness = Lateness()
         self.detail = ""
         # what the supervisor's decisions read, typed (``detail`` is for people)
@@ -292,15 +303,18 @@ class Agent(Combining):
             msg = wire.decode_estimate(self.auth.open(key, payload), key_agent=j1, dim=self.p)
         except WireError as e:
             with self._locked():
-                self.drops.drop_error(e, key)
+                self._drop_error(e, key, payload)
             return
         if self.core is not None:  # lock-step: the core's windows, guard and equivocation
             with self._locked():
-                self._take_estimate(msg, key)
+                self._take_estimate(msg, key, payload)
             return
         # real-time: the core's window by our own tick, guard, equivocation, age by arrival
         assert self.rt is not None
-        if self.rt.on_estimate(msg, time.monotonic(), key):
+        n = self.drops.n
+        accepted = self.rt.on_estimate(msg, time.monotonic(), key)
+        self._journal_take(key, payload, n)
+        if accepted:
             self._wake()
 
     # lock-step fast path: the delivery thread's handler (decode and check first, unlocked)
@@ -315,30 +329,53 @@ class Agent(Combining):
                 j1 = self.keys.agent_of(key)
             msg = wire.decode_estimate(self.auth.open(key, payload), key_agent=j1, dim=self.p)
         except WireError as e:
-            self._inbox.append((self._drop_error, e, key))
+            self._inbox.append((self._drop_error, e, key, payload))
         else:
-            self._inbox.append((self._take_estimate, msg, key))
+            self._inbox.append((self._take_estimate, msg, key, payload))
         self._combine()
 
-    def _drop_error(self, e: WireError, key: str) -> None:
+    def _drop_error(self, e: WireError, key: str, payload: bytes) -> None:
         self.drops.drop_error(e, key)
+        self.journal.dropped(key, e.reason, payload, time.time_ns())
 
-    def _take_estimate(self, msg: wire.Estimate, key: str) -> None:
+    def _journal_take(self, key: str, payload: bytes, drops_before: int) -> None:
+        """Into the journal: taken, or refused for the reason just counted."""
+        if self.drops.n > drops_before:
+            self.journal.dropped(key, self.drops.last, payload, time.time_ns())
+        else:
+            self.journal.took(key, payload, time.time_ns())
+
+    def _take_estimate(self, msg: wire.Estimate, key: str, payload: bytes) -> None:
         assert self.core is not None
         seen = self.drops.count("equivocation")
+        n = self.drops.n
         accepted = self.core.on_estimate(msg, key)
+        self._journal_take(key, payload, n)
         if self.drops.count("equivocation") > seen:  # the sender (authenticated) is named
             self.equivocators.add(msg.sender)
         if accepted or self.core.owed:
             self._progress()
 
-    def _take_control(self, msg: wire.Control, key: str) -> None:
+    def _take_control(self, msg: wire.Control, key: str, payload: bytes) -> None:
         assert self.core is not None
+        n = self.drops.n
         if not self.injectable:
             self.drops.drop("not_target", f"agent {self.cfg.agent} is no injection target", key)
-            return
-        if self.core.on_controls(msg.k, msg.values(self.p), key):
+        elif not self._within_bound(msg, key):
+            pass
+        elif self.core.on_controls(msg.k, msg.values(self.p), key):
             self._progress()
+        self._journal_take(key, payload, n)
+
+    def _within_bound(self, msg: wire.Control, key: str) -> bool:
+        """Control values are finite (the decoder checked) and within the scenario's bound
+        (``run.control_limit``): beyond it a value is refused (``bound``), never applied."""
+        worst = max(map(abs, msg.d), default=0.0)
+        if worst > self.control_limit:
+            self.drops.drop("bound", f"|d| = {worst:.3g} beyond the control limit "
+                            f"{self.control_limit:g}", key)
+            return False
+        return True
 
     def on_control(self, key: str, payload: bytes, kind: str) -> None:
         if kind != "put":
@@ -348,19 +385,21 @@ class Agent(Combining):
                                       dim=self.p)
         except WireError as e:
             with self._locked():
-                self.drops.drop_error(e, key)
+                self._drop_error(e, key, payload)
             return
         if self.core is not None:  # lock-step: a round still to come, within the window
             with self._locked():
-                self._take_control(msg, key)
+                self._take_control(msg, key, payload)
             return
+        n = self.drops.n
         if not self.injectable:
             self.drops.drop("not_target", f"agent {self.cfg.agent} is no injection target", key)
-            return
-        # real-time: the window by our tick, the guard, validity from arrival
-        assert self.rt is not None
-        if self.rt.on_control(msg, time.monotonic(), key):
-            self._wake()
+        elif self._within_bound(msg, key):
+            # real-time: the window by our tick, the guard, validity from arrival
+            assert self.rt is not None
+            if self.rt.on_control(msg, time.monotonic(), key):
+                self._wake()
+        self._journal_take(key, payload, n)
 
     def on_command(self, key: str, payload: bytes, kind: str) -> None:
         with self._locked():  # the drop counters are shared with the delivery threads
@@ -373,13 +412,15 @@ class Agent(Combining):
         try:
             msg = wire.decode_command(self.auth.open(key, payload))
         except WireError as e:
-            self.drops.drop_error(e, key)
+            self._drop_error(e, key, payload)
             return
         why = self._refuse_command(msg)
         if why is not None:
-            self.drops.drop("command" if why != "duplicate" else "duplicate",
-                            f"{msg.cmd} (seq {msg.seq}): {why}", key)
+            reason = "command" if why != "duplicate" else "duplicate"
+            self.drops.drop(reason, f"{msg.cmd} (seq {msg.seq}): {why}", key)
+            self.journal.dropped(key, reason, payload, time.time_ns())
             return
+        self.journal.took(key, payload, time.time_ns())
         self.cmd_seen.add(msg.seq)
         self.cmd_newest = max(self.cmd_newest, msg.seq)
         if msg.cmd == "start":
@@ -390,8 +431,16 @@ class Agent(Combining):
             if self.k < self.K and self.status is AgentStatus.RUNNING:
                 self.detail = f"stopped by command at round {self.k} of {self.K}"
                 self.halt = ("command", self.k)
+                self.journal.event("halt", time.time_ns(), cause="command", k=self.k)
             self.stop_requested.set()
             self.started.set()
+        elif msg.cmd == "gone":  # tokens that outlived their process: as if withdrawn
+            a, keys = msg.args.get("agent"), msg.args.get("keys")
+            if isinstance(a, int) and isinstance(keys, list):
+                changed = self.tokens.declare_stale(a, [k for k in keys if isinstance(k, str)])
+                if changed is not None:
+                    self._token_changed(a - 1, changed)
+                    self._progress()
         elif self.rt is not None:  # leave / partition / heal (admitted by the core)
             for act in self.rt.on_command(msg.cmd):
                 if isinstance(act, rtc.Token):
@@ -399,10 +448,15 @@ class Agent(Combining):
 
     def _set_token(self, up: bool) -> None:
         if up and self.token is None:
-            self.token = self.tr.declare_token(self.keys.alive_agent(self.cfg.agent))
+            self.token = self.tr.declare_token(self.keys.alive_agent(self.cfg.agent,
+                                                                     self.tr.session_id()))
         elif not up and self.token is not None:
             self.token.close()
             self.token = None
+        else:
+            return
+        self.journal.event("token", time.time_ns(), up=up, session=self.tr.session_id(),
+                           k=self.k)
 
     def _refuse_command(self, msg: wire.Command) -> str | None:
         """Why a command (already authenticated) is not obeyed, or None.
@@ -421,7 +475,7 @@ class Agent(Combining):
             if isinstance(ep, int | float) and abs(float(ep) - time.time()) > START_SKEW:
                 return f"start epoch {ep!r} is {float(ep) - time.time():+.0f} s from now"
             return None
-        if msg.cmd == "stop":
+        if msg.cmd in ("stop", "gone"):
             return None
         if msg.cmd not in rtc.MEMBERSHIP_COMMANDS:
             return "not a command agents take"
@@ -440,16 +494,21 @@ class Agent(Combining):
         if parts is None:
             return
         if parts.kind == "alive" and parts.agent is not None:
-            j = parts.agent - 1
-            if self.core is not None:  # lock-step: the core keeps alive, dead and the guard
-                self.core.on_token(j, alive, time.monotonic())
-                self.detail = self.core.detail or self.detail
-            elif self.rt is not None:  # real-time: a vanished neighbour is dropped at once
-                self.rt.on_token(j, alive)
+            changed = self.tokens.on_token(parts.agent, key, alive)
+            if changed is not None:
+                self._token_changed(parts.agent - 1, changed)
         elif key == self.keys.alive_injector():
             self.injector_alive = alive
             if self.core is not None:
                 self.core.on_injector_token(alive, time.monotonic())
+
+    def _token_changed(self, j: int, alive: bool) -> None:
+        """Agent j (0-based) is there or gone (its tokens, less those declared stale)."""
+        if self.core is not None:  # lock-step: the core keeps alive, dead and the guard
+            self.core.on_token(j, alive, time.monotonic())
+            self.detail = self.core.detail or self.detail
+        elif self.rt is not None:  # real-time: a vanished neighbour is dropped at once
+            self.rt.on_token(j, alive)
 
     # ---------------------------------------------------------------- publishing
     def publish_estimate(self, k: int, x: np.ndarray, xdot: np.ndarray | None = None) -> None:
@@ -461,41 +520,57 @@ class Agent(Combining):
             return
         self.est_seq += 1
         key = self.keys.est(self.cfg.agent)
-        self.tr.put(key, self.auth.seal(key, wire.encode_estimate(
+        sealed = self.auth.seal(key, wire.encode_estimate(
             self.cfg.agent, k, k * self.h, self.est_seq, x.tolist(), self.cfg.incarnation,
-            None if xdot is None else xdot.tolist())))
+            None if xdot is None else xdot.tolist()))
+        self.tr.put(key, sealed)
+        self.journal.sent(key, sealed, time.time_ns())
         self.msgs["est_out"] += 1
 
     def telemetry(self, k: int, x, z, phi, u, d, est, xhat, nbrs) -> None:
+        """Round k's row: into the journal (every round), and sampled on ``tel/<i>``."""
+        t = time.time_ns()
+        ids = [j + 1 for j in nbrs]
+        self.journal.row(t, k, x, z, phi, u, d, est, xhat, ids)
+        now = time.monotonic()
+        if now - self.sample_at >= SAMPLE_EVERY:
+            self.sample_at = now
+            self._publish_sample(self._row(k, x, z, phi, u, d, est, xhat, ids))
+        else:
+            self._pending = (k, x, z, phi, u, d, est, xhat, ids)
+
+    def _row(self, k, x, z, phi, u, d, est, xhat, ids: list[int]) -> dict:
         row = {"k": k, "t": k * self.h, "z": z.tolist(), "x": x.tolist(), "phi": phi.tolist(),
-               "u": u.tolist(), "d": d.tolist(), "nbrs": [j + 1 for j in nbrs]}
+               "u": u.tolist(), "d": d.tolist(), "nbrs": ids}
         if self.params.kind == "ad-dat":
             row["dhat"] = est.tolist()
         elif self.params.kind == "aa-dat":
             row["deltahat"] = est.tolist()
             row["xhat"] = xhat.tolist()
-        if not self.tel_rows:
-            self.tel_first = time.monotonic()
-        self.tel_rows.append(row)
-        if len(self.tel_rows) >= TEL_BATCH or time.monotonic() - self.tel_first > TEL_MAX_AGE:
-            self._flush_telemetry()  # lock-step: under the lock already
+        return row
 
     def flush_telemetry(self) -> None:
+        """The newest row on ``tel/<i>`` now (before a stop, a status, a wait)."""
         with self._locked():
-            self._flush_telemetry()
+            self._flush_sample()
 
-    def _flush_telemetry(self) -> None:
-        if not self.tel_rows:
-            return
+    def _flush_sample(self) -> None:
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            self._publish_sample(self._row(*pending))
+
+    def _publish_sample(self, row: dict) -> None:
+        self._pending = None
         self.tel_seq += 1
-        # rows stay plain dicts: encode() packs them as they are
+        # the row stays a plain dict: encode() packs it as it is
         msg = wire.Telemetry.model_construct(v=wire.VERSION, sender=self.cfg.agent, seq=self.tel_seq,
                                              inc=self.cfg.incarnation,
-                                             rows=cast("list[wire.TelemetryRow]", self.tel_rows))
+                                             rows=cast("list[wire.TelemetryRow]", [row]))
         key = self.keys.tel(self.cfg.agent)
-        self.tr.put(key, self.auth.seal(key, wire.encode(msg)))
+        sealed = self.auth.seal(key, wire.encode(msg))
+        self.tr.put(key, sealed)
+        self.journal.sent(key, sealed, time.time_ns())
         self.msgs["tel_out"] += 1
-        self.tel_rows = []
 
     def publish_status(self, ctrl_wait: int | None = None) -> None:
         with self._locked():
@@ -512,7 +587,9 @@ class Agent(Combining):
             halt_round=None if self.halt is None else self.halt[1],
             equivocators=sorted(self.equivocators)[:wire.MAX_SUSPECTS], ctrl_wait=ctrl_wait)
         key = self.keys.status(self.cfg.agent)
-        self.tr.put(key, self.auth.seal(key, wire.encode(st)))
+        sealed = self.auth.seal(key, wire.encode(st))
+        self.tr.put(key, sealed)
+        self.journal.sent(key, sealed, time.time_ns())
 
     # ---------------------------------------------------------------- clocks
     async def run_lockstep(self) -> None:
@@ -559,7 +636,7 @@ class Agent(Combining):
                 if self.k % 1000 == 0:
                     self._publish_status()
             elif isinstance(act, ls.CtrlWait):
-                self._flush_telemetry()
+                self._flush_sample()
                 self._publish_status(ctrl_wait=act.k)  # ask the injector again
             else:  # Stalled, Failed, Exit, Done
                 self._end = act
@@ -669,14 +746,41 @@ class Agent(Combining):
         self.flush_telemetry()
         self.detail = f"{kinds[0]} at round {k}"
         self.halt = (cast("wire.HaltCause", kinds[0]), k)
+        self.journal.event("halt", time.time_ns(), cause=kinds[0], k=k)
         self.status = AgentStatus.STOPPED
+        if self.sink is not None:  # on disk before the status that lets the supervisor signal
+            self.sink.flush()
         self.publish_status()
         if "leave" not in kinds:
             # crash / freeze drills: the supervisor delivers SIGKILL / SIGSTOP to this process
             await self.stop_requested.wait()
 
     # ---------------------------------------------------------------- lifecycle
+    def _sink(self) -> SegmentSink:
+        """The journal's way out: the run's segments folder, or the supervisor over zenoh."""
+        publish = None
+        if self.cfg.segments is None:
+            key = self.keys.seg(self.journal.identity)
+            self.tr.declare_publisher(key, block=True)
+
+            def publish(chunk: bytes) -> None:
+                self.tr.put(key, self.auth.seal(key, chunk))
+        return SegmentSink(self.journal, self.cfg.segments, publish, self._locked)
+
     async def run(self) -> int:
+        self.journal.event("begin", time.time_ns(), session=self.tr.session_id(), pid=os.getpid(),
+                           k=self.k, inc=self.cfg.incarnation)
+        self.sink = self._sink()
+        with pumping(self.sink):
+            try:
+                return await self._run()
+            finally:
+                with self._locked():
+                    self.journal.event("end", time.time_ns(), k=self.k, state=self.status.value,
+                                       drops=self.drops.as_dict(), msgs=dict(self.msgs),
+                                       lateness=self.lateness.stats(), detail=self.detail[:2000])
+
+    async def _run(self) -> int:
         tr, keys, a = self.tr, self.keys, self.cfg.agent
         tr.declare_publisher(keys.tel(a), block=True)
         tr.declare_publisher(keys.status(a), block=True)
@@ -701,7 +805,7 @@ class Agent(Combining):
         tr.watch_liveliness(keys.alive_all(), self.on_liveliness)
         if self.cfg.start_at is not None:
             await self._join_at(self.cfg.start_at)
-        self.token = tr.declare_token(keys.alive_agent(a))
+        self._set_token(True)
         self.status = AgentStatus.READY
         self.publish_status()
         try:
@@ -716,6 +820,7 @@ class Agent(Combining):
                 return 0
             if self.cfg.epoch is None:
                 self.cfg.epoch = time.time()
+            self.journal.event("start", time.time_ns(), epoch=self.cfg.epoch, k=self.k)
             self.status = AgentStatus.RUNNING
             self.publish_status()
             if self.sc.run.clock == "lock-step":
@@ -735,6 +840,7 @@ class Agent(Combining):
         except RuntimeFailure as e:
             self.status = AgentStatus.FAILED
             self.detail = str(e)
+            self.journal.event("failed", time.time_ns(), k=self.k, detail=str(e)[:2000])
             log.error("%s", e)
             return 1
         finally:

@@ -15,8 +15,9 @@ actions over zenoh, as :class:`dat_mesh.procs.agent.Agent` does for one agent:
 - each hosted agent keeps its identity and its liveliness token ``alive/agent/<i>``,
   declared by the host; a scheduled leave of one agent withdraws its token at its round
   and its rejoin declares it again (the core's ``Token`` actions);
-- telemetry leaves as one ``htel/<h>`` message per batch for the whole block (float64
-  arrays), status as ``hstatus/<h>`` (the agents it has out);
+- every round's rows for the whole block go into the host's record (its segment, a batch
+  of float64 arrays at a time); ``htel/<h>`` carries one sampled round at most
+  :data:`SAMPLE_EVERY` apart (progress), status goes as ``hstatus/<h>`` (the agents it has out);
 - a crash or freeze drill acts on the process, hence on the whole block: the host pauses at
   the round and waits for the supervisor's signal.
 
@@ -33,18 +34,24 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from dat_mesh.engine import block as blk
 from dat_mesh.engine import lockstep as ls
+from dat_mesh.engine.journal import Journal
+from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.net.transport import Token, Transport
 from dat_mesh.procs.inbox import Combining
+from dat_mesh.procs.segments import SegmentSink, pumping
+from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import INSECURE, Keyring
 from dat_mesh.protocol.channels import RunChannels
@@ -58,6 +65,9 @@ log = logging.getLogger("dat_mesh.host")
 TEL_BYTES = 512 * 1024
 TEL_MAX_AGE = 0.05
 START_SKEW = 30.0
+#: one sampled round of the block on htel/<h> at most this often [s] (a block's arrays are
+#: large: less often than an agent's row)
+SAMPLE_EVERY = 0.1
 STATUS_EVERY = 1000  # rounds
 
 
@@ -69,6 +79,7 @@ class HostConfig:
     keyring: Keyring = field(default_factory=lambda: INSECURE)
     finish_timeout: float = 30.0
     peers_timeout: float = 60.0
+    segments: Path | None = None  # where the record goes (None: streamed to the supervisor)
 
 
 def host_of_range(sc: Scenario, ids: list[int]) -> int:
@@ -116,6 +127,9 @@ class Host(Combining):
         self._tel_k0 = 0
         self._tel_first = 0.0
         self.tel_seq = 0
+        self.sample_at = -SAMPLE_EVERY
+        self.journal = Journal(cfg.run, ident.host(self.h), 0)
+        self.sink: SegmentSink | None = None
         self.blk_seq = 0
         self.seq = 0
         self.msgs = self.core.msgs
@@ -123,7 +137,8 @@ class Host(Combining):
         self.blk_keys = {b: self.keys.blk(self.h, b) for b in self.core.peers}
         self.in_keys = {self.keys.blk(b, self.h): b for b in self.core.peers}
         self.rows_from = {b: int(self.core.recv_ids[b].size) for b in self.core.peers}
-        self.tokens: dict[int, Token] = {}
+        self.agent_tokens: dict[int, Token] = {}  # our agents' tokens
+        self.tokens = TokenBook()  # the other hosts' agents' tokens
         self.out: dict[int, int] = {}  # agents of the block out of the run -> their round
         self.state: wire.AgentState = "starting"
         self.detail = ""
@@ -154,18 +169,24 @@ class Host(Combining):
             f = wire.decode_block(self.auth.open(key, payload), key_from=b, key_to=self.h,
                                   rows=self.rows_from[b], dim=self.p)
         except WireError as e:
-            self._inbox.append((self._drop_error, e, key))
+            self._inbox.append((self._drop_error, e, key, payload))
         else:
             msg = blk.BlockMsg(f["sender"], f["to"], f["k"], f["seq"], f["inc"], f["x"])
-            self._inbox.append((self._take_block, msg, key))
+            self._inbox.append((self._take_block, msg, key, payload))
         self._combine()
 
-    def _drop_error(self, e: WireError, key: str) -> None:
+    def _drop_error(self, e: WireError, key: str, payload: bytes) -> None:
         self.drops.drop_error(e, key)
+        self.journal.dropped(key, e.reason, payload, time.time_ns())
 
-    def _take_block(self, msg: blk.BlockMsg, key: str) -> None:
+    def _take_block(self, msg: blk.BlockMsg, key: str, payload: bytes) -> None:
         seen = self.drops.count("equivocation")
+        n = self.drops.n
         accepted = self.core.on_block(msg, key)
+        if self.drops.n > n:
+            self.journal.dropped(key, self.drops.last, payload, time.time_ns())
+        else:
+            self.journal.took(key, payload, time.time_ns())
         if self.drops.count("equivocation") > seen:
             self.equivocators.add(msg.sender)
         if (accepted or self.core.owed) and self._driving:
@@ -178,27 +199,38 @@ class Host(Combining):
             try:
                 msg = wire.decode_command(self.auth.open(key, payload))
             except WireError as e:
-                self.drops.drop_error(e, key)
+                self._drop_error(e, key, payload)
                 return
+            n = self.drops.n
             if msg.seq in self.cmd_seen:
                 self.drops.drop("duplicate", f"{msg.cmd} (seq {msg.seq})", key)
-                return
-            if msg.cmd == "start":
+            elif msg.cmd == "start":
                 ep = msg.args.get("epoch")
                 if isinstance(ep, int | float) and abs(float(ep) - time.time()) > START_SKEW:
                     self.drops.drop("command", f"start epoch {ep!r} far from now", key)
-                    return
-            elif msg.cmd != "stop":
+            elif msg.cmd not in ("stop", "gone"):
                 self.drops.drop("command", f"{msg.cmd}: membership is scheduled in lock-step",
                                 key)
+            if self.drops.n > n:
+                self.journal.dropped(key, self.drops.last, payload, time.time_ns())
                 return
+            self.journal.took(key, payload, time.time_ns())
             self.cmd_seen.add(msg.seq)
         if msg.cmd == "start":
             self.started.set()
+        elif msg.cmd == "gone":  # tokens that outlived their process: as if withdrawn
+            a, keys = msg.args.get("agent"), msg.args.get("keys")
+            if isinstance(a, int) and isinstance(keys, list):
+                with self._locked():
+                    changed = self.tokens.declare_stale(a, [k for k in keys if isinstance(k, str)])
+                    if changed is not None:
+                        self._external_token(a - 1, changed)
         else:
             if self.core.k < self.K and self.state == "running":
                 self.detail = f"stopped by command at round {self.core.k} of {self.K}"
                 self.halt = ("command", self.core.k)
+                with self._locked():
+                    self.journal.event("halt", time.time_ns(), cause="command", k=self.core.k)
             self.stop_requested.set()
             self.started.set()
         self._wake()
@@ -211,17 +243,24 @@ class Host(Combining):
         if not 0 <= j < self.sc.network.agents or self.core.local[j] < self.core.m:
             return  # our own agents' tokens, or not an agent
         with self._locked():
-            self.core.on_token(j, alive, time.monotonic())
-            if self._driving:
-                self._drive()
+            changed = self.tokens.on_token(parts.agent, key, alive)
+            if changed is not None:
+                self._external_token(j, changed)
         self._wake()
+
+    def _external_token(self, j: int, alive: bool) -> None:
+        """Another host's agent j (0-based) is there or gone (lock held)."""
+        self.core.on_token(j, alive, time.monotonic())
+        if self._driving:
+            self._drive()
 
     # ---------------------------------------------------------------- publishing
     def _publish_block(self, act: blk.PublishBlock) -> None:
         self.blk_seq += 1
         key = self.blk_keys[act.to]
-        self.tr.put(key, self.auth.seal(key, wire.encode_block(self.h, act.to, act.k,
-                                                               self.blk_seq, act.x)))
+        sealed = self.auth.seal(key, wire.encode_block(self.h, act.to, act.k, self.blk_seq, act.x))
+        self.tr.put(key, sealed)
+        self.journal.sent(key, sealed, time.time_ns())
         self.msgs["blk_out"] += 1
 
     def _telemetry(self, act: blk.BlockStep) -> None:
@@ -237,20 +276,34 @@ class Host(Combining):
             t["xhat"][r] = act.xhat
         self._tel_run[r] = act.running
         self._tel_n = r + 1
-        if self._tel_n >= self.tel_rows or time.monotonic() - self._tel_first > TEL_MAX_AGE:
+        now = time.monotonic()
+        if now - self.sample_at >= SAMPLE_EVERY:
+            self.sample_at = now
+            self._publish_sample(act.k, r)
+        if self._tel_n >= self.tel_rows or now - self._tel_first > TEL_MAX_AGE:
             self._flush_telemetry()
 
+    def _publish_sample(self, k: int, r: int) -> None:
+        """Round k (row r of the batch) of the block on htel/<h>, for progress."""
+        self.tel_seq += 1
+        key = self.keys.htel(self.h)
+        payload = wire.encode_host_telemetry(self.h, self.tel_seq, k,
+                                             {f: a[r:r + 1] for f, a in self._tel.items()},
+                                             self._tel_run[r:r + 1])
+        sealed = self.auth.seal(key, payload)
+        self.tr.put(key, sealed)
+        self.journal.sent(key, sealed, time.time_ns())
+        self.msgs["tel_out"] += 1
+
     def _flush_telemetry(self) -> None:
+        """The batch of rows into the record (a claim about every agent of the block)."""
         n = self._tel_n
         if not n:
             return
-        self.tel_seq += 1
-        key = self.keys.htel(self.h)
-        payload = wire.encode_host_telemetry(self.h, self.tel_seq, self._tel_k0,
+        payload = wire.encode_host_telemetry(self.h, 0, self._tel_k0,
                                              {f: a[:n] for f, a in self._tel.items()},
                                              self._tel_run[:n])
-        self.tr.put(key, self.auth.seal(key, payload))
-        self.msgs["tel_out"] += 1
+        self.journal.host_rows(payload, time.time_ns())
         self._tel_n = 0
 
     def flush_telemetry(self) -> None:
@@ -269,7 +322,9 @@ class Host(Combining):
             out_round=[self.out[a] for a in out],
             equivocators=sorted(self.equivocators)[:wire.MAX_SUSPECTS])
         key = self.keys.hstatus(self.h)
-        self.tr.put(key, self.auth.seal(key, wire.encode(st)))
+        sealed = self.auth.seal(key, wire.encode(st))
+        self.tr.put(key, sealed)
+        self.journal.sent(key, sealed, time.time_ns())
 
     def publish_status(self) -> None:
         with self._locked():
@@ -279,14 +334,19 @@ class Host(Combining):
         a = act.agent
         if act.alive:
             self.out.pop(a, None)
-            if a not in self.tokens:
-                self.tokens[a] = self.tr.declare_token(self.keys.alive_agent(a))
+            if a not in self.agent_tokens:
+                self.agent_tokens[a] = self.tr.declare_token(
+                    self.keys.alive_agent(a, self.tr.session_id()))
         else:
             self.out[a] = act.k
-            tok = self.tokens.pop(a, None)
+            tok = self.agent_tokens.pop(a, None)
             if tok is not None:
                 tok.close()
         self._flush_telemetry()
+        if not act.alive and self.sink is not None:
+            # a crash or freeze drill pauses the block here and the supervisor may kill it
+            # once this status says so: the record up to here is on disk first
+            self.sink.flush_locked()
         self._publish_status()
 
     # ---------------------------------------------------------------- the round engine
@@ -358,7 +418,30 @@ class Host(Combining):
             pass
 
     # ---------------------------------------------------------------- lifecycle
+    def _sink(self) -> SegmentSink:
+        publish = None
+        if self.cfg.segments is None:
+            key = self.keys.seg(self.journal.identity)
+            self.tr.declare_publisher(key, block=True)
+
+            def publish(chunk: bytes) -> None:
+                self.tr.put(key, self.auth.seal(key, chunk))
+        return SegmentSink(self.journal, self.cfg.segments, publish, self._locked)
+
     async def run(self) -> int:
+        self.journal.event("begin", time.time_ns(), session=self.tr.session_id(),
+                           pid=os.getpid(), k=self.core.k, inc=0)
+        self.sink = self._sink()
+        with pumping(self.sink):
+            try:
+                return await self._run()
+            finally:
+                with self._locked():
+                    self.journal.event("end", time.time_ns(), k=self.core.k, state=self.state,
+                                       drops=self.drops.as_dict(), msgs=dict(self.msgs),
+                                       detail=self.detail[:2000])
+
+    async def _run(self) -> int:
         tr, keys, h = self.tr, self.keys, self.h
         for key in self.blk_keys.values():
             tr.declare_publisher(key, block=True)
@@ -370,7 +453,7 @@ class Host(Combining):
         tr.subscribe(keys.cmd_all(), self.on_command)
         tr.watch_liveliness(keys.alive_all(), self.on_liveliness)
         for a in self.agents:
-            self.tokens[a] = tr.declare_token(keys.alive_agent(a))
+            self.agent_tokens[a] = tr.declare_token(keys.alive_agent(a, tr.session_id()))
         self.publish_status()
         try:
             while not self.started.is_set():
@@ -391,7 +474,14 @@ class Host(Combining):
             if isinstance(end, blk.BlockExit):
                 self.detail = f"{end.kinds[0]} at round {end.k}"
                 self.halt = (end.kinds[0], end.k)  # type: ignore[assignment]
+                with self._locked():
+                    self.journal.event("halt", time.time_ns(), cause=end.kinds[0], k=end.k)
                 self.state = "stopped"
+                # the record up to the pause is on disk before the status that lets the
+                # supervisor send its signal
+                self.flush_telemetry()
+                if self.sink is not None:
+                    self.sink.flush()
                 self.publish_status()
                 if "leave" not in end.kinds:
                     await self.stop_requested.wait()  # the supervisor's SIGKILL / SIGSTOP

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 
 
 class Combining:
-    """``_inbox`` of ``(fn, a, b)`` calls and the ``_lock`` they run under.
+    """``_inbox`` of ``(fn, a, b, c)`` calls and the ``_lock`` they run under.
 
     A delivery thread that finds the lock taken leaves its call in the inbox; the holder runs
     it before letting go (it checks again after releasing, so nothing is left behind)."""
@@ -26,8 +26,8 @@ class Combining:
                 return
             try:
                 while inbox:
-                    fn, a, b = inbox.popleft()
-                    fn(a, b)
+                    fn, a, b, c = inbox.popleft()
+                    fn(a, b, c)
             finally:
                 lock.release()
 

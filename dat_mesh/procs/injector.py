@@ -22,14 +22,19 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from dat_mesh.engine.journal import Journal
 from dat_mesh.engine.pacing import RESEND, RT_PERIOD, WINDOW, PacingCore, Send, next_period, rt_span
 from dat_mesh.errors import WireError
 from dat_mesh.net.transport import Transport
+from dat_mesh.procs.segments import SegmentSink, pumping
+from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import INSECURE, Keyring
 from dat_mesh.protocol.channels import RunChannels
@@ -54,6 +59,8 @@ class InjectorConfig:
     duration: float | None = None  # stop after this long (ad hoc injection)
     token: bool = True  # the run's injector takes part in liveliness; an ad hoc one does not
     keyring: Keyring = field(default_factory=lambda: INSECURE)  # the injector identity's keys
+    identity: str = ident.INJECTOR  # whose record it keeps (`dat-mesh inject`: inject)
+    segments: Path | None = None  # where the record goes (None: streamed to the supervisor)
 
 
 class Injector:
@@ -74,6 +81,7 @@ class Injector:
         self.epoch: float | None = None
         self.auth = cfg.keyring
         self.cmd_seen: set[int] = set()
+        self.journal = Journal(cfg.run, cfg.identity, 0)
 
     def __repr__(self) -> str:
         return f"<Injector targets={[a + 1 for a in self.targets]} sent={self.sent}>"
@@ -82,7 +90,9 @@ class Injector:
         """Agent a's control value(s) from round k: d of shape (p,), or (span, p) for a window."""
         self.seq += 1
         key = self.keys.ctrl(a + 1)
-        self.tr.put(key, self.auth.seal(key, wire.encode_control(a + 1, k, t, self.seq, d, valid_for)))
+        sealed = self.auth.seal(key, wire.encode_control(a + 1, k, t, self.seq, d, valid_for))
+        self.tr.put(key, sealed)
+        self.journal.sent(key, sealed, time.time_ns())
         self.sent += 1
 
     def send_rounds(self, sends: list[Send]) -> None:
@@ -99,8 +109,9 @@ class Injector:
             msg = wire.decode_telemetry(self.auth.open(key, payload),
                                         key_agent=self.keys.agent_of(key), dim=self.p)
         except WireError as e:
-            self.drops.drop_error(e, key)
+            self._dropped(e, key, payload)
             return
+        self.journal.took(key, payload, time.time_ns())
         self.send_rounds(self.pacing.on_progress(msg.sender - 1, msg.rows[-1].k + 1))
 
     def on_status(self, key: str, payload: bytes, kind: str) -> None:
@@ -109,10 +120,15 @@ class Injector:
         try:
             msg = wire.decode_status(self.auth.open(key, payload), key_agent=self.keys.agent_of(key))
         except WireError as e:
-            self.drops.drop_error(e, key)
+            self._dropped(e, key, payload)
             return
+        self.journal.took(key, payload, time.time_ns())
         if msg.sender != "injector" and msg.ctrl_wait is not None:
             self.send_rounds(self.pacing.resend(msg.sender - 1, msg.ctrl_wait))
+
+    def _dropped(self, e: WireError, key: str, payload: bytes) -> None:
+        self.drops.drop_error(e, key)
+        self.journal.dropped(key, e.reason, payload, time.time_ns())
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         a1 = self.keys.agent_of(key)
@@ -125,16 +141,20 @@ class Injector:
         try:
             msg = wire.decode_command(self.auth.open(key, payload))
         except WireError as e:
-            self.drops.drop_error(e, key)
+            self._dropped(e, key, payload)
             return
+        t = time.time_ns()
         if msg.seq in self.cmd_seen:
             self.drops.drop("duplicate", f"command seq {msg.seq}", key)
+            self.journal.dropped(key, "duplicate", payload, t)
             return
         self.cmd_seen.add(msg.seq)
         ep = msg.args.get("epoch")
         if msg.cmd == "start" and isinstance(ep, int | float) and abs(ep - time.time()) > START_SKEW:
             self.drops.drop("command", f"start epoch {ep!r} far from now", key)
+            self.journal.dropped(key, "command", payload, t)
             return
+        self.journal.took(key, payload, t)
         if msg.cmd == "start":
             self.epoch = wire.start_epoch(msg)
             self.started.set()
@@ -148,7 +168,9 @@ class Injector:
             rounds=0, drops=self.drops.as_dict(), msgs={"ctrl_out": self.sent}, lateness={},
             detail=f"targets {[a + 1 for a in self.targets]}")
         key = self.keys.status_injector()
-        self.tr.put(key, self.auth.seal(key, wire.encode(st)))
+        sealed = self.auth.seal(key, wire.encode(st))
+        self.tr.put(key, sealed)
+        self.journal.sent(key, sealed, time.time_ns())
 
     async def stream(self) -> None:
         """Real-time: a window of values per target per period, on a drift-free schedule."""
@@ -172,7 +194,26 @@ class Injector:
                 self.send(a, k, k * self.h, d, valid)
             n = next_period(n, t, period)
 
+    def _sink(self) -> SegmentSink:
+        publish = None
+        if self.cfg.segments is None:
+            key = self.keys.seg(ident.on_wire(self.cfg.identity))
+            self.tr.declare_publisher(key, block=True)
+
+            def publish(chunk: bytes) -> None:
+                self.tr.put(key, self.auth.seal(key, chunk))
+        return SegmentSink(self.journal, self.cfg.segments, publish)
+
     async def run(self) -> int:
+        self.journal.event("begin", time.time_ns(), session=self.tr.session_id(), pid=os.getpid())
+        with pumping(self._sink()):
+            try:
+                return await self._run()
+            finally:
+                self.journal.event("end", time.time_ns(), drops=self.drops.as_dict(),
+                                   msgs={"ctrl_out": self.sent})
+
+    async def _run(self) -> int:
         tr, keys = self.tr, self.keys
         lock = self.sc.run.clock == "lock-step"
         for a in self.targets:

@@ -3,9 +3,12 @@
 ``dat-mesh run SCENARIO`` = :func:`run_networked`. The supervisor opens an embedded
 router-mode zenoh session on 127.0.0.1 (or uses an external router), publishes the run
 metadata, spawns one process per agent (and the injector when the scenario injects), waits
-until all are live (liveliness), starts the clock, shows live progress, records every message
-under ``dat/<run>/`` to ``recording.mcap``, and at the end writes ``summary.json`` and
-``trajectory.csv`` in the same format as ``dat-mesh simulate``.
+until all are live (liveliness), starts the clock and shows live progress from the agents'
+sampled rows. Every process keeps its own record (its segment, in ``<out>/segments/``); the
+supervisor, off the per-round path, keeps its own of what it sent and saw, and at the end
+judges the run from the evidence in all of them (:mod:`dat_mesh.results.evidence`), writes
+``summary.json`` and ``trajectory.csv`` in the same format as ``dat-mesh simulate`` and merges
+the segments into ``recording.mcap``.
 
 :class:`Supervisor` is a thin asyncio + zenoh driver: what it knows and decides (liveliness,
 membership timeline, progress, which messages it believes, restarts, when the run is done,
@@ -25,28 +28,29 @@ import signal
 import sys
 import time
 import uuid
-from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from dat_mesh.engine import supervisor as core
+from dat_mesh.engine.journal import Journal
 from dat_mesh.engine.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, RoleKind, SupervisorCore
 from dat_mesh.errors import RuntimeFailure
 from dat_mesh.net.security import DEFAULT_HOSTS, Identity, RunCredentials
 from dat_mesh.net.transport import RouterHandle, ZenohTransport, open_router
 from dat_mesh.net.zconf import AgentMode, agent_config
 from dat_mesh.procs.forkserver import ForkServer
+from dat_mesh.procs.segments import SegmentSink
 from dat_mesh.procs.spawn import Child, child_env, spawn, stop_all
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
-from dat_mesh.protocol.auth import Keyring
+from dat_mesh.protocol.auth import UNCHECKED, Keyring
 from dat_mesh.protocol.channels import RunChannels
 from dat_mesh.protocol.identity import INJECTOR, ROUTER, SUPERVISOR
 from dat_mesh.results import networked as results
 from dat_mesh.results import output
-from dat_mesh.results.recorder import Recorder, Spool
+from dat_mesh.results.recorder import Recorder
 from dat_mesh.spec.membership import Transition
 from dat_mesh.spec.scenario import Scenario, load_scenario, with_overrides
 
@@ -56,12 +60,11 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("dat_mesh.procs.supervisor")
 
-#: The spooled estimates and control values are recorded in a batch this often [s] (and at
-#: the end): a SIGKILLed supervisor loses at most that much of them.
-SPOOL_EVERY = 0.25
-#: ... in turns of at most this long [s] when a backlog has built up (see
-#: :meth:`Supervisor._record_spooled`).
-SPOOL_TURN = 0.02
+#: What the supervisor takes during a run: the agents' sampled rows and statuses, its own
+#: commands and metadata (a forged one is caught as it passes), the hosts' samples and
+#: statuses, and the segment chunks of processes started by hand. Never an estimate or a
+#: control value: those are in the segments.
+LIVE_KINDS = ("tel", "status", "cmd", "meta", "htel", "hstatus", "seg")
 #: After the start command, every process must say it runs within this long [s].
 START_TIMEOUT = 30.0
 
@@ -131,10 +134,16 @@ class Supervisor:
         self.router: RouterHandle | None = None
         self.endpoint: str = ""
         self.tr: ZenohTransport | None = None
-        self.rec: Recorder | None = None
-        self.spool = Spool()  # per-round messages, recorded in batches (_record_spooled)
-        self._spool_task: asyncio.Future | None = None
-        self._spooled: deque[tuple[int, str, bytes]] = deque()  # taken, not yet recorded
+        # the supervisor's own record: what it sent and took, the tokens it saw
+        self.journal = Journal(self.run_id, SUPERVISOR, 0)
+        self.seg_dir = opts.out / "segments"
+        self.sink: SegmentSink | None = None
+        self._sink_task: asyncio.Future | None = None
+        self._streams: dict[str, int] = {}  # identity -> fd of the chunks it streams
+        self._meta: tuple[str, bytes] | None = None  # the last run descriptor sent
+        self.live_rec: Recorder | None = None  # --live: the view's channels (no file)
+        self.recorded = 0  # messages in recording.mcap
+        self.aborted: str | None = None  # why the run could not go on
         self.live: LiveView | None = None  # while --live serves
         self.t_start: float | None = None
         self.t_end: float | None = None
@@ -174,22 +183,46 @@ class Supervisor:
 
     # ------------------------------------------------------------ messages
     def on_sample(self, key: str, payload: bytes, kind: str, log_time: int | None = None) -> None:
+        """A sample of the kinds the supervisor takes (:data:`LIVE_KINDS`): into its books and
+        its record; a streamed segment chunk into the segments folder."""
         if kind != "put":
-            if self.rec is not None:
-                self.rec.record(key, payload, kind, log_time)
             return
-        seen = self.core.statuses
-        opened = self.core.on_sample(key, payload,
-                                     time.time() if log_time is None else log_time / 1e9)
-        if opened is not None and self.rec is not None:
-            self.rec.record(key, opened, kind, log_time)
+        t_ns = time.time_ns() if log_time is None else log_time
+        seen, n = self.core.statuses, self.core.drops.n
+        opened = self.core.on_sample(key, payload, t_ns / 1e9)
+        parts = self.keys.parse(key)
+        if parts is not None and parts.kind == "seg":
+            if opened is not None and parts.name is not None:
+                self._stream_chunk(parts.name, opened)
+            elif self.core.drops.n > n:
+                self.journal.dropped(key, self.core.drops.last, payload, t_ns)
+            return
+        if self.core.drops.n > n:
+            self.journal.dropped(key, self.core.drops.last, payload, t_ns)
+        else:
+            self.journal.took(key, payload, t_ns)
+        if opened is not None and self.live_rec is not None:
+            self.live_rec.record(key, opened, kind, t_ns)
         if self.core.statuses != seen:
             self.wake.set()  # what the phases wait for (states, pauses) comes by status
 
+    def _stream_chunk(self, identity: str, chunk: bytes) -> None:
+        """A chunk a process started by hand streamed: appended to its streamed segment (the
+        evidence reader checks that every chunk in it is that identity's)."""
+        fd = self._streams.get(identity)
+        if fd is None:
+            self.seg_dir.mkdir(parents=True, exist_ok=True)
+            fd = self._streams[identity] = os.open(
+                self.seg_dir / f"{identity}.streamed.seg", os.O_WRONLY | os.O_CREAT | os.O_APPEND,
+                0o600)
+        os.write(fd, chunk)
+
     def on_liveliness(self, key: str, alive: bool) -> None:
-        if self.rec is not None:
-            self.rec.record(key, b"", "put" if alive else "delete")
-        for _ in self.core.on_token(key, alive, time.time()):
+        t_ns = time.time_ns()
+        self.journal.event("token", t_ns, key=key, alive=alive)
+        if self.live_rec is not None:
+            self.live_rec.record(key, b"", "put" if alive else "delete", t_ns)
+        for _ in self.core.on_token(key, alive, t_ns / 1e9):
             self.publish_meta()
         self.wake.set()
 
@@ -227,9 +260,9 @@ class Supervisor:
         return ["--identity", str(self.creds.root / who)]
 
     def _common_args(self, who: str) -> list[str]:
-        """Options every child gets: its own identity directory only (or --insecure), the
-        user's zenoh file, the scenario overrides."""
-        args = self._security_args(who)
+        """Options every child gets: its own identity directory only (or --insecure), where
+        its record goes, the user's zenoh file, the scenario overrides."""
+        args = self._security_args(who) + ["--segments", str(self.seg_dir)]
         if self.opts.zenoh_config:
             args += ["--zenoh-config", self.opts.zenoh_config]
         if self.hosts is not None and self.opts.mode == "peer":
@@ -301,13 +334,27 @@ class Supervisor:
         self.core.expect_exit(role)
 
     def check_children(self) -> None:
-        """Tell the core of every child that ended; carry out the restarts it decides."""
+        """Tell the core of every child that ended; carry out the restarts it decides; look
+        again, a grace later, at the tokens it held."""
         for role, c in self.children.items():
             if c.returncode is None or c.reported:
                 continue
             c.reported = True
             for r in self.core.on_exit(role, c.returncode, c.tail(), time.time()):
                 self._bg.append(asyncio.ensure_future(self._restart(r)))
+            left = {a: keys for a, keys in self.core.tokens_of(role).items() if keys}
+            if left:
+                self._bg.append(asyncio.ensure_future(self._outlived(left)))
+
+    async def _outlived(self, left: dict[int, set[str]]) -> None:
+        """Tokens a dead process held that are still up a grace later: the core names them
+        and every process is told they are gone (``gone``: authenticated, like any command)."""
+        await asyncio.sleep(2 * self.sc.network.lease_ms / 1000 + 0.5)
+        if self.tr is None or self.tr.closed:
+            return
+        for a, keys in self.core.outlived(left, time.time()):
+            self.send("gone", None, agent=a, keys=list[wire.Scalar](keys))
+        self.wake.set()
 
     async def _restart(self, r: core.Restart) -> None:
         try:
@@ -348,7 +395,9 @@ class Supervisor:
     def send(self, cmd: wire.CommandName, target: int | None = None, **args: wire.FreeValue) -> None:
         assert self.tr is not None
         key, msg = self.core.command(cmd, target, time.time(), **args)
-        self.tr.put(key, self.auth.seal(key, wire.encode(msg)))
+        sealed = self.auth.seal(key, wire.encode(msg))
+        self.tr.put(key, sealed)
+        self.journal.sent(key, sealed, time.time_ns())
 
     async def start_clock(self) -> None:
         epoch = self.core.start(time.time())
@@ -373,7 +422,11 @@ class Supervisor:
                                    endpoint=self.endpoint,
                                    overrides_json=json.dumps(self.opts.overrides))
         self._meta_at = time.monotonic()
-        self.tr.put(key, self.auth.seal(key, wire.encode(meta)))
+        payload = wire.encode(meta)
+        sealed = self.auth.seal(key, payload)
+        self.tr.put(key, sealed)
+        self.journal.sent(key, sealed, time.time_ns())
+        self._meta = (key, payload)
 
     # ------------------------------------------------------------ membership drills
     async def enact_events(self) -> None:
@@ -538,8 +591,6 @@ class Supervisor:
             if isinstance(step, core.Abort):
                 raise RuntimeFailure(step.why)
             update(step.k, step.K, info=step.info)
-            if self.rec is not None:
-                self.rec.flush()
             if time.monotonic() - self._meta_at > 1.0:
                 self.publish_meta()  # for tools that attach to a live run (dat-mesh inject)
             self.sample_memory()
@@ -575,26 +626,43 @@ class Supervisor:
 
     # ------------------------------------------------------------ results
     def summary(self, wall: float) -> dict:
-        rec = results.record(self.core)
-        s = results.summary(self.core, rec, wall, endpoint=self.endpoint,
-                            recorded_messages=self.rec.count if self.rec else 0)
+        """Judge the run from its segments: summary.json, trajectory.csv, recording.mcap."""
+        from dat_mesh.results.evidence import foreign_commands, verdict_reasons
+        from dat_mesh.results.merge import write_recording
+
+        ref = self.reference.result() if self.reference is not None else None
+        auth = self.auth if self.auth.secure else UNCHECKED
+        ev, rec, counts = results.judge(self.core, self.seg_dir, auth, ref)
+        self.recorded = write_recording(self.opts.out / "recording.mcap", ev, rec, self._meta,
+                                        self.epoch)
+        s = results.summary(self.core, ev, rec, counts, wall, endpoint=self.endpoint,
+                            recorded_messages=self.recorded)
         if self.hosts is not None:  # --netns: where each process ran
             s["netns"] = {"tag": self.hosts.tag,
                           "hosts": {h: self.hosts.addr(h) for h in self.hosts.everyone()}}
-        ref = self.reference.result() if self.reference is not None else None
         s["simulator"] = results.reference_comparison(self.sc, rec, ref)
         if self.cpu_running:  # from the start command to the end of the rounds
             s["cpu_running_s"] = {k: round(v, 3) for k, v in self.cpu_running.items()}
-        self.judge_integrity(s)
+        reasons = verdict_reasons(ev) + [
+            f"{who} took a command this supervisor did not send (seq {seq})"
+            for who, seq in foreign_commands(ev)]
+        if self.aborted is not None:
+            s["aborted"] = self.aborted
+            reasons.append(f"the run could not go on: {self.aborted}")
+        self.judge_integrity(s, s.pop("intrusions", []), reasons, results.command_halts(ev))
         output.write_summary(self.opts.out / "summary.json", s)
         output.write_trajectory(self.opts.out / "trajectory.csv", rec, self.sc.offsets())
         return s
 
-    def judge_integrity(self, summary: dict) -> None:
+    def judge_integrity(self, summary: dict, findings: list[dict] | None = None,
+                        reasons: list[str] | None = None,
+                        command_halts: list[tuple[int, int]] | None = None) -> None:
+        """The core's integrity judgement, with how this run was secured."""
         security = {**self._security_summary(),
                     "message_auth": "keyed blake2b-128 per sender-recipient pair"
                     if self.auth.secure else None}
-        self.core.judge_integrity(summary, security)
+        self.core.judge_integrity(summary, security, findings or [], reasons or [],
+                                  command_halts or [])
 
     # ------------------------------------------------------------ the whole run
     async def run(self) -> dict:
@@ -617,7 +685,10 @@ class Supervisor:
             await self._reference_made()
             await self.start_clock()
             cpu0 = self.cpu_times()
-            await self._watch()
+            try:
+                await self._watch()
+            except RuntimeFailure as e:  # the run cannot go on: it is still judged
+                self.aborted = str(e)
             self.t_end = time.monotonic()
             cpu1 = self.cpu_times()
             self.cpu_running = {k: cpu1[k] - cpu0[k] for k in cpu1 if k in cpu0}
@@ -625,7 +696,10 @@ class Supervisor:
             if self.t_start is not None:
                 wall = (self.t_end or time.monotonic()) - self.t_start
             await self._shutdown()
-        return self.summary(wall)
+        s = self.summary(wall)
+        if self.aborted is not None:
+            raise RuntimeFailure(f"{self.aborted}\n(summary.json written: verdict {s['verdict']})")
+        return s
 
     async def _reference_made(self, timeout: float = 60.0) -> None:
         """Wait, before the start, for the simulator's reference made in the background.
@@ -661,10 +735,13 @@ class Supervisor:
                          override=opts.zenoh_config, identity=self._id(SUPERVISOR)), loop)
         self._set_up_keys()
         self.open_live()
-        self.rec = Recorder(opts.out / "recording.mcap", live=self.live)
+        if self.live is not None:
+            self.live_rec = Recorder(None, live=self.live, align_samples=True)
+        self.sink = SegmentSink(self.journal, self.seg_dir)
+        self._sink_task = asyncio.ensure_future(self.sink.run())
         quiet_gc()
         self.tr.declare_publisher(self.keys.cmd_all(), block=True)
-        self._subscribe_everything()
+        self._subscribe()
         self.tr.watch_liveliness(self.keys.alive_all(), self.on_liveliness)
         self.tr.declare_token(self.keys.alive_supervisor())
         self.publish_meta()
@@ -672,43 +749,13 @@ class Supervisor:
             "run_id": self.run_id, "endpoint": self.endpoint, "pid": os.getpid(),
             "creds": str(self.creds.root) if self.creds else None})
 
-    # ------------------------------------------------------------ the recording path
-    def _subscribe_everything(self) -> None:
-        """Every message of the run reaches :meth:`on_sample`. Estimates and control values
-        (a dozen per lock-step round, nothing the supervisor acts on during the run) are
-        spooled on zenoh's thread, with their receive times, and go through it in a batch
-        every SPOOL_EVERY s (one loop wake-up, not one per burst); the rest (telemetry,
-        status, commands, meta, deletes) one by one on the loop, as they arrive."""
+    # ------------------------------------------------------------ what the supervisor takes
+    def _subscribe(self) -> None:
+        """The kinds of :data:`LIVE_KINDS`, on the loop as they arrive: a few dozen samples a
+        second per agent, none of the per-round traffic."""
         assert self.tr is not None
-        to_loop = self.tr.loop_handler(self.on_sample)
-        hot = (f"{self.keys.prefix}/est/", f"{self.keys.prefix}/ctrl/")
-        add = self.spool.add
-
-        def on_wire(key: str, payload: bytes, kind: str) -> None:  # zenoh's thread
-            if kind == "put" and key.startswith(hot):
-                add(key, payload)
-            else:
-                to_loop(key, payload, kind)  # type: ignore[arg-type]
-
-        self.tr.subscribe_direct(self.keys.everything(), on_wire)
-        self._spool_task = asyncio.ensure_future(self._record_spooled_every())
-
-    async def _record_spooled_every(self) -> None:
-        while True:
-            # a backlog (the loop starved for a while) goes in turns of SPOOL_TURN, with the
-            # loop's other work between them: the drills' timers must fire on time
-            await asyncio.sleep(0 if self._spooled else SPOOL_EVERY)
-            self._record_spooled(SPOOL_TURN)
-
-    def _record_spooled(self, budget: float | None = None) -> None:
-        """Check and record what the spool holds (the same :meth:`on_sample` path): all of
-        it, or what ``budget`` seconds allow, the rest kept for the next call, in order."""
-        pending = self._spooled
-        pending.extend(self.spool.take())
-        until = None if budget is None else time.perf_counter() + budget
-        while pending and (until is None or time.perf_counter() < until):
-            t_ns, key, payload = pending.popleft()
-            self.on_sample(key, payload, "put", t_ns)
+        for kind in LIVE_KINDS:
+            self.tr.subscribe(f"{self.keys.prefix}/{kind}/*", self.on_sample)
 
     async def _watch(self) -> None:
         """The running phase: the drills beside the monitor, until the core says done."""
@@ -825,15 +872,17 @@ class Supervisor:
             # let the last telemetry in flight arrive before closing the recording
             await asyncio.sleep(0.1)
         finally:
-            if self._spool_task is not None:
-                self._spool_task.cancel()
             if self.tr is not None:
                 self.tr.close()
-            try:
-                self._record_spooled()  # the last batch: nothing arrives after the close
-            finally:
-                if self.rec is not None:
-                    self.rec.close()
+            if self._sink_task is not None:
+                self._sink_task.cancel()
+            if self.sink is not None:
+                self.sink.close()  # the supervisor's own record, complete
+            for fd in self._streams.values():
+                os.close(fd)
+            self._streams.clear()
+            if self.live_rec is not None:
+                self.live_rec.close()
             if self.live is not None:
                 self.live.close()
             if self.router is not None:

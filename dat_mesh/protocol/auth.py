@@ -174,6 +174,21 @@ class _Insecure(Keyring):
 INSECURE: Final[Keyring] = _Insecure(run="-", me=SUPERVISOR, nonce=b"", secure=False)
 
 
+class _Unchecked(_Insecure):
+    """Reads sealed samples without checking them: a run's record read after its secret is
+    gone (a supervisor that was killed). Nothing it opens is evidence of a sender."""
+
+    def open(self, key: str, data: bytes) -> bytes:
+        if len(data) >= 3 and data[:2] == MAGIC:
+            body = 3 + data[2] * _REC.size
+            if len(data) >= body:
+                return data[body:]
+        return data
+
+
+UNCHECKED: Final[Keyring] = _Unchecked(run="-", me=SUPERVISOR, nonce=b"", secure=False)
+
+
 # ---------------------------------------------------------------------- run keys
 @dataclass(frozen=True)
 class RunSecrets:

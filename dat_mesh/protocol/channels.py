@@ -20,16 +20,21 @@ run's table): a test checks it against every flow of the table.
 =============  ==============================================  ========================================
 identity       puts (and declares)                              takes
 =============  ==============================================  ========================================
-agent-<i>      est/i, tel/i, status/i; token alive/agent/i      est/j of its neighbours, ctrl/i, cmd/i,
+agent-<i>      est/i, tel/i, status/i; token alive/agent/i/*    est/j of its neighbours, ctrl/i, cmd/i,
                                                                 cmd/all, meta/run
 injector       ctrl/t of its targets, status/injector;          tel/t, status/t of its targets,
                token alive/injector                             cmd/all, meta/run
 inject         ctrl/i of the injectable agents (as injector)    cmd/all, meta/run
 host-<h>       blk/h/b of its neighbouring hosts b, htel/h,     blk/b/h, cmd/all, meta/run
-               hstatus/h; tokens alive/agent/a of its block
+               hstatus/h; tokens alive/agent/a/* of its block
 supervisor     cmd/i, cmd/all, meta/run; token alive/supervisor everything (the monitor)
 router         everything (it forwards)                         everything
 =============  ==============================================  ========================================
+
+Every process also puts ``seg/<its identity>`` (its segment chunks, for the supervisor, when
+it was started by hand: :mod:`dat_mesh.procs.segments`). An agent's token carries the session
+that declares it (``alive/agent/i/<session>``), so two sessions holding one identity's token
+show as two tokens.
 """
 
 from __future__ import annotations
@@ -130,13 +135,18 @@ class RunChannels:
         out = [Flow("cmd/all", SUPERVISOR, tuple(listeners)),
                Flow("meta/run", SUPERVISOR, tuple(listeners)),
                Flow("alive/supervisor", SUPERVISOR, token=True)]
+        # a process started by hand streams its record to the supervisor (`dat-mesh inject`
+        # as the injector it speaks as)
+        out += [Flow(f"seg/{p}", p, (SUPERVISOR,)) for p in procs]
+        if self.blocks is None:
+            out.append(Flow(f"seg/{INJECTOR}", INJECT, (SUPERVISOR,)))
         if self.blocks is not None:
             peers = self.host_peers()
             for h, ids in enumerate(self.blocks):
                 me = ident.host(h)
                 out += [Flow(f"blk/{h}/{b}", me, (ident.host(b),)) for b in peers[h]]
                 out += [Flow(f"htel/{h}", me, (SUPERVISOR,)), Flow(f"hstatus/{h}", me, (SUPERVISOR,))]
-                out += [Flow(f"alive/agent/{a}", me, token=True) for a in ids]
+                out += [Flow(f"alive/agent/{a}/*", me, token=True) for a in ids]
             return out
         targets = set(self.targets)
         for a in range(1, self.agents + 1):
@@ -145,7 +155,7 @@ class RunChannels:
             out += [Flow(f"est/{a}", me, tuple(ident.agent(j) for j in self.neighbours[a])),
                     Flow(f"tel/{a}", me, watchers), Flow(f"status/{a}", me, watchers),
                     Flow(f"cmd/{a}", SUPERVISOR, (me,)),
-                    Flow(f"alive/agent/{a}", me, token=True)]
+                    Flow(f"alive/agent/{a}/*", me, token=True)]
         for a in self.injectable:
             # the injector serves its targets; `inject` may reach every injectable agent
             senders = (INJECTOR, INJECT) if a in targets else (INJECT,)
@@ -221,4 +231,7 @@ def sender_of(parts: KeyParts) -> str | None:
         return SUPERVISOR
     if parts.kind in ("blk", "htel", "hstatus") and parts.host is not None:
         return ident.host(parts.host)
+    if parts.kind == "seg" and parts.name is not None:
+        p = ident.parse(parts.name)
+        return parts.name if p is not None and p.kind in ("agent", "host", "injector") else None
     return None

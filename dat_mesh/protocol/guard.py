@@ -117,16 +117,20 @@ class SequenceGuard:
 class DropCounter:
     """Counts dropped messages per reason; logs the first occurrence of each reason once."""
 
-    __slots__ = ("_counts", "_logger", "name")
+    __slots__ = ("_counts", "_logger", "last", "n", "name")
 
     def __init__(self, name: str = "", logger: logging.Logger | None = None) -> None:
         self.name = name
         self._counts: dict[str, int] = {}
         self._logger = logger or log
+        self.n = 0  # drops so far (a caller compares it before and after a check)
+        self.last = ""  # the reason of the newest drop
 
     def drop(self, reason: str, detail: str = "", key: str | None = None) -> None:
         n = self._counts.get(reason, 0)
         self._counts[reason] = n + 1
+        self.n += 1
+        self.last = reason
         if n == 0:
             where = f" on {key}" if key else ""
             who = f"{self.name}: " if self.name else ""
@@ -147,7 +151,7 @@ class DropCounter:
 
     @property
     def total(self) -> int:
-        return sum(self._counts.values())
+        return self.n
 
     def as_dict(self) -> dict[str, int]:
         return dict(self._counts)

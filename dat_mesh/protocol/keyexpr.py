@@ -10,10 +10,13 @@ One run is one prefix, ``dat/<run>``; every process of the run derives its keys 
     dat/<run>/status/injector        ... of the injector                         (wire.Status)
     dat/<run>/cmd/<agent>            supervisor command to one agent             (wire.Command)
     dat/<run>/cmd/all                supervisor command to every agent           (wire.Command)
-    dat/<run>/alive/agent/<agent>    liveliness token of an agent process
+    dat/<run>/alive/agent/<agent>/<session>  liveliness token of an agent, declared by the
+                                     session of its process (zenoh's zid)
     dat/<run>/alive/injector         liveliness token of the injector
     dat/<run>/alive/supervisor       liveliness token of the supervisor
     dat/<run>/meta/<name>            run descriptor: scenario, topology, start   (wire.Meta)
+    dat/<run>/seg/<identity>         a process started by hand: its segment chunks for the
+                                     supervisor (dat_mesh.protocol.segment)
 
 Agent hosts (``run.hosts``: one process runs a block of agents; hosts are 0-based)::
 
@@ -42,12 +45,14 @@ from dataclasses import dataclass, field
 from typing import Final, Literal
 
 from dat_mesh.errors import ScenarioError
+from dat_mesh.protocol import identity as ident
 
 ROOT: Final = "dat"
 
-Kind = Literal["est", "ctrl", "tel", "status", "cmd", "alive", "meta", "blk", "htel", "hstatus"]
+Kind = Literal["est", "ctrl", "tel", "status", "cmd", "alive", "meta", "blk", "htel", "hstatus",
+               "seg"]
 KINDS: Final[tuple[str, ...]] = ("est", "ctrl", "tel", "status", "cmd", "alive", "meta", "blk",
-                                 "htel", "hstatus")
+                                 "htel", "hstatus", "seg")
 
 #: Run ids: 1-64 characters from [A-Za-z0-9_.-], starting with a letter or a digit. Safe in a
 #: zenoh chunk (no '/', '*', '$', '?', '#'), in a file name and on a command line.
@@ -57,6 +62,9 @@ _RUN_RE: Final = re.compile(RUN_ID_PATTERN)
 _NAME_RE: Final = _RUN_RE
 _AGENT_RE: Final = re.compile(r"[1-9][0-9]{0,8}")
 _HOST_RE: Final = re.compile(r"0|[1-9][0-9]{0,5}")
+#: A session id in a token's key (zenoh's zid: hex), so that two sessions holding one
+#: identity's token show as two tokens (one key held by two sessions shows as one).
+_SESSION_RE: Final = re.compile(r"[0-9a-zA-Z]{1,64}")
 #: Most agent hosts in a run (host ids 0 .. MAX_HOSTS - 1).
 MAX_HOSTS: Final = 100_000
 
@@ -108,6 +116,7 @@ class KeyParts:
     name: str | None
     host: int | None = None  # blk (the sender), htel, hstatus
     to: int | None = None  # blk: the recipient host
+    session: str | None = None  # alive/agent/<i>/<session>: whose session declared it
 
 
 def _host(s: str) -> int | None:
@@ -134,6 +143,9 @@ def parse_key(key: str) -> KeyParts | None:
     if kind == "alive":
         if len(rest) == 2 and rest[0] == "agent" and _AGENT_RE.fullmatch(rest[1]):
             return KeyParts(run, kind, int(rest[1]), "agent")
+        if len(rest) == 3 and rest[0] == "agent" and _AGENT_RE.fullmatch(rest[1]) \
+                and _SESSION_RE.fullmatch(rest[2]):
+            return KeyParts(run, kind, int(rest[1]), "agent", session=rest[2])
         if len(rest) == 1 and rest[0] in ("injector", "supervisor"):
             return KeyParts(run, kind, None, rest[0])
         return None
@@ -150,6 +162,10 @@ def parse_key(key: str) -> KeyParts | None:
     if kind in ("htel", "hstatus"):
         if len(rest) == 1 and (h := _host(rest[0])) is not None:
             return KeyParts(run, kind, None, None, h)
+        return None
+    if kind == "seg":  # a process's segment chunks, named by its identity
+        if len(rest) == 1 and ident.parse(rest[0]) is not None:
+            return KeyParts(run, kind, ident.agent_of(rest[0]), rest[0], ident.host_of(rest[0]))
         return None
     return None
 
@@ -203,8 +219,15 @@ class RunKeys:
         """Broadcast command key; every agent subscribes to it and to its own :meth:`cmd`."""
         return f"{self.prefix}/cmd/all"
 
-    def alive_agent(self, agent: int) -> str:
-        return f"{self.prefix}/alive/agent/{validate_agent_id(agent)}"
+    def alive_agent(self, agent: int, session: str | None = None) -> str:
+        """Agent ``agent``'s token as session ``session`` declares it (every process declares
+        its agents' tokens with its own session id); without a session, the bare form."""
+        key = f"{self.prefix}/alive/agent/{validate_agent_id(agent)}"
+        if session is None:
+            return key
+        if _SESSION_RE.fullmatch(session) is None:
+            raise ScenarioError("session", session, "a session id: 1-64 letters or digits")
+        return f"{key}/{session}"
 
     def alive_injector(self) -> str:
         return f"{self.prefix}/alive/injector"
@@ -225,6 +248,12 @@ class RunKeys:
     def hstatus(self, host: int) -> str:
         return f"{self.prefix}/hstatus/{_valid_host(host)}"
 
+    def seg(self, identity: str) -> str:
+        """Where a process started by hand streams its segment chunks to the supervisor."""
+        if ident.parse(identity) is None:
+            raise ScenarioError("identity", identity, "an identity of the run (agent-3, host-0, ...)")
+        return f"{self.prefix}/seg/{identity}"
+
     # --- wildcard key expressions ----------------------------------------------------------
     def est_all(self) -> str:
         return f"{self.prefix}/est/*"
@@ -243,13 +272,16 @@ class RunKeys:
         return self.cmd(agent), self.cmd_all()
 
     def alive_agents(self) -> str:
-        return f"{self.prefix}/alive/agent/*"
+        return f"{self.prefix}/alive/agent/**"
 
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/**"
 
     def meta_all(self) -> str:
         return f"{self.prefix}/meta/*"
+
+    def seg_all(self) -> str:
+        return f"{self.prefix}/seg/*"
 
     def everything(self) -> str:
         return f"{self.prefix}/**"

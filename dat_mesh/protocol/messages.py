@@ -117,7 +117,10 @@ class Telemetry(_Msg):
     rows: Annotated[list[TelemetryRow], Field(min_length=1)]
 
 
-CommandName = Literal["start", "stop", "leave", "rejoin", "pause", "resume", "partition", "heal"]
+#: ``gone``: the supervisor's notice that an agent's tokens outlived its process
+#: (args ``agent``, ``keys``); every process takes it as those tokens' withdrawal
+CommandName = Literal["start", "stop", "leave", "rejoin", "pause", "resume", "partition", "heal",
+                      "gone"]
 
 
 class Command(_Msg):

@@ -1,115 +1,81 @@
-"""The results of a networked run, from the supervisor core's books.
+"""The results of a networked run: its record and summary from the evidence.
 
-The trajectory in the simulator's shape (:func:`record`), ``summary.json``'s figures
-(:func:`summary`), the oracle next to it (:func:`reference_comparison`), and the same from a
-recording alone (:func:`rebuild_from_recording`: the recorded messages are fed into a
-:class:`~dat_mesh.engine.supervisor.SupervisorCore`, no process driver involved), with the cut
-of a recording that has no clean end (:func:`last_complete_round`, :func:`truncate_record`).
+The trajectory in the simulator's shape and the figures of ``summary.json`` are made from the
+run's segments, checked by :mod:`dat_mesh.results.evidence` (:func:`judge`); the supervisor
+core's books add what only the supervisor saw (liveliness, process exits, the events it
+enacted, memory). :func:`reference_comparison` puts the oracle next to it;
+:func:`rebuild_from_segments` makes the same from a run directory alone (a supervisor that was
+killed: its secret is gone, so the segments are read as written, unverified).
 """
 
 from __future__ import annotations
 
 import json
+import time
 from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
 
-from dat_mesh.engine.supervisor import SupervisorCore
+from dat_mesh.engine.supervisor import RoleKind, SupervisorCore
 from dat_mesh.errors import RuntimeFailure
 from dat_mesh.protocol import identity as ident
+from dat_mesh.protocol import segment as seg
 from dat_mesh.protocol import wire
-from dat_mesh.protocol.keyexpr import parse_key
-from dat_mesh.results import output
+from dat_mesh.protocol.auth import UNCHECKED, Keyring
+from dat_mesh.results import evidence, output
+from dat_mesh.results.evidence import Evidence
 from dat_mesh.results.runs import summarize
 from dat_mesh.sim.simulator import Record
 from dat_mesh.spec.membership import Membership, apply_transition, schedule
-from dat_mesh.spec.scenario import Scenario, with_overrides
+from dat_mesh.spec.scenario import Scenario, loads_scenario, with_overrides
 
 
-def record(core: SupervisorCore) -> Record:
-    """The networked trajectory assembled from telemetry, in the simulator's shape."""
-    sc = core.sc
-    n, p, h = sc.network.agents, sc.signals.dim, sc.run.dt
-    K = max([sc.n_rounds] + [0])
-    kind = sc.law.kind
-    X, Z, PHI, U, D = (np.full((K, n, p), np.nan) for _ in range(5))
-    EST = np.full((K, n, p), np.nan) if kind != "dat" else None
-    XH = np.full((K, n, p), np.nan) if kind == "aa-dat" else None
-    RUN = np.zeros((K, n), bool)
-    hb = core.hosts
-    if hb is not None:  # agent hosts: the telemetry is in arrays already
-        X, Z, PHI, U, D = (hb.arrays[f].copy() for f in ("x", "z", "phi", "u", "d"))
-        if EST is not None:
-            EST = hb.arrays["est"].copy()
-        if XH is not None:
-            XH = hb.arrays["xhat"].copy()
-        RUN = hb.running.copy()
-        # a row counts where the agent integrated; the others are the simulator's NaN
-        for A in (X, Z, PHI, U, D, EST, XH):
-            if A is not None:
-                A[~RUN] = np.nan
-    for a, v in core.views.items():
-        i = a - 1
-        for k, r in v.rows.items():
-            if not 0 <= k < K:
-                continue
-            X[k, i], Z[k, i], PHI[k, i], U[k, i], D[k, i] = r["x"], r["z"], r["phi"], r["u"], r["d"]
-            RUN[k, i] = True
-            if EST is not None:
-                EST[k, i] = r["dhat"] if kind == "ad-dat" else r["deltahat"]
-            if XH is not None:
-                XH[k, i] = r["xhat"]
-    # rows an agent ran but whose batch was lost: it was a member all the same, so its phi
-    # (the scenario's reference) counts in its component's centroid, and its own error there
-    # is unknown (NaN), not judged against a centroid without it
-    LOST = unrecorded_rounds(core, K)
-    if LOST.any():
-        ks, ids = np.nonzero(LOST)
-        PHI[ks, ids] = sc.reference_bank().value(ks * h)[np.arange(ks.size), ids]
-    # membership: the scenario's schedule, intersected with who actually reported (or ran
-    # rounds whose rows were lost)
-    trans = schedule(sc)
-    mem = Membership(np.ones(n, bool), np.ones(n, bool), np.zeros(n, int))
-    topo = sc.topology()
-    LIVE = np.zeros((K, n), bool)
-    comps: list[tuple[int, list[list[int]]]] = []
-    ti = 0
-    prev = None
-    for k in range(K):
-        while ti < len(trans) and trans[ti].k <= k:
-            mem = apply_transition(mem, trans[ti])
-            ti += 1
-        LIVE[k] = mem.live & (RUN[k] | LOST[k])
-        key = LIVE[k].tobytes()
-        if key != prev:
-            comps.append((k, topo.components(LIVE[k])))
-            prev = key
-    if not comps:
-        comps = [(0, topo.components())]
-    rounds = np.arange(K)
-    return Record(rounds, rounds * h, X, Z, PHI, U, D, EST, XH, LIVE, RUN, comps)
+def judge(core: SupervisorCore, folder: Path, auth: Keyring, ref: Record | None) -> tuple[
+        Evidence, Record, dict]:
+    """The run's evidence from its segments in ``folder``, the record made from it, and where
+    each agent's rounds came from."""
+    phi = evidence.reference_phi(core.sc, ref)
+    ev = evidence.gather(core.sc, core.run_id, folder, auth, phi, core.epoch)
+    rec, counts = evidence.record(ev, deaths(core))
+    return ev, rec, counts
 
 
-def detection_latencies(core: SupervisorCore) -> list[dict]:
+def deaths(core: SupervisorCore) -> dict[int, list[float]]:
+    """Agent -> the run times its process (or its host) ended unexpectedly (a failure)."""
+    out: dict[int, list[float]] = {}
+    for f in core.failures:
+        if f.role is None or f.role.number is None:
+            continue
+        if f.role.kind is RoleKind.AGENT:
+            out.setdefault(f.role.number, []).append(f.t)
+        elif f.role.kind is RoleKind.HOST and core.blocks is not None:
+            for a in core.blocks[f.role.number]:
+                out.setdefault(a, []).append(f.t)
+    return out
+
+
+def detection_latencies(core: SupervisorCore, ev: Evidence) -> list[dict]:
     """Per leave/crash/freeze: event time to the first round each live neighbour ran
-    without the agent (from telemetry ``nbrs``), and to its token's disappearance."""
+    without the agent (from the neighbours' own rows: whom they coupled), and to its token's
+    disappearance."""
     out = []
     topo = core.sc.topology()
-    for ev in core.enacted:
-        if ev["kind"] not in ("leave", "crash", "freeze", "partition", "netsplit"):
+    h = core.sc.run.dt
+    for e in core.enacted:
+        if e["kind"] not in ("leave", "crash", "freeze", "partition", "netsplit"):
             continue
-        for a in ev["agents"]:
-            item = {"agent": a, "kind": ev["kind"], "t": ev["t"], "neighbours": {}}
+        for a in e["agents"]:
+            item = {"agent": a, "kind": e["kind"], "t": e["t"], "neighbours": {}}
             for b in (j + 1 for j in topo.neighbours(a - 1)):
-                rows = core.views[b].rows
-                ks = sorted(k for k in rows if rows[k]["t"] >= ev["t"] - 1e-9)
-                hit = next((k for k in ks if a not in rows[k]["nbrs"]), None)
+                rows = ev.rows.get(b, {})
+                ks = sorted(k for k in rows if k * h >= e["t"] - 1e-9)
+                hit = next((k for k in ks if a not in rows[k][10]), None)
                 if hit is not None:
-                    item["neighbours"][str(b)] = rows[hit]["t"] - ev["t"]
-            gone = [e["t"] for e in core.events_log
-                    if e["agent"] == a and e["event"] == "gone" and e["t"] >= ev["t"] - 0.5]
-            item["liveliness_s"] = (gone[0] - ev["t"]) if gone else None
+                    item["neighbours"][str(b)] = hit * h - e["t"]
+            gone = [x["t"] for x in core.events_log
+                    if x["agent"] == a and x["event"] == "gone" and x["t"] >= e["t"] - 0.5]
+            item["liveliness_s"] = (gone[0] - e["t"]) if gone else None
             lat = list(item["neighbours"].values())
             item["max_neighbour_s"] = max(lat) if lat else None
             out.append(item)
@@ -130,80 +96,75 @@ def lateness_drift(core: SupervisorCore) -> dict[str, dict[str, float]]:
     return out
 
 
-def unrecorded_rounds(core: SupervisorCore, K: int) -> np.ndarray:
-    """(K, N) bool: the rounds an agent ran whose rows never reached the supervisor (lost on
-    the way, or refused). Its own books say it ran them: within one incarnation, the rounds
-    between two batches whose sequence numbers are not consecutive, before the first batch
-    when that is not the first (seq 1) of the agent's first incarnation (no more batches
-    missing than rounds, in both cases), and after the last up to the rounds its newest
-    status of that incarnation says it has done."""
-    lost = np.zeros((K, core.sc.network.agents), bool)
-    for a, v in core.views.items():
-        by_inc: dict[int, list[tuple[int, int, int]]] = {}
-        for inc, s, k0, k1 in v.tel_seq:
-            by_inc.setdefault(inc, []).append((s, k0, k1))
-        for inc, batches in by_inc.items():
-            batches.sort()
-            for (s0, _, end), (s1, start, _) in zip(batches[:-1], batches[1:], strict=True):
-                # each lost batch held a row at least: a sequence that jumps further (a
-                # forged seq of 10^6, unauthenticated) says nothing of the rounds between
-                if 0 < s1 - s0 - 1 <= start - end - 1:
-                    lost[max(0, end + 1):min(K, start), a - 1] = True
-            if inc == 0 and 0 < batches[0][0] - 1 <= batches[0][1]:  # it starts at round 0
-                lost[:min(K, batches[0][1]), a - 1] = True
-            if v.status.get("inc") == inc:
-                end = max(k1 for _, _, k1 in batches)
-                lost[max(0, end + 1):min(K, int(v.status.get("rounds", 0))), a - 1] = True
-    if lost.any():  # what did arrive is recorded, whatever the sequence says
-        for a, v in core.views.items():
-            if v.rows:
-                ks = np.fromiter((k for k in v.rows if 0 <= k < K), int)
-                lost[ks, a - 1] = False
-    return lost
+def _final_events(ev: Evidence) -> dict[str, dict]:
+    """Each process's ``end`` event from its own record (its counters, its word)."""
+    out: dict[str, dict] = {}
+    for who, events in ev.events.items():
+        for _, name, f in events:
+            if name == "end":
+                out[who] = f
+    return out
 
 
-def telemetry_gaps(core: SupervisorCore) -> dict[str, int]:
-    gaps = {}
-    if core.hosts is not None:  # per host: its batches carry all its agents
-        for h, seqs in enumerate(core.hosts.tel_seq):
-            got = sorted(set(seqs))
-            gaps[ident.host(h)] = (got[-1] - got[0] + 1 - len(got)) if got else 0
-        return gaps
-    for a, v in core.views.items():
-        missing = 0
-        by_inc: dict[int, list[int]] = {}
-        for inc, s, _, _ in v.tel_seq:
-            by_inc.setdefault(inc, []).append(s)
-        for seqs in by_inc.values():
-            seqs.sort()
-            missing += (seqs[-1] - seqs[0] + 1) - len(set(seqs))
-        gaps[str(a)] = missing
-    return gaps
+def _by_agent(per_identity: dict[str, dict]) -> tuple[dict[str, dict], dict[str, dict]]:
+    """A per-identity table split as the summary holds it: the agents by their id, and the
+    other processes (injector, hosts, supervisor) by their identity."""
+    agents, others = {}, {}
+    for who, v in per_identity.items():
+        a = ident.agent_of(who)
+        if a is not None:
+            agents[str(a)] = v
+        else:
+            others[who] = v
+    return agents, others
 
 
-def summary(core: SupervisorCore, rec: Record, wall: float, *, endpoint: str = "",
-            recorded_messages: int = 0) -> dict:
+def command_halts(ev: Evidence) -> list[tuple[int, int]]:
+    """(agent, round) of every stop by command an agent's own record tells of."""
+    out = []
+    for who, events in ev.events.items():
+        a = ident.agent_of(who)
+        for _, name, f in events:
+            if a is not None and name == "halt" and f.get("cause") == "command":
+                out.append((a, int(f.get("k", 0))))
+    return out
+
+
+def summary(core: SupervisorCore, ev: Evidence, rec: Record, counts: dict, wall: float, *,
+            endpoint: str = "", recorded_messages: int = 0) -> dict:
     """``summary.json`` of a networked run: the verdict and the figures of the run."""
-    rounds_done = min((v.rounds for v in core.views.values()), default=0)
-    per_agent_msgs = {str(a): v.status.get("msgs", {}) for a, v in core.views.items()}
-    per_agent_drops = {str(a): v.status.get("drops", {}) for a, v in core.views.items()}
-    lateness = {str(a): v.status.get("lateness", {}) for a, v in core.views.items()}
+    ran = rec.running
+    per_agent = [int(np.nonzero(ran[:, i])[0].max()) + 1 if ran[:, i].any() else 0
+                 for i in range(ran.shape[1])]
+    rounds_done = min(per_agent, default=0)
+    ends = _final_events(ev)
+    fields = evidence.summary_fields(ev, counts)
+    lateness = {str(a): (ends.get(ident.agent(a), {}).get("lateness")
+                         or v.status.get("lateness", {})) for a, v in core.views.items()}
+    msgs = {who: {**dict(c), **{k: v for k, v in ends.get(who, {}).get("msgs", {}).items()}}
+            for who, c in ev.msgs.items()}
+    for m in msgs.values():
+        for k in [k for k in m if k.startswith("cmd:")]:
+            del m[k]
+    gaps = {str(a): len(i.missing) for i in ev.segments.values()
+            if (a := ident.agent_of(i.identity)) is not None}
+    agent_msgs, other_msgs = _by_agent(msgs)
+    agent_drops, other_drops = _by_agent(fields.pop("drops"))
     s = summarize(core.sc, rec, mode="run", wall=wall,
                   run_id=core.run_id, endpoint=endpoint, interrupted=core.interrupted,
-                  rounds_completed=rounds_done, messages=per_agent_msgs, drops=per_agent_drops,
+                  rounds_completed=rounds_done, messages=agent_msgs, drops=agent_drops,
+                  process_messages=other_msgs, process_drops=other_drops,
                   supervisor_drops=core.drops.as_dict(), lateness=lateness,
-                  telemetry_gaps=telemetry_gaps(core), failures=core.failures_as_dicts(),
+                  telemetry_gaps=gaps, failures=core.failures_as_dicts(),
                   injector=core.injector.as_dict(),
                   liveliness_events=core.events_log, events=core.enacted,
-                  detection=detection_latencies(core),
+                  detection=detection_latencies(core, ev),
                   injections=[{"kind": r.kind, "targets": [int(x) + 1 for x in r.targets],
                                "start": r.start, "stop": r.stop} for r in core.injections],
                   recorded_messages=recorded_messages,
                   rss_mb=core.rss_mb, restarts=core.restarts)
+    s.update(fields)
     s["rounds"] = rounds_done
-    # rounds judged without the agent's own rows (it counted in the centroid as a member)
-    s["telemetry_unrecorded_rounds"] = {str(i + 1): int(c) for i, c in
-                                        enumerate((rec.live & ~rec.running).sum(0)) if c}
     if core.hosts is not None:
         s["hosts"] = {"blocks": [f"{b[0]}..{b[-1]}" if b == list(range(b[0], b[-1] + 1)) else b
                                  for b in core.hosts.blocks],
@@ -227,6 +188,7 @@ def reference_comparison(sc: Scenario, rec: Record, ref: Record | None = None) -
     both = rec.running & ref.running[: rec.running.shape[0]]
     k = min(ref.x.shape[0], rec.x.shape[0])
     diff = np.abs(rec.x[:k] - ref.x[:k]).max(axis=-1)[both[:k]]
+    diff = diff[np.isfinite(diff)]  # rounds no record knows x of
     out = {"tail_max_error": v["tail_max_error"], "verdict": v["verdict"],
            "settling_time": v["settling_time"],
            "max_abs_diff_x": float(diff.max()) if diff.size else None,
@@ -235,6 +197,7 @@ def reference_comparison(sc: Scenario, rec: Record, ref: Record | None = None) -
         a, b = getattr(rec, name), getattr(ref, name)
         if a is not None and b is not None:
             dd = np.abs(a[:k] - b[:k]).max(axis=-1)[both[:k]]
+            dd = dd[np.isfinite(dd)]
             out[f"max_abs_diff_{name}"] = float(dd.max()) if dd.size else None
     return out
 
@@ -263,59 +226,65 @@ def reference_in_background(sc: Scenario) -> Future | None:
         pool.shutdown(wait=False)  # the thread ends with the simulation
 
 
-def rebuild_from_recording(run_dir: Path) -> dict:
-    """Write ``summary.json`` and ``trajectory.csv`` of a run from its ``recording.mcap`` alone
-    (e.g. after the supervisor was SIGKILLed): the scenario comes from the recorded run
-    metadata, the trajectory from the recorded telemetry, fed in order into a supervisor core
-    (the recorded payloads are the ones the supervisor authenticated, so none is opened again;
-    each is judged at its log time). A cut-short recording is recovered first; the run then
-    counts as interrupted (the file has no clean end) and its horizon is cut at the last
-    complete round. Returns the summary (mode "recording")."""
-    from dat_mesh.results.recorder import iter_messages, readable
-    from dat_mesh.spec.scenario import loads_scenario
+def rebuild_from_segments(run_dir: Path) -> dict:
+    """Write ``summary.json``, ``trajectory.csv`` and ``recording.mcap`` of a run from its
+    ``segments/`` alone (e.g. after the supervisor was SIGKILLed). The scenario and the start
+    epoch come from the supervisor's record of its run metadata; the run's secret went with the
+    supervisor, so the segments are read as written (``evidence.authenticated`` is false). A
+    supervisor's record without its final chunk means the run was cut short: it counts as
+    interrupted, judged up to the last round every running agent reached. Returns the summary
+    (mode "segments")."""
+    from dat_mesh.results.merge import write_recording
 
-    rec_path = run_dir / "recording.mcap"
-    if not rec_path.exists():
-        raise RuntimeFailure(f"{run_dir} has no recording.mcap")
-    path, clean = readable(rec_path, run_dir / "recording.recovered.mcap")
-    msgs = list(iter_messages(path))
-    kinds = [None if (k := parse_key(topic)) is None else k.kind for topic, _, _ in msgs]
+    folder = run_dir / "segments"
+    if not folder.is_dir():
+        raise RuntimeFailure(f"{run_dir} has no segments/ (not a networked run of this version)")
     meta = None
-    for (_, _, payload), kind in zip(msgs, kinds, strict=True):
-        if kind == "meta":
-            meta = wire.decode_meta(payload)  # the last one carries the start epoch
-    if meta is None:
-        raise RuntimeFailure(f"{rec_path} holds no run metadata (meta/run)")
-    sc = loads_scenario(meta.scenario, source=f"{rec_path} (meta/run)")
+    meta_key = None
+    for read in seg.iter_segments(folder):
+        for c in read.chunks:
+            if c.identity != ident.SUPERVISOR:
+                continue
+            for r in c.recs:
+                if r[0] == seg.SENT and "/meta/" in r[2]:
+                    try:
+                        meta = wire.decode_meta(UNCHECKED.open(r[2], r[3]))
+                        meta_key = r[2]
+                    except Exception:  # noqa: BLE001 - a damaged record: try the next
+                        continue
+    if meta is None or meta_key is None:
+        raise RuntimeFailure(f"{folder} holds no run metadata (the supervisor's meta/run)")
+    sc = loads_scenario(meta.scenario, source=f"{folder} (meta/run)")
     ov = meta.info.get("overrides")
     overrides = json.loads(ov) if isinstance(ov, str) and ov else {}
     if overrides:
         sc = with_overrides(sc, **overrides)
     core = SupervisorCore(sc, meta.run, spawns=False)
     core.epoch = meta.start
-    for (topic, log_ns, payload), kind in zip(msgs, kinds, strict=True):
-        if kind in ("tel", "status"):  # the rest holds nothing for the results
-            core.on_sample(topic, payload, log_ns / 1e9)
-    rec = record(core)
-    if not clean:
+    ev, rec, counts = judge(core, folder, UNCHECKED, None)
+    sup = ev.segments.get((ident.SUPERVISOR, 0))
+    core.interrupted = sup is None or not sup.clean_end  # the supervisor did not finish
+    if core.interrupted:  # judged up to the last round every running agent reached
         rec = truncate_record(rec, last_complete_round(sc, rec) + 1)
-    times = [t for _, t, _ in msgs]
-    wall = (max(times) - min(times)) / 1e9 if times else 0.0
-    core.interrupted = not clean
-    s = summary(core, rec, wall)
-    s["mode"] = "recording"
-    s["recorded_messages"] = len(msgs)
-    if not clean:
+    t1 = max((i.t1 for i in ev.segments.values() if i.t1 is not None), default=None)
+    wall = max(0.0, t1 / 1e9 - meta.start) if t1 is not None else 0.0
+    n = write_recording(run_dir / "recording.mcap", ev, rec,
+                        (meta_key, wire.encode(meta)), meta.start)
+    s = summary(core, ev, rec, counts, wall, recorded_messages=n)
+    s["mode"] = "segments"
+    if core.interrupted:
         s["rounds"] = int(rec.rounds.size)
         s["rounds_per_second"] = rec.rounds.size / wall if wall > 0 else None
+    s["simulator"] = reference_comparison(sc, rec)
+    s["rebuilt_at"] = time.time()
     output.write_summary(run_dir / "summary.json", s)
     output.write_trajectory(run_dir / "trajectory.csv", rec, sc.offsets())
     return s
 
 
 def last_complete_round(sc: Scenario, rec: Record) -> int:
-    """The newest round that every agent the schedule counts as running reported (-1: none):
-    past it, a cut-short recording holds only the rows some agents sent before the cut."""
+    """The newest round whose x every agent the schedule counts as running has in the record
+    (-1: none): past it, a cut-short run holds only what some agents did before the cut."""
     n = sc.network.agents
     mem = Membership(np.ones(n, bool), np.ones(n, bool), np.zeros(n, int))
     trans, ti, last = schedule(sc), 0, -1
@@ -323,7 +292,7 @@ def last_complete_round(sc: Scenario, rec: Record) -> int:
         while ti < len(trans) and trans[ti].k <= k:
             mem = apply_transition(mem, trans[ti])
             ti += 1
-        if not rec.running[k][mem.running].all():
+        if not np.isfinite(rec.x[k]).all(axis=-1)[mem.running].all():
             break
         last = k
     return last

@@ -128,15 +128,49 @@ def dump_json(obj: Any) -> bytes | None:
     return data
 
 
-class Recorder:
-    """Writes (key, payload) pairs as JSON MCAP messages, and the derived channels beside them."""
+class _NoFile:
+    """The writer of a recorder that only feeds a live view (``Recorder(None, live)``)."""
 
-    def __init__(self, path: Path, live: LiveSink | None = None, derived: bool = True):
+    def __init__(self) -> None:
+        self._ids = 0
+
+    def register_schema(self, **_: Any) -> int:
+        self._ids += 1
+        return self._ids
+
+    register_channel = register_schema
+
+    def add_message(self, **_: Any) -> None:
+        pass
+
+    def finish(self) -> None:
+        pass
+
+
+class Recorder:
+    """Writes (key, payload) pairs as JSON MCAP messages, and the derived channels beside them.
+
+    ``path`` None: no file, only the ``live`` view (what the supervisor shows during a run;
+    the file is written from the segments at the end). ``derive_from_telemetry`` False: the
+    derived channels are fed by the caller (:meth:`derive_rows`), not by the recorded ``tel``
+    messages (the final recording derives them from the judged record)."""
+
+    def __init__(self, path: Path | None, live: LiveSink | None = None, derived: bool = True,
+                 derive_from_telemetry: bool = True, align_samples: bool = False):
         self.path = path
         self.live = live
-        self._f: IO[bytes] = path.open("wb")
-        self._w = Writer(self._f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
-        self._w.start(profile="dat-mesh", library="dat-mesh")
+        self._f: IO[bytes] | None = None
+        self._w: Any = _NoFile()
+        if path is not None:
+            self._f = path.open("wb")
+            self._w = Writer(self._f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+            self._w.start(profile="dat-mesh", library="dat-mesh")
+        self.derive_from_telemetry = derive_from_telemetry
+        # live samples come one agent at a time, each of its own round: the derived channels
+        # get a frame of every running agent's newest row once each has a newer one
+        self.align_samples = align_samples
+        self._latest: dict[int, dict] = {}
+        self._frame_k = -1
         self._schemas: dict[str, tuple[int, bytes]] = {}  # schema name -> (id, JSON bytes)
         # topic -> (channel id, schema name, schema JSON, key kind)
         self._channels: dict[str, tuple[int, str, bytes, str]] = {}
@@ -197,14 +231,45 @@ class Recorder:
                                  "not JSON: bytes, NaN or infinity", now)
             return
         self._write(ch, topic, data, now)
-        if self.derived is not None and kind == "put" and k in ("tel", "meta"):
+        if self.derived is not None and kind == "put" and (
+                k == "meta" or k == "tel" and self.derive_from_telemetry):
             self._derive(k, obj, now)
+
+    def _align(self, obj: dict, now: int) -> None:
+        """A sample into the current frame; a frame complete (every running agent has a row
+        newer than the last frame) goes to the derived channels as one round: the oldest of
+        its rows' rounds (the rows are of nearby rounds, a live view's approximation)."""
+        d = self.derived
+        assert d is not None
+        a, rows = obj.get("sender"), obj.get("rows")
+        if d.sc is None or not isinstance(a, int) or not isinstance(rows, list) or not rows:
+            return
+        row = rows[-1]
+        if not isinstance(row, dict) or not isinstance(row.get("k"), int):
+            return
+        self._latest[a] = row
+        running = [b for b in d.running_ids if b not in d.gone]
+        if not running or any(b not in self._latest or self._latest[b]["k"] <= self._frame_k
+                              for b in running):
+            return
+        k = min(self._latest[b]["k"] for b in running)
+        t = k * d.sc.run.dt
+        for b in running:
+            d.on_telemetry({"sender": b, "rows": [{**self._latest[b], "k": k, "t": t}]}, now)
+        self._frame_k = k
+
+    def derive_rows(self, agent: int, rows: list[dict], now: int) -> None:
+        """Rows for the derived channels that come from elsewhere than a ``tel`` message."""
+        if self.derived is not None and not self.closed:
+            self._derive("tel", {"sender": agent, "rows": rows}, now)
 
     def _derive(self, k: str, obj: dict, now: int) -> None:
         """Feed the derived channels; a message they cannot use costs them, never the recording."""
         assert self.derived is not None
         try:
-            if k == "tel":
+            if k == "tel" and self.align_samples:
+                self._align(obj, now)
+            elif k == "tel":
                 self.derived.on_telemetry(obj, now)
             else:
                 self.derived.on_meta(obj)
@@ -218,6 +283,15 @@ class Recorder:
         parts = parse_key(key)
         k = parts.kind if parts is not None else "unknown"
         return self._channel(topic, *wire_schema(k), {"kind": k, "sample": kind})
+
+    def record_refused(self, key: str, reason: str, payload: bytes, log_time: int) -> None:
+        """A message a receiver refused (its first bytes as received) on ``<key>#invalid``."""
+        if self.closed:
+            return
+        parts = parse_key(key)
+        self.count += 1
+        self._record_invalid(key, key, "put", parts.kind if parts else "unknown", payload, reason,
+                             log_time)
 
     def _record_invalid(self, key: str, topic: str, kind: str, k: str, payload: bytes, reason: str,
                         now: int) -> None:
@@ -237,7 +311,7 @@ class Recorder:
         self._write(ch, topic, data, log_time)
 
     def flush(self) -> None:
-        if not self.closed:
+        if not self.closed and self._f is not None:
             self._f.flush()
 
     def close(self) -> None:
@@ -251,7 +325,8 @@ class Recorder:
             try:
                 self._w.finish()
             finally:
-                self._f.close()
+                if self._f is not None:
+                    self._f.close()
 
 
 class Spool:

@@ -878,10 +878,10 @@ def render_report(run_dir: Path | str, *, formats: Sequence[str] = ("png",),
     t0 = time.perf_counter()
     fm = _formats(formats)
     run_dir = Path(run_dir)
-    if not (run_dir / "trajectory.csv").exists() and (run_dir / "recording.mcap").exists():
-        from dat_mesh.results.networked import rebuild_from_recording
+    if not (run_dir / "trajectory.csv").exists() and (run_dir / "segments").is_dir():
+        from dat_mesh.results.networked import rebuild_from_segments
 
-        rebuild_from_recording(run_dir)  # a networked run cut short: work from its recording
+        rebuild_from_segments(run_dir)  # a networked run cut short: work from its segments
     run = load_run(run_dir)
     out = Path(out_dir) if out_dir is not None else run.path / "report"
     out.mkdir(parents=True, exist_ok=True)

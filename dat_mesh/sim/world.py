@@ -35,7 +35,6 @@ import math
 import random
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import cast
 
 import numpy as np
 
@@ -63,20 +62,6 @@ from dat_mesh.protocol import wire
 from dat_mesh.spec.injection import injectable
 from dat_mesh.spec.membership import Transition, initial_z, rejoin_z, schedule
 from dat_mesh.spec.scenario import Scenario
-
-
-class _Drops(wire.DropCounter):
-    """A receiver's drop counter that keeps its total (checked after every message)."""
-
-    __slots__ = ("n",)
-
-    def __init__(self, name: str) -> None:
-        super().__init__(name)
-        self.n = 0
-
-    def drop(self, reason: str, detail: str = "", key: str | None = None) -> None:
-        self.n += 1
-        super().drop(reason, detail, key)
 
 
 class _Parcel:
@@ -379,7 +364,7 @@ class World(_Network):
 
     # ------------------------------------------------------------ processes
     def _spawn(self, i: int, inc: int, k0: int, state: laws.LawState) -> None:
-        core = LockstepCore(self.sc, i + 1, inc, state, k0, drops=_Drops(f"agent {i + 1}"),
+        core = LockstepCore(self.sc, i + 1, inc, state, k0, drops=wire.DropCounter(f"agent {i + 1}"),
                             knobs=self.knobs, memo=self.memo)
         nd = Node(core, inc)
         self._all_nodes.append(nd)
@@ -546,7 +531,7 @@ class World(_Network):
             return
         self.out.delivered += 1
         core = nd.core
-        drops = cast(_Drops, core.drops)
+        drops = core.drops
         before = drops.n
         msg = self._decoded(drops, sender, parcel)
         ok = msg is not None and core.on_estimate(msg)
@@ -567,7 +552,7 @@ class World(_Network):
             return
         self.out.delivered += 1
         core = nd.core
-        drops = cast(_Drops, core.drops)
+        drops = core.drops
         before = drops.n
         try:
             msg = wire.decode_control(payload, key_agent=a + 1, dim=self.p)
@@ -739,7 +724,7 @@ class RealtimeWorld(_Network):
 
     # ------------------------------------------------------------ processes
     def _spawn(self, i: int, inc: int, k0: int | None, state: laws.LawState) -> RtNode:
-        core = RealtimeCore(self.sc, i + 1, inc, state, k0, drops=_Drops(f"agent {i + 1}"),
+        core = RealtimeCore(self.sc, i + 1, inc, state, k0, drops=wire.DropCounter(f"agent {i + 1}"),
                             checkpoints=True)
         nd = RtNode(core, inc, self.clocks[i])
         self._all_nodes.append(nd)
@@ -908,7 +893,7 @@ class RealtimeWorld(_Network):
             return
         self.out.delivered += 1
         core = nd.core
-        drops = cast(_Drops, core.drops)
+        drops = core.drops
         before = drops.n
         msg = self._decoded(drops, sender, parcel)
         ok = msg is not None and core.on_estimate(msg, nd.clock.read(self.now))
@@ -921,7 +906,7 @@ class RealtimeWorld(_Network):
             return
         self.out.delivered += 1
         core = nd.core
-        drops = cast(_Drops, core.drops)
+        drops = core.drops
         before = drops.n
         try:
             msg = wire.decode_control(payload, key_agent=a + 1, dim=self.p)
@@ -983,7 +968,7 @@ class HostWorld:
         self.heap: list[tuple[float, int, Callable[..., None], tuple]] = []
         self.seq = 0
         self.cores = [blk.BlockCore(sc, h, blocks, blk.initial_block_state(
-            sc, np.asarray(ids) - 1), drops=_Drops(ident.host(h))) for h, ids in enumerate(blocks)]
+            sc, np.asarray(ids) - 1), drops=wire.DropCounter(ident.host(h))) for h, ids in enumerate(blocks)]
         self.out_seq = [0] * len(blocks)
         n, p, K = sc.network.agents, sc.signals.dim, sc.n_rounds
         self.X = np.full((K, n, p), np.nan)

@@ -83,6 +83,11 @@ class RunSection(_Model):
         default_factory=list, description="agents open to `dat-mesh inject` besides injection targets")
     stall_timeout: PosFloat = Field(
         60.0, description="lock-step: a round waiting this long [s] fails the run, naming for whom")
+    #: the largest |d| an agent applies from its control channel; beyond it a value is refused
+    #: (drop reason ``bound``). With damping gamma > 0 the state then stays within about
+    #: (alpha deg + limit) / gamma of its start, and finite over any horizon without it.
+    control_limit: PosFloat = Field(
+        1e6, description="largest control value |d| an agent applies; larger ones are refused")
     #: 10 s by default: measured on shared 2-core VMs, the whole machine pauses for 1-1.7 s at
     #: once, past the 1 s lease, and the links come back by themselves; counting that as a
     #: death dropped a live neighbour's coupling term and left the simulator for good.

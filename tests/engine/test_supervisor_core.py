@@ -4,10 +4,8 @@ decisions and actions out."""
 from __future__ import annotations
 
 import signal
-from pathlib import Path
 
 import msgpack
-import numpy as np
 import pytest
 
 from dat_mesh.engine.supervisor import (
@@ -21,7 +19,6 @@ from dat_mesh.engine.supervisor import (
     SupervisorCore,
 )
 from dat_mesh.protocol import wire
-from dat_mesh.results import networked as results
 from tests.conftest import scenario
 
 RUN = "core"
@@ -78,7 +75,10 @@ def test_roles_are_typed_and_named_for_people() -> None:
 
 
 # ------------------------------------------------------------------------- messages
-def test_telemetry_and_status_beyond_the_runs_progress_are_refused() -> None:
+def test_telemetry_and_status_beyond_the_runs_progress_are_not_believed_for_progress() -> None:
+    """A sampled row or status for rounds the run cannot have reached is not believed for
+    progress; whether it lies is the evidence's to say (no intrusion here: a rejoining agent's
+    own status was taken for one)."""
     c = live_core(fig4())
     for a in c.views:
         assert c.on_sample(c.keys.tel(a), tel(a, 0, 100), T0) is not None
@@ -90,8 +90,7 @@ def test_telemetry_and_status_beyond_the_runs_progress_are_refused() -> None:
     c.on_sample(c.keys.status(3), status(3, "stopped", rounds=limit + 2, seq=2), T0)
     assert c.drops.count("ahead") == 2 and c.views[3].rounds == 100
     assert c.views[3].state == "running"  # the refused status changed nothing
-    assert [i["reason"] for i in c.intrusions] == ["ahead", "ahead"]
-    assert not any(i["applied"] for i in c.intrusions)
+    assert c.intrusions == []
     # a status within reach is believed
     c.on_sample(c.keys.status(3), status(3, "running", rounds=150, seq=3), T0)
     assert c.views[3].rounds == 150
@@ -111,7 +110,7 @@ def test_a_supervisor_that_fell_behind_believes_telemetry_again() -> None:
             c.on_sample(c.keys.tel(a), tel(a, k0, k0 + 100, seq=2 + s), T0)
     assert c.drops.count("ahead") == 1  # the first batch after the pause, agent 1's
     assert all(v.top == 999 for v in c.views.values())
-    assert sorted(c.views[2].rows) == [*range(100), *range(700, 1000)]
+    assert c.views[2].latest is not None and c.views[2].latest["k"] == 999
     # an agent's own claim does not raise its own limit: alone, far ahead, it is refused
     c.on_sample(c.keys.tel(3), tel(3, 5000, 5100, seq=9), T0)
     c.on_sample(c.keys.tel(3), tel(3, 5100, 5200, seq=10), T0)
@@ -146,9 +145,11 @@ def test_commands_and_meta_it_did_not_send_are_intrusions_that_reached_the_agent
     (item,) = c.intrusions
     assert item["reason"] == "forged" and item["applied"] and item["count"] == 2
     summary = {"simulator": {"max_abs_diff_x": 0.0}, "verdict": "pass"}
-    c.judge_integrity(summary, {"mode": "insecure"})
+    c.judge_integrity(summary, {"mode": "insecure"}, [], [], [])
     assert summary["verdict"] == "fail" and summary["marked"]
     assert "did not send reached the agents" in summary["verdict_reasons"][0]
+    (item,) = summary["intrusions"]
+    assert item["sender"] == "supervisor" and item["receivers"] == ["supervisor"]
 
 
 def test_meta_carries_the_live_agents_and_their_induced_edges() -> None:
@@ -330,85 +331,42 @@ def test_drill_plan_and_what_each_event_means_in_lock_step_and_real_time() -> No
 
 
 # ------------------------------------------------------------------------- the verdict
-def test_an_equivocating_sender_named_by_its_receivers_marks_the_verdict() -> None:
+def test_the_evidence_findings_and_reasons_mark_the_verdict() -> None:
+    """What the evidence shows (tests/results/test_evidence.py) comes in as findings and
+    reasons: a reason fails the verdict, a finding alone is listed."""
     c = live_core(fig4())
-    for a in (1, 4):  # agent 3's neighbours in Fig. 4
-        c.on_sample(c.keys.status(a), status(a, seq=2, equivocators=[3],
-                                             drops={"equivocation": 4}), T0)
-    assert c.equivocation() == {3: [1, 4]}
-    # no estimate of a non-neighbour is taken, so no one else can be accused (agent 1's
-    # neighbours are 2 and 3; agent 2 is no neighbour of 3)
-    c.on_sample(c.keys.status(1), status(1, seq=3, equivocators=[3, 6]), T0)
-    c.on_sample(c.keys.status(2), status(2, seq=3, equivocators=[3]), T0)
-    assert c.equivocation() == {3: [1, 4]}
+    finding = {"sender": "agent-3", "reason": "equivocation", "key": "k", "detail": "d",
+               "count": 4, "applied": True, "t": 1.0, "receivers": ["agent-1"]}
     summary = {"simulator": {"max_abs_diff_x": 0.0}, "verdict": "pass"}
-    c.judge_integrity(summary, {"mode": "mtls-acl"})
-    assert summary["equivocation"] == {"3": [1, 4]}
-    (reason,) = summary["verdict_reasons"]
-    assert reason.startswith("agent 3 sent two different estimates") and "[1, 4]" in reason
+    c.judge_integrity(summary, {"mode": "mtls-acl"}, [finding], ["agent-3 sent two ..."], [])
+    assert summary["intrusions"] == [finding]
+    assert summary["verdict_reasons"] == ["agent-3 sent two ..."]
     assert summary["verdict"] == "fail" and summary["marked"]
-
-
-def test_equivocation_counted_without_a_sender_is_still_a_reason() -> None:
-    c = live_core(fig4())
-    c.on_sample(c.keys.status(4), status(4, seq=2, drops={"equivocation": 2}), T0)
-    summary = {"simulator": {"max_abs_diff_x": 0.0}, "verdict": "pass"}
-    c.judge_integrity(summary, {})
-    assert summary["verdict_reasons"] == [
-        "equivocation counted by agents [4] (2 message(s)), senders not named"]
+    listed = {"simulator": {"max_abs_diff_x": 0.0}, "verdict": "pass"}
+    c.judge_integrity(listed, {"mode": "mtls-acl"}, [{**finding, "applied": False}], [], [])
+    assert listed["verdict"] == "pass" and len(listed["intrusions"]) == 1
 
 
 def test_a_stop_by_command_before_the_horizon_and_a_lock_step_difference_fail_the_run() -> None:
     c = live_core(fig4())
-    c.on_sample(c.keys.status(5), status(5, "stopped", seq=2, halt="command", halt_round=40), T0)
     summary = {"simulator": {"max_abs_diff_x": 1e-3}, "verdict": "pass"}
-    c.judge_integrity(summary, {})
+    c.judge_integrity(summary, {}, [], [], [(5, 40)])  # agent 5's own record: a stop at 40
     r = summary["verdict_reasons"]
     assert any("differs from the simulator" in x for x in r)
     assert any("agent 5: stopped by command at round 40" in x for x in r)
     clean = live_core(fig4())
     ok = {"simulator": {"max_abs_diff_x": 0.0}, "verdict": "pass"}
-    clean.judge_integrity(ok, {"mode": "x"})
+    clean.judge_integrity(ok, {"mode": "x"}, [], [], [(5, clean.sc.n_rounds)])  # at the end
     assert ok["verdict"] == "pass" and "marked" not in ok and ok["verdict_reasons"] == []
     # our own early stop (the run was interrupted) is no forged one
     c2 = live_core(fig4())
     c2.interrupted = True
-    c2.on_sample(c2.keys.status(5), status(5, "stopped", seq=2, halt="command", halt_round=40), T0)
     s2 = {"simulator": {"max_abs_diff_x": 0.0}, "verdict": "pass"}
-    c2.judge_integrity(s2, {})
+    c2.judge_integrity(s2, {}, [], [], [(5, 40)])
     assert s2["verdict"] == "pass"
 
 
 # ------------------------------------------------------------------------- the results
-def test_rebuild_from_a_recording_feeds_the_core_without_a_process(tmp_path: Path) -> None:
-    """A recording written by the real recorder (no processes): the results layer rebuilds the
-    summary and trajectory through the core; rows beyond reach are refused there too."""
-    from dat_mesh.results.recorder import Recorder
-
-    sc = fig4()
-    text = (Path(__file__).resolve().parents[2] / "scenarios" / "fig4_ad_dat.toml").read_text()
-    core = SupervisorCore(sc, RUN)
-    mkey, meta = core.meta(T0, scenario_text=text, endpoint="tcp/x",
-                           overrides_json='{"run.duration": 2.0}')
-    rec = Recorder(tmp_path / "recording.mcap")
-    try:
-        rec.record(mkey, wire.encode(meta), "put")
-        K = sc.n_rounds
-        for s, k0 in enumerate(range(0, K, 100)):
-            for a in core.views:
-                nbrs = [j + 1 for j in sc.topology().neighbours(a - 1)]
-                rec.record(core.keys.tel(a), tel(a, k0, min(K, k0 + 100), seq=s + 1, nbrs=nbrs),
-                           "put")
-        for a in core.views:
-            rec.record(core.keys.status(a), status(a, "stopped", rounds=K), "put")
-    finally:
-        rec.close()
-    s = results.rebuild_from_recording(tmp_path)
-    assert s["mode"] == "recording" and s["rounds"] == K and s["interrupted"] is False
-    assert s["telemetry_gaps"] == {str(a): 0 for a in range(1, 7)}
-    assert (tmp_path / "trajectory.csv").exists()
-
-
 def test_the_results_layer_does_not_load_the_process_driver() -> None:
     import subprocess
     import sys
@@ -419,90 +377,3 @@ def test_the_results_layer_does_not_load_the_process_driver() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                          check=True)
     assert out.stdout.strip() == "[]", out.stdout
-
-
-def test_rebuild_of_a_real_time_recording_keeps_its_telemetry(tmp_path: Path) -> None:
-    """Real time: rows are judged against the recorded start epoch at their log time."""
-    import time
-
-    from dat_mesh.results.recorder import Recorder
-
-    sc = scenario("rt_dat_six", **{"run.duration": 2.0})
-    text = (Path(__file__).resolve().parents[2] / "scenarios" / "rt_dat_six.toml").read_text()
-    core = SupervisorCore(sc, RUN)
-    core.epoch = time.time() - sc.run.duration - 0.5  # the run started that long ago
-    mkey, meta = core.meta(time.time(), scenario_text=text, endpoint="tcp/x",
-                           overrides_json='{"run.duration": 2.0}')
-    rec = Recorder(tmp_path / "recording.mcap")
-    K = sc.n_rounds
-    try:
-        rec.record(mkey, wire.encode(meta), "put")
-        for s, k0 in enumerate(range(0, K, 50)):
-            for a in core.views:
-                rows = [wire.TelemetryRow.model_construct(k=k, t=k * sc.run.dt, z=[0.0], x=[1.0],
-                                                          phi=[1.0], u=[0.0], d=[0.0], nbrs=[])
-                        for k in range(k0, min(K, k0 + 50))]
-                rec.record(core.keys.tel(a), wire.encode(wire.Telemetry.model_construct(
-                    v=1, sender=a, seq=s + 1, inc=0, rows=rows)), "put")
-        # and one forged batch from the far future: refused as ahead at its log time
-        rows = [wire.TelemetryRow.model_construct(k=K + 5000, t=0.0, z=[0.0], x=[0.0], phi=[0.0],
-                                                  u=[0.0], d=[0.0], nbrs=[])]
-        rec.record(core.keys.tel(2), wire.encode(wire.Telemetry.model_construct(
-            v=1, sender=2, seq=999, inc=0, rows=rows)), "put")
-    finally:
-        rec.close()
-    s = results.rebuild_from_recording(tmp_path)
-    assert s["rounds"] == K and s["supervisor_drops"] == {"ahead": 1}
-
-
-def test_lost_batches_leave_their_agents_members_and_the_verdict_as_the_simulators() -> None:
-    """Batches that never reach the books: agents 1 and 3 lose two in the tail, agent 5 its
-    last (its final status says it ran to the horizon), agent 6 its first. Their own books say
-    they ran those rounds: they stay members of the centroid (their phi is the scenario's) and
-    only their own error there is unknown. Judged by who reported instead, those rounds had
-    the centroid of the others, and the tail was the error of that."""
-    from dat_mesh.sim.simulator import simulate
-    from dat_mesh.spec import metrics
-
-    sc = fig4(**{"run.duration": 3.0})
-    ref = simulate(sc)
-    K, B = sc.n_rounds, 100
-    lost = {1: range(2300, 2500), 3: range(2300, 2500), 5: range(K - B, K), 6: range(0, B)}
-    c = live_core(sc)
-    for s, k0 in enumerate(range(0, K, B)):
-        for a in c.views:
-            if k0 in lost.get(a, ()):
-                continue
-            i = a - 1
-            rows = [wire.TelemetryRow.model_construct(
-                k=k, t=k * sc.run.dt, z=ref.z[k, i].tolist(), x=ref.x[k, i].tolist(),
-                phi=ref.phi[k, i].tolist(), u=ref.u[k, i].tolist(), d=ref.d[k, i].tolist(),
-                dhat=ref.est[k, i].tolist(), nbrs=[]) for k in range(k0, min(K, k0 + B))]
-            c.on_sample(c.keys.tel(a), wire.encode(wire.Telemetry.model_construct(
-                v=1, sender=a, seq=1 + s, inc=0, rows=rows)), T0)
-    c.on_sample(c.keys.status(5), status(5, "stopped", rounds=K, seq=2), T0)  # at the horizon
-    rec = results.record(c)
-    assert rec.live.all()
-    assert all(not rec.running[ks.start:ks.stop, a - 1].any() for a, ks in lost.items())
-    err, ref_err = rec.error(), ref.error()
-    known = np.isfinite(err)
-    assert (~known).sum() == sum(len(ks) for ks in lost.values())
-    assert np.abs(err[known] - ref_err[known]).max() < 1e-9
-    v = metrics.judge(sc, rec.t, err, rec.live, rec.components)
-    v_ref = metrics.judge(sc, ref.t, ref_err, ref.live, ref.components)
-    assert v["verdict"] == v_ref["verdict"] == "pass"
-    assert v["tail_max_error"] <= v_ref["tail_max_error"] + 1e-9
-    s = results.summary(c, rec, 1.0)
-    assert s["telemetry_unrecorded_rounds"] == {"1": 200, "3": 200, "5": 100, "6": 100}
-    assert s["telemetry_gaps"] == {"1": 2, "2": 0, "3": 2, "4": 0, "5": 0, "6": 0}
-
-
-@pytest.mark.parametrize("seq, lost", [(3, 50), (52, 50), (53, 0), (10**6, 0)])
-def test_a_sequence_jump_no_lost_batches_can_explain_marks_no_round(seq: int, lost: int) -> None:
-    """Rounds 100-149 missing between batches 1 and ``seq``: up to 50 lost batches (a row
-    each at least) can explain them; a jump further (a forged seq, unauthenticated) cannot."""
-    c = live_core(fig4())
-    c.on_sample(c.keys.tel(1), tel(1, 0, 100, seq=1), T0)
-    c.on_sample(c.keys.tel(1), tel(1, 150, 200, seq=seq), T0)
-    marked = results.unrecorded_rounds(c, c.sc.n_rounds)[:, 0]
-    assert marked.sum() == lost and (lost == 0 or marked[100:150].all())

@@ -172,7 +172,8 @@ def test_acl_names_only_the_peers_a_node_deals_with():
     assert set(puts["agent-4-router-put"]) == {_k(k) for k in ("est/2", "est/3", "est/5",
                                                                 "est/6", "cmd/4", "cmd/all",
                                                                 "meta/run")}
-    assert puts["agent-4-router-recv"] == [_k("est/4"), _k("tel/4"), _k("status/4")]
+    assert puts["agent-4-router-recv"] == [_k("seg/agent-4"), _k("est/4"), _k("tel/4"),
+                                           _k("status/4")]
 
 
 def test_identity_argument_is_required_or_explicitly_insecure(tmp_path, creds):
@@ -313,19 +314,22 @@ def test_liveliness_tokens_only_under_ones_own_name(creds, router, mode):
         thief = ss.add(rogue(creds, "agent-3", router.endpoint, mode))
         time.sleep(SETTLE)
         # kept in a list: a dropped token object is undeclared
+        # an agent's token names the session that declares it: agent 3's identity may
+        # declare alive/agent/3/<any session>, nothing else (not even the bare alive/agent/3)
+        own = "alive/agent/3/" + str(thief.info.zid())
         tokens = [thief.liveliness().declare_token(_k(k))
-                  for k in ("alive/agent/5", "alive/supervisor", "alive/agent/3")]
+                  for k in ("alive/agent/5/abc", "alive/supervisor", "alive/agent/3", own)]
         time.sleep(SETTLE)
         # as agents watch: with the tokens already alive (history)
         watcher.liveliness().declare_subscriber(_k("alive/**"),
                                                 lambda s: seen.append(str(s.key_expr)), history=True)
         deadline = time.monotonic() + 30
-        while _k("alive/agent/3") not in seen:
+        while _k(own) not in seen:
             assert time.monotonic() < deadline, seen
             time.sleep(0.05)
         time.sleep(0.5)
-        assert set(seen) == {_k("alive/agent/3")}, seen
-        assert len(tokens) == 3
+        assert set(seen) == {_k(own)}, seen
+        assert len(tokens) == 4
 
 
 # ------------------------------------------------------------------ whole runs

@@ -15,12 +15,11 @@ import pytest
 
 from dat_mesh.model.signals import eq49
 from dat_mesh.results.output import read_trajectory
-from dat_mesh.results.recorder import iter_messages, recover
+from dat_mesh.results.recorder import iter_messages
 from tests.conftest import READER_TIMEOUT, ROOT
 from tests.netutil import (
     ProcessWatch,
     cli_argv,
-    recorded_topics,
     run_cli,
     run_realtime,
     scenario_path,
@@ -33,17 +32,16 @@ pytestmark = [pytest.mark.network, pytest.mark.timeout(400)]
 
 def started(proc: subprocess.Popen, out: Path, watch: ProcessWatch, n_children: int,
             min_bytes: int = 100_000, timeout: float = 90) -> list[psutil.Process]:
-    """Wait until a `dat-mesh run` has its children and its recording is growing."""
+    """Wait until a `dat-mesh run` has its children and their records are growing."""
     me = psutil.Process(proc.pid)
     deadline = time.monotonic() + timeout
     kids: list[psutil.Process] = []
     while time.monotonic() < deadline and proc.poll() is None:
         kids = me.children(recursive=True)
         watch.scan()
-        rec = out / "recording.mcap"
-        if len(kids) >= n_children and rec.exists() and rec.stat().st_size > min_bytes and \
-                any("/tel/" in t for t in recorded_topics(rec)):
-            return kids  # telemetry is flowing: the clock has started
+        segs = list((out / "segments").glob("agent-*.seg"))
+        if len(kids) >= n_children and sum(p.stat().st_size for p in segs) > min_bytes:
+            return kids  # the agents' rounds are being recorded: the clock has started
         time.sleep(0.1)
     raise AssertionError(f"the run did not get going (children: {len(kids)})")
 
@@ -263,13 +261,15 @@ def test_restart_policy_brings_a_dead_agent_back(tmp_path, watch):
     assert tr["running"][(tr["agent"] == 2) & (tr["t"] > 5.0)].all()
 
 
-def test_supervisor_sigkill_leaves_a_recoverable_recording(tmp_path, watch):
+def test_supervisor_sigkill_leaves_a_recoverable_run(tmp_path, watch):
+    """The children take SIGTERM with their supervisor and close their records; `dat-mesh
+    recover` judges the run from them (unverified: the run's secret went with it)."""
     out = tmp_path / "sk"
     proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--out", str(out),
                                      "--quiet"), cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        kids = started(proc, out, watch, 7, min_bytes=300_000)
+        kids = started(proc, out, watch, 7, min_bytes=1_500_000)
         proc.send_signal(signal.SIGKILL)
         proc.wait(30)
         _, alive = psutil.wait_procs(kids, timeout=10)
@@ -278,10 +278,16 @@ def test_supervisor_sigkill_leaves_a_recoverable_recording(tmp_path, watch):
         if proc.poll() is None:
             proc.kill()
         proc.communicate()
-    rec = out / "recording.mcap"
-    n = recover(rec, tmp_path / "recovered.mcap")  # the file was cut short: no summary section
-    assert n > 1000
-    assert sum(1 for _ in iter_messages(tmp_path / "recovered.mcap")) == n
+    segs = sorted(p.name for p in (out / "segments").glob("*.seg"))
+    assert len(segs) == 8, segs  # six agents, the injector, the supervisor
+    r = run_cli("recover", str(out), watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert s["mode"] == "segments" and s["interrupted"] is True
+    assert s["evidence"]["authenticated"] is False and s["rounds"] > 100
+    assert s["simulator"]["max_abs_diff_x"] == 0.0  # what ran, ran as the simulator
+    n = sum(1 for _ in iter_messages(out / "recording.mcap"))
+    assert n == s["recorded_messages"] > 1000
 
 
 # ------------------------------------------------------------------ formation (Section V-C)

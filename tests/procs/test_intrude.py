@@ -35,10 +35,18 @@ def test_intrude_drill_secure_holds_and_insecure_shows_the_damage(tmp_path, watc
         rep = sec["rogues"][who]
         assert rep["connected"] is False or set(rep["sent"]) == set(FAMILIES), (who, rep)
     assert sec["max_abs_diff_x"] == 0.0 and res["secure_held"], sec
-    # the insider's spoofs of its own estimates may reach a receiver as second values of a
-    # round in hand: then it is caught equivocating, and the verdict says so (and nothing else)
-    assert set(sec["equivocation"]) <= {"3"}, sec["equivocation"]
-    assert sec["verdict"] == ("fail" if sec["equivocation"] else "pass"), sec
+    # the insider's forgeries are named from the evidence, each by the identity it holds
+    # (agent 3): sealed estimates, telemetry and status its process never sent, other values
+    # for its rounds, its flood; none changed what the agents computed, so the verdict is the
+    # evidence's pass
+    named = {(d["sender"], d["reason"]) for d in sec["detected"]}
+    assert {("agent-3", "forged"), ("agent-3", "flood")} <= named, named
+    forged_keys = {d["key"].rsplit("/", 2)[-2] for d in sec["detected"] if d["reason"] == "forged"}
+    assert {"est", "tel", "status"} <= forged_keys, sec["detected"]
+    assert {d["sender"] for d in sec["detected"] if d["reason"] in ("forged", "claim", "flood",
+                                                                      "equivocation")} == {"agent-3"}
+    assert set(sec["equivocation"]) <= {"agent-3"}, sec["equivocation"]
+    assert sec["verdict"] == "pass" and sec["reasons"] == [], sec
     assert sec["rounds"] == sec["horizon"], sec  # no forged stop ended it, no stall
     # the outsider is refused at the link (mutual TLS); the insider's authenticated garbage
     # is dropped by the decoders and its replays from the earlier run fail authentication
@@ -83,11 +91,11 @@ def test_intrude_drill_in_real_time_secure_passes_as_without_the_attack(tmp_path
     assert res["clock"] == "real-time" and res["secure_held"], res
     print(f"\ntail error: warm-up {warm['tail_max_error']:.3f}, secure {sec['tail_max_error']:.3f},"
           f" insecure {ins['tail_max_error']:.3f} (bound {sec['error_bound']})")
-    # the insider may be caught equivocating (its spoofs as second values): that alone marks
-    # the verdict; by the metrics the secure run passes as the warm-up does
-    assert warm["verdict"] == sec["unmarked_verdict"] == "pass", (warm["reasons"], sec["reasons"])
-    assert set(sec["equivocation"]) <= {"3"}, sec["equivocation"]
-    assert sec["verdict"] == ("fail" if sec["equivocation"] else "pass"), sec["reasons"]
+    # the insider is named; what it sent changed nothing the agents computed: the secure run
+    # passes as the warm-up does
+    assert warm["verdict"] == sec["verdict"] == "pass", (warm["reasons"], sec["reasons"])
+    assert set(sec["equivocation"]) <= {"agent-3"}, sec["equivocation"]
+    assert "agent-3" in {d["sender"] for d in sec["detected"]}, sec["detected"]
     assert sec["rounds"] == sec["horizon"]
     assert set(sec["rogues"]["insider"]["sent"]) == set(FAMILIES)
     assert sec["agent_drops"].get("auth", 0) > 0 and sec["agent_drops"].get("undecodable", 0) > 0
@@ -218,9 +226,10 @@ run_networked(RunOptions(scenario_path=Path(path), out=out, progress=False, run_
 
 def test_an_insiders_equivocation_is_named_in_the_verdict(tmp_path, watch):
     """A compromised agent 3 (its genuine identity and keys) sends estimates of its own for
-    rounds ahead, so its real ones arrive as second, different values: the receivers count
-    ``equivocation`` and say whom they caught, and the supervisor marks the verdict naming
-    agent 3 (and no other agent)."""
+    rounds ahead, so its real ones arrive as second, different values: the receivers took the
+    forged ones first, and the evidence (two sealed values for one round, in the receivers'
+    records) names agent 3, and no other agent, and fails the verdict: agents computed with
+    the forged values."""
     import sys
 
     from tests.conftest import scenario
@@ -240,11 +249,13 @@ def test_an_insiders_equivocation_is_named_in_the_verdict(tmp_path, watch):
     s = summary(out)
     rogue = json.loads((out / "insider.json").read_text())
     assert rogue["connected"] and rogue["sent"].get("equivocate", 0) > 0, rogue
-    nbrs = {j + 1 for j in scenario("fig4_ad_dat").topology().neighbours(2)}
-    assert set(s["equivocation"]) == {"3"}, s["equivocation"]
-    caught = s["equivocation"]["3"]
-    assert caught and set(caught) <= nbrs, (caught, nbrs)
+    nbrs = {f"agent-{j + 1}" for j in scenario("fig4_ad_dat").topology().neighbours(2)}
+    eq = [i for i in s["intrusions"] if i["reason"] == "equivocation"]
+    assert {i["sender"] for i in eq} == {"agent-3"}, eq
+    (item,) = eq
+    assert item["applied"] and item["receivers"] and set(item["receivers"]) <= nbrs, item
+    caught = [int(r.removeprefix("agent-")) for r in item["receivers"]]
     assert all(s["drops"][str(a)].get("equivocation", 0) > 0 for a in caught), s["drops"]
-    assert any(r.startswith("agent 3 sent two different estimates") for r in s["verdict_reasons"])
+    assert any(r.startswith("agent-3 sent two different estimates") for r in s["verdict_reasons"])
     assert s["verdict"] == "fail" and s["marked"] is True
     assert s["rounds"] == s["rounds_completed"] == round(s["duration"] / s["dt"])  # no stall

@@ -97,8 +97,8 @@ def test_the_injector_seals_only_for_its_targets():
     assert "injector" in ch.wire_peers("agent-5")  # injectable: `inject` speaks as the injector
     assert ch.recipients("est/2") == ["agent-1", "agent-3", "supervisor"]
     assert ch.recipients("ctrl/5") == ["agent-5", "supervisor"]
-    assert ch.role("inject").puts == ("ctrl/2", "ctrl/5")
-    assert ch.role("injector").puts == ("ctrl/2", "status/injector")
+    assert ch.role("inject").puts == ("seg/injector", "ctrl/2", "ctrl/5")
+    assert ch.role("injector").puts == ("seg/injector", "ctrl/2", "status/injector")
     with pytest.raises(KeyError):
         ch.recipients("ctrl/3")  # nobody may put it
 
@@ -106,7 +106,7 @@ def test_the_injector_seals_only_for_its_targets():
 def test_hosts_have_no_injector_and_declare_their_agents_tokens():
     ch = RunChannels(4, {1: [2], 2: [1, 3], 3: [2, 4], 4: [3]}, {1}, {1}, blocks=[[1, 2], [3, 4]])
     assert ch.processes() == ["host-0", "host-1"]
-    assert ch.role("host-0").tokens == ("alive/agent/1", "alive/agent/2")
+    assert ch.role("host-0").tokens == ("alive/agent/1/*", "alive/agent/2/*")
     assert ch.recipients("blk/0/1") == ["host-1", "supervisor"]
     assert "injector" not in ch.identities()
 

@@ -245,8 +245,8 @@ def test_supervisor_refuses_telemetry_beyond_the_runs_progress_and_forged_stops(
     sup = _supervisor(tmp_path, sc)
     for a in range(1, 7):
         sup.on_sample(K.tel(a), _tel(a, 0, 100, 1), "put")
-    sup.on_sample(K.tel(3), _tel(3, sc.n_rounds - 900, sc.n_rounds, 2), "put")  # the forged verdict
-    assert sup.drops.count("ahead") == 1 and sup.views[3].rounds == 100
+    sup.on_sample(K.tel(3), _tel(3, sc.n_rounds - 900, sc.n_rounds, 2), "put")  # far ahead
+    assert sup.drops.count("ahead") == 1 and sup.views[3].rounds == 100  # not believed
     st = wire.encode(wire.Status.model_construct(v=1, sender=3, seq=1, t=0.0, inc=0, state="stopped",
                                                  rounds=0, drops={}, msgs={}, lateness={}, detail=""))
     sup.on_sample(K.status(3), st, "put")
@@ -270,7 +270,7 @@ def test_secure_supervisor_counts_unauthenticated_messages_as_denied(tmp_path: P
     sup = _supervisor(tmp_path, sc, secure=True)
     sup.on_sample(K.cmd_all(), _cmd("stop", 99), "put")
     sup.on_sample(K.tel(3), _tel(3, 0, 10, 1), "put")
-    assert sup.drops.count("auth") == 2 and not sup.views[3].rows
+    assert sup.drops.count("auth") == 2 and sup.views[3].latest is None
     assert sup.intrusions and not any(i["applied"] for i in sup.intrusions)
     summary = {"simulator": {"max_abs_diff_x": 0.0}, "verdict": "pass"}
     sup.judge_integrity(summary)

@@ -24,12 +24,12 @@ from mcap.writer import CompressionType, Writer
 from dat_mesh.cli.bench import recorder_stream
 from dat_mesh.cli.main import main
 from dat_mesh.protocol import wire
-from dat_mesh.results.networked import rebuild_from_recording
+from dat_mesh.results.networked import rebuild_from_segments
 from dat_mesh.results.output import read_trajectory
 from dat_mesh.results.recorder import Recorder, iter_messages
 from dat_mesh.spec.scenario import load_scenario
 from tests.conftest import READER_TIMEOUT, ROOT, SCENARIOS
-from tests.netutil import cli_argv, recorded_topics, scenario_path, summary
+from tests.netutil import cli_argv, scenario_path, summary
 
 DERIVED = {"/derived/x", "/derived/centroid", "/derived/error", "/derived/membership",
            "/derived/events"}
@@ -116,10 +116,11 @@ def test_recording_of_a_real_run_is_foxglove_ready(tmp_path, fig4_drill):
     events = [m["message"] for m in msgs["/derived/events"]]
     assert any("injection harmonic" in e for e in events), events
     assert any(e == "agent 3 is live" for e in events), events
-    # report and rebuild read the new file: the same rounds as the run itself
+    # the run rebuilt from its segments alone: the same rounds, the same x
     (out / "trajectory.csv").unlink()
-    rebuilt = rebuild_from_recording(out)
+    rebuilt = rebuild_from_segments(out)
     assert rebuilt["rounds"] == n and rebuilt["interrupted"] is False
+    assert rebuilt["simulator"]["max_abs_diff_x"] == 0.0
 
 
 def test_aa_dat_recording_has_the_eso_errors(tmp_path):
@@ -162,9 +163,6 @@ def test_export_converts_an_older_msgpack_recording(tmp_path, capsys):
     # the same received messages, with their original log times
     old = sorted(iter_messages(run_dir / "recording.mcap"))
     assert sorted(iter_messages(new)) == old
-    # report and rebuild still read the old form
-    s = rebuild_from_recording(run_dir)
-    assert s["mode"] == "recording" and s["recorded_messages"] == len(stream)
     assert main(["export", str(run_dir)]) == 2  # no form named: one line, exit 2
     assert "--foxglove" in capsys.readouterr().err
 
@@ -190,12 +188,11 @@ def test_report_of_a_sigkilled_supervisor_says_what_was_recorded(tmp_path, watch
                             stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 180  # generous: the machine may be loaded
-        rec = out / "recording.mcap"
         while time.monotonic() < deadline and proc.poll() is None:
             watch.scan()
-            if rec.exists() and rec.stat().st_size > 400_000 and \
-                    any("/tel/" in t for t in recorded_topics(rec)):
-                break
+            segs = list((out / "segments").glob("agent-*.seg"))
+            if sum(p.stat().st_size for p in segs) > 400_000:
+                break  # the agents' rounds are being recorded
             time.sleep(0.2)
         assert proc.poll() is None, "the run ended before it could be killed"
         kids = psutil.Process(proc.pid).children(recursive=True)
@@ -313,7 +310,7 @@ def test_live_view_streams_the_error_channel_during_a_run(tmp_path, watch):
 
 
 def test_last_complete_round_follows_the_schedule():
-    """A scheduled leave does not end the complete rounds; an agent that stopped reporting does."""
+    """A scheduled leave does not end the complete rounds; an agent whose x stops does."""
     from dat_mesh.results.networked import last_complete_round, truncate_record
     from dat_mesh.sim.simulator import Record
     from dat_mesh.spec.scenario import with_overrides
@@ -325,9 +322,11 @@ def test_last_complete_round_follows_the_schedule():
     K, n = 20, 6
     running = np.ones((K, n), bool)
     running[5:, 5] = False  # agent 6 left at round 5, as scheduled
-    running[13:, 1] = False  # agent 2's rows end at round 12: the recording was cut
+    x = np.zeros((K, n, 1))
+    x[5:, 5] = np.nan  # nobody has its x after it left
+    x[13:, 1] = np.nan  # agent 2's x ends at round 12: the run was cut
     z = np.zeros((K, n, 1))
-    rec = Record(np.arange(K), np.arange(K) * h, z, z, z, z, z, z, None, running, running,
+    rec = Record(np.arange(K), np.arange(K) * h, x, z, z, z, z, z, None, running, running,
                  [(0, [list(range(n))])])
     assert last_complete_round(sc, rec) == 12
     cut = truncate_record(rec, 13)

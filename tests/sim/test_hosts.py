@@ -153,8 +153,9 @@ def test_host_identities_acl_and_pair_keys(tmp_path):
     assert not any(r.startswith("agent-") for r in ch.identities())
     peers = ch.host_peers()
     h0 = ch.role("host-0")
-    assert set(h0.puts) == {f"blk/0/{b}" for b in peers[0]} | {"htel/0", "hstatus/0"}
-    assert set(h0.tokens) == {f"alive/agent/{a}" for a in blocks[0]}
+    assert set(h0.puts) == {f"blk/0/{b}" for b in peers[0]} | {"htel/0", "hstatus/0",
+                                                                "seg/host-0"}
+    assert set(h0.tokens) == {f"alive/agent/{a}/*" for a in blocks[0]}
     assert set(h0.receives) == {f"blk/{b}/0" for b in peers[0]} | {"cmd/all", "meta/run"}
     acl = acl_for("host-0", "r1", ch)
     assert acl["default_permission"] == "deny"
