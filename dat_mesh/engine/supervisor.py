@@ -29,6 +29,7 @@ import numpy as np
 
 from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import WireError
+from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import INSECURE, Keyring
 from dat_mesh.protocol.channels import sender_of
@@ -835,6 +836,8 @@ class SupervisorCore:
         for i in self.intrusions:
             parts = self.keys.parse(i["key"])
             sender = (sender_of(parts) if parts is not None else None) or "?"
+            if parts is not None and parts.kind == "alive" and parts.agent is not None:
+                sender = ident.agent(parts.agent)  # a token is its agent's, whoever declared it
             out.append({"sender": sender, "reason": i["reason"], "key": i["key"],
                         "detail": i["detail"], "count": i["count"], "applied": i["applied"],
                         "t": i["t"], "receivers": ["supervisor"]})

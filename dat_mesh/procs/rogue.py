@@ -20,6 +20,20 @@ of the run's rounds so that their effects can be told apart:
   two and three rounds ahead, with a low seq, so that the genuine ones arrive as second values
   for rounds in hand (the receivers count ``equivocation`` and keep the first copy).
 
+Insider families that test the verdict's evidence (not in the default families either):
+
+- ``forge_telemetry``: sampled rows of its own agent whose phi is the scenario's + 1 and
+  whose x is moved, for the rounds around the run's;
+- ``forge_status``: a status of its own agent saying it was stopped by command and accusing
+  its neighbours of equivocation;
+- ``second_token``: its own agent's token under its own session (two sessions hold it);
+- ``copy_token``: its own agent's token under the genuine session's key (one key held by two
+  sessions: zenoh shows one token, so the genuine one's death would be hidden);
+- ``equivocate_seq``: another x for its agent's round in hand with a seq far above the
+  genuine one's (inside the guard's jump bound), so that the genuine copy arrives ``stale``;
+- ``sealed_flood``: 50,000 sealed copies of an old estimate of its agent, as fast as it can;
+- ``huge_control`` (the ``inject`` identity): control values of 1e308 for agent 1.
+
 Every attack is bounded in count and time; the process stops by itself. It writes a JSON
 report of what it sent (per family) and whether it could connect at all.
 """
@@ -38,19 +52,27 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import numpy as np
 
 from dat_mesh.net.transport import Transport
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import MAGIC, Keyring, load_keyring
+from dat_mesh.protocol.channels import sender_of
 from dat_mesh.protocol.keyexpr import RunKeys, parse_key
 
 FAMILIES = ("spoof", "far", "replay", "command", "telemetry", "flood", "fuzz", "amplify")
 #: families run only when asked for (``--families``)
-EXTRA_FAMILIES = ("equivocate",)
+EXTRA_FAMILIES = ("equivocate", "forge_telemetry", "forge_status", "second_token", "copy_token",
+                  "equivocate_seq", "sealed_flood", "huge_control")
 #: when each family strikes, as a fraction of the run's rounds
 AT = {"far": 0.10, "spoof": 0.20, "replay": 0.30, "telemetry": 0.40, "flood": 0.50,
-      "fuzz": 0.55, "amplify": 0.60, "command": 0.65, "equivocate": 0.30}
+      "fuzz": 0.55, "amplify": 0.60, "command": 0.65, "equivocate": 0.30,
+      "forge_telemetry": 0.30, "forge_status": 0.35, "second_token": 0.10, "copy_token": 0.0,
+      "equivocate_seq": 0.40, "sealed_flood": 0.50, "huge_control": 0.0}
+#: families that need no estimate seen first (the ``inject`` identity sees none)
+BLIND = frozenset({"huge_control"})
+SEALED_FLOOD = 50_000
 EQUIVOCATE_TIMES = 5  # equivocate: this many times, a few rounds apart
 STOP_AT = 0.85  # the forged stop on cmd/all, last
 FLOOD = 5_000
@@ -88,6 +110,10 @@ class Rogue:
     done: set[str] = field(default_factory=set)
     stop: asyncio.Event = field(default_factory=asyncio.Event)
     _last_equivocation: int = 0
+    sc: Any = None  # the run's scenario, from its metadata
+    p: int = 1
+    tokens: list[Any] = field(default_factory=list)  # tokens it declared (kept: a dropped one ends)
+    copied: set[str] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         self.keys = RunKeys(self.cfg.run)
@@ -118,7 +144,9 @@ class Rogue:
             try:
                 sc = loads_scenario(obj["scenario"])
                 ov = json.loads(obj.get("info", {}).get("overrides") or "{}")
-                self.K = (with_overrides(sc, **ov) if ov else sc).n_rounds
+                self.sc = with_overrides(sc, **ov) if ov else sc
+                self.K = self.sc.n_rounds
+                self.p = self.sc.signals.dim
             except Exception:  # noqa: BLE001 - a forged meta: keep watching
                 pass
 
@@ -128,9 +156,8 @@ class Rogue:
         e.g. a replayed sealed sample)."""
         kr = self.cfg.keyring
         parts = parse_key(key)
-        if not raw and kr is not None and parts is not None and parts.agent is not None and \
-                ident.agent_of(kr.me) == parts.agent and parts.kind in ("est", "tel", "status"):
-            # what a compromised agent can do: speak for itself, authenticated
+        if not raw and kr is not None and parts is not None and sender_of(parts) == kr.me:
+            # what a compromised identity can do: speak for itself, authenticated
             if key not in kr._recipients:
                 to = [s for s, r in kr.pairs if r == kr.me and s != kr.me]
                 kr.set_recipients(key, to)
@@ -215,11 +242,68 @@ class Rogue:
                 p = self._est(own, k=self.k + ahead, seq=1, x=x)
                 if p is not None:
                     self.put(family, self.keys.est(own), p)
+        elif family == "forge_telemetry" and own is not None:
+            self._forge_telemetry(own)
+        elif family == "forge_status" and own is not None:
+            nbrs = sorted(a for a in agents if a != own)[:2]
+            self.put(family, self.keys.status(own), wire.encode(wire.Status(
+                sender=own, seq=10**6, t=0.0, state="stopped", rounds=self.k, halt="command",
+                halt_round=self.k, equivocators=nbrs)))
+        elif family == "second_token" and own is not None:
+            self.tokens.append(self.tr.declare_token(
+                self.keys.alive_agent(own, self.tr.session_id())))
+            self.sent[family] = self.sent.get(family, 0) + 1
+        elif family == "equivocate_seq" and own is not None and own in self.latest:
+            m = self.latest[own][0]
+            x = [v + 0.5 for v in m.get("x", []) if isinstance(v, float | int)]
+            for ahead in (4, 3):  # rounds its neighbours will take, before the genuine copies
+                p = self._est(own, k=self.k + ahead, seq=int(m.get("seq", 0)) + 5_000, x=x)
+                if p is not None:
+                    self.put(family, self.keys.est(own), p)
+        elif family == "sealed_flood" and own is not None and own in self.latest:
+            p = self._est(own, k=max(0, self.k - 50), seq=1)
+            if p is not None:
+                key = self.keys.est(own)
+                for _ in range(SEALED_FLOOD):
+                    self.put(family, key, p)
+        elif family == "huge_control":
+            for a in agents[:1] or [1]:
+                d = np.full((wire.CTRL_SPAN_MAX, self.p), 1e308)
+                self.put(family, self.keys.ctrl(a), wire.encode_control(a, self.k, 0.0, 10**6, d, 1.0))
         elif family == "amplify":
             for a in agents[:1]:
                 self.put(family, self.keys.est(a), msgpack.packb(
                     {"v": 1, "sender": a, "k": self.k, "t": 0.0, "seq": 1, "inc": 0,
                      "x": ["a"] * 1_000_000}))
+
+    def _forge_telemetry(self, own: int) -> None:
+        """Rows of its own agent around the run's round: phi the scenario's + 1, x moved (what
+        an insider forging telemetry to flip the verdict sends)."""
+        if self.sc is None:
+            return
+        bank = self.sc.reference_bank()
+        h = self.sc.run.dt
+        for k in range(self.k, min(self.K or self.k + 1, self.k + 200), 10):
+            phi = bank.value(np.array([k * h]))[0, own - 1] + 1.0
+            x = (phi + 0.25).tolist()
+            row = wire.TelemetryRow.model_construct(k=k, t=k * h, z=[v - p for v, p in
+                                                                     zip(x, phi, strict=True)],
+                                                    x=x, phi=phi.tolist(), u=[0.0] * self.p,
+                                                    d=[0.0] * self.p, nbrs=[])
+            self.put("forge_telemetry", self.keys.tel(own), wire.encode(
+                wire.Telemetry.model_construct(v=1, sender=own, seq=10**6 + k, inc=0,
+                                               rows=[row])))
+
+    def on_token(self, key: str, alive: bool) -> None:
+        """copy_token: the genuine session's token of its own agent, declared again here."""
+        own = self.own_agent()
+        parts = parse_key(key)
+        if ("copy_token" in self.cfg.families and alive and own is not None and parts is not None
+                and parts.agent == own and parts.session is not None
+                and parts.session != self.tr.session_id() and key not in self.copied):
+            self.copied.add(key)
+            self.tokens.append(self.tr.declare_token(key))
+            self.sent["copy_token"] = self.sent.get("copy_token", 0) + 1
 
     def _other_run(self) -> list[tuple[str, bytes]]:
         """Samples of another run, rounds shifted to the present where they carry one."""
@@ -243,28 +327,34 @@ class Rogue:
     # -------------------------------------------------------------- the run
     async def run(self) -> dict:
         self.tr.subscribe(self.keys.everything(), self.on_sample)
+        self.tr.watch_liveliness(self.keys.alive_all(), self.on_token)
         deadline = time.monotonic() + self.cfg.timeout
         while time.monotonic() < deadline and not self.stop.is_set():
             await asyncio.sleep(0.02)
-            if self.K is None or not self.latest:
+            if self.K is None or not (self.latest or set(self.cfg.families) <= BLIND):
                 continue
             frac = self.k / self.K
             for fam in self.cfg.families:
                 if fam not in self.done and frac >= AT[fam]:
                     self.done.add(fam)
                     self.attack(fam)
-            if "equivocate" in self.done and self.sent.get("equivocate", 0) < 2 * EQUIVOCATE_TIMES \
-                    and self.k >= self._last_equivocation + 50:
-                self._last_equivocation = self.k
-                self.attack("equivocate")
+            for fam in ("equivocate", "equivocate_seq"):
+                if fam in self.done and self.sent.get(fam, 0) < 2 * EQUIVOCATE_TIMES \
+                        and self.k >= self._last_equivocation + 50:
+                    self._last_equivocation = self.k
+                    self.attack(fam)
             if "command" in self.cfg.families and "stop" not in self.done and frac >= STOP_AT:
                 self.done.add("stop")
                 self.put("command", self.keys.cmd_all(),
                          wire.encode(wire.Command(seq=2 * 10**6, t=0.0, cmd="stop")))
-            more = "equivocate" in self.done and self.sent.get("equivocate", 0) < 2 * EQUIVOCATE_TIMES
+            more = any(f in self.done and self.sent.get(f, 0) < 2 * EQUIVOCATE_TIMES
+                       for f in ("equivocate", "equivocate_seq"))
             if self.cfg.families and not more and self.done >= set(self.cfg.families) | (
                     {"stop"} if "command" in self.cfg.families else set()):
                 break  # a rogue with nothing to do only listens (and captures) until stopped
+        while (self.tokens or "copy_token" in self.cfg.families) and not self.stop.is_set() \
+                and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)  # the tokens it holds live as long as its session
         if self.cfg.capture_out is not None:
             self.cfg.capture_out.write_bytes(msgpack.packb(
                 [[k, p] for k, p in self.raw if "/est/" in k][-2000:]))

@@ -392,20 +392,21 @@ def _provenance(ev: Evidence) -> None:
     """A sealed message a receiver recorded that its sender's own process never sent, while
     that process's record runs on past it: someone else holds the sender's keys (an insider),
     or, in a run without authentication, anyone at all."""
-    ends: dict[str, int] = {}
+    spans: dict[str, list[tuple[int, int]]] = defaultdict(list)  # what each record covers
     gaps: set[str] = set()
     slack = int(PROVENANCE_SLACK * 1e9)
     for info in ev.segments.values():
         w = ident.on_wire(info.identity)
-        if info.t1 is not None:
-            ends[w] = max(ends.get(w, 0), info.t1 - (slack if info.streamed else 0))
+        if info.t0 is not None and info.t1 is not None:
+            s = slack if info.streamed else 0
+            spans[w].append((info.t0 + s, info.t1 - s))
         if info.missing:
             gaps.add(w)
     for recv, sender, key, t, h, taken in ev.received:
         if sender == "?" or sender in gaps or h in ev.sent_by.get(sender, ()):
             continue
-        if ends.get(sender, -1) < t:
-            continue  # the sender's record stops before it (killed, or not kept): no judgement
+        if not any(t0 <= t <= t1 for t0, t1 in spans.get(sender, ())):
+            continue  # no record of the sender covers it (killed, or not kept): no judgement
         parts = parse_key(key)
         hot = parts is not None and parts.kind in ("est", "ctrl", "cmd")
         ev.find(sender, "forged", key, f"sealed as {sender}, which never sent it; "
