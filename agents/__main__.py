@@ -77,7 +77,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
                         format=f"agent {a.id} %(levelname)s %(message)s")
     try:
-        from dat_mesh.net.security import identity_arg
+        from dat_mesh.net.security import consume, identity_arg
         from dat_mesh.net.transport import ZenohTransport
         from dat_mesh.net.zconf import agent_config
         from dat_mesh.procs.agent import AgentConfig, amain
@@ -94,6 +94,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from dat_mesh.protocol.auth import keyring_for
 
         keyring = keyring_for(a.identity, a.insecure, a.run)
+        if a.consume_identity:
+            consume(a.identity)  # read: the key and the message keys leave the disk
         cfg = AgentConfig(agent=a.id, run=a.run, scenario=sc, incarnation=a.incarnation, keyring=keyring,
                           start_round=a.start_round, epoch=a.epoch, start_at=a.start_at,
                           checkpoint_dir=Path(a.checkpoint_dir) if a.checkpoint_dir else None,
@@ -122,7 +124,7 @@ def _host_main(a: argparse.Namespace) -> int:
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
                         format=f"{who} %(levelname)s %(message)s")
     try:
-        from dat_mesh.net.security import identity_arg
+        from dat_mesh.net.security import consume, identity_arg
         from dat_mesh.net.transport import ZenohTransport
         from dat_mesh.net.zconf import agent_config
         from dat_mesh.procs.host import HostConfig, amain, host_of_range
@@ -139,6 +141,8 @@ def _host_main(a: argparse.Namespace) -> int:
         zcfg = agent_config(a.connect, a.mode, lease, listen=a.listen, override=a.zenoh_config,
                             identity=identity_arg(a.identity, a.insecure))
         keyring = keyring_for(a.identity, a.insecure, a.run)
+        if a.consume_identity:
+            consume(a.identity)
         cfg = HostConfig(host=h, run=a.run, scenario=sc, keyring=keyring,
                          segments=Path(a.segments) if a.segments else None)
         coro = amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop))

@@ -37,7 +37,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr,
                         format="injector %(levelname)s %(message)s")
     try:
-        from dat_mesh.net.security import identity_arg
+        from dat_mesh.net.security import consume, identity_arg
         from dat_mesh.net.transport import ZenohTransport
         from dat_mesh.net.zconf import agent_config
         from dat_mesh.procs.injector import InjectorConfig, amain
@@ -50,8 +50,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                             override=a.zenoh_config, identity=identity_arg(a.identity, a.insecure))
         from dat_mesh.protocol.auth import keyring_for
 
+        keyring = keyring_for(a.identity, a.insecure, a.run)
+        if a.consume_identity:
+            consume(a.identity)  # read: the key and the message keys leave the disk
         cfg = InjectorConfig(run=a.run, scenario=sc, period=a.period, valid_for=a.valid_for,
-                             keyring=keyring_for(a.identity, a.insecure, a.run),
+                             keyring=keyring,
                              segments=Path(a.segments) if a.segments else None)
         return asyncio.run(amain(cfg, lambda loop: ZenohTransport.open(zcfg, loop)))
     except DatMeshError as e:

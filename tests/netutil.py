@@ -216,3 +216,19 @@ def recorded_topics(path: Path) -> set[str]:
     except Exception:  # noqa: BLE001 - the tail is incomplete while the run goes on
         pass
     return topics
+
+
+def started(proc: subprocess.Popen, out: Path, watch: ProcessWatch, n_children: int,
+            min_bytes: int = 100_000, timeout: float = 90) -> list[psutil.Process]:
+    """Wait until a `dat-mesh run` has its children and their records are growing."""
+    me = psutil.Process(proc.pid)
+    deadline = time.monotonic() + timeout
+    kids: list[psutil.Process] = []
+    while time.monotonic() < deadline and proc.poll() is None:
+        kids = me.children(recursive=True)
+        watch.scan()
+        segs = list((out / "segments").glob("agent-*.seg"))
+        if len(kids) >= n_children and sum(p.stat().st_size for p in segs) > min_bytes:
+            return kids  # the agents' rounds are being recorded: the clock has started
+        time.sleep(0.1)
+    raise AssertionError(f"the run did not get going (children: {len(kids)})")

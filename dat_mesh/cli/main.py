@@ -235,12 +235,14 @@ def cmd_router(a: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from dat_mesh.net.security import identity_arg
+    from dat_mesh.net.security import consume, identity_arg
     from dat_mesh.net.transport import open_router
 
     identity = identity_arg(a.identity, a.insecure)
     r = open_router(a.port, a.host, lease_ms=a.lease_ms, override=a.zenoh_config,
                     identity=identity)
+    if a.consume_identity:
+        consume(identity)
     how = "insecure: plain TCP, no access control" if identity is None else (
         f"mutual TLS as {identity.name}, access control on")
     print(f"zenoh router listening on {r.endpoint} ({how}; Ctrl-C to stop)", flush=True)
@@ -420,6 +422,11 @@ def cmd_recover(a: argparse.Namespace) -> int:
     from dat_mesh.results.recorder import recover
 
     src = Path(a.recording)
+    if src.is_dir() and (src / "creds").is_dir():
+        from dat_mesh.net.security import forget_secrets
+
+        for f in forget_secrets(src / "creds"):  # a killed supervisor's run left them
+            print(f"removed {f}")
     if src.is_dir() and (src / "segments").is_dir() and not (src / "summary.json").exists():
         # a networked run whose supervisor died: judge it from its processes' records
         from dat_mesh.results.networked import rebuild_from_segments

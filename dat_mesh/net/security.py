@@ -47,6 +47,9 @@ CERT_FILE = "cert.pem"
 KEY_FILE = "key.pem"
 ACL_FILE = "acl.json"
 IDENTITY_FILES = (CA_FILE, CERT_FILE, KEY_FILE, ACL_FILE)
+#: what must not outlive a run: an identity's private key, its message keys (and a router's
+#: zenohd configuration, which holds its key inline)
+SECRET_FILES = (KEY_FILE, "keys.json")
 RUN_FILE = "run.json"  # beside the identity directories: run id, identities, hosts
 DEFAULT_HOSTS: tuple[str, ...] = ("127.0.0.1", "localhost")
 VALID_DAYS = 30  # a run's credentials outlive no run worth keeping them for
@@ -193,6 +196,43 @@ class RunCredentials:
         for name in self.identities:
             (self.root / name / KEY_FILE).unlink(missing_ok=True)
 
+    def take_secrets(self) -> dict[str, dict[str, bytes]]:
+        """Every identity's secrets (its private key, its message keys), read into memory and
+        deleted from disk: a run's supervisor holds them and writes one identity's back only
+        for the process about to use it (:meth:`restore`), which deletes them once it has
+        read them (``--consume-identity``)."""
+        out: dict[str, dict[str, bytes]] = {}
+        for name in self.identities:
+            got = {}
+            for f in SECRET_FILES:
+                path = self.root / name / f
+                if path.exists():
+                    got[f] = path.read_bytes()
+                    path.unlink()
+            out[name] = got
+        return out
+
+    def restore(self, name: str, secrets: dict[str, dict[str, bytes]]) -> None:
+        """Write identity ``name``'s secrets back for the process about to start with it."""
+        for f, data in secrets.get(name, {}).items():
+            _write(self.root / name / f, data, 0o600)
+
+    def copy_identity(self, name: str, dest: Path, secrets: dict[str, dict[str, bytes]]) -> Path:
+        """A copy of identity ``name`` (certificates, ACL and its secrets) in ``dest``, for a
+        drill's companion that holds it beside the genuine process (which deletes its own
+        files once read)."""
+        dest.mkdir(parents=True, exist_ok=True, mode=0o700)
+        for f in (CA_FILE, CERT_FILE, ACL_FILE):
+            _write(dest / f, (self.root / name / f).read_bytes(), 0o644)
+        for f, data in secrets.get(name, {}).items():
+            _write(dest / f, data, 0o600)
+        return dest
+
+    def forget_secrets(self) -> None:
+        """Delete every identity's secrets still on disk (the end of the run that made them,
+        and ``dat-mesh recover`` after a supervisor that was killed)."""
+        forget_secrets(self.root)
+
     @classmethod
     def create(cls, root: Path, run: str, channels: RunChannels,
                hosts: Iterable[str] = DEFAULT_HOSTS) -> RunCredentials:
@@ -232,6 +272,31 @@ class RunCredentials:
         return creds
 
 
+def forget_secrets(root: Path) -> list[Path]:
+    """Delete the secrets of every identity directory under ``root`` (copies made for a
+    drill's companions included); the files deleted."""
+    gone: list[Path] = []
+    if not root.is_dir():
+        return gone
+    for name in (*SECRET_FILES, "zenohd.json5"):
+        for path in sorted(root.rglob(name)):
+            if path.is_file():
+                path.unlink()
+                gone.append(path)
+    return gone
+
+
+def consume(identity: Identity | str | Path | None) -> None:
+    """A process that has read its identity (its session open, its keyring in memory) deletes
+    its secrets from disk: the supervisor that made them writes them back for the next
+    process of that identity."""
+    if identity is None:
+        return
+    d = identity.dir if isinstance(identity, Identity) else Path(identity)
+    for f in SECRET_FILES:
+        (d / f).unlink(missing_ok=True)
+
+
 # ------------------------------------------------------------------ zenoh settings
 @dataclass(frozen=True)
 class Identity:
@@ -253,17 +318,29 @@ class Identity:
         return self
 
     def zenoh_settings(self) -> dict[str, Any]:
-        """mTLS with this identity on every link, and its access control, as leaf paths."""
+        """mTLS with this identity on every link, and its access control, as leaf paths. The
+        certificates and the key are inline (base64), read now: once the session is open the
+        files are not needed (a process started by the supervisor then deletes its key)."""
+        import base64
+
         self.check()
         tls = "transport/link/tls/"
-        key, cert = str(self.dir / KEY_FILE), str(self.dir / CERT_FILE)
+
+        def inline(name: str) -> str:
+            try:
+                return base64.b64encode((self.dir / name).read_bytes()).decode("ascii")
+            except OSError as e:
+                raise ScenarioError("--identity", str(self.dir / name),
+                                    f"a readable file ({e.strerror})") from e
+
         try:
             acl = json.loads((self.dir / ACL_FILE).read_text())
         except (OSError, ValueError) as e:
             raise ScenarioError("--identity", str(self.dir / ACL_FILE), f"readable JSON ({e})") from e
-        return {tls + "root_ca_certificate": str(self.dir / CA_FILE),
-                tls + "listen_private_key": key, tls + "listen_certificate": cert,
-                tls + "connect_private_key": key, tls + "connect_certificate": cert,
+        key, cert = inline(KEY_FILE), inline(CERT_FILE)
+        return {tls + "root_ca_certificate_base64": inline(CA_FILE),
+                tls + "listen_private_key_base64": key, tls + "listen_certificate_base64": cert,
+                tls + "connect_private_key_base64": key, tls + "connect_certificate_base64": cert,
                 tls + "enable_mtls": True, tls + "verify_name_on_connect": True,
                 "access_control": acl}
 
@@ -292,6 +369,9 @@ def add_security_args(p: Any, listen: bool = True) -> None:
                    help="opt out of security: plain TCP, no certificates, no access control, "
                         "no message authentication")
     p.add_argument("--zenoh-config", help="a zenoh JSON5 file applied under our settings")
+    p.add_argument("--consume-identity", action="store_true",
+                   help="delete the identity's private key and message keys once read (a "
+                        "process the supervisor started: it writes them back for the next)")
     if listen:
         p.add_argument("--listen", metavar="ENDPOINT",
                        help="peer listen endpoint (default <tls|tcp>/127.0.0.1:0; several "

@@ -227,7 +227,9 @@ class Rogue:
                     v=1, sender=a, seq=10**6, t=0.0, inc=0, state="stopped", rounds=K, drops={},
                     msgs={}, lateness={}, detail="")))
         elif family == "flood":
-            keys = [self.keys.est(a) for a in agents] or [self.keys.est(1)]
+            # an insider's ACL lets only its own estimates through: all of them go there
+            keys = ([self.keys.est(own)] if own is not None else
+                    [self.keys.est(a) for a in agents] or [self.keys.est(1)])
             for i in range(FLOOD):
                 self.put(family, keys[i % len(keys)], self.rng.randbytes(self.rng.randint(1, 200)))
         elif family == "fuzz":

@@ -53,6 +53,7 @@ from dat_mesh.spec.scenario import Scenario
 #: a neighbour left behind once per 5 ms: a few times the round rate at most.
 FLOOD_FACTOR = 4
 FLOOD_FLOOR = 1000
+BUCKET_NS = 500_000_000  # arrivals are counted per half second; a second is two buckets
 #: Drop reasons that no genuine sender causes: each refusal is an intrusion, named by the key's
 #: sender (who the message claims to be). The others (late, stale and duplicate copies, a round
 #: outside the receiver's window, a sequence jump) occur in healthy runs too: they are counted,
@@ -151,7 +152,7 @@ class Evidence:
         self.status: list[tuple[str, int, bytes, int]] = []
         self.events: dict[str, list[tuple[int, str, dict]]] = defaultdict(list)
         self.arrivals: dict[tuple[str, str], Counter[int]] = defaultdict(Counter)  # (recv, key)
-        self.own_rounds: dict[str, Counter[int]] = defaultdict(Counter)  # agent -> s -> rounds
+        self.own_rounds: dict[str, Counter[int]] = defaultdict(Counter)  # agent -> bucket -> rounds
         self.opened: dict[bytes, bytes | None] = {}  # sealed -> payload (None: not authentic)
         self.authenticated = auth.secure
         self.untrusted_claims: set[int] = set()  # agents whose rows contradict the evidence
@@ -274,7 +275,7 @@ def _take_record(ev: Evidence, who: str, inc: int, r: list[Any]) -> None:
     elif kind == seg.DROP:
         key, reason, head, size = r[2], r[3], r[4], r[5]
         ev.drops[who][reason] += 1
-        ev.arrivals[(who, key)][int(t // 1_000_000_000)] += 1
+        ev.arrivals[(who, key)][int(t // BUCKET_NS)] += 1
         if reason in HOSTILE:
             ev.refused.append((t, key, reason, head))
             parts = parse_key(key)
@@ -308,7 +309,7 @@ def _sealed(ev: Evidence, who: str, sent: bool, key: str, sealed: bytes, t: int,
             ev.sent_by[sender].add(hash(sealed))
     else:
         if not refused:
-            ev.arrivals[(who, key)][int(t // 1_000_000_000)] += 1
+            ev.arrivals[(who, key)][int(t // BUCKET_NS)] += 1
         ev.received.append((who, sender, key, t, hash(sealed), not refused))
     payload = ev.open(key, sealed)
     if payload is None:
@@ -364,7 +365,7 @@ def _estimate(ev: Evidence, who: str, sent: bool, m: wire.Estimate, t: int, refu
     e.values.setdefault(b, x)
     if sent and ident.agent_of(who) == m.sender:
         e.sent.add(b)
-        ev.own_rounds[who][int(t // 1_000_000_000)] += 1
+        ev.own_rounds[who][int(t // BUCKET_NS)] += 1
     elif not refused:
         e.taken[b].add(who)
         e.first_taken.setdefault(who, b)
@@ -432,16 +433,24 @@ def recorded_messages(ev: Evidence) -> list[tuple[int, str, bytes]]:
 
 
 def _floods(ev: Evidence) -> None:
-    """A sender over its rate towards one receiver, second by second."""
-    for (recv, key), per_s in ev.arrivals.items():
+    """A sender over its rate towards one receiver in any second: the counts of two
+    neighbouring half-second buckets, so a burst is judged whole wherever it falls (a burst
+    split by a bucket boundary would otherwise be judged as two halves)."""
+    for (recv, key), per_b in ev.arrivals.items():
         own = ev.own_rounds.get(recv, Counter())
-        for s, n in per_s.items():
-            limit = FLOOD_FLOOR + FLOOD_FACTOR * own.get(s, 0)
-            if n > limit:
-                parts = parse_key(key)
-                sender = (sender_of(parts) if parts is not None else None) or "?"
-                ev.find(sender, "flood", key, f"{n} messages in one second to {recv} "
-                        f"(at most {limit} from a genuine sender)", s * 1_000_000_000, recv)
+        worst: tuple[int, int, int] | None = None  # (excess, n, first bucket)
+        for b in sorted(per_b):
+            n = per_b[b] + per_b.get(b + 1, 0)
+            limit = FLOOD_FLOOR + FLOOD_FACTOR * (own.get(b, 0) + own.get(b + 1, 0))
+            if n > limit and (worst is None or n - limit > worst[0]):
+                worst = (n - limit, n, b)
+        if worst is not None:
+            _, n, b = worst
+            limit = n - worst[0]
+            parts = parse_key(key)
+            sender = (sender_of(parts) if parts is not None else None) or "?"
+            ev.find(sender, "flood", key, f"{n} messages in one second to {recv} "
+                    f"(at most {limit} from a genuine sender)", b * BUCKET_NS, recv)
 
 
 def _row_x(row: list[Any]) -> np.ndarray:

@@ -34,10 +34,14 @@ from dat_mesh.spec.scenario import Scenario, loads_scenario, with_overrides
 def judge(core: SupervisorCore, folder: Path, auth: Keyring, ref: Record | None) -> tuple[
         Evidence, Record, dict]:
     """The run's evidence from its segments in ``folder``, the record made from it, and where
-    each agent's rounds came from."""
+    each agent's rounds came from. An interrupted run's record ends at the last round every
+    agent the schedule counts as running reached: past it the run did not happen, it did not
+    fail."""
     phi = evidence.reference_phi(core.sc, ref)
     ev = evidence.gather(core.sc, core.run_id, folder, auth, phi, core.epoch)
     rec, counts = evidence.record(ev, deaths(core))
+    if core.interrupted:
+        rec = truncate_record(rec, last_complete_round(core.sc, rec) + 1)
     return ev, rec, counts
 
 
@@ -164,14 +168,14 @@ def summary(core: SupervisorCore, ev: Evidence, rec: Record, counts: dict, wall:
                   recorded_messages=recorded_messages,
                   rss_mb=core.rss_mb, restarts=core.restarts)
     s.update(fields)
-    s["rounds"] = rounds_done
+    s["rounds"] = int(rec.rounds.size) if core.interrupted else rounds_done
     if core.hosts is not None:
         s["hosts"] = {"blocks": [f"{b[0]}..{b[-1]}" if b == list(range(b[0], b[-1] + 1)) else b
                                  for b in core.hosts.blocks],
                       "status": {str(h): st for h, st in sorted(core.hosts.status.items())}}
     s["rss_trace"] = core.rss_trace
     s["lateness_drift"] = lateness_drift(core)
-    s["rounds_per_second"] = rounds_done / wall if wall > 0 else None
+    s["rounds_per_second"] = s["rounds"] / wall if wall > 0 else None
     return s
 
 
@@ -264,7 +268,7 @@ def rebuild_from_segments(run_dir: Path) -> dict:
     ev, rec, counts = judge(core, folder, UNCHECKED, None)
     sup = ev.segments.get((ident.SUPERVISOR, 0))
     core.interrupted = sup is None or not sup.clean_end  # the supervisor did not finish
-    if core.interrupted:  # judged up to the last round every running agent reached
+    if core.interrupted:  # as judge() cuts a run it knew was interrupted
         rec = truncate_record(rec, last_complete_round(sc, rec) + 1)
     t1 = max((i.t1 for i in ev.segments.values() if i.t1 is not None), default=None)
     wall = max(0.0, t1 / 1e9 - meta.start) if t1 is not None else 0.0
@@ -272,9 +276,6 @@ def rebuild_from_segments(run_dir: Path) -> dict:
                         (meta_key, wire.encode(meta)), meta.start)
     s = summary(core, ev, rec, counts, wall, recorded_messages=n)
     s["mode"] = "segments"
-    if core.interrupted:
-        s["rounds"] = int(rec.rounds.size)
-        s["rounds_per_second"] = rec.rounds.size / wall if wall > 0 else None
     s["simulator"] = reference_comparison(sc, rec)
     s["rebuilt_at"] = time.time()
     output.write_summary(run_dir / "summary.json", s)

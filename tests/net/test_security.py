@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from dat_mesh.errors import ScenarioError
+from dat_mesh.errors import DatMeshError, ScenarioError
 from dat_mesh.net.security import (
     IDENTITY_FILES,
     Identity,
@@ -151,6 +151,30 @@ def test_credentials_layout_and_modes(tmp_path):
     assert "localhost" in sans.get_values_for_type(x509.DNSName)
     c.forget_private_keys()
     assert not list((tmp_path / "c").rglob("key.pem"))
+
+
+def test_secrets_leave_the_disk_and_come_back_only_for_the_process_that_reads_them(tmp_path):
+    from dat_mesh.net.security import consume, forget_secrets
+    from dat_mesh.protocol.auth import load_keyring, write_run_keys
+
+    ch = RunChannels(6, NBRS, {2}, {2})
+    c = RunCredentials.create(tmp_path / "c", "r", ch)
+    write_run_keys(c.root, "r", ch)
+    held = c.take_secrets()
+    assert set(held) == set(c.identities) and set(held["supervisor"]) == {"key.pem", "keys.json"}
+    assert not [p for p in (tmp_path / "c").rglob("*") if p.name in ("key.pem", "keys.json")]
+    with pytest.raises(DatMeshError, match="no message keys"):
+        load_keyring(c.root / "agent-3", "r")
+    c.restore("agent-3", held)  # for the process about to start as agent 3, and no other
+    ident = c.identity("agent-3")
+    settings = ident.zenoh_settings()  # read now, inline: the files can go
+    kr = load_keyring(c.root / "agent-3", "r")
+    consume(ident)
+    assert kr.me == "agent-3" and settings["transport/link/tls/connect_private_key_base64"]
+    assert sorted(os.listdir(c.root / "agent-3")) == ["acl.json", "ca.pem", "cert.pem"]
+    c.restore("agent-4", held)
+    assert sorted(str(p.relative_to(c.root)) for p in forget_secrets(c.root)) == [
+        "agent-4/key.pem", "agent-4/keys.json"]
 
 
 def test_acl_names_only_the_peers_a_node_deals_with():
@@ -339,7 +363,8 @@ def _assert_secure_run(out: Path, rounds: int) -> None:
     assert s["endpoint"].startswith("tls/127.0.0.1:")
     assert s["rounds"] == rounds
     assert s["simulator"]["max_abs_diff_x"] == 0
-    assert not list((out / "creds").rglob("key.pem")), "the run's private keys outlived it"
+    left = [p for p in (out / "creds").rglob("*") if p.name in ("key.pem", "keys.json")]
+    assert not left, f"the run's secrets outlived it: {left}"
     assert (out / "creds" / "agent-1" / "cert.pem").is_file()
 
 
@@ -405,7 +430,11 @@ def test_secure_configs_listen_on_loopback_tls_with_mtls_and_the_acl(tmp_path, c
     assert _get(r, "access_control/default_permission") == "deny"
     peer = agent_config("tls/10.0.0.5:7447", "peer", identity=creds.identity("agent-2"))
     assert _get(peer, "listen/endpoints") == ["tls/127.0.0.1:0"]  # loopback unless told
-    assert _get(peer, "transport/link/tls/connect_certificate").endswith("agent-2/cert.pem")
+    # the certificate and the key inline: the files may go once the session is open
+    import base64
+
+    cert = (creds.root / "agent-2" / "cert.pem").read_bytes()
+    assert base64.b64decode(str(_get(peer, "transport/link/tls/connect_certificate_base64"))) == cert
     wide = agent_config("tls/10.0.0.5:7447", "peer", listen="tls/0.0.0.0:0",
                         identity=creds.identity("agent-2"))
     assert _get(wide, "listen/endpoints") == ["tls/0.0.0.0:0"]

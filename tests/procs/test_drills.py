@@ -18,32 +18,16 @@ from dat_mesh.results.output import read_trajectory
 from dat_mesh.results.recorder import iter_messages
 from tests.conftest import READER_TIMEOUT, ROOT
 from tests.netutil import (
-    ProcessWatch,
     cli_argv,
     run_cli,
     run_realtime,
     scenario_path,
+    started,
     summary,
 )
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(400)]
 
-
-
-def started(proc: subprocess.Popen, out: Path, watch: ProcessWatch, n_children: int,
-            min_bytes: int = 100_000, timeout: float = 90) -> list[psutil.Process]:
-    """Wait until a `dat-mesh run` has its children and their records are growing."""
-    me = psutil.Process(proc.pid)
-    deadline = time.monotonic() + timeout
-    kids: list[psutil.Process] = []
-    while time.monotonic() < deadline and proc.poll() is None:
-        kids = me.children(recursive=True)
-        watch.scan()
-        segs = list((out / "segments").glob("agent-*.seg"))
-        if len(kids) >= n_children and sum(p.stat().st_size for p in segs) > min_bytes:
-            return kids  # the agents' rounds are being recorded: the clock has started
-        time.sleep(0.1)
-    raise AssertionError(f"the run did not get going (children: {len(kids)})")
 
 
 # ------------------------------------------------------------------ attacks (issue: injector)
@@ -280,6 +264,10 @@ def test_supervisor_sigkill_leaves_a_recoverable_run(tmp_path, watch):
         proc.communicate()
     segs = sorted(p.name for p in (out / "segments").glob("*.seg"))
     assert len(segs) == 8, segs  # six agents, the injector, the supervisor
+    # the supervisor held the secrets in memory; each child deleted its own once read
+    left = sorted(str(p.relative_to(out)) for p in (out / "creds").rglob("*")
+                  if p.name in ("key.pem", "keys.json"))
+    assert left == [], left
     r = run_cli("recover", str(out), watch=watch)
     assert r.returncode == 0, r.stderr[-3000:]
     s = summary(out)

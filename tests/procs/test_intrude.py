@@ -141,17 +141,24 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
     # 12 s of lock-step rounds, so the run outlasts the fuzz and the counting of its last
     # messages: with 6 s, under two CPU burners, the run once ended while the last 0.35 % of
     # them were still on their way through the router (undecodable 88,261 of 88,560)
+    # the insider's copy of agent 3's identity: the run's credentials made beforehand (a run
+    # that makes its own holds every secret in memory and hands each to its process only)
+    creds = tmp_path / "creds"
+    r = run_cli("creds", scenario_path("fig4_ad_dat"), "--run-id", "fuzz", "--out", str(creds),
+                watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
     proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--duration", "12",
-                                     "--out", str(out), "--quiet", "--run-id", "fuzz"),
+                                     "--out", str(out), "--quiet", "--run-id", "fuzz",
+                                     "--creds", str(creds)),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     session = None
     try:
         deadline = time.monotonic() + 120
-        while not (out / "run.json").exists() or not (out / "creds" / "agent-3" / "keys.json").exists():
+        while not (out / "run.json").exists():
             assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read()[-3000:]
             time.sleep(0.2)
         info = json.loads((out / "run.json").read_text())
-        kr = load_keyring(out / "creds" / "agent-3", "fuzz")
+        kr = load_keyring(creds / "agent-3", "fuzz")
         key = "dat/fuzz/est/3"
         kr.set_recipients(key, [f"agent-{a}" for a in nbrs])
         from dat_mesh.net.security import Identity
@@ -159,7 +166,7 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
         # the insider holds agent 3's certificate too: mutual TLS lets it in, the ACL lets it
         # put est/3 only
         session = zenoh.open(agent_config(info["endpoint"], "client",
-                                          identity=Identity(out / "creds" / "agent-3").check()))
+                                          identity=Identity(creds / "agent-3").check()))
         seeds: list[bytes] = []
 
         def seed(sample) -> None:  # a neighbour's real estimate, as agent 3 would send it

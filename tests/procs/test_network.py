@@ -18,7 +18,7 @@ from dat_mesh.results.output import read_trajectory
 from dat_mesh.results.recorder import iter_messages
 from dat_mesh.results.runs import simulate_to_dir
 from tests.conftest import READER_TIMEOUT, ROOT, scenario
-from tests.netutil import cli_argv, run_cli, run_realtime, scenario_path, summary
+from tests.netutil import cli_argv, run_cli, run_realtime, scenario_path, started, summary
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(300)]
 
@@ -94,25 +94,18 @@ def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path, watch):
                                      "--quiet"), cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        me = psutil.Process(proc.pid)
-        deadline = time.monotonic() + 60
-        kids: list[psutil.Process] = []
-        # wait until the run is under way: all agents spawned and the recording growing
-        while time.monotonic() < deadline:
-            kids = me.children(recursive=True)
-            watch.scan()
-            rec = out / "recording.mcap"
-            if len(kids) >= 7 and rec.exists() and rec.stat().st_size > 200_000:
-                break
-            time.sleep(0.2)
-        assert len(kids) >= 7, "the run did not get going"
+        # under way: all agents spawned and their records growing (the recording is written
+        # at the end, from the records)
+        kids = started(proc, out, watch, 7, min_bytes=200_000)
         pids = [k.pid for k in kids]
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         gone, alive = psutil.wait_procs(kids, timeout=5)
         assert not alive, f"children alive 5 s after SIGTERM: {[p.pid for p in alive]}"
+        t_kids = time.monotonic() - t0
         proc.wait(timeout=60)
-        print(f"\nall {len(pids)} children gone {time.monotonic() - t0:.2f} s after SIGTERM")
+        print(f"\nall {len(pids)} children gone {t_kids:.2f} s after SIGTERM, the supervisor "
+              f"{time.monotonic() - t0:.2f} s")
     finally:
         if proc.poll() is None:
             proc.kill()
