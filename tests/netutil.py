@@ -232,3 +232,10 @@ def started(proc: subprocess.Popen, out: Path, watch: ProcessWatch, n_children: 
             return kids  # the agents' rounds are being recorded: the clock has started
         time.sleep(0.1)
     raise AssertionError(f"the run did not get going (children: {len(kids)})")
+
+
+def assert_unattacked(s: dict) -> None:
+    """A run nobody attacked: the evidence names nobody and gives the verdict no reason (a
+    judgement that cries wolf on the paper's own drills is not believed when it matters)."""
+    assert s["intrusions"] == [], s["intrusions"]
+    assert s["verdict_reasons"] == [], s["verdict_reasons"]

@@ -38,6 +38,7 @@ import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, cast
@@ -46,6 +47,7 @@ import numpy as np
 
 from dat_mesh.engine import lockstep as ls
 from dat_mesh.engine import realtime as rtc
+from dat_mesh.engine.commands import CommandGate
 from dat_mesh.engine.journal import Journal
 from dat_mesh.engine.lockstep import (  # noqa: F401  (the windows and re-sends, re-exported)
     CTRL_AHEAD,
@@ -83,9 +85,8 @@ log = logging.getLogger("dat_mesh.agent")
 #: Every round's row goes into the journal; the supervisor's progress, the live view and the
 #: injector's pacing get one sampled row on ``tel/<i>`` at most this often [s].
 SAMPLE_EVERY = 1 / 30
-#: real-time windows (RT_WINDOW_S, CTRL_VALID_MAX, EVENT_SLACK): see dat_mesh.engine.realtime.
-#: a start epoch further than this from the receiver's clock is refused [s].
-START_SKEW = 30.0
+#: real-time windows (RT_WINDOW_S, CTRL_VALID_MAX, EVENT_SLACK): see dat_mesh.engine.realtime;
+#: which commands are obeyed (sequence, start skew, schedule): dat_mesh.engine.commands.
 
 #: real-time: the asyncio sleep ends this long before a tick's deadline and a blocking sleep
 #: takes the rest [s]. The loop's timer waits in whole milliseconds (epoll rounds the timeout
@@ -193,8 +194,11 @@ class Agent(Combining):
         self.targeted = any(self.i in inj.targets for inj in resolve_injections(sc))
         self.injectable = cfg.agent in injectable(sc)  # may a control value be applied here
         self.auth = cfg.keyring
-        self.cmd_seen: set[int] = set()
-        self.cmd_newest = 0
+        #: lock-step agents apply the membership schedule themselves: they take no
+        #: membership command; real-time ones take those the schedule has near now
+        self.commands = CommandGate(
+            frozenset(rtc.MEMBERSHIP_COMMANDS) if sc.run.clock == "real-time" else frozenset(),
+            who=f"a {sc.run.clock} agent")
         self.stall_timeout = sc.run.stall_timeout
         self.control_limit = sc.run.control_limit
         self.status = AgentStatus.STARTING
@@ -414,15 +418,13 @@ class Agent(Combining):
         except WireError as e:
             self._drop_error(e, key, payload)
             return
-        why = self._refuse_command(msg)
-        if why is not None:
-            reason = "command" if why != "duplicate" else "duplicate"
-            self.drops.drop(reason, f"{msg.cmd} (seq {msg.seq}): {why}", key)
-            self.journal.dropped(key, reason, payload, time.time_ns())
+        now = time.time()
+        no = self.commands.admit(msg.cmd, msg.seq, msg.args.get("epoch"), now, self._scheduled(now))
+        if no is not None:
+            self.drops.drop(no.reason, no.why, key)
+            self.journal.dropped(key, no.reason, payload, time.time_ns())
             return
         self.journal.took(key, payload, time.time_ns())
-        self.cmd_seen.add(msg.seq)
-        self.cmd_newest = max(self.cmd_newest, msg.seq)
         if msg.cmd == "start":
             if self.cfg.epoch is None:
                 self.cfg.epoch = wire.start_epoch(msg)
@@ -458,31 +460,13 @@ class Agent(Combining):
         self.journal.event("token", time.time_ns(), up=up, session=self.tr.session_id(),
                            k=self.k)
 
-    def _refuse_command(self, msg: wire.Command) -> str | None:
-        """Why a command (already authenticated) is not obeyed, or None.
-
-        Commands come in sequence (a replay is a duplicate, a much older seq is stale); a
-        start epoch must be near our clock; membership commands are obeyed only where the
-        scenario schedules them: never in lock-step (agents apply the schedule themselves),
-        and in real-time only near an event of that kind for this agent.
-        """
-        if msg.seq in self.cmd_seen:
-            return "duplicate"
-        if msg.seq < self.cmd_newest - 64:
-            return "out of sequence"
-        if msg.cmd == "start":
-            ep = msg.args.get("epoch")
-            if isinstance(ep, int | float) and abs(float(ep) - time.time()) > START_SKEW:
-                return f"start epoch {ep!r} is {float(ep) - time.time():+.0f} s from now"
-            return None
-        if msg.cmd in ("stop", "gone"):
-            return None
-        if msg.cmd not in rtc.MEMBERSHIP_COMMANDS:
-            return "not a command agents take"
+    def _scheduled(self, now: float) -> Callable[[str], str | None] | None:
+        """Real-time: a membership command is obeyed only near an event of that kind for
+        this agent (the core's schedule); lock-step agents take none (the gate's ``takes``)."""
         if self.rt is None:
-            return "membership is scheduled in lock-step"
-        now = time.time() - self.cfg.epoch if self.cfg.epoch is not None else None
-        return self.rt.refuse_command(msg.cmd, now)
+            return None
+        rt, t_run = self.rt, now - self.cfg.epoch if self.cfg.epoch is not None else None
+        return lambda cmd: rt.refuse_command(cmd, t_run)
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         with self._locked():  # the core's membership books are shared with the delivery threads

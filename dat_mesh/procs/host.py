@@ -45,6 +45,7 @@ import numpy as np
 
 from dat_mesh.engine import block as blk
 from dat_mesh.engine import lockstep as ls
+from dat_mesh.engine.commands import CommandGate
 from dat_mesh.engine.journal import Journal
 from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
@@ -64,7 +65,6 @@ log = logging.getLogger("dat_mesh.host")
 #: waits at most TEL_MAX_AGE [s] to be sent.
 TEL_BYTES = 512 * 1024
 TEL_MAX_AGE = 0.05
-START_SKEW = 30.0
 #: one sampled round of the block on htel/<h> at most this often [s] (a block's arrays are
 #: large: less often than an agent's row)
 SAMPLE_EVERY = 0.1
@@ -144,7 +144,7 @@ class Host(Combining):
         self.detail = ""
         self.halt: tuple[wire.HaltCause, int] | None = None
         self.equivocators: set[int] = set()
-        self.cmd_seen: set[int] = set()
+        self.commands = CommandGate(who="an agent host (membership is scheduled)")
         self.started = asyncio.Event()
         self.stop_requested = asyncio.Event()
         self._lock = threading.Lock()
@@ -201,21 +201,12 @@ class Host(Combining):
             except WireError as e:
                 self._drop_error(e, key, payload)
                 return
-            n = self.drops.n
-            if msg.seq in self.cmd_seen:
-                self.drops.drop("duplicate", f"{msg.cmd} (seq {msg.seq})", key)
-            elif msg.cmd == "start":
-                ep = msg.args.get("epoch")
-                if isinstance(ep, int | float) and abs(float(ep) - time.time()) > START_SKEW:
-                    self.drops.drop("command", f"start epoch {ep!r} far from now", key)
-            elif msg.cmd not in ("stop", "gone"):
-                self.drops.drop("command", f"{msg.cmd}: membership is scheduled in lock-step",
-                                key)
-            if self.drops.n > n:
-                self.journal.dropped(key, self.drops.last, payload, time.time_ns())
+            no = self.commands.admit(msg.cmd, msg.seq, msg.args.get("epoch"), time.time())
+            if no is not None:
+                self.drops.drop(no.reason, no.why, key)
+                self.journal.dropped(key, no.reason, payload, time.time_ns())
                 return
             self.journal.took(key, payload, time.time_ns())
-            self.cmd_seen.add(msg.seq)
         if msg.cmd == "start":
             self.started.set()
         elif msg.cmd == "gone":  # tokens that outlived their process: as if withdrawn

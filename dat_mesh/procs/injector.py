@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dat_mesh.engine.commands import CommandGate
 from dat_mesh.engine.journal import Journal
 from dat_mesh.engine.pacing import RESEND, RT_PERIOD, WINDOW, PacingCore, Send, next_period, rt_span
 from dat_mesh.errors import WireError
@@ -46,7 +47,6 @@ log = logging.getLogger("dat_mesh.injector")
 __all__ = ["RESEND", "WINDOW", "Injector", "InjectorConfig", "amain"]
 
 VALID_FOR = 0.25  # real-time: a sample older than this expires at the agent (applies zero) [s]
-START_SKEW = 30.0  # a start epoch further than this from our clock is refused [s]
 
 
 @dataclass
@@ -80,7 +80,7 @@ class Injector:
         self.started = asyncio.Event()
         self.epoch: float | None = None
         self.auth = cfg.keyring
-        self.cmd_seen: set[int] = set()
+        self.commands = CommandGate(who="the injector")
         self.journal = Journal(cfg.run, cfg.identity, 0)
 
     def __repr__(self) -> str:
@@ -144,15 +144,10 @@ class Injector:
             self._dropped(e, key, payload)
             return
         t = time.time_ns()
-        if msg.seq in self.cmd_seen:
-            self.drops.drop("duplicate", f"command seq {msg.seq}", key)
-            self.journal.dropped(key, "duplicate", payload, t)
-            return
-        self.cmd_seen.add(msg.seq)
-        ep = msg.args.get("epoch")
-        if msg.cmd == "start" and isinstance(ep, int | float) and abs(ep - time.time()) > START_SKEW:
-            self.drops.drop("command", f"start epoch {ep!r} far from now", key)
-            self.journal.dropped(key, "command", payload, t)
+        no = self.commands.admit(msg.cmd, msg.seq, msg.args.get("epoch"), time.time())
+        if no is not None:
+            self.drops.drop(no.reason, no.why, key)
+            self.journal.dropped(key, no.reason, payload, t)
             return
         self.journal.took(key, payload, t)
         if msg.cmd == "start":

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dat_mesh.engine import realtime as rtc
+from dat_mesh.engine.commands import CommandGate
 from dat_mesh.engine.lockstep import (
     EST_AHEAD,
     CtrlWait,
@@ -627,6 +628,9 @@ class RtNode:
     frozen: bool = False
     gone: bool = False
     timer_at: float = math.inf
+    #: which commands it obeys, as a real-time agent process's (engine/commands.py)
+    commands: CommandGate = field(default_factory=lambda: CommandGate(
+        frozenset(rtc.MEMBERSHIP_COMMANDS), who="a real-time agent"))
 
 
 EPOCH = 0.3  # the supervisor's start epoch (its clock; the processes read their own)
@@ -821,7 +825,7 @@ class RealtimeWorld(_Network):
         nd = self.nodes.get(i)
         if kind in ("leave", "partition", "heal"):
             self.cmd_seq += 1
-            self._send(SUP, i, self._deliver_cmd, (i, kind))
+            self._send(SUP, i, self._deliver_cmd, (i, kind, self.cmd_seq))
         elif kind == "crash" and nd is not None and not nd.gone:
             nd.gone = True
             self._token(i, False, self.net.kill_delay, nd)
@@ -846,15 +850,18 @@ class RealtimeWorld(_Network):
         nd = self._spawn(i, inc, None, st)
         self._start(nd)
 
-    def _deliver_cmd(self, i: int, cmd: str) -> None:
+    def _deliver_cmd(self, i: int, cmd: str, seq: int) -> None:
         nd = self.nodes.get(i)
         if nd is None or nd.gone or nd.frozen:
             self.lost.drop("no_receiver")
             return
         core = nd.core
-        why = core.refuse_command(cmd, nd.clock.read(self.now) - EPOCH)
-        if why is not None:
-            core.drops.drop("command", f"{cmd}: {why}")
+        t_run = nd.clock.read(self.now) - EPOCH
+        # the agents' own gate (sequence, schedule); the run's start is the world's, not a command
+        no = nd.commands.admit(cmd, seq, None, nd.clock.read(self.now),
+                               lambda c: core.refuse_command(c, t_run))
+        if no is not None:
+            core.drops.drop(no.reason, no.why)
             return
         for act in core.on_command(cmd):
             self._act(nd, act, nd.clock.read(self.now))

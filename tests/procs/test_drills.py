@@ -18,6 +18,7 @@ from dat_mesh.results.output import read_trajectory
 from dat_mesh.results.recorder import iter_messages
 from tests.conftest import READER_TIMEOUT, ROOT
 from tests.netutil import (
+    assert_unattacked,
     cli_argv,
     run_cli,
     run_realtime,
@@ -49,6 +50,7 @@ def test_drill_fig3_vs_fig4_networked(fig4_drill):
     for run in ("baseline", "robust"):
         s = summary(Path(d[run]["dir"]))
         assert s["simulator"]["max_abs_diff_x"] <= 1e-9
+        assert_unattacked(s)  # the disturbance is the scenario's, not an attack
 
 
 @pytest.mark.timeout(READER_TIMEOUT)
@@ -64,7 +66,9 @@ def test_drill_fig7_vs_fig8_networked(fig8_drill):
     assert np.abs(tr["xhat_0"] - tr["x_0"])[late].max() < 1e-2
     assert np.abs(tr["deltahat_0"] - tr["d_0"])[late].max() < 1e-2
     for run in ("baseline", "robust"):
-        assert summary(Path(d[run]["dir"]))["simulator"]["max_abs_diff_x"] <= 1e-9
+        s = summary(Path(d[run]["dir"]))
+        assert s["simulator"]["max_abs_diff_x"] <= 1e-9
+        assert_unattacked(s)  # the FDIA of eq. 50 is the scenario's injector, not an intruder
 
 
 def test_injection_reaches_only_its_targets(tmp_path, watch):
@@ -131,6 +135,7 @@ def test_lockstep_fresh_rejoin_equals_simulator(tmp_path, watch):
                                                               ("rejoin", "fresh")]
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9 and s["simulator"]["max_abs_diff_z"] <= 1e-9
     assert s["simulator"]["compared_rows"] > 600 * 5
+    assert_unattacked(s)
 
 
 def test_lockstep_fig6_leave_rejoin_equals_simulator(tmp_path, watch):
@@ -148,6 +153,7 @@ def test_lockstep_fig6_leave_rejoin_equals_simulator(tmp_path, watch):
     assert [p["verdict"] for p in s["phases"]] == ["track"] * 3  # (the rejoin is in the tail)
     kinds = [e["kind"] for e in s["events"]]
     assert kinds == ["leave", "rejoin"]
+    assert_unattacked(s)  # the rejoining agent's own status is no intrusion
     assert [p["live"] for p in s["phases"]] == [[1, 2, 3, 4, 5, 6], [1, 2, 3, 4, 5],
                                                 [1, 2, 3, 4, 5, 6]]
     # nothing recorded from live agents is lost: sequence numbers without gaps
@@ -175,6 +181,7 @@ def test_hub_leaving_splits_the_graph_and_the_verdict_says_so(tmp_path, watch):
     assert split["split"] and split["components"] == [[1, 2, 3], [5, 6]]
     assert len(split["component_errors"]) == 2 and all(e < 1.0 for e in split["component_errors"])
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9
+    assert_unattacked(s)
 
 
 @pytest.mark.realtime
@@ -200,6 +207,7 @@ def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
     assert [p["live"] for p in s["phases"]][1] == [1, 2, 3, 4, 5]
     assert all(p["verdict"] == "track" for p in s["phases"]), s["phases"]
     assert s["verdict"] == "pass"
+    assert_unattacked(s)  # a crash the drill made, and its rejoin
     tr = read_trajectory(out / "trajectory.csv")
     six = tr["agent"] == 6
     assert tr["running"][six & (tr["t"] > 12.0)].all()  # the new incarnation is there
@@ -215,6 +223,7 @@ def test_freeze_detected_through_the_lease(tmp_path, watch):
     assert det["liveliness_s"] is not None and det["liveliness_s"] <= 4.0  # lease 1000 ms
     assert det["max_neighbour_s"] <= 1.2
     assert s["phases"][2]["verdict"] == "track"
+    assert_unattacked(s)
 
 
 @pytest.mark.realtime
@@ -241,6 +250,12 @@ def test_restart_policy_brings_a_dead_agent_back(tmp_path, watch):
     assert s["restarts"] == {"2": 1}
     assert any(f["role"] == "agent 2" and f["exit_code"] == -9 for f in s["failures"])
     assert any(e["kind"] == "restart" for e in s["events"])
+    # the killed incarnation's record lost at most its last chunk, and the summary says so
+    cut = [c for c in s["evidence"]["incomplete_segments"] if c["identity"] == "agent-2"]
+    assert [c["inc"] for c in cut] == [0] and "killed" in cut[0]["why"], cut
+    assert cut[0]["last_round"] is not None and cut[0]["ends_at_t"] is not None, cut
+    others = [c for c in s["evidence"]["incomplete_segments"] if c["identity"] != "agent-2"]
+    assert others == [], others
     tr = read_trajectory(out / "trajectory.csv")
     assert tr["running"][(tr["agent"] == 2) & (tr["t"] > 5.0)].all()
 
@@ -293,6 +308,7 @@ def test_formation_networked(tmp_path, watch, name):
     s = summary(out)
     assert s["tail_max_error"] < 0.1 and s["verdict"] == s["simulator"]["verdict"] == "pass"
     assert s["simulator"]["max_abs_diff_x"] <= 1e-9
+    assert_unattacked(s)
     tr = read_trajectory(out / "trajectory.csv")
     late = tr["t"] >= 3.0
     # UAV positions p_i = x_i + b_i sit on the rectangle around the UGV centroid
@@ -314,6 +330,7 @@ def test_lockstep_partition_equals_simulator(tmp_path, watch):
     cut = (tr["t"] > 2.1) & (tr["t"] < 4.9)
     one = tr["agent"] == 1
     assert tr["running"][one & cut].all() and not tr["live"][one & cut].any()
+    assert_unattacked(s)
 
 
 @pytest.mark.realtime
@@ -371,3 +388,4 @@ def test_realtime_partition_cuts_and_heals_links(rt_partition):
     assert det["kind"] == "partition" and det["max_neighbour_s"] < 3.0, det
     assert det["liveliness_s"] is not None and det["liveliness_s"] < 3.0, det
     assert s["phases"][2]["verdict"] == "track"
+    assert_unattacked(s)  # a partition the drill made: its refusals are no intrusion

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 from collections import Counter
@@ -61,6 +62,30 @@ def test_lockstep_equals_simulator(request, tmp_path, drill, cols):
     topics = {t for t, _, _ in iter_messages(out / "recording.mcap")}
     assert {f"dat/{s['run_id']}/est/{a}" for a in range(1, 7)} <= topics
     assert {f"dat/{s['run_id']}/ctrl/{a}" for a in range(1, 7)} <= topics
+
+
+def test_loaded_run_records_every_round_of_every_agent(tmp_path, watch):
+    """Beside two CPU burners (the machine busy as CI's and users' are): the record holds
+    every round of every agent, each segment complete, and the run equals the simulator."""
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        out = tmp_path / "loaded"
+        r = run_cli("run", scenario_path("fig4_ad_dat"), "--duration", "1.5", "--out", str(out),
+                    "--quiet", watch=watch)
+    finally:
+        for b in burners:
+            b.kill()
+            b.wait()
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    rounds, n = 1500, 6
+    assert s["rounds"] == rounds
+    assert s["simulator"]["compared_rows"] == rounds * n  # every agent-round, from the record
+    assert s["simulator"]["max_abs_diff_x"] == 0.0
+    assert s["evidence"]["incomplete_segments"] == [], s["evidence"]["incomplete_segments"]
+    assert all(g == 0 for g in s["telemetry_gaps"].values()), s["telemetry_gaps"]
+    tr = read_trajectory(out / "trajectory.csv")
+    assert tr["round"].size == rounds * n and np.isfinite(tr["x_0"]).all()
 
 
 @pytest.mark.realtime

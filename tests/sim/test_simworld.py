@@ -3,6 +3,7 @@ and the fault campaigns that check it (fast and exact: no processes, no real clo
 
 from __future__ import annotations
 
+import math
 import shlex
 
 import numpy as np
@@ -233,6 +234,21 @@ def test_realtime_world_membership_drills(name):
     gap = out.x[int((left.t + 0.1) / h):int((ev["rejoin"].t - 0.1) / h), a, 0]
     assert np.isnan(gap).all()  # nothing computed while away
     assert not np.isnan(out.x[int((ev["rejoin"].t + 0.1) / h):, a, 0]).any()  # back to the end
+
+
+def test_realtime_world_agents_take_a_duplicated_command_once():
+    """Every message from the supervisor to agent 6 duplicated on the way: the leave command
+    reaches it twice and its gate (the processes' own) takes it once; the drill runs as
+    without the copy."""
+    from dat_mesh.sim.world import SUP
+
+    sc = scenario("fig6_leave_rt")
+    six = Fault("link", 0.0, math.inf, a=SUP, b=5, dup=1.0)
+    out = RealtimeWorld(sc, 3, faults=(six,)).run()
+    assert out.done and out.nonfinite == 0
+    assert out.drops.get("duplicate", 0) == 1, out.drops  # the copy, and nothing else
+    world, sim = _tail(sc, out)
+    assert world < sc.expect.error_bound, (world, sim)
 
 
 @pytest.mark.parametrize("compensate", [False, True], ids=["newest", "paired"])
