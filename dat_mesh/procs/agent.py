@@ -62,6 +62,7 @@ from dat_mesh.engine.realtime import (  # noqa: F401  (the real-time windows, re
     RT_WINDOW_S,
     RealtimeCore,
 )
+from dat_mesh.engine.telemetry import AGENT_SAMPLE_EVERY, Sampler
 from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.model import laws
@@ -83,8 +84,7 @@ log = logging.getLogger("dat_mesh.agent")
 #: lock-step re-sends (RESEND_AFTER doubling to RESEND_MAX, longer when rounds are: ResendTimer)
 #: and windows (EST_AHEAD, CTRL_AHEAD): see dat_mesh.engine.lockstep, where the decisions are made.
 #: Every round's row goes into the journal; the supervisor's progress, the live view and the
-#: injector's pacing get one sampled row on ``tel/<i>`` at most this often [s].
-SAMPLE_EVERY = 1 / 30
+#: injector's pacing get one sampled row on ``tel/<i>`` (dat_mesh.engine.telemetry).
 #: real-time windows (RT_WINDOW_S, CTRL_VALID_MAX, EVENT_SLACK): see dat_mesh.engine.realtime;
 #: which commands are obeyed (sequence, start skew, schedule): dat_mesh.engine.commands.
 
@@ -222,8 +222,8 @@ class Agent(Combining):
         self.stop_requested = asyncio.Event()
         # the record of what this incarnation sent, took and refused (its segment)
         self.journal = Journal(cfg.run, ident.agent(cfg.agent), cfg.incarnation)
-        self.sample_at = -SAMPLE_EVERY  # monotonic time of the last sampled row
-        self._pending: tuple | None = None  # the newest row not yet sampled (its arrays)
+        #: one row on tel/<i> per AGENT_SAMPLE_EVERY of the monotonic clock; the newest held
+        self.sampler: Sampler[tuple] = Sampler(AGENT_SAMPLE_EVERY)
         self.sink: SegmentSink | None = None  # where the journal goes, while the process runs
         self.lateness = Lateness()
         self.detail = ""
@@ -516,12 +516,9 @@ class Agent(Combining):
         t = time.time_ns()
         ids = [j + 1 for j in nbrs]
         self.journal.row(t, k, x, z, phi, u, d, est, xhat, ids)
-        now = time.monotonic()
-        if now - self.sample_at >= SAMPLE_EVERY:
-            self.sample_at = now
-            self._publish_sample(self._row(k, x, z, phi, u, d, est, xhat, ids))
-        else:
-            self._pending = (k, x, z, phi, u, d, est, xhat, ids)
+        due = self.sampler.offer(time.monotonic(), (k, x, z, phi, u, d, est, xhat, ids))
+        if due is not None:
+            self._publish_sample(self._row(*due))
 
     def _row(self, k, x, z, phi, u, d, est, xhat, ids: list[int]) -> dict:
         row = {"k": k, "t": k * self.h, "z": z.tolist(), "x": x.tolist(), "phi": phi.tolist(),
@@ -539,12 +536,11 @@ class Agent(Combining):
             self._flush_sample()
 
     def _flush_sample(self) -> None:
-        pending, self._pending = self._pending, None
+        pending = self.sampler.flush()
         if pending is not None:
             self._publish_sample(self._row(*pending))
 
     def _publish_sample(self, row: dict) -> None:
-        self._pending = None
         self.tel_seq += 1
         # the row stays a plain dict: encode() packs it as it is
         msg = wire.Telemetry.model_construct(v=wire.VERSION, sender=self.cfg.agent, seq=self.tel_seq,

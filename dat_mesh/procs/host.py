@@ -17,7 +17,8 @@ actions over zenoh, as :class:`dat_mesh.procs.agent.Agent` does for one agent:
   and its rejoin declares it again (the core's ``Token`` actions);
 - every round's rows for the whole block go into the host's record (its segment, a batch
   of float64 arrays at a time); ``htel/<h>`` carries one sampled round at most
-  :data:`SAMPLE_EVERY` apart (progress), status goes as ``hstatus/<h>`` (the agents it has out);
+  :data:`~dat_mesh.engine.telemetry.HOST_SAMPLE_EVERY` apart (progress), status goes as
+  ``hstatus/<h>`` (the agents it has out);
 - a crash or freeze drill acts on the process, hence on the whole block: the host pauses at
   the round and waits for the supervisor's signal.
 
@@ -47,6 +48,7 @@ from dat_mesh.engine import block as blk
 from dat_mesh.engine import lockstep as ls
 from dat_mesh.engine.commands import CommandGate
 from dat_mesh.engine.journal import Journal
+from dat_mesh.engine.telemetry import HOST_SAMPLE_EVERY, Sampler
 from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.net.transport import Token, Transport
@@ -65,9 +67,6 @@ log = logging.getLogger("dat_mesh.host")
 #: waits at most TEL_MAX_AGE [s] to be sent.
 TEL_BYTES = 512 * 1024
 TEL_MAX_AGE = 0.05
-#: one sampled round of the block on htel/<h> at most this often [s] (a block's arrays are
-#: large: less often than an agent's row)
-SAMPLE_EVERY = 0.1
 STATUS_EVERY = 1000  # rounds
 
 
@@ -127,7 +126,7 @@ class Host(Combining):
         self._tel_k0 = 0
         self._tel_first = 0.0
         self.tel_seq = 0
-        self.sample_at = -SAMPLE_EVERY
+        self.sampler: Sampler[int] = Sampler(HOST_SAMPLE_EVERY)  # htel/<h>: one round of the block
         self.journal = Journal(cfg.run, ident.host(self.h), 0)
         self.sink: SegmentSink | None = None
         self.blk_seq = 0
@@ -268,8 +267,7 @@ class Host(Combining):
         self._tel_run[r] = act.running
         self._tel_n = r + 1
         now = time.monotonic()
-        if now - self.sample_at >= SAMPLE_EVERY:
-            self.sample_at = now
+        if self.sampler.offer(now, r) is not None:  # (the batch holds the rest)
             self._publish_sample(act.k, r)
         if self._tel_n >= self.tel_rows or now - self._tel_first > TEL_MAX_AGE:
             self._flush_telemetry()

@@ -56,6 +56,7 @@ from dat_mesh.engine.lockstep import (
 )
 from dat_mesh.engine.pacing import RT_PERIOD, PacingCore, Send, next_period, rt_span
 from dat_mesh.engine.realtime import RealtimeCore
+from dat_mesh.engine.telemetry import AGENT_SAMPLE_EVERY, Sampler
 from dat_mesh.errors import WireError
 from dat_mesh.model import laws
 from dat_mesh.protocol import identity as ident
@@ -81,8 +82,6 @@ _ENDS = (Phase.SERVING, Phase.FINISHED)
 INJ = -1  # the injector's node id on the network (agents are 0..N-1)
 ROGUE = -2
 SUP = -3  # the supervisor (real time: its membership commands)
-TEL_BATCH = 200  # as the agents batch telemetry
-TEL_MAX_AGE = 0.05
 
 
 # ------------------------------------------------------------------------- the network
@@ -137,9 +136,8 @@ class Node:
     core: LockstepCore
     inc: int
     seq: int = 0
-    tel_rows: int = 0
-    tel_first: float = 0.0
-    tel_last_k: int = -1
+    #: its rows on the wire, sampled as the agent process samples them (virtual time)
+    sampler: Sampler[int] = field(default_factory=lambda: Sampler(AGENT_SAMPLE_EVERY))
     started: bool = False
     frozen: bool = False
     gone: bool = False
@@ -459,19 +457,18 @@ class World(_Network):
             self._flush(nd)
 
     def _row(self, nd: Node, act: StepDone) -> None:
+        """Round k's row: sampled on the wire as the agent process samples it (the injector
+        paces its windows by the samples)."""
         self.rows.append((act.k, nd.core.i, act.x, act.z))  # checked at the end, at once
-        if nd.tel_rows == 0:
-            nd.tel_first = self.now
-        nd.tel_rows += 1
-        nd.tel_last_k = act.k
-        if nd.tel_rows >= TEL_BATCH or self.now - nd.tel_first > TEL_MAX_AGE:
-            self._flush(nd)
+        due = nd.sampler.offer(self.now, act.k)
+        if due is not None:
+            self._send(nd.core.i, INJ, self._progress, (nd.core.i, due + 1))
 
     def _flush(self, nd: Node) -> None:
-        if nd.tel_rows:
-            nd.tel_rows = 0
-            i = nd.core.i
-            self._send(i, INJ, self._progress, (i, nd.tel_last_k + 1))
+        """The held row, before a stop or an exit (the agent's flush_telemetry)."""
+        k = nd.sampler.flush()
+        if k is not None:
+            self._send(nd.core.i, INJ, self._progress, (nd.core.i, k + 1))
 
     # ------------------------------------------------------------ membership (supervisor)
     def _exit(self, nd: Node, act: Exit) -> None:
