@@ -92,6 +92,9 @@ class Role:
 
 
 INJECTOR_ROLE = Role(RoleKind.INJECTOR)
+#: a real-time injector leaving this close to the horizon [s] has ended its stream (its
+#: periods are RT_PERIOD long; a busy machine wakes it late for the last)
+INJECTOR_END_SLACK = 0.25
 ROUTER_ROLE = Role(RoleKind.ROUTER)
 
 
@@ -489,7 +492,8 @@ class SupervisorCore:
             self.events_log.append({"t": t, "agent": a, "event": "alive" if changed else "gone"})
             return [PublishMeta()] if self.started and not self.stopping else []
         if key == self.keys.alive_injector():
-            if self.injector.alive and not alive and not self.stopping:
+            if self.injector.alive and not alive and not self.stopping \
+                    and not self._injector_done(t):
                 self._lose_injector(t)
                 log.warning("the injector left the run at t = %.3f s", t)
             self.injector.alive = alive
@@ -523,6 +527,12 @@ class SupervisorCore:
             out.append((a, still))
         return out
 
+    def _injector_done(self, t: float) -> bool:
+        """A real-time injector's stream ends at the horizon (its last period may end just
+        before it): going then is no loss, though agents may still be finishing."""
+        return (self.sc.run.clock == "real-time" and self.started
+                and t >= self.sc.run.duration - INJECTOR_END_SLACK)
+
     def _lose_injector(self, t: float) -> None:
         if not self.injector.lost:
             self.injector.lost = True
@@ -552,6 +562,8 @@ class SupervisorCore:
             v = self.views[role.number]
             if v.state == "stopped" or v.rounds >= self.sc.n_rounds:
                 return []  # a scheduled leave, or done with the horizon
+        if role.kind is RoleKind.INJECTOR and rc == 0 and self._injector_done(self.run_time(now)):
+            return []  # a real-time injector ends with its stream, at the horizon
         if role.kind is RoleKind.HOST and rc == 0 and self.blocks is not None:
             assert role.number is not None
             if all(self.views[a].state == "stopped" or self.views[a].rounds >= self.sc.n_rounds

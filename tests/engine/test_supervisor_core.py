@@ -377,3 +377,18 @@ def test_the_results_layer_does_not_load_the_process_driver() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                          check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_a_real_time_injector_ending_its_stream_at_the_horizon_is_no_loss() -> None:
+    """Its stream ends at the horizon while agents may still be finishing (a busy machine):
+    its token going and its exit 0 then are what was expected; a second before, a loss."""
+    sc = scenario("rt_dat_six", **{"run.duration": 3.0})
+    for t_end, lost in ((2.9, False), (2.0, True)):
+        c = live_core(sc)
+        c.on_spawn(INJECTOR_ROLE, 50)
+        ep = c.start(T0)  # (the epoch a little ahead, in real time)
+        c.on_token(c.keys.alive_injector(), True, ep + 0.1)
+        c.on_token(c.keys.alive_injector(), False, ep + t_end)
+        c.on_exit(INJECTOR_ROLE, 0, "", ep + t_end + 0.3)
+        assert c.injector.lost is lost, t_end
+        assert len(c.failures) == int(lost), c.failures

@@ -147,7 +147,11 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
     r = run_cli("creds", scenario_path("fig4_ad_dat"), "--run-id", "fuzz", "--out", str(creds),
                 watch=watch)
     assert r.returncode == 0, r.stderr[-3000:]
+    # (h = 2 ms: half the rounds over the same 12 s, still outlasting the fuzz; the rounds'
+    # count, not h, is what costs wall time in lock-step. The sign law chatters more at 2 ms:
+    # the simulator's tail is 0.071, so the bound is 0.1)
     proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--duration", "12",
+                                     "--set", "run.dt=0.002", "--set", "expect.error_bound=0.1",
                                      "--out", str(out), "--quiet", "--run-id", "fuzz",
                                      "--creds", str(creds)),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
