@@ -23,6 +23,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -31,7 +32,7 @@ import uuid
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from dat_mesh.engine import supervisor as core
 from dat_mesh.engine.journal import Journal
@@ -59,6 +60,9 @@ if TYPE_CHECKING:
     from dat_mesh.procs.live import LiveView  # imported at run time only for --live (foxglove-sdk)
 
 log = logging.getLogger("dat_mesh.procs.supervisor")
+
+#: children's resident memory is sampled this often [s] (the summary keeps each one's peak)
+MEMORY_EVERY = 1.0
 
 #: What the supervisor takes during a run: the agents' sampled rows and statuses, its own
 #: commands and metadata (a forged one is caught as it passes), the hosts' samples and
@@ -131,6 +135,8 @@ class Supervisor:
         self.reference: Future | None = None  # the simulator's record, made meanwhile
         self.prespawned: dict[int, tuple[int, Child]] = {}
         self._meta_at = 0.0
+        self._memory_at = -math.inf  # the last memory sample (monotonic)
+        self._psutil: dict[int, Any] = {}  # pid -> psutil.Process, made once per child
         self.router: RouterHandle | None = None
         self.endpoint: str = ""
         self.tr: ZenohTransport | None = None
@@ -628,14 +634,23 @@ class Supervisor:
         return out
 
     def sample_memory(self) -> None:
-        """Peak resident memory per child process [MB] (psutil), sampled by the monitor."""
+        """Peak resident memory per child process [MB] (psutil), sampled by the monitor at
+        most every MEMORY_EVERY (each sample reads /proc for every child: at the monitor's
+        4 Hz it was a fifth of the supervisor's work while the rounds ran)."""
         import psutil
 
+        now = time.monotonic()
+        if now - self._memory_at < MEMORY_EVERY:
+            return
+        self._memory_at = now
         for role, c in self.children.items():
             if c.returncode is not None:
                 continue
             try:
-                rss = psutil.Process(c.pid).memory_info().rss / 2**20
+                proc = self._psutil.get(c.pid)
+                if proc is None:
+                    proc = self._psutil[c.pid] = psutil.Process(c.pid)
+                rss = proc.memory_info().rss / 2**20
             except psutil.Error:
                 continue
             self.core.on_memory(role, rss)
