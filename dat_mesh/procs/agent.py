@@ -67,7 +67,7 @@ from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.model import laws
 from dat_mesh.net.transport import Token, Transport
-from dat_mesh.procs.inbox import Combining
+from dat_mesh.procs.driving import LockstepDriving
 from dat_mesh.procs.segments import SegmentSink, pumping
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
@@ -171,7 +171,7 @@ class Lateness:
                 "p99_recent": float(np.percentile(recent, 99))}
 
 
-class Agent(Combining):
+class Agent(LockstepDriving):
     """The agent's state machine; :meth:`run` drives it until the horizon or a stop."""
 
     def __init__(self, cfg: AgentConfig, transport: Transport):
@@ -217,7 +217,6 @@ class Agent(Combining):
         self.tokens = TokenBook()  # every token seen, by agent, and those declared stale
         self.token: Token | None = None
         self.injector_alive = False
-        self._waiter: asyncio.Future | None = None  # what message handlers wake
         self.started = asyncio.Event()
         self.stop_requested = asyncio.Event()
         # the record of what this incarnation sent, took and refused (its segment)
@@ -238,11 +237,7 @@ class Agent(Combining):
         # takes the inbox in before letting go (_combine)
         self._lock = threading.Lock()
         self._inbox: deque[tuple] = deque()
-        self._driving = False  # the delivery threads poll the core (run_lockstep is on)
-        self._end: ls.Action | None = None  # the action that ends the lock-step loop
-        self._armed = ls.INFINITY  # the deadline the loop's timer is set for
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._loop_thread: int | None = None
+        self._init_driving()  # the lock-step drive loop's state (procs/driving.py)
         # lock-step: the core holds the schedule, membership, windows and guard; real-time:
         # the supervisor enacts the events physically, liveliness tells who is there and the
         # real-time core keeps the newest estimates, the guard and the ticks
@@ -579,26 +574,9 @@ class Agent(Combining):
         thread moved the deadline earlier or reached the end of the run."""
         core = self.core
         assert core is not None
-        self._loop = asyncio.get_running_loop()
-        self._loop_thread = threading.get_ident()
-        with self._locked():
-            self._end = None
-            self._driving = True
-        try:
-            while not self.stop_requested.is_set():
-                with self._locked():
-                    if self._driving:
-                        self._drive()
-                    end = self._end
-                    self._armed = core.deadline
-                    timeout = core.deadline - time.monotonic()
-                if end is not None:
-                    await self._lockstep_end(end)
-                    return
-                await self._sleep_until_woken(max(0.0, timeout))
-        finally:
-            with self._locked():
-                self._driving = False
+        end = await self._drive_lockstep(core)
+        if end is not None:
+            await self._lockstep_end(cast("ls.Action", end))
 
     def _drive(self) -> None:
         """Poll the core and carry out its actions, on whichever thread holds the lock (a
@@ -623,27 +601,7 @@ class Agent(Combining):
                 self._driving = False
                 break
         self.k, self.state, self.last_pub = core.k, core.state, core.last_pub
-        if self._end is not None or core.deadline < self._armed:
-            self._armed = core.deadline  # the loop re-arms its timer (or ends) once
-            self._wake_loop()
-
-    def _progress(self) -> None:
-        """An input the core accepted: drive it (lock held), or wake a loop that waits."""
-        if self._driving:
-            self._drive()
-        elif self._loop is None or threading.get_ident() == self._loop_thread:
-            self._wake()
-
-    def _wake_loop(self) -> None:
-        """Wake the loop's wait from any thread; on the loop itself, the wait it is about to
-        begin (a lock release on the loop may run the inbox, which may move the deadline)."""
-        if self._loop is None:
-            self._wake()
-            return
-        try:
-            self._loop.call_soon_threadsafe(self._wake)
-        except RuntimeError:  # the loop is closed: the run is over
-            pass
+        self._rearm(core)
 
     async def _lockstep_end(self, act: ls.Action) -> None:
         """The end of the lock-step loop: a stall or failure raises, a scheduled exit is
@@ -827,23 +785,6 @@ class Agent(Combining):
             self.flush_telemetry()
             self.publish_status()
 
-    async def _sleep_until_woken(self, timeout: float) -> None:
-        """Wait for a message handler's wake-up or the timeout, without a task per wait."""
-        loop = asyncio.get_running_loop()
-        fut = loop.create_future()
-        self._waiter = fut
-        handle = loop.call_later(timeout, _resolve, fut)
-        try:
-            await fut
-        finally:
-            handle.cancel()
-            self._waiter = None
-
-    def _wake(self) -> None:
-        w = self._waiter
-        if w is not None and not w.done():
-            w.set_result(None)
-
     async def _join_at(self, t_join: float) -> None:
         """Pre-spawned rejoin: everything is set up; wait for the instant, and for the
         predecessor's token to be gone, before declaring ours and starting at that tick."""
@@ -885,11 +826,6 @@ class Agent(Combining):
                     what += (" and " if what else "") + "the injector"
                 raise RuntimeFailure(f"agent {self.cfg.agent}: {what} not live after {timeout:g} s")
             await self._sleep_until_woken(0.1)
-
-
-def _resolve(fut: asyncio.Future) -> None:
-    if not fut.done():
-        fut.set_result(None)
 
 
 _WIRE_STATE: dict[AgentStatus, wire.AgentState] = {

@@ -52,7 +52,7 @@ from dat_mesh.engine.telemetry import HOST_SAMPLE_EVERY, Sampler
 from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.net.transport import Token, Transport
-from dat_mesh.procs.inbox import Combining
+from dat_mesh.procs.driving import LockstepDriving
 from dat_mesh.procs.segments import SegmentSink, pumping
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
@@ -94,7 +94,7 @@ def host_of_range(sc: Scenario, ids: list[int]) -> int:
     raise DatMeshError(f"--id {ids[0]}-{ids[-1]} is no host's block; the hosts hold {shown}")
 
 
-class Host(Combining):
+class Host(LockstepDriving):
     """The host process's driver of a :class:`BlockCore`; :meth:`run` until the horizon."""
 
     def __init__(self, cfg: HostConfig, transport: Transport):
@@ -148,11 +148,7 @@ class Host(Combining):
         self.stop_requested = asyncio.Event()
         self._lock = threading.Lock()
         self._inbox: deque[tuple] = deque()
-        self._driving = False
-        self._end: object | None = None
-        self._armed = ls.INFINITY
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._waiter: asyncio.Future | None = None
+        self._init_driving()  # the lock-step drive loop's state (procs/driving.py)
 
     # ---------------------------------------------------------------- messages
     def on_block_direct(self, key: str, payload: bytes, kind: str) -> None:
@@ -356,55 +352,10 @@ class Host(Combining):
                 self._end = act
                 self._driving = False
                 break
-        if self._end is not None or core.deadline < self._armed:
-            self._armed = core.deadline
-            self._wake_loop()
+        self._rearm(core)
 
     async def run_lockstep(self) -> object:
-        core = self.core
-        self._loop = asyncio.get_running_loop()
-        with self._locked():
-            self._end = None
-            self._driving = True
-        try:
-            while not self.stop_requested.is_set():
-                with self._locked():
-                    if self._driving:
-                        self._drive()
-                    end = self._end
-                    self._armed = core.deadline
-                    timeout = core.deadline - time.monotonic()
-                if end is not None:
-                    return end
-                await self._sleep(max(0.0, timeout))
-            return None
-        finally:
-            with self._locked():
-                self._driving = False
-
-    async def _sleep(self, timeout: float) -> None:
-        loop = asyncio.get_running_loop()
-        fut = loop.create_future()
-        self._waiter = fut
-        handle = loop.call_later(min(timeout, 3600.0), _resolve, fut)
-        try:
-            await fut
-        finally:
-            handle.cancel()
-            self._waiter = None
-
-    def _wake(self) -> None:
-        w = self._waiter
-        if w is not None and not w.done():
-            w.set_result(None)
-
-    def _wake_loop(self) -> None:
-        if self._loop is None:
-            return
-        try:
-            self._loop.call_soon_threadsafe(self._wake)
-        except RuntimeError:
-            pass
+        return await self._drive_lockstep(self.core)
 
     # ---------------------------------------------------------------- lifecycle
     def _sink(self) -> SegmentSink:
@@ -513,12 +464,7 @@ class Host(Combining):
             if time.monotonic() > deadline:
                 raise RuntimeFailure(f"host {self.h}: neighbours {missing[:20]} not live after "
                                      f"{self.cfg.peers_timeout:g} s")
-            await self._sleep(0.1)
-
-
-def _resolve(fut: asyncio.Future) -> None:
-    if not fut.done():
-        fut.set_result(None)
+            await self._sleep_until_woken(0.1)
 
 
 async def amain(cfg: HostConfig, make_transport) -> int:
