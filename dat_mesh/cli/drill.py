@@ -1,24 +1,29 @@
-"""Drills: the baseline DAT against the robust law on the same attack (Fig. 3 vs 4, 7 vs 8)."""
+"""``dat-mesh drill``: the baseline DAT against the robust law on the same attack (Fig. 3 vs 4,
+7 vs 8, ``drill attack``), and the network attacks of ``drill intrude`` (:mod:`dat_mesh.cli.intrude`).
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from rich.markup import escape
-from rich.table import Table
-
-from dat_mesh.console import console, fit, fmt
+from dat_mesh.cli import common
 from dat_mesh.errors import ScenarioError
-from dat_mesh.spec.scenario import load_scenario, with_overrides
 
 if TYPE_CHECKING:
+    from rich.table import Table
+
     from dat_mesh.net.zconf import AgentMode
+    from dat_mesh.spec.scenario import Scenario
 
 
 def attack_drill(path: Path, out: Path, *, networked: bool, overrides: dict,
                  progress: bool = True, mode: AgentMode = "peer") -> dict:
     """Run the scenario twice, with ``law.kind = "dat"`` and with its own (robust) law."""
+    from dat_mesh.spec.scenario import load_scenario, with_overrides
+
     base = load_scenario(path)
     if overrides:
         base = with_overrides(base, **overrides)
@@ -53,6 +58,11 @@ def attack_drill(path: Path, out: Path, *, networked: bool, overrides: dict,
 
 
 def drill_table(res: dict) -> Table:
+    from rich.markup import escape
+    from rich.table import Table
+
+    from dat_mesh.console import fit, fmt
+
     t = Table(title=f"attack drill {res['scenario']} ({res['mode']})")
     for c in ("", "law", "tail max error", "bound", "settling [s]", "tracks"):
         t.add_column(escape(c))
@@ -67,5 +77,62 @@ def drill_table(res: dict) -> Table:
 
 
 def print_drill(res: dict) -> None:
+    from dat_mesh.console import console
+
     console.print(drill_table(res))
+
+
+def cmd_drill(a: argparse.Namespace) -> int:
+    ov = common.overrides_from_args(a)  # before any output directory is made
+    sc = common.scenario_from_args(a)
+    before = common.warn_before(a, sc)
+    out = Path(a.out) if a.out else common.default_out(f"drill-{Path(a.scenario).stem}")
+    res = attack_drill(Path(a.scenario), out, networked=not a.sim, overrides=ov,
+                       progress=not a.quiet, mode=a.mode)
+    after = _drill_warnings(sc, res, before)
+    (out / "drill.json").write_text(json.dumps(res, indent=2) + "\n")
+    if a.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print_drill(res)
+        print(f"wrote {out}/drill.json")
+    common.warn(a, after)
+    return 0 if res["robust_tracks_where_baseline_fails"] or not a.check else 1
+
+
+def _drill_warnings(sc: Scenario, res: dict, before: list[str]) -> list[str]:
+    """The after-run warnings of each of the drill's runs, prefixed with its label."""
+    from dat_mesh.spec.scenario import with_overrides
+
+    after = []
+    for label in ("baseline", "robust"):
+        run = res[label]
+        summary = json.loads((Path(run["dir"]) / "summary.json").read_text())
+        lines = common.record_warnings(Path(run["dir"]),
+                                       with_overrides(sc, **{"law.kind": run["law"]}),
+                                       summary, before if label == "robust" else [])
+        after += [f"{label} ({run['law']}): {line}" for line in lines]
+    return after
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from dat_mesh.cli import intrude
+
+    d = sub.add_parser("drill", help="drills: `drill attack` = baseline DAT vs the robust law")
+    dsub = d.add_subparsers(dest="drill", required=True)
+    da = dsub.add_parser("attack", help="run a scenario with DAT and with its robust law")
+    da.add_argument("scenario", help="a scenario with a robust law and [[injections]]")
+    da.add_argument("--out", help="drill directory (default runs/drill-<name>-<time>)")
+    da.add_argument("--sim", action="store_true", help="in-process simulator instead of processes")
+    da.add_argument("--duration", type=float, help="override run.duration (s) of both runs")
+    da.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="scenario override for both runs")
+    da.add_argument("--mode", choices=["peer", "client"], default="peer",
+                    help="zenoh mode of the processes (default peer)")
+    da.add_argument("--json", action="store_true", help="print drill.json instead of a table")
+    da.add_argument("--quiet", action="store_true", help="no progress bars")
+    da.add_argument("--check", action="store_true",
+                    help="exit 1 unless the robust law tracks where the baseline fails")
+    da.set_defaults(func=cmd_drill)
+    intrude.add_parser(dsub)
 

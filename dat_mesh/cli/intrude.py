@@ -24,25 +24,30 @@ the agents and the supervisor dropped, by reason, and what the supervisor detect
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from rich.table import Table
-
-from dat_mesh.console import console, fmt
-from dat_mesh.procs.rogue import FAMILIES
+from dat_mesh.cli import common
 
 if TYPE_CHECKING:
+    from rich.table import Table
+
     from dat_mesh.net.zconf import AgentMode
 
 RUN_ID = "intrude"
 INSIDER = 3  # the agent whose identity the insider holds
 
 
-def _rogue(role: str, *extra: str, families: tuple[str, ...] = FAMILIES) -> tuple[str, list[str]]:
+def _rogue(role: str, *extra: str, families: tuple[str, ...] | None = None) -> tuple[str, list[str]]:
+    """A rogue companion of the drill's run (every attack family unless ``families``)."""
+    if families is None:
+        from dat_mesh.procs.rogue import FAMILIES
+
+        families = FAMILIES
     return role, [sys.executable, "-m", "dat_mesh.procs.rogue", "--run", "{run}", "--connect",
                   "{endpoint}", "--report", "{out}/" + role + ".json", "--families",
                   ",".join(families), *extra]
@@ -125,6 +130,10 @@ def _sent(run: dict) -> dict[str, int]:
 
 
 def intrude_table(res: dict) -> Table:
+    from rich.table import Table
+
+    from dat_mesh.console import fmt
+
     sec, ins = res["runs"]["secure"], res["runs"]["insecure"]
     t = Table(title=f"intrusion drill {res['scenario']}: secure default against --insecure")
     for c in ("", "secure", "insecure"):
@@ -189,4 +198,40 @@ def intrude_table(res: dict) -> Table:
 
 
 def print_intrude(res: dict) -> None:
+    from dat_mesh.console import console
+
     console.print(intrude_table(res))
+
+
+def cmd_intrude(a: argparse.Namespace) -> int:
+    out = Path(a.out) if a.out else common.default_out(f"intrude-{Path(a.scenario).stem}")
+    res = intrude_drill(Path(a.scenario), out, duration=a.duration,
+                        overrides=common.overrides_from_args(a), progress=not a.quiet, mode=a.mode)
+    (out / "intrude.json").write_text(json.dumps(res, indent=2) + "\n")
+    if a.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print_intrude(res)
+        print(f"wrote {out}/intrude.json")
+    return 0 if res["secure_held"] or not a.check else 1
+
+
+def add_parser(dsub: argparse._SubParsersAction) -> None:
+    """``drill intrude``, under ``drill``'s subparsers."""
+    di = dsub.add_parser("intrude", help="network-level attacks (spoofed estimates, replay, "
+                         "forged commands and telemetry, flood, fuzz) against the secure "
+                         "runtime and --insecure, side by side")
+    di.add_argument("scenario", help="a scenario (e.g. scenarios/fig4_ad_dat.toml; lock-step "
+                    "or, with --set run.clock=\"real-time\", real time)")
+    di.add_argument("--out", help="drill directory (default runs/intrude-<name>-<time>)")
+    di.add_argument("--duration", type=float, default=3.0,
+                    help="simulated seconds of each run (default 3)")
+    di.add_argument("--set", action="append", metavar="KEY=VALUE", help="scenario override")
+    di.add_argument("--mode", choices=["peer", "client"], default="peer",
+                    help="zenoh mode of the run's processes")
+    di.add_argument("--json", action="store_true", help="print the result as JSON")
+    di.add_argument("--quiet", action="store_true", help="no progress bars")
+    di.add_argument("--check", action="store_true",
+                    help="exit 1 unless the secure run held (lock-step: equal to the "
+                    "simulator; real time: passing, as the unattacked warm-up)")
+    di.set_defaults(func=cmd_intrude)

@@ -333,12 +333,12 @@ def test_events_enacted_late_in_real_time_are_warned_about():
 def test_the_behind_warning_reaches_summary_json(tmp_path):
     import json
 
-    from dat_mesh.cli.main import _record_warnings
+    from dat_mesh.cli.common import record_warnings
     from tests.conftest import scenario
 
     (tmp_path / "summary.json").write_text("{}")
     s = realtime_summary({"1": 2990, "2": 200})
-    after = _record_warnings(tmp_path, scenario("rt_dat_six"), s, [])
+    after = record_warnings(tmp_path, scenario("rt_dat_six"), s, [])
     assert len(after) == 1 and "agent 2 sent 200" in after[0]
     assert json.loads((tmp_path / "summary.json").read_text())["warnings"] == after
 

@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 from matplotlib import image as mpimg
 
+from dat_mesh.cli import compare as compare_cli
+from dat_mesh.cli import report as report_cli
 from dat_mesh.errors import DatMeshError
-from dat_mesh.results.compare import add_compare_parser, compare_runs
+from dat_mesh.results.compare import compare_runs
 from dat_mesh.results.report import (
     Band,
-    add_report_parser,
     decimate,
     envelope,
     injection_bands,
@@ -255,8 +256,8 @@ def test_compare_rejects_mismatched_runs(runs: dict[str, Path], tmp_path: Path) 
 def test_cli_handlers(runs: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
     p = argparse.ArgumentParser(prog="dat-mesh")
     sub = p.add_subparsers(dest="command", required=True)
-    add_report_parser(sub)
-    add_compare_parser(sub)
+    report_cli.add_parser(sub)
+    compare_cli.add_parser(sub)
     a = p.parse_args(["report", str(runs["fig4"]), "--quiet"])
     assert a.func(a) == 0 and (runs["fig4"] / "report" / "index.html").is_file()
     a = p.parse_args(["compare", str(runs["fig4"]), str(runs["fig4"]), "--no-plot",

@@ -1,0 +1,87 @@
+"""``dat-mesh chaos``: random fault schedules in the simulated world (see
+:mod:`dat_mesh.sim.chaos`); exit 1 on any failure."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+
+def cmd_chaos(a: argparse.Namespace) -> int:
+    from dat_mesh import console as con
+    from dat_mesh.engine.lockstep import Knobs
+    from dat_mesh.sim import chaos
+    from dat_mesh.spec.scenario import load_scenario
+
+    base = chaos.shorten(load_scenario(a.scenario), a.duration)
+    off = set(a.disable or [])
+    knobs = Knobs(resend="resend" not in off, answer_limit="answer-limit" not in off,
+                  answer_next="answer-next" not in off)
+    extra = (f" --duration {a.duration:g}" if a.duration != chaos.DURATION else "") + "".join(
+        f" --disable {d}" for d in (a.disable or []))
+    if a.replay is not None:
+        r = chaos.replay(base, a.replay, a.keep, knobs)
+        sched = chaos.parse_keep(chaos.draw(base, a.replay), a.keep)
+        if a.json:
+            print(json.dumps({"seed": a.replay, "failed": r.failed, "faults": sched.describe(),
+                              "drops": r.drops, "virtual_seconds": r.t_virtual}, indent=2))
+        else:
+            for line in sched.describe() or ["no faults"]:
+                print(f"  {line}")
+            for inv, why in r.failed.items():
+                print(f"FAIL {inv}: {why}")
+            print("pass" if not r.failed else "fail", f"({r.t_virtual:.3f} s virtual, "
+                  f"{r.wall:.2f} s wall)")
+        return 1 if r.failed else 0
+    with con.progress_bar(f"chaos {base.name}", a.schedules, not a.json) as upd:
+        c = chaos.campaign(base, a.scenario, a.schedules, a.seed, knobs=knobs, progress=upd,
+                           cli_extra=extra, jobs=a.jobs)
+    if a.json:
+        print(json.dumps(c.to_dict(), indent=2))
+    else:
+        _chaos_table(c)
+    return 0 if c.ok else 1
+
+
+def _chaos_table(c: Any) -> None:
+    from rich.table import Table
+
+    from dat_mesh import console as con
+
+    t = Table(title=f"chaos {c.scenario}: {c.schedules} schedules, "
+                    f"{c.schedules / c.wall if c.wall else 0:.1f} schedules/s")
+    t.add_column("invariant")
+    t.add_column("passed", justify="right")
+    t.add_column("failed", justify="right")
+    for inv in c.passed:
+        t.add_row(inv, str(c.passed[inv]), str(c.failed[inv]))
+    t.caption = (f"slowest run: seed {c.slowest[1]}, {c.slowest[0]:.2f} s wall; "
+                 f"{c.virtual:.1f} s virtual in {c.wall:.1f} s wall")
+    con.console.print(con.fit(t))
+    for f in c.failures:
+        print(f"seed {f['seed']}: " + "; ".join(f"{k}: {v}" for k, v in f["invariants"].items()))
+        for line in f["faults"]:
+            print(f"    {line}")
+        print(f"  replay: {f['replay']}")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    ch = sub.add_parser("chaos", help="random fault schedules in the simulated world, "
+                        "with invariants checked after each")
+    ch.add_argument("scenario", help="a scenario TOML file (see scenarios/): lock-step, or "
+                    "real-time (clocks with skew and jitter, judged by its bound)")
+    ch.add_argument("--schedules", type=int, default=100, help="how many schedules (default 100)")
+    ch.add_argument("--seed", type=int, default=0, help="schedule s uses seed SEED + s")
+    ch.add_argument("--duration", type=float, default=0.2,
+                    help="run time of the shortened lock-step scenario, s (its events scaled "
+                    "into it; a real-time one keeps its own)")
+    ch.add_argument("--replay", type=int, metavar="SEED", help="run exactly one schedule")
+    ch.add_argument("--keep", help="with --replay: only these faults (as a failure prints)")
+    ch.add_argument("--jobs", type=int, default=1,
+                    help="worker processes (default 1; the results do not depend on it)")
+    ch.add_argument("--disable", action="append",
+                    choices=["resend", "answer-limit", "answer-next"],
+                    help=argparse.SUPPRESS)  # break the core on purpose: the campaign's own test
+    ch.add_argument("--json", action="store_true", help="print the results as JSON")
+    ch.set_defaults(func=cmd_chaos)
