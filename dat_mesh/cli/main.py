@@ -25,6 +25,7 @@ from dat_mesh.cli import (
     report,
     router,
     run,
+    scenarios,
     simulate,
 )
 from dat_mesh.errors import DatMeshError
@@ -32,8 +33,8 @@ from dat_mesh.errors import DatMeshError
 Handler = Callable[[argparse.Namespace], int]
 
 #: the commands in the order ``dat-mesh --help`` lists them
-COMMANDS = (simulate, run, drill, inject, creds, benchmark, recover, export, router, chaos, gains,
-            report, compare)
+COMMANDS = (scenarios, simulate, run, drill, inject, creds, benchmark, recover, export, router,
+            chaos, gains, report, compare)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,6 +51,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if getattr(args, "scenario", None):
+            # a shipped scenario's name (``fig4``) or a path: a path from here on
+            from dat_mesh.spec.catalog import resolve
+
+            args.scenario = str(resolve(args.scenario))
         return int(args.func(args))
     except DatMeshError as e:
         print(f"dat-mesh {args.command}: error: {e}", file=sys.stderr)

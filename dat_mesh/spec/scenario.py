@@ -589,8 +589,11 @@ def parse_scenario(data: dict[str, Any], source: str | None = None) -> Scenario:
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario TOML file."""
-    path = Path(path)
+    """Read and validate a scenario TOML file, given by path or by the name of a shipped
+    scenario (``fig4``: :func:`dat_mesh.spec.catalog.resolve`)."""
+    from dat_mesh.spec.catalog import resolve
+
+    path = resolve(path)
     try:
         text = path.read_text()
     except OSError as e:
