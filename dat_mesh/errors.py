@@ -31,6 +31,24 @@ class ScenarioError(DatMeshError):
         super().__init__(f"{where}{what}: {why}expected {expected}")
 
 
+class ScenarioErrors(ScenarioError):
+    """Several problems of one scenario at once, one :class:`ScenarioError` each (``errors``),
+    the first standing for the whole (``field``, ``value``, ...); the message is a line per
+    problem under one naming the source."""
+
+    def __init__(self, errors: list[ScenarioError], source: str | None = None):
+        first = errors[0]
+        super().__init__(first.field, first.value, first.expected, problem=first.problem)
+        self.errors = errors
+        self.source = source
+        where = f"{source}: " if source else ""
+        lines = [str(e).removeprefix(f"{e.source}: ") if e.source else str(e) for e in errors]
+        self.args = (f"{where}{len(errors)} problems\n" + "\n".join(f"  {x}" for x in lines),)
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
 class GraphError(DatMeshError):
     """An edge list or membership that does not form the graph the caller needs."""
 

@@ -14,7 +14,9 @@ def cmd_chaos(a: argparse.Namespace) -> int:
     from dat_mesh.sim import chaos
     from dat_mesh.spec.scenario import load_scenario
 
-    base = chaos.shorten(load_scenario(a.scenario), a.duration)
+    full = load_scenario(a.scenario)
+    base = chaos.shorten(full, a.duration)
+    _warn_moved(full, base)
     off = set(a.disable or [])
     knobs = Knobs(resend="resend" not in off, answer_limit="answer-limit" not in off,
                   answer_next="answer-next" not in off)
@@ -42,6 +44,20 @@ def cmd_chaos(a: argparse.Namespace) -> int:
     else:
         _chaos_table(c)
     return 0 if c.ok else 1
+
+
+def _warn_moved(full: Any, short: Any) -> None:
+    """Shortening scales the events into the new horizon: say where each one went."""
+    import sys
+
+    from dat_mesh.spec.checks import describe_event
+
+    moved = [f"{describe_event(a)} -> {b.t:.4g} s" for a, b in zip(full.events, short.events,
+                                                                     strict=True) if a.t != b.t]
+    if moved:
+        print(f"dat-mesh chaos: warning: run.duration {full.run.duration:g} s -> "
+              f"{short.run.duration:g} s moves the events with it: {'; '.join(moved)}",
+              file=sys.stderr)
 
 
 def _chaos_table(c: Any) -> None:

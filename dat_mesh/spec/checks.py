@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from dat_mesh.spec.scenario import Scenario
+from dat_mesh.spec.scenario import EventSpec, Scenario
 
 HUGE_ERROR = 1e6  # a tail error this large is divergence, not a failure to track
 
@@ -48,9 +48,9 @@ def observer_step_limits(sc: Scenario) -> list[tuple[str, float, complex]]:
 
 def scenario_warnings(sc: Scenario) -> list[str]:
     """Before a run: an observer (or the damping) that forward Euler makes unstable at the
-    scenario's h."""
+    scenario's h; events and injections past the horizon (a shortened run drops them)."""
     h = sc.run.dt
-    out = []
+    out = horizon_warnings(sc)
     for name, lim, lam in observer_step_limits(sc):
         if lim == 0.0:
             out.append(f"the {name} is unstable for every step: its matrix has the eigenvalue "
@@ -59,6 +59,28 @@ def scenario_warnings(sc: Scenario) -> list[str]:
             out.append(f"the {name} is unstable at run.dt = {h:g}: forward Euler needs "
                        f"h < {lim:.4g} (-2 Re(lambda)/|lambda|^2 for lambda = {_eig(lam)}); "
                        "expect the estimates to blow up")
+    return out
+
+
+def describe_event(ev: EventSpec) -> str:
+    """``leave of [6] at 6 s``."""
+    return f"{ev.kind}{f' of {ev.agents}' if ev.agents else ''} at {ev.t:g} s"
+
+
+def horizon_warnings(sc: Scenario) -> list[str]:
+    """Events whose round the run never reaches, and injections that start after it ends:
+    what a ``--duration`` shorter than the scenario's drops, named one by one."""
+    T, h = sc.run.duration, sc.run.dt
+    out = []
+    late = [describe_event(ev) for ev in sc.events if round(ev.t / h) >= sc.n_rounds]
+    if late:
+        out.append(f"{len(late)} event{'s' if len(late) > 1 else ''} past the horizon "
+                   f"(run.duration = {T:g} s) will not happen: {'; '.join(late)}")
+    never = [f"injections[{j + 1}] ({inj.kind}, from {inj.start:g} s)"
+             for j, inj in enumerate(sc.injections) if inj.start >= T]
+    if never:
+        out.append(f"{'; '.join(never)} start{'s' if len(never) == 1 else ''} after the horizon "
+                   f"(run.duration = {T:g} s): nothing is injected")
     return out
 
 

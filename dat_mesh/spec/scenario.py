@@ -3,13 +3,19 @@
 A scenario fixes everything a run needs: clock, step, duration, seed, agents and edges, the law
 and its gains, reference signals, injections, membership events and expectations. Invalid
 input raises :class:`~dat_mesh.errors.ScenarioError` naming the field, the value and what
-was expected.
+was expected; several problems at once raise :class:`~dat_mesh.errors.ScenarioErrors`, one
+line each. Types are strict: a string is no number (an integer is a float, and a TOML array
+a pair). A path into the scenario counts the items of an array from 1, in file order:
+``events[2].t`` is the second ``[[events]]`` table's time; :func:`with_overrides` takes the
+same paths (``events[2].t = 9.0``) and tables as mappings (``law = {"alpha": 10}`` changes
+alpha alone).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -20,16 +26,19 @@ from pydantic import (
     ConfigDict,
     Field,
     PositiveInt,
+    Strict,
     ValidationError,
     field_validator,
     model_validator,
 )
 
-from dat_mesh.errors import DatMeshError, ScenarioError
+from dat_mesh.errors import DatMeshError, ScenarioError, ScenarioErrors
 from dat_mesh.model import signals as sig
 from dat_mesh.model.graph import Topology
 from dat_mesh.model.laws import LAWS, SWITCHES, LawParams
 
+#: a pair written as a TOML array: tuples are lax about the container only, the items stay strict
+Pair = Annotated[tuple[int, int], Strict(False)]
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -49,8 +58,30 @@ class _Bad(ValueError):
         self.problem, self.shown = problem, shown
 
 
+class _Bads(ValueError):
+    """Several complaints of one validator (each a :class:`_Bad`), reported together."""
+
+    def __init__(self, bads: list[_Bad]) -> None:
+        super().__init__("; ".join(str(b) for b in bads))
+        self.bads = bads
+
+
+def _raise_all(bads: list[_Bad]) -> None:
+    if len(bads) == 1:
+        raise bads[0]
+    if bads:
+        raise _Bads(bads)
+
+
+def at(name: str, index: int) -> str:
+    """The path of item ``index`` (0-based) of the array ``name``, counted from 1 as a user
+    reads a file: ``at("events", 0)`` -> ``"events[1]"``."""
+    return f"{name}[{index + 1}]"
+
+
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: a string is no number ("1.0" for a float is an error, not a 1.0)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class RestartSection(_Model):
@@ -122,7 +153,7 @@ class RunSection(_Model):
 
 class NetworkSection(_Model):
     agents: int = Field(ge=1)
-    edges: list[tuple[int, int]]
+    edges: list[Pair]
     lease_ms: int = Field(1000, ge=10)
 
 
@@ -343,7 +374,7 @@ class EventSpec(_Model):
 
 
 class ExpectSection(_Model):
-    tail: tuple[NonNeg, NonNeg] | None = None
+    tail: Annotated[tuple[NonNeg, NonNeg], Strict(False)] | None = None
     error_bound: PosFloat = 0.06
     verdict: Literal["track", "fail"] = "track"
     settle_tol: PosFloat = 0.1
@@ -364,40 +395,55 @@ class Scenario(_Model):
 
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:
+        """Everything that spans sections, every problem found (not the first only)."""
         n = self.network.agents
-        _check_graph(n, self.network.edges)
-        _check_signals(n, self.signals)
+        bads = list(_graph_problems(n, self.network.edges))
+        bads += _signal_problems(n, self.signals)
         if self.law.observer is not None:
-            _check_observer(self.law.observer)
+            bads += _observer_problems(self.law.observer)
         for e, ev in enumerate(self.events):
             bad = [a for a in ev.agents if not 1 <= a <= n]
             if bad:
-                raise _Bad(f"events.{e}.agents", ev.agents, f"agent ids in 1..{n} (event at "
-                           f"t = {ev.t:g} names {bad})")
-        for e, ev in enumerate(self.events):
+                bads.append(_Bad(f"{at('events', e)}.agents", ev.agents, f"agent ids in 1..{n} "
+                                 f"(event at t = {ev.t:g} names {bad})"))
             bad = [a for a in ev.peers or [] if not 1 <= a <= n]
             if bad:
-                raise _Bad(f"events.{e}.peers", ev.peers, f"agent ids in 1..{n}")
+                bads.append(_Bad(f"{at('events', e)}.peers", ev.peers, f"agent ids in 1..{n}"))
             if ev.kind in ("netsplit", "netheal") and self.run.clock != "real-time":
-                raise _Bad(f"events.{e}.kind", ev.kind,
-                           "clock 'real-time' for a packet-level cut: a lock-step round waits for "
-                           "every scheduled neighbour, so a cut the schedule does not know would "
-                           "not be the simulator's partition (use 'partition' / 'heal' there)")
-        _check_hosts(self)
+                bads.append(_Bad(
+                    f"{at('events', e)}.kind", ev.kind,
+                    "clock 'real-time' for a packet-level cut: a lock-step round waits for "
+                    "every scheduled neighbour, so a cut the schedule does not know would "
+                    "not be the simulator's partition (use 'partition' / 'heal' there)"))
+        if not bads:  # the hosts' checks read agent ids as valid
+            bads += _host_problems(self)
         if isinstance(self.run.injectable, list):
             bad = [a for a in self.run.injectable if not 1 <= a <= n]
             if bad:
-                raise _Bad("run.injectable", self.run.injectable, f"agent ids in 1..{n}")
+                bads.append(_Bad("run.injectable", self.run.injectable, f"agent ids in 1..{n}"))
         for j, inj in enumerate(self.injections):
             if isinstance(inj.targets, list):
                 bad = [a for a in inj.targets if not 1 <= a <= n]
                 if bad:
-                    raise _Bad(f"injections.{j}.targets", inj.targets,
-                               f"agent ids in 1..{n} ({bad} are not agents)")
+                    bads.append(_Bad(f"{at('injections', j)}.targets", inj.targets,
+                                     f"agent ids in 1..{n} ({bad} are not agents)"))
         if self.formation is not None and len(self.formation.offsets) != n:
-            raise _Bad("formation.offsets", f"{len(self.formation.offsets)} rows",
-                       f"one row per agent ({n})", shown=f"{len(self.formation.offsets)} rows")
+            bads.append(_Bad("formation.offsets", f"{len(self.formation.offsets)} rows",
+                             f"one row per agent ({n})", shown=f"{len(self.formation.offsets)} rows"))
+        _raise_all(bads)
         return self
+
+    @classmethod
+    def load(cls, name_or_path: str | Path, **overrides: Any) -> Scenario:
+        """A shipped scenario by name (``"fig4"``) or a TOML file, with overrides: dotted
+        paths (``**{"law.alpha": 10}``, ``**{"events[1].t": 4.0}``) or tables as mappings
+        (``law={"alpha": 10}``: the other fields of [law] stay). Raises ScenarioError."""
+        sc = load_scenario(name_or_path)
+        return with_overrides(sc, **overrides) if overrides else sc
+
+    def replace(self, **overrides: Any) -> Scenario:
+        """A copy with overrides, as :meth:`load` takes them; this one is left as it is."""
+        return with_overrides(self, **overrides)
 
     # ---------------------------------------------------------------- derived objects
     def host_blocks(self) -> list[list[int]] | None:
@@ -453,27 +499,32 @@ class Scenario(_Model):
         return np.asarray(self.formation.offsets, float).reshape(n, p)
 
 
-def _check_graph(n: int, edges: list[tuple[int, int]]) -> None:
-    """Every edge joins two different agents of 1..n once, and the graph is connected."""
+def _graph_problems(n: int, edges: list[tuple[int, int]]) -> list[_Bad]:
+    """Every edge joins two different agents of 1..n once, and the graph is connected (judged
+    only when every edge is sound)."""
     seen: set[tuple[int, int]] = set()
+    out = []
     for a, b in edges:
         shown = f"({a}, {b})"
-        for v in (a, b):
-            if not 1 <= v <= n:
-                raise _Bad("network.edges", (a, b), f"agent ids 1..{n}", shown=shown,
-                           problem=f"names agent {v}, but the network has {n} agents")
-        if a == b:
-            raise _Bad("network.edges", (a, b), "an edge between two different agents",
-                       shown=shown, problem="a self loop")
-        if (min(a, b), max(a, b)) in seen:
-            raise _Bad("network.edges", (a, b), "each edge once", shown=shown,
-                       problem="listed twice")
+        outside = [v for v in (a, b) if not 1 <= v <= n]
+        if outside:
+            out.append(_Bad("network.edges", (a, b), f"agent ids 1..{n}", shown=shown,
+                            problem=f"names agent {outside[0]}, but the network has {n} agents"))
+        elif a == b:
+            out.append(_Bad("network.edges", (a, b), "an edge between two different agents",
+                            shown=shown, problem="a self loop"))
+        elif (min(a, b), max(a, b)) in seen:
+            out.append(_Bad("network.edges", (a, b), "each edge once", shown=shown,
+                            problem="listed twice"))
         seen.add((min(a, b), max(a, b)))
+    if out:
+        return out
     topo = Topology.from_edges(n, edges)
     if not topo.is_connected():
         comps = [_ids([i + 1 for i in c]) for c in topo.components()]
-        raise _Bad("network.edges", comps, "a connected graph (add edges between components)",
-                   shown="", problem=f"the graph is disconnected: components {', '.join(comps)}")
+        out.append(_Bad("network.edges", comps, "a connected graph (add edges between components)",
+                        shown="", problem=f"the graph is disconnected: components {', '.join(comps)}"))
+    return out
 
 
 def _ids(ids: list[int], most: int = 8) -> str:
@@ -482,53 +533,97 @@ def _ids(ids: list[int], most: int = 8) -> str:
     return f"[{head}, ... ({len(ids)} agents)]" if len(ids) > most else f"[{head}]"
 
 
-def _check_signals(n: int, signals: SignalsSection) -> None:
+def _signal_problems(n: int, signals: SignalsSection) -> list[_Bad]:
+    """Tables for agents that exist, each agent's table once, dimensions below signals.dim,
+    and a reference for every agent: one nobody wrote would silently be 0 for all t."""
     p = signals.dim
+    out = []
+    first: dict[int, int] = {}
     for j, a in enumerate(signals.agent):
+        where = at("signals.agent", j)
         if a.id > n:
-            raise _Bad(f"signals.agent.{j}.id", a.id, f"an agent id in 1..{n}")
+            out.append(_Bad(f"{where}.id", a.id, f"an agent id in 1..{n}"))
+        elif a.id in first:
+            out.append(_Bad(f"{where}.id", a.id, f"one table per agent ({at('signals.agent', first[a.id])} "
+                            f"is agent {a.id}'s too)"))
+        first.setdefault(a.id, j)
         for m, t in enumerate(a.terms):
             if t.dim >= p:
-                raise _Bad(f"signals.agent.{j}.terms.{m}.dim", t.dim,
-                           f"a dimension below signals.dim = {p}")
+                out.append(_Bad(f"{where}.terms[{m + 1}].dim", t.dim,
+                                f"a dimension below signals.dim = {p}"))
+    covered = set(first)
+    if signals.preset == "random":
+        covered = set(range(1, n + 1))
+    elif signals.preset is not None:
+        covered |= set(range(1, min(n, len(sig.REFERENCE_PRESETS[signals.preset](n))) + 1))
+    missing = [i for i in range(1, n + 1) if i not in covered]
+    if missing:
+        given = f"preset {signals.preset!r} covers agents 1..{n - len(missing)}; " if (
+            signals.preset is not None) else ""
+        out.append(_Bad("signals.agent", f"no table for agents {_ids(missing)}",
+                        "a reference for every agent: a [[signals.agent]] table with its id "
+                        "(terms = [] for a zero reference) or a preset that covers it",
+                        shown="", problem=f"{given}no [[signals.agent]] table for agents "
+                        f"{_ids(missing)}, whose reference would be 0 for all t"))
+    return out
 
 
-def _check_observer(obs: ObserverSection) -> None:
+def _observer_problems(obs: ObserverSection) -> list[_Bad]:
     A = np.asarray(obs.A, float)
     C = np.asarray(obs.C, float)
     K = np.asarray(obs.K, float)
     s = A.shape[0]
     if A.shape != (s, s) or C.shape != (1, s) or K.shape != (s,):
-        raise _Bad("law.observer", f"A {A.shape}, C {C.shape}, K {K.shape}",
-                   f"shapes ({s}, {s}), (1, {s}), ({s},)",
-                   shown=f"shapes A {A.shape}, C {C.shape}, K {K.shape}")
+        return [_Bad("law.observer", f"A {A.shape}, C {C.shape}, K {K.shape}",
+                     f"shapes ({s}, {s}), (1, {s}), ({s},)",
+                     shown=f"shapes A {A.shape}, C {C.shape}, K {K.shape}")]
     if sig.observability_rank(A, C) < s:
-        raise _Bad("law.observer.C", C.tolist(), "an observable pair (A, C) (Assumption 1)",
-                   problem=f"(A, C) is not observable with A = {A.tolist()}")
+        return [_Bad("law.observer.C", C.tolist(), "an observable pair (A, C) (Assumption 1)",
+                     problem=f"(A, C) is not observable with A = {A.tolist()}")]
+    return []
 
 
 def _loc(loc: tuple) -> str:
-    return ".".join(str(x) for x in loc) if loc else "(root)"
+    """``("injections", 0, "xi0")`` -> ``"injections[1].xi0"``: items of arrays counted from 1."""
+    out = ""
+    for part in loc:
+        out += f"[{part + 1}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(root)"
 
 
-def _translate(e: ValidationError, source: str | None, data: Any) -> ScenarioError:
-    errs = e.errors()
-    # a misspelt required field gives "missing" for the right name and "extra" for the wrong
-    # one: the misspelling is what the user typed, so report it first
-    extra = [x for x in errs if x["type"] == "extra_forbidden"]
-    err = extra[0] if extra else errs[0]
-    field = _loc(err["loc"])
+def _field_loc(loc: tuple) -> tuple:
+    """The part of a pydantic error location that names fields and items of the scenario:
+    what follows (a union member's tag, a key of a mapping) is pydantic's, not the user's."""
+    model: Any = Scenario
+    out: list[Any] = []
+    for part in loc:
+        if isinstance(part, int):
+            out.append(part)
+            continue
+        info = model.model_fields.get(part) if _is_model(model) else None
+        if info is None:
+            break
+        out.append(part)
+        model = _model_in(info.annotation)
+    return tuple(out)
+
+
+def _wanted(msg: str) -> str:
+    """pydantic's "Input should be greater than 0" -> "a number greater than 0"."""
+    msg = msg.removeprefix("Value error, ").removeprefix("Input should be ")
+    if msg.startswith(("greater", "less")):
+        msg = f"a number {msg}"
+    return msg
+
+
+def _one(err: Any, source: str | None) -> ScenarioError:
+    """A ScenarioError for one pydantic error (not a _Bad)."""
+    field = _loc(_field_loc(err["loc"]))
     value: Any = err.get("input")
-    msg = err["msg"]
-    if msg.startswith("Value error, "):
-        msg = msg[len("Value error, "):]
-    bad = (err.get("ctx") or {}).get("error")
-    if isinstance(bad, _Bad):
-        field = ".".join(p for p in (_loc(err["loc"]) if err["loc"] else "", bad.field) if p)
-        return ScenarioError(field, bad.value, bad.expected, source, problem=bad.problem,
-                             shown=bad.shown)
+    msg = _wanted(err["msg"])
     if err["type"] == "missing":
-        return ScenarioError(field, None, f"a value (the field is required); {msg}", source)
+        return ScenarioError(field, None, f"a value (the field is required); {msg}", source,
+                             shown="")
     if err["type"] == "extra_forbidden":
         return _unknown_field(err["loc"], value, source)
     if isinstance(value, dict):  # a table-level check: the message says what is wrong
@@ -536,16 +631,73 @@ def _translate(e: ValidationError, source: str | None, data: Any) -> ScenarioErr
     return ScenarioError(field, value, msg, source)
 
 
-def _unknown_field(loc: tuple, value: Any, source: str | None) -> ScenarioError:
-    """``law.alpah`` -> "unknown field alpah (did you mean alpha?)"."""
+def _from_bad(err: Any, bad: _Bad, source: str | None) -> ScenarioError:
+    field = ".".join(p for p in (_loc(err["loc"]) if err["loc"] else "", bad.field) if p)
+    return ScenarioError(field, bad.value, bad.expected, source, problem=bad.problem,
+                         shown=bad.shown)
+
+
+def _translate(e: ValidationError, source: str | None, data: Any) -> ScenarioError:
+    """Every problem pydantic found, one ScenarioError each (several: ScenarioErrors).
+
+    The failed members of a union (``1.0`` or ``[1.0, 2.0]``) are one problem of one field;
+    a misspelt required field gives "missing" for the right name and "extra" for the wrong
+    one, and the misspelling, what the user typed, stands for both."""
+    groups: dict[tuple, list[Any]] = {}
+    for err in e.errors():
+        bad = (err.get("ctx") or {}).get("error")
+        key = (err["loc"], id(bad)) if isinstance(bad, _Bad | _Bads) else _field_loc(err["loc"])
+        groups.setdefault(key, []).append(err)
+    suggested = set()
+    for err in e.errors():
+        if err["type"] == "extra_forbidden":
+            hint = _suggestion(err["loc"])
+            if hint is not None:
+                suggested.add((*_field_loc(err["loc"][:-1]), hint))
+    out: list[ScenarioError] = []
+    for errs in groups.values():
+        err = errs[0]
+        bad = (err.get("ctx") or {}).get("error")
+        if isinstance(bad, _Bads):
+            out += [_from_bad(err, b, source) for b in bad.bads]
+        elif isinstance(bad, _Bad):
+            out.append(_from_bad(err, bad, source))
+        elif err["type"] == "missing" and _field_loc(err["loc"]) in suggested:
+            continue
+        elif len(errs) > 1 and all(x["type"] not in ("missing", "extra_forbidden") for x in errs):
+            wants = []
+            for x in errs:
+                m = _wanted(x["msg"])
+                if m not in wants:
+                    wants.append(m)
+            first = _one(err, source)
+            out.append(ScenarioError(first.field, first.value, " or ".join(wants), source))
+        else:
+            out.append(_one(err, source))
+    if len(out) == 1:
+        return out[0]
+    return ScenarioErrors(out, source)
+
+
+def _suggestion(loc: tuple) -> str | None:
+    """The known field an unknown one at ``loc`` is closest to (``alpah`` -> ``alpha``)."""
     import difflib
 
-    name = str(loc[-1])
     known = _fields_at(loc[:-1])
     lower = {k.lower(): k for k in known}  # "k" is close to "K"
-    close = difflib.get_close_matches(name.lower(), list(lower), n=1)
-    hint = f" (did you mean {lower[close[0]]}?)" if close else ""
-    table = f"[{_loc(loc[:-1])}]" if loc[:-1] else "the top level"
+    close = difflib.get_close_matches(str(loc[-1]).lower(), list(lower), n=1)
+    return lower[close[0]] if close else None
+
+
+def _unknown_field(loc: tuple, value: Any, source: str | None) -> ScenarioError:
+    """``law.alpah`` -> "unknown field alpah (did you mean alpha?)"."""
+    name = str(loc[-1])
+    known = _fields_at(loc[:-1])
+    close = _suggestion(loc)
+    hint = f" (did you mean {close}?)" if close else ""
+    parent = _field_loc(loc[:-1])
+    table = ("the top level" if not parent else f"[[{_loc(parent[:-1])}]]"
+             if isinstance(parent[-1], int) else f"[{_loc(parent)}]")
     expected = f"one of the fields of {table}: {', '.join(known)}" if known else "no such field"
     return ScenarioError(_loc(loc), value, expected, source,
                          problem=f"unknown field {name}{hint}")
@@ -609,33 +761,104 @@ def loads_scenario(text: str, source: str | None = None) -> Scenario:
     return parse_scenario(data, source)
 
 
-def parse_set(items: list[str] | None) -> dict[str, Any]:
-    """``["run.duration=5", "law.kind=\"dat\""]`` -> overrides; values are JSON (or bare strings)."""
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: JSON (``5``, ``"tanh"``, ``[1, 2]``, ``{"t": 1.5}``), else TOML (an
+    inline table ``{t = 1.5, kind = "leave"}``, ``[{t = 1.5}]``, ``'tanh'``), else the text
+    itself as a string (``tanh``)."""
     import json
 
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        pass
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def parse_set(items: list[str] | None) -> dict[str, Any]:
+    """``["run.duration=5", "law.switch=tanh", "events[1].t=4.5"]`` -> overrides (values by
+    :func:`parse_value`; paths as :func:`with_overrides` reads them)."""
     out: dict[str, Any] = {}
     for item in items or []:
         if "=" not in item:
             raise ScenarioError("--set", item, "KEY=VALUE, e.g. run.duration=5")
         k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
+        out[k.strip()] = parse_value(v.strip())
     return out
 
 
+_STEP = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
+
+
+def parse_path(dotted: str) -> list[str | int]:
+    """``"events[2].t"`` -> ``["events", 1, "t"]`` (items counted from 1, stored from 0)."""
+    out: list[str | int] = []
+    for step in dotted.split("."):
+        if step.isdigit() and out:
+            name = _loc(tuple(out))
+            raise ScenarioError(dotted, step, f"an item of the array in brackets, counted from 1: "
+                                f"{name}[{int(step) + 1}] is item {int(step) + 1}",
+                                problem=f"{step!r} is no field name")
+        m = _STEP.match(step)
+        if m is None:
+            raise ScenarioError(dotted, step, "a path of field names, an array's items "
+                                "counted from 1 in brackets (e.g. events[1].t)",
+                                problem=f"{step!r} is no field name")
+        out.append(m.group(1))
+        for idx in re.findall(r"\[(\d+)\]", m.group(2)):
+            if int(idx) < 1:
+                raise ScenarioError(dotted, step, "items counted from 1 (events[1] is the first)")
+            out.append(int(idx) - 1)
+    return out
+
+
+def _merge(into: dict[str, Any], change: dict[str, Any]) -> None:
+    """Mappings merge field by field into tables; anything else replaces."""
+    for k, v in change.items():
+        if isinstance(v, dict) and isinstance(into.get(k), dict):
+            _merge(into[k], v)
+        else:
+            into[k] = v
+
+
+def _apply(data: dict[str, Any], dotted: str, value: Any) -> None:
+    """Set (or merge, for a mapping into a table) ``value`` at the path ``dotted``."""
+    path = parse_path(dotted)
+    cur: Any = data
+    for i, step in enumerate(path):
+        parent = _loc(tuple(path[:i]))
+        if isinstance(step, int):
+            if step >= len(cur):
+                raise ScenarioError(dotted, value, f"an item that exists: {parent} has {len(cur)} "
+                                    f"(give the whole array to add one, e.g. --set '{parent}=[...]')")
+        elif isinstance(cur, list):
+            raise ScenarioError(dotted, value, f"an item of the array {parent} in brackets, "
+                                f"counted from 1 (e.g. {parent}[1].{step})",
+                                problem=f"{parent} is an array")
+        elif not isinstance(cur, dict):
+            raise ScenarioError(dotted, value, f"a path into the scenario ({parent} is not a table)")
+        if i == len(path) - 1:
+            if isinstance(value, dict) and isinstance(cur[step] if isinstance(step, int)
+                                                      else cur.get(step), dict):
+                _merge(cur[step], value)
+            else:
+                cur[step] = value
+            return
+        if isinstance(step, str) and cur.get(step) is None:
+            cur[step] = {}  # an optional table not in the file (validation judges the name)
+        cur = cur[step]
+
+
 def with_overrides(sc: Scenario, **changes: Any) -> Scenario:
-    """A copy with dotted-path overrides, e.g. ``{"law.kind": "dat", "run.duration": 5}``."""
+    """A copy with overrides: dotted paths with items counted from 1 (``{"law.kind": "dat",
+    "run.duration": 5, "events[1].t": 4.5}``); a mapping merges into a table (``law={"alpha":
+    10}`` keeps the rest of [law]); anything else replaces. Every problem of the result is
+    reported at once (ScenarioError)."""
     data = sc.model_dump()
     for dotted, v in changes.items():
-        cur = data
-        parts = dotted.split(".")
-        for p_ in parts[:-1]:
-            if not isinstance(cur.get(p_), dict):
-                raise ScenarioError(dotted, v, f"a path into the scenario ({p_!r} is not a table)")
-            cur = cur[p_]
-        cur[parts[-1]] = v
+        _apply(data, dotted, v)
     return parse_scenario(data, source=f"{sc.name} (overridden)")
 
 
@@ -694,52 +917,61 @@ def host_blocks(n: int, hosts: int | list[list[int]] | None) -> list[list[int]] 
     return [sorted(ids) for ids in hosts]
 
 
-def _check_hosts(sc: Scenario) -> None:
+def _host_problems(sc: Scenario) -> list[_Bad]:
     """``run.hosts``: lock-step only, blocks that partition the agents, and a crash or freeze
-    (a signal to a process) naming whole hosts, since it takes the host's whole block."""
+    (a signal to a process) naming whole hosts, since it takes the host's whole block. Hosts
+    are numbered from 0, as their identities (``host-0``) are."""
     hosts = sc.run.hosts
     if hosts is None:
-        return
+        return []
     n = sc.network.agents
     if isinstance(hosts, int) and hosts > n:
-        raise _Bad("run.hosts", hosts, f"at most one host per agent ({n} agents)")
+        return [_Bad("run.hosts", hosts, f"at most one host per agent ({n} agents)")]
     if sc.run.clock != "lock-step":
-        raise _Bad("run.hosts", hosts, "clock 'lock-step': agent hosts run lock-step only "
-                   "(a real-time run keeps one process per agent: leave run.hosts unset)")
+        return [_Bad("run.hosts", hosts, "clock 'lock-step': agent hosts run lock-step only "
+                     "(a real-time run keeps one process per agent: leave run.hosts unset)")]
+    out = []
     if isinstance(hosts, list):
         seen: dict[int, int] = {}
         for h, ids in enumerate(hosts):
+            where = f"run.hosts (host {h})"
             if not ids:
-                raise _Bad(f"run.hosts.{h}", ids, "at least one agent per host")
+                out.append(_Bad(where, ids, "at least one agent per host"))
             for a in ids:
                 if not 1 <= a <= n:
-                    raise _Bad(f"run.hosts.{h}", ids, f"agent ids in 1..{n}")
+                    out.append(_Bad(where, ids, f"agent ids in 1..{n}"))
+                    break
                 if a in seen:
-                    raise _Bad(f"run.hosts.{h}", ids, f"each agent in one host (agent {a} is "
-                               f"also in host {seen[a]})")
+                    out.append(_Bad(where, ids, f"each agent in one host (agent {a} is also in "
+                                    f"host {seen[a]})"))
+                    break
                 seen[a] = h
         missing = [a for a in range(1, n + 1) if a not in seen]
-        if missing:
-            raise _Bad("run.hosts", f"{len(hosts)} hosts", f"every agent in a host (missing "
-                       f"{missing[:10]})", shown=f"{len(hosts)} hosts")
+        if missing and not out:
+            out.append(_Bad("run.hosts", f"{len(hosts)} hosts", f"every agent in a host (missing "
+                            f"{missing[:10]})", shown=f"{len(hosts)} hosts"))
+    if out:
+        return out
     blocks = host_blocks(n, hosts) or []
     host_of = {a: h for h, ids in enumerate(blocks) for a in ids}
     killed: set[int] = set()
     for e, ev in enumerate(sc.events):
         if ev.kind == "rejoin" and killed & set(ev.agents):
-            raise _Bad(f"events.{e}.agents", ev.agents,
-                       f"agents whose host is still running (agents {sorted(killed & set(ev.agents))} "
-                       "went with their host's crash or freeze; a host does not come back)")
+            out.append(_Bad(f"{at('events', e)}.agents", ev.agents,
+                            f"agents whose host is still running (agents "
+                            f"{sorted(killed & set(ev.agents))} went with their host's crash or "
+                            "freeze; a host does not come back)"))
         if ev.kind not in ("crash", "freeze"):
             continue
         killed.update(ev.agents)
-        for h in {host_of[a] for a in ev.agents}:
+        for h in sorted({host_of[a] for a in ev.agents}):
             whole = set(blocks[h])
             if not whole <= set(ev.agents):
-                raise _Bad(f"events.{e}.agents", ev.agents,
-                           f"every agent of host {h} ({_span(blocks[h])}): a {ev.kind} acts on "
-                           f"the host process and takes its whole block (leave and rejoin act "
-                           f"on one agent)")
+                out.append(_Bad(f"{at('events', e)}.agents", ev.agents,
+                                f"every agent of host {h} ({_span(blocks[h])}): a {ev.kind} acts on "
+                                f"the host process and takes its whole block (leave and rejoin act "
+                                f"on one agent)"))
+    return out
 
 
 def _span(ids: list[int]) -> str:

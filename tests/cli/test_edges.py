@@ -128,16 +128,16 @@ HARMONIC = 'kind = "harmonic"\nA = [[0.0, 2.0], [-2.0, 0.0]]\nC = [[5.0, 0.0]]\n
 
 
 @pytest.mark.parametrize("table, words", [
-    (HARMONIC + "xi0 = [nan, 0.27]", "injections.0.xi0 = [nan, 0.27]: expected finite numbers"),
-    (HARMONIC + "xi0 = [inf, 0.27]", "injections.0.xi0 = [inf, 0.27]: expected finite numbers"),
-    ('kind = "eq50"\na = nan\nb = 1.0\nc = 1.0', "injections.0.a = nan: expected finite"),
-    ('kind = "eq50"\na = 1.0\nb = 1.0\nc = [1.0, inf]', "injections.0.c = [1.0, inf]: expected"),
-    ('kind = "eq50"\na = 1.0\nb = 1.0\nc = -1.0', "injections.0.c = -1.0: expected c >= 0"),
-    ('kind = "bias"\nvalue = -inf', "injections.0.value = -inf: expected finite numbers"),
-    ('kind = "ramp"\nvalue = 1.0\nrise = 0.0', "injections.0.rise = 0.0: expected a rise time > 0"),
+    (HARMONIC + "xi0 = [nan, 0.27]", "injections[1].xi0 = [nan, 0.27]: expected finite numbers"),
+    (HARMONIC + "xi0 = [inf, 0.27]", "injections[1].xi0 = [inf, 0.27]: expected finite numbers"),
+    ('kind = "eq50"\na = nan\nb = 1.0\nc = 1.0', "injections[1].a = nan: expected finite"),
+    ('kind = "eq50"\na = 1.0\nb = 1.0\nc = [1.0, inf]', "injections[1].c = [1.0, inf]: expected"),
+    ('kind = "eq50"\na = 1.0\nb = 1.0\nc = -1.0', "injections[1].c = -1.0: expected c >= 0"),
+    ('kind = "bias"\nvalue = -inf', "injections[1].value = -inf: expected finite numbers"),
+    ('kind = "ramp"\nvalue = 1.0\nrise = 0.0', "injections[1].rise = 0.0: expected a rise time > 0"),
     ('kind = "ramp"\nvalue = 1.0\nrise = [1.0, -2.0]',
-     "injections.0.rise = [1.0, -2.0]: expected a rise time > 0"),
-    ('kind = "bias"', "injections.0.value = None: expected a value (injection kind 'bias' needs"),
+     "injections[1].rise = [1.0, -2.0]: expected a rise time > 0"),
+    ('kind = "bias"', "injections[1].value = None: expected a value (injection kind 'bias' needs"),
 ])
 def test_injection_parameters_are_validated_at_the_scenario(table, words):
     assert words in injection_error(table)
@@ -147,7 +147,7 @@ def test_inject_cli_rejects_a_flat_ramp(capsys):
     line = one_line_error(capsys, ["inject", FIG4, "--run-id", "r", "--router", "tcp/127.0.0.1:9",
                                    "--agents", "2", "--kind", "ramp", "--param", "value=1",
                                    "--param", "rise=0", "--wait", "0.5"])
-    assert "injections.0.rise = 0" in line
+    assert "injections[1].rise = 0" in line
 
 
 def run_simulate(capsys, tmp_path, *args: str) -> tuple[int, str, dict]:
@@ -511,7 +511,7 @@ def test_error_warning_for_a_tail_without_a_finite_error_but_not_for_an_interrup
 
 @pytest.mark.parametrize("old, new, words", [
     ("K = [18.5", "k = [18.5", "law.observer.k = [18.5, 18.5]: unknown field k (did you mean K?)"),
-    ("xi0 = [", "xio = [", "injections.0.xio = [0.42073549240394825, 0.2701511529340699]: "
+    ("xi0 = [", "xio = [", "injections[1].xio = [0.42073549240394825, 0.2701511529340699]: "
                            "unknown field xio (did you mean xi0?)"),
     ('name = "fig4', 'nmae = "fig4', "nmae = 'fig4_ad_dat': unknown field nmae (did you mean name?)"),
 ])
@@ -536,3 +536,50 @@ def test_network_table_shows_late_copies_apart_from_the_drops():
             for line in out.export_text().splitlines() if "│" in line]
     row = next(r for r in rows if r[0] == "1")
     assert row[4] == "7" and row[5] == "auth=3", row
+
+
+def test_a_duration_that_drops_events_says_which(capsys, tmp_path):
+    rc, err, s = run_simulate(capsys, tmp_path, "fig6_leave_rejoin", "--duration", "4")
+    assert rc == 0
+    (w,) = [x for x in err.splitlines() if "warning" in x]
+    assert ("2 events past the horizon (run.duration = 4 s) will not happen: leave of [6] at "
+            "6 s; rejoin of [6] at 15 s") in w
+    assert s["warnings"] == [w.split("warning: ", 1)[1]]
+
+
+def test_moving_an_event_with_set_drops_nothing(capsys, tmp_path):
+    rc, err, s = run_simulate(capsys, tmp_path, "fig6_leave_rejoin", "--duration", "4",
+                              "--set", "events[1].t=1.5", "--set", "events[2].t=3.0")
+    assert rc == 0 and "warning" not in err and s["warnings"] == []
+    assert [p["start"] for p in s["phases"]] == [0.0, 1.5, 3.0]
+
+
+def test_set_takes_toml_values(capsys, tmp_path):
+    rc, err, s = run_simulate(capsys, tmp_path, FIG4, "--duration", "1", "--set",
+                              "law.switch=tanh", "--set", "law.width=0.01", "--set",
+                              "events=[{t = 0.5, kind = 'leave', agents = [6]}]")
+    assert rc == 0, err
+    assert s["switch"] == "tanh" and s["width"] == 0.01
+    assert [p["live"] for p in s["phases"]] == [[1, 2, 3, 4, 5, 6], [1, 2, 3, 4, 5]]
+
+
+def test_a_bad_set_path_is_one_line(capsys, tmp_path):
+    line = one_line_error(capsys, ["simulate", "fig6_leave_rejoin", "--set", "events.0.t=1.5",
+                                   "--quiet", "--out", str(tmp_path / "o")])
+    assert "events[1] is item 1" in line
+
+
+def test_several_problems_are_reported_together(capsys, tmp_path):
+    assert main(["simulate", FIG4, "--set", 'law.alpha="8"', "--set", "law.gamma=-1",
+                 "--quiet", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].endswith("2 problems") and err[0].startswith("dat-mesh simulate: error: ")
+    assert err[1].strip().startswith("law.alpha = '8': expected a valid number")
+    assert err[2].strip().startswith("law.gamma = -1: expected a number greater than 0")
+
+
+def test_chaos_says_where_the_shortened_events_went(capsys):
+    assert main(["chaos", "fig6_leave_rejoin", "--schedules", "1", "--json"]) == 0
+    err = capsys.readouterr().err
+    assert ("run.duration 30 s -> 0.2 s moves the events with it: leave of [6] at 6 s -> "
+            "0.04 s; rejoin of [6] at 15 s -> 0.1 s") in err

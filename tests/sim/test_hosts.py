@@ -90,7 +90,7 @@ def test_hosts_crash_must_name_a_whole_host():
     sc = load_scenario("scenarios/fig4_ad_dat.toml")
     with pytest.raises(ScenarioError) as e:
         with_overrides(sc, **{"run.hosts": 2, "events": [{"t": 0.1, "kind": "crash", "agents": [2]}]})
-    assert "events.0.agents" in str(e.value) and "whole block" in str(e.value)
+    assert "events[1].agents" in str(e.value) and "whole block" in str(e.value)
     ok = with_overrides(sc, **{"run.hosts": 2, "events": [{"t": 0.1, "kind": "crash",
                                                             "agents": [1, 2, 3]}]})
     assert ok.host_blocks() == [[1, 2, 3], [4, 5, 6]]

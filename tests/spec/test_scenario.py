@@ -50,7 +50,7 @@ CASES = [
      ["run.seed", "'one'", "integer"]),
     ("bad injection window",
      ('targets = "all"\nA', 'targets = "all"\nstart = 5.0\nstop = 2.0\nA'),
-     ["injections.0.stop = 2.0: expected a time after start (5)"]),
+     ["injections[1].stop = 2.0: expected a time after start (5)"]),
 ]
 
 
@@ -88,3 +88,105 @@ def test_cli_exits_2_without_traceback(tmp_path):
     assert "Traceback" not in r.stderr
     assert "law.alpha = -8.5" in r.stderr
     assert not (tmp_path / "o").exists()
+
+
+def scenario_text_error(*edits: tuple[str, str]) -> ScenarioError:
+    from dat_mesh.spec.scenario import loads_scenario
+
+    text = BASE
+    for old, new in edits:
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    with pytest.raises(ScenarioError) as ei:
+        loads_scenario(text, source="s.toml")
+    return ei.value
+
+
+def test_a_string_is_not_a_number():
+    e = scenario_text_error(("gamma = 0.75", 'gamma = "0.75"'))
+    assert str(e) == "s.toml: law.gamma = '0.75': expected a valid number"
+    e = scenario_text_error(("seed = 1", "seed = 1.0"))  # an integer field takes no float
+    assert "run.seed = 1.0: expected a valid integer" in str(e)
+
+
+def test_integers_are_floats_and_arrays_are_pairs():
+    from dat_mesh.spec.scenario import loads_scenario
+
+    sc = loads_scenario(BASE.replace("alpha = 8.5", "alpha = 9"))
+    assert sc.law.alpha == 9.0 and isinstance(sc.law.alpha, float)
+    assert sc.network.edges[0] == (1, 2)
+
+
+def test_every_problem_of_the_fields_at_once():
+    from dat_mesh.errors import ScenarioErrors
+
+    e = scenario_text_error(("alpha = 8.5", "alpha = -8.5"), ("gamma = 0.75", 'gamma = "x"'),
+                            ("seed = 1", "seed = true"))
+    assert isinstance(e, ScenarioErrors) and len(e.errors) == 3
+    lines = str(e).splitlines()
+    assert lines[0] == "s.toml: 3 problems"
+    assert lines[1:] == ["  run.seed = True: expected a valid integer",
+                         "  law.alpha = -8.5: expected a number greater than or equal to 0",
+                         "  law.gamma = 'x': expected a valid number"]
+
+
+def test_every_problem_across_tables_at_once():
+    e = scenario_text_error(("[4, 6], [5, 6]]", "[4, 6], [5, 9], [3, 3]]"))
+    assert [x.field for x in e.errors] == ["network.edges", "network.edges"]
+    assert "(5, 9): names agent 9" in str(e) and "(3, 3): a self loop" in str(e)
+
+
+def test_paths_count_array_items_from_1():
+    e = scenario_text_error(('targets = "all"\nA', 'targets = "all"\nstart = 5.0\nstop = 2.0\nA'))
+    assert "injections[1].stop = 2.0" in str(e)
+    two = BASE.replace('preset = "eq48"', "\n".join(
+        f'[[signals.agent]]\nid = {i}\nterms = [{{kind = "sin", amp = 1.0, omega = {i}.0}}]'
+        for i in range(1, 7)))
+    from dat_mesh.spec.scenario import loads_scenario
+
+    assert loads_scenario(two).signals.agent[1].id == 2
+    with pytest.raises(ScenarioError) as ei:  # the second table is agent 2's: [2]
+        loads_scenario(two.replace("amp = 1.0, omega = 2.0", 'amp = "1", omega = 2.0'))
+    assert str(ei.value) == "signals.agent[2].terms[1].amp = '1': expected a valid number"
+
+
+def test_a_missing_reference_signal_is_named():
+    e = scenario_text_error(('preset = "eq48"', '[[signals.agent]]\nid = 1\nterms = []\n'
+                             '[[signals.agent]]\nid = 3\nterms = []'))
+    assert "no [[signals.agent]] table for agents [2, 4, 5, 6], whose reference would be 0" in str(e)
+    e = scenario_text_error(('preset = "eq48"', '[[signals.agent]]\nid = 1\nterms = []\n'
+                             '[[signals.agent]]\nid = 1\nterms = []'))
+    assert "signals.agent[2].id = 1: expected one table per agent (signals.agent[1] is agent 1's" \
+        in str(e)
+
+
+def test_overrides_take_paths_into_arrays_and_tables_as_mappings():
+    from dat_mesh.spec.scenario import Scenario, parse_set, with_overrides
+
+    sc = load_scenario("fig6_leave_rejoin")
+    moved = with_overrides(sc, **parse_set(["events[1].t=4.5"]))
+    assert [e.t for e in moved.events] == [4.5, 15.0] and [e.t for e in sc.events] == [6.0, 15.0]
+    s2 = Scenario.load("fig4", law={"alpha": 10}, **{"run.duration": 2})
+    assert (s2.law.alpha, s2.law.gamma, s2.law.kind, s2.run.duration) == (10.0, 0.75, "ad-dat", 2.0)
+    assert s2.replace(law={"alpha": 3}).law.alpha == 3.0 and s2.law.alpha == 10.0
+    for argv, words in [
+        (["events.0.t=1.5"], "events[1] is item 1"),
+        (["events[3].t=1"], "events has 2 (give the whole array to add one"),
+        (["events[1].t.x=1"], "events[1].t is not a table"),
+        (["events[0].t=1"], "items counted from 1"),
+    ]:
+        with pytest.raises(ScenarioError) as ei:
+            with_overrides(sc, **parse_set(argv))
+        assert words in str(ei.value), str(ei.value)
+
+
+@pytest.mark.parametrize("text, value", [
+    ("5", 5), ('"tanh"', "tanh"), ("tanh", "tanh"), ("'tanh'", "tanh"), ("[1, 2]", [1, 2]),
+    ('{"t": 1.5}', {"t": 1.5}), ("{t = 1.5, agents = [6]}", {"t": 1.5, "agents": [6]}),
+    ('[{t = 1.5, kind = "leave", agents = [6]}]', [{"t": 1.5, "kind": "leave", "agents": [6]}]),
+    ("true", True), ("inf", float("inf")),
+])
+def test_set_values_are_json_or_toml_or_a_bare_string(text, value):
+    from dat_mesh.spec.scenario import parse_value
+
+    assert parse_value(text) == value
