@@ -81,5 +81,11 @@ class InfeasibleError(DatMeshError):
         super().__init__(f"{what}: solver status {status!r}")
 
 
+class DatMeshWarning(UserWarning):
+    """Something about a run that does not stop it (an unstable step, events past the
+    horizon, a diverged error, a real-time run that fell behind): the Python API issues these;
+    the command line prints them as ``warning:`` lines."""
+
+
 class RuntimeFailure(DatMeshError):
     """A networked run could not proceed (a child died, a router could not start, a timeout)."""

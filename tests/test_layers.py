@@ -21,7 +21,10 @@ ORDER = ("base", "model", "spec", "protocol", "engine", "sim", "net", "results",
 # package (or module: a package's modules take its layer) -> layer
 LAYERS = {
     # base: imported by every layer, importing none
-    "dat_mesh": "base",  # the package itself (its version), not its modules
+    # the package itself: the Python API's front door (dat_mesh.api, imported on first
+    # attribute access, so `import dat_mesh` stays cheap); no module of the project imports it
+    "dat_mesh": "tools",
+    "dat_mesh.api": "tools",  # the Python API: scenarios, simulate, run (the CLI is over it)
     "dat_mesh.errors": "base",
     "dat_mesh.console": "base",  # the terminal, a leaf
     "dat_mesh.model": "model",  # the mathematics: pure array functions
@@ -187,8 +190,9 @@ def test_the_check_sees_imports_inside_functions(tmp_path):
 
 def test_agent_and_injector_processes_do_not_load_numba_or_scipy():
     """They run the kernels as plain Python: numba and LLVM would add ~40 MB to each process,
-    scipy (the gains' solvers) more."""
-    code = ("import sys, agents.__main__, dat_mesh.procs.agent, dat_mesh.procs.injector; "
+    scipy (the gains' solvers) more. The package's API is named there but not imported."""
+    code = ("import sys, dat_mesh, agents.__main__, dat_mesh.procs.agent, dat_mesh.procs.injector; "
+            "assert 'dat_mesh.api' not in sys.modules and 'simulate' in dir(dat_mesh); "
             "print(sorted(m for m in ('numba', 'llvmlite', 'scipy', 'dat_mesh.procs.host', "
             "'dat_mesh.engine.block') if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,

@@ -85,7 +85,7 @@ def _chaos_table(c: Any) -> None:
 def add_parser(sub: argparse._SubParsersAction) -> None:
     ch = sub.add_parser("chaos", help="random fault schedules in the simulated world, "
                         "with invariants checked after each")
-    ch.add_argument("scenario", help="a scenario TOML file (see scenarios/): lock-step, or "
+    ch.add_argument("scenario", help="a scenario (a name or a TOML file): lock-step, or "
                     "real-time (clocks with skew and jitter, judged by its bound)")
     ch.add_argument("--schedules", type=int, default=100, help="how many schedules (default 100)")
     ch.add_argument("--seed", type=int, default=0, help="schedule s uses seed SEED + s")

@@ -19,11 +19,17 @@ if TYPE_CHECKING:
     from dat_mesh.spec.scenario import Scenario
 
 
+#: the help of every command's ``--set``
+SET_HELP = ("scenario override, repeatable: a path into the scenario (an array's items in "
+            "brackets from 1: events[1].t) and a TOML or JSON value, e.g. run.duration=5, "
+            "law.switch=tanh, 'events[1].t=4.5'")
+
+
 def default_out(name: str) -> Path:
     """``runs/<name>-<time>``: a run directory nobody asked to name."""
-    import time
+    from dat_mesh.api import default_out as api_default
 
-    return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return api_default(name)
 
 
 def scenario_from_args(a: argparse.Namespace) -> Scenario:

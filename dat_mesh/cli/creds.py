@@ -36,5 +36,5 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     cr.add_argument("--host", action="append", metavar="NAME",
                     help="a host name or address the certificates are valid for, besides "
                          "127.0.0.1 and localhost (repeatable; e.g. router)")
-    cr.add_argument("--set", action="append", metavar="KEY=VALUE", help="scenario override")
+    cr.add_argument("--set", action="append", metavar="KEY=VALUE", help=common.SET_HELP)
     cr.set_defaults(func=cmd_creds)

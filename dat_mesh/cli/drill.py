@@ -126,7 +126,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     da.add_argument("--sim", action="store_true", help="in-process simulator instead of processes")
     da.add_argument("--duration", type=float, help="override run.duration (s) of both runs")
     da.add_argument("--set", action="append", metavar="KEY=VALUE",
-                    help="scenario override for both runs")
+                    help="scenario override for both runs (as simulate --set)")
     da.add_argument("--mode", choices=["peer", "client"], default="peer",
                     help="zenoh mode of the processes (default peer)")
     da.add_argument("--json", action="store_true", help="print drill.json instead of a table")

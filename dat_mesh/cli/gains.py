@@ -27,7 +27,7 @@ def cmd_gains(a: argparse.Namespace) -> int:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     g = sub.add_parser("gains", help="Theorem 1/2 gain conditions and LMI certificates")
-    g.add_argument("scenario", help="a scenario TOML file (see scenarios/)")
+    g.add_argument("scenario", help="a shipped scenario's name (`dat-mesh scenarios`) or a TOML file")
     g.add_argument("--horizon", type=float,
                    help="sample the signals over [0, HORIZON] s (default run.duration; one whole "
                         "period when the signals are periodic with a longer one)")

@@ -221,12 +221,12 @@ def add_parser(dsub: argparse._SubParsersAction) -> None:
     di = dsub.add_parser("intrude", help="network-level attacks (spoofed estimates, replay, "
                          "forged commands and telemetry, flood, fuzz) against the secure "
                          "runtime and --insecure, side by side")
-    di.add_argument("scenario", help="a scenario (e.g. scenarios/fig4_ad_dat.toml; lock-step "
+    di.add_argument("scenario", help="a scenario (a name such as fig4, or a TOML file; lock-step "
                     "or, with --set run.clock=\"real-time\", real time)")
     di.add_argument("--out", help="drill directory (default runs/intrude-<name>-<time>)")
     di.add_argument("--duration", type=float, default=3.0,
                     help="simulated seconds of each run (default 3)")
-    di.add_argument("--set", action="append", metavar="KEY=VALUE", help="scenario override")
+    di.add_argument("--set", action="append", metavar="KEY=VALUE", help=common.SET_HELP)
     di.add_argument("--mode", choices=["peer", "client"], default="peer",
                     help="zenoh mode of the run's processes")
     di.add_argument("--json", action="store_true", help="print the result as JSON")

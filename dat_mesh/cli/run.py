@@ -6,37 +6,23 @@ import argparse
 from pathlib import Path
 
 from dat_mesh.cli import common
-from dat_mesh.errors import DatMeshError
 
 
 def cmd_run(a: argparse.Namespace) -> int:
-    from dat_mesh.procs.supervisor import RunOptions, run_networked
-    from dat_mesh.results.runs import check_recording_size
+    import sys
+
+    from dat_mesh.api import run
 
     sc = common.scenario_from_args(a)  # fail fast, before any process starts
-    check_recording_size(sc)  # the supervisor also runs the simulator as its oracle
-    before = common.warn_before(a, sc)
     out = Path(a.out) if a.out else common.default_out(sc.name)
-    if a.insecure and (a.creds or a.identity):
-        raise DatMeshError("--insecure excludes --creds and --identity")
-    if a.creds and a.identity:
-        raise DatMeshError("--creds (every identity) or --identity (the supervisor's), not both")
-    run_id = a.run_id
-    if a.creds and not run_id:
-        from dat_mesh.net.security import RunCredentials
-
-        run_id = RunCredentials.load(Path(a.creds)).run  # the credentials name their run
-    opts = RunOptions(scenario_path=Path(a.scenario), out=out, router=a.router, mode=a.mode,
-                      spawn=not a.attach, run_id=run_id, zenoh_config=a.zenoh_config,
-                      progress=not a.quiet, overrides=common.overrides_from_args(a),
-                      live_timeout=a.live_timeout, insecure=a.insecure,
-                      creds=Path(a.creds) if a.creds else None,
-                      identity=Path(a.identity) if a.identity else None,
-                      live=a.live, netns=a.netns, fork=not a.no_fork)
-    summary = run_networked(opts)
-    after = common.record_warnings(out, sc, summary, before)
+    res = run(a.scenario, out=out, router=a.router, port=a.port, mode=a.mode, attach=a.attach,
+              run_id=a.run_id, zenoh_config=a.zenoh_config, creds=a.creds, identity=a.identity,
+              insecure=a.insecure, live=a.live, live_timeout=a.live_timeout, netns=a.netns,
+              fork=not a.no_fork, progress=not a.quiet, warn=lambda line: common.warn(a, [line]),
+              notify=lambda line: print(f"dat-mesh run: {line}", file=sys.stderr, flush=True),
+              **common.overrides_from_args(a))
+    summary = dict(res.summary.raw)
     common.print_summary(out, a, summary, "summary.json, trajectory.csv and recording.mcap")
-    common.warn(a, after)
     if summary.get("interrupted"):
         return 130
     return 0 if summary["verdict"] == "pass" or not a.check else 1
@@ -44,12 +30,16 @@ def cmd_run(a: argparse.Namespace) -> int:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("run", help="run a scenario as networked processes over Zenoh")
-    r.add_argument("scenario", help="a scenario TOML file (see scenarios/)")
+    r.add_argument("scenario", help="a shipped scenario's name (`dat-mesh scenarios`) or a "
+                   "scenario TOML file")
     r.add_argument("--out", help="run directory (default runs/<name>-<time>)")
     r.add_argument("--duration", type=float, help="override run.duration (s)")
     r.add_argument("--clock", choices=["lock-step", "real-time"], help="override run.clock")
-    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="scenario override")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE", help=common.SET_HELP)
     r.add_argument("--router", help="external router endpoint (default: an embedded router)")
+    r.add_argument("--port", type=int,
+                   help="the embedded router's TCP port (default: a free one; the endpoint is "
+                        "printed at the start and written to OUT/run.json)")
     r.add_argument("--mode", choices=["peer", "client"], default="peer",
                    help="zenoh mode of the processes (default peer)")
     r.add_argument("--attach", action="store_true",

@@ -96,6 +96,7 @@ class RunOptions:
     scenario_path: Path
     out: Path
     router: str | None = None  # external router endpoint; None = embedded
+    port: int | None = None  # the embedded router's port (None: a free one)
     mode: AgentMode = "peer"
     spawn: bool = True  # False: attach to agents started by hand
     run_id: str | None = None
@@ -756,7 +757,7 @@ class Supervisor:
         if self.hosts is not None:
             self.endpoint = await self._start_router()
         elif opts.router is None:
-            self.router = router = open_router(lease_ms=self.sc.network.lease_ms,
+            self.router = router = open_router(opts.port, lease_ms=self.sc.network.lease_ms,
                                                override=opts.zenoh_config, identity=self._id(ROUTER))
             self.endpoint = router.endpoint
         else:
@@ -782,6 +783,8 @@ class Supervisor:
         output.write_summary(opts.out / "run.json", {
             "run_id": self.run_id, "endpoint": self.endpoint, "pid": os.getpid(),
             "creds": str(self.creds.root) if self.creds else None})
+        print(f"run {self.run_id} on {self.endpoint} (run.json and creds in {opts.out})",
+              file=sys.stderr, flush=True)
 
     # ------------------------------------------------------------ what the supervisor takes
     def _subscribe(self) -> None:

@@ -20,11 +20,13 @@ import numpy as np
 from dat_mesh.sim.simulator import Record
 
 
-def _clean(o: Any) -> Any:
+def clean(o: Any) -> Any:
+    """``o`` as summary.json holds it: numpy scalars as numbers, tuples as lists, NaN and
+    infinities as None."""
     if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
+        return {k: clean(v) for k, v in o.items()}
     if isinstance(o, list | tuple):
-        return [_clean(v) for v in o]
+        return [clean(v) for v in o]
     if isinstance(o, np.generic):
         o = o.item()
     if isinstance(o, float) and not math.isfinite(o):
@@ -33,7 +35,7 @@ def _clean(o: Any) -> Any:
 
 
 def write_summary(path: Path, summary: dict) -> None:
-    path.write_text(json.dumps(_clean(summary), indent=2) + "\n")
+    path.write_text(json.dumps(clean(summary), indent=2) + "\n")
 
 
 def trajectory_columns(rec: Record, offsets: np.ndarray | None) -> tuple[list[str], np.ndarray]:

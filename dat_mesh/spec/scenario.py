@@ -823,8 +823,21 @@ def _merge(into: dict[str, Any], change: dict[str, Any]) -> None:
             into[k] = v
 
 
+def _plain(v: Any) -> Any:
+    """numpy scalars and arrays as Python numbers and lists (a sweep's ``np.linspace`` values
+    are overrides like any other; strict validation takes no ``np.int64`` for an int)."""
+    if isinstance(v, np.ndarray | np.generic):
+        return v.tolist()
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    return v
+
+
 def _apply(data: dict[str, Any], dotted: str, value: Any) -> None:
     """Set (or merge, for a mapping into a table) ``value`` at the path ``dotted``."""
+    value = _plain(value)
     path = parse_path(dotted)
     cur: Any = data
     for i, step in enumerate(path):
