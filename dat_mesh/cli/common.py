@@ -97,6 +97,7 @@ def print_summary(out: Path, a: argparse.Namespace, summary: dict, wrote: str) -
             con.console.print(pt)
         if summary["mode"] == "run":
             con.console.print(tables.network_table(summary))
+            con.console.print(tables.network_legend(summary), style="dim")
         con.console.print(f"wrote {wrote} in {out}")
     auto_report(out, a)
 

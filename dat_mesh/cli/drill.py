@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -54,7 +55,32 @@ def attack_drill(path: Path, out: Path, *, networked: bool, overrides: dict,
                                                      and not results["baseline"]["converged"])
     results["scenario"] = base.name
     results["mode"] = "run" if networked else "simulate"
+    results["duration"] = base.run.duration
+    results["scenario_duration"] = load_scenario(path).run.duration
     return results
+
+
+def separation_hint(res: dict) -> str:
+    """Why the drill did not separate the laws, as far as its figures tell."""
+    b, r = res["baseline"], res["robust"]
+    T, full = res.get("duration"), res.get("scenario_duration")
+    short = T is not None and full is not None and T < full
+    a0, a1 = r["tail_window"]
+    if not r["converged"]:
+        settled = ("it never settled" if r["settling_time"] is None
+                   else f"it settled at {_fmt(r['settling_time'])} s")
+        why = (f"the robust law did not track over the tail {a0:.4g}..{a1:.4g} s (error "
+               f"{_fmt(r['tail_max_error'])} against {_fmt(r['error_bound'])}; {settled})")
+        if short:
+            return (f"{why}: the horizon of {T:g} s may be too short for its observer to "
+                    f"converge; the scenario's own is {full:g} s (try --duration {full:g})")
+        return f"{why} at these gains (`dat-mesh gains` checks them against Theorems 1 and 2)"
+    why = (f"the baseline tracked too over the tail {a0:.4g}..{a1:.4g} s (error "
+           f"{_fmt(b['tail_max_error'])} against {_fmt(b['error_bound'])})")
+    if short:
+        return (f"{why}: the horizon of {T:g} s may be too short for the attack to push it "
+                f"off; the scenario's own is {full:g} s (try --duration {full:g})")
+    return f"{why}: the attack is too weak for these gains"
 
 
 def drill_table(res: dict) -> Table:
@@ -76,10 +102,18 @@ def drill_table(res: dict) -> Table:
     return fit(t)
 
 
+def _fmt(v: object) -> str:
+    from dat_mesh.console import fmt
+
+    return fmt(v)
+
+
 def print_drill(res: dict) -> None:
     from dat_mesh.console import console
 
     console.print(drill_table(res))
+    if not res["robust_tracks_where_baseline_fails"]:
+        console.print(f"why: {separation_hint(res)}", markup=False, highlight=False)
 
 
 def cmd_drill(a: argparse.Namespace) -> int:
@@ -87,6 +121,13 @@ def cmd_drill(a: argparse.Namespace) -> int:
     sc = common.scenario_from_args(a)
     before = common.warn_before(a, sc)
     out = Path(a.out) if a.out else common.default_out(f"drill-{Path(a.scenario).stem}")
+    if not a.sim:
+        from dat_mesh.api import forecast_note
+
+        note = forecast_note(sc)
+        if note is not None:
+            print(f"dat-mesh drill: each of the drill's two runs: {note}", file=sys.stderr,
+                  flush=True)
     res = attack_drill(Path(a.scenario), out, networked=not a.sim, overrides=ov,
                        progress=not a.quiet, mode=a.mode)
     after = _drill_warnings(sc, res, before)

@@ -31,6 +31,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from rich.markup import escape
+
 from dat_mesh.cli import common
 
 if TYPE_CHECKING:
@@ -129,6 +131,28 @@ def _sent(run: dict) -> dict[str, int]:
     return out
 
 
+def rogue_link(secure: bool, role: str, report: dict) -> str:
+    """Whether a rogue got a link, read against what the run's security promises: in the
+    secure run the outsider (no credentials) must be refused at the link, and that reads as
+    the drill's expected outcome, not as a failure; anyone else refused is one."""
+    if report.get("connected"):
+        if secure and role == "outsider":
+            return f"[bold red]{role}: connected without credentials[/]"
+        return f"{role}: connected" + (" (it holds a genuine identity)" if role == "insider" else "")
+    error = escape(_clip(report.get("error", "no report")))
+    if secure and role == "outsider":
+        return (f"[green]{role}: refused at the link, as expected[/] (no certificate: mutual TLS "
+                f"turned it away; {error})")
+    return f"[bold red]{role}: could not connect[/] ({error})"
+
+
+def _clip(text: str, most: int = 120) -> str:
+    """``text`` up to ``most`` characters, cut between words."""
+    if len(text) <= most:
+        return text
+    return text[:most].rsplit(" ", 1)[0] + " ..."
+
+
 def intrude_table(res: dict) -> Table:
     from rich.table import Table
 
@@ -137,7 +161,7 @@ def intrude_table(res: dict) -> Table:
     sec, ins = res["runs"]["secure"], res["runs"]["insecure"]
     t = Table(title=f"intrusion drill {res['scenario']}: secure default against --insecure")
     for c in ("", "secure", "insecure"):
-        t.add_column(c, overflow="fold")
+        t.add_column(c, overflow="fold")  # wraps between words; folds only a longer word
 
     def both(f: Callable[[dict], str]) -> None:
         t.add_row(f.__doc__, f(sec), f(ins))
@@ -161,12 +185,11 @@ def intrude_table(res: dict) -> Table:
 
     def why(r: dict) -> str:
         """why"""
-        return "; ".join(x[:90] for x in r["reasons"]) or "-"
+        return "\n".join(escape(x) for x in r["reasons"]) or "-"
 
     def connected(r: dict) -> str:
         """rogues connected"""
-        return ", ".join(f"{k} {'yes' if v.get('connected') else 'no: ' + v.get('error', '')[:60]}"
-                         for k, v in r["rogues"].items())
+        return "\n".join(rogue_link(r is sec, k, v) for k, v in r["rogues"].items())
 
     def sent(r: dict) -> str:
         """sent, by family"""

@@ -29,7 +29,11 @@ def cmd_run(a: argparse.Namespace) -> int:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    r = sub.add_parser("run", help="run a scenario as networked processes over Zenoh")
+    from dat_mesh.results.tables import LEGEND
+
+    r = sub.add_parser("run", help="run a scenario as networked processes over Zenoh",
+                       epilog=f"The network table, per agent: est out / est in (estimates sent "
+                       f"and received), resent (re-sends of a round that waited). {LEGEND}")
     r.add_argument("scenario", help="a shipped scenario's name (`dat-mesh scenarios`) or a "
                    "scenario TOML file")
     r.add_argument("--out", help="run directory (default runs/<name>-<time>)")

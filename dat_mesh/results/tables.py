@@ -75,24 +75,54 @@ def phase_table(summary: dict) -> Table | None:
     return fit(t)
 
 
+#: Refused copies every healthy run has: ``late`` (a round the receiver is already past),
+#: ``stale`` (an older copy of a round after a newer one) and ``duplicate`` (a copy seen
+#: before): re-sends crossing on the wire. Counted, never applied, no sign of trouble; the
+#: network table shows them apart from the drops that mean something.
+BENIGN_REASONS = frozenset(EXPECTED_REASONS | {"stale", "duplicate"})
+
+#: under the network table: what its two drop columns mean
+FOOTNOTE = ("late/dup: copies of rounds already past or superseded, re-sends crossing on the "
+            "wire (every healthy run has them; never applied). refused: drops that mean "
+            "something (auth, window, jump, equivocation, oversize, ...: `dat-mesh run --help`).")
+#: what each column of the network table counts (``dat-mesh run --help``)
+LEGEND = (
+    "late/dup: copies of rounds already past or superseded (re-sends crossing on the wire; "
+    "every healthy run has them, never applied). refused: messages dropped for a reason "
+    "that means something, by reason: auth (not sealed for this receiver in this run), "
+    "window (a round or time far from the receiver's), jump (an absurd sequence or "
+    "incarnation), equivocation (a second value for a round), oversize, schema, "
+    "not_target, command, ahead, ... (docs/architecture.md, Messages). tel gaps: telemetry "
+    "batches lost on the way to the supervisor.")
+
+
+def split_drops(drops: dict[str, int]) -> tuple[int, dict[str, int]]:
+    """(benign copies, the drops that mean something by reason) of one receiver's counts."""
+    benign = sum(v for k, v in drops.items() if k in BENIGN_REASONS)
+    return benign, {k: v for k, v in sorted(drops.items()) if k not in BENIGN_REASONS and v}
+
+
+def _refused(bad: dict[str, int]) -> str:
+    """The drops that mean something, highlighted; a plain 0 when there are none."""
+    if not bad:
+        return "0"
+    return "[bold red]" + escape(", ".join(f"{k}={v}" for k, v in bad.items())) + "[/]"
+
+
 def network_table(summary: dict) -> Table:
     if summary.get("hosts"):
         return _host_table(summary)
     t = Table(title=f"network run {summary.get('run_id', '')}")
-    for c in ("agent", "est out", "est in", "resent", "late", "drops", "tel gaps"):
-        t.add_column(c, justify="right")
+    for c in ("agent", "est out", "est in", "resent", "late/dup", "refused", "tel gaps"):
+        t.add_column(escape(c), justify="right")
     msgs = summary.get("messages", {})
     drops = summary.get("drops", {})
     gaps = summary.get("telemetry_gaps", {})
     for a in sorted(msgs, key=int):
         m = msgs[a]
-        d = drops.get(a, {})
-        # late copies of rounds already past are what re-sends leave behind: apart from the rest
-        late = sum(v for k, v in d.items() if k in EXPECTED_REASONS)
+        benign, bad = split_drops(drops.get(a, {}))
         t.add_row(a, str(m.get("est_out", "-")), str(m.get("est_in", "-")), str(m.get("resent", "-")),
-                  str(late), ", ".join(f"{k}={v}" for k, v in d.items()
-                                       if k not in EXPECTED_REASONS) or "0",
-                  str(gaps.get(a, "-")))
+                  str(benign), _refused(bad), str(gaps.get(a, "-")))
     _caption(t, summary)
     return fit(t)
 
@@ -100,21 +130,32 @@ def network_table(summary: dict) -> Table:
 def _host_table(summary: dict) -> Table:
     """Agent hosts: one row per host process (its block, block messages, drops)."""
     t = Table(title=f"network run {summary.get('run_id', '')} (agent hosts)")
-    for c in ("host", "agents", "blk out", "blk in", "resent", "late", "drops", "tel gaps"):
-        t.add_column(c, justify="right")
+    for c in ("host", "agents", "blk out", "blk in", "resent", "late/dup", "refused", "tel gaps"):
+        t.add_column(escape(c), justify="right")
     hosts = summary["hosts"]
     gaps = summary.get("telemetry_gaps", {})
     for h, b in enumerate(hosts["blocks"]):
         st = hosts.get("status", {}).get(str(h), {})
         m, d = st.get("msgs", {}), st.get("drops", {})
-        late = sum(v for k, v in d.items() if k in EXPECTED_REASONS)
+        benign, bad = split_drops(d)
         t.add_row(str(h), b if isinstance(b, str) else id_ranges(b),
                   str(m.get("blk_out", "-")), str(m.get("blk_in", "-")), str(m.get("resent", "-")),
-                  str(late), ", ".join(f"{k}={v}" for k, v in d.items()
-                                       if k not in EXPECTED_REASONS) or "0",
-                  str(gaps.get(f"host-{h}", "-")))
+                  str(benign), _refused(bad), str(gaps.get(f"host-{h}", "-")))
     _caption(t, summary)
     return fit(t)
+
+
+def network_legend(summary: dict) -> str:
+    """The footnote printed under the network table, after this run's refusals in all."""
+    seen: dict[str, int] = {}
+    per = (summary.get("drops") or {}).values() if not summary.get("hosts") else [
+        st.get("drops", {}) for st in (summary["hosts"].get("status") or {}).values()]
+    for d in per:
+        for k, v in split_drops(d or {})[1].items():
+            seen[k] = seen.get(k, 0) + v
+    head = ("[bold red]refused: " + escape(", ".join(f"{k}={v}" for k, v in seen.items()))
+            + "[/]\n") if seen else ""
+    return head + escape(FOOTNOTE)
 
 
 def _caption(t: Table, summary: dict) -> None:
