@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 
@@ -14,6 +15,8 @@ def cmd_compare(a: argparse.Namespace) -> int:
     res = compare_runs(Path(a.run_a), Path(a.run_b), out_dir=Path(a.out) if a.out else None,
                        plot=not a.no_plot)
     worst = res["max_abs_diff"].get("x")
+    for line in res["warnings"]:
+        print(f"dat-mesh compare: warning: {line}", file=sys.stderr)
     if a.json:
         print(json.dumps(res, indent=2))
     else:

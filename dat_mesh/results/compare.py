@@ -148,12 +148,27 @@ def compare_runs(dir_a: Path | str, dir_b: Path | str, *, out_dir: Path | str | 
         "only_in_b": sorted(set(fb) - set(fa)),
         "out_dir": None,
         "figures": [],
+        "warnings": _length_warnings(a, b, ia),
     }
     if plot:
         out.mkdir(parents=True, exist_ok=True)
         res["out_dir"] = str(out)
         res["figures"] = [str(_plot(a, b, ia, ib, diffs, res, out))]
     return res
+
+
+def _length_warnings(a: Run, b: Run, ia: np.ndarray) -> list[str]:
+    """Two runs of different lengths are compared over the instants both recorded; say so,
+    with what each covers, rather than let the overlap pass for the whole."""
+    if a.t.size == b.t.size and ia.size == a.t.size:
+        return []
+    t = a.t[ia]
+
+    def span(r: Run) -> str:
+        return f"t = {r.t[0]:g}..{r.t[-1]:g} s, {r.t.size} rounds"
+
+    return [f"the runs differ in length ({a.path.name}: {span(a)}; {b.path.name}: {span(b)}): "
+            f"compared over the {ia.size} rounds both recorded, t = {t[0]:g}..{t[-1]:g} s, only"]
 
 
 def _plot(a: Run, b: Run, ia: np.ndarray, ib: np.ndarray, diffs: dict[str, np.ndarray],

@@ -111,12 +111,66 @@ def error_warnings(sc: Scenario, summary: dict) -> list[str]:
 
 
 BEHIND_FRACTION = 0.25  # real-time: an agent that sent fewer estimates than this share of rounds
+#: real-time: an agent that took catch-up steps (several steps of h in one wake-up, because
+#: it woke late) on this share of its ticks did not keep up. Measured: a run that held 200 Hz
+#: took none to a few percent; one on a busy machine 60-80 % (tail 1.63, the simulator 0.106).
+CATCHUP_SHARE = 0.10
+
+
+def catchup_warnings(sc: Scenario, summary: dict) -> list[str]:
+    """After a real-time run: agents whose ticks were mostly late, from the lateness their
+    statuses report (``lateness[agent]``: ``ticks``, ``catchup_steps``, ``p50`` [s])."""
+    if summary.get("clock") != "real-time":
+        return []
+    behind: list[tuple[int, float, float]] = []
+    for agent, lat in sorted((summary.get("lateness") or {}).items(), key=lambda kv: int(kv[0])):
+        ticks, steps = (lat or {}).get("ticks"), (lat or {}).get("catchup_steps")
+        if not isinstance(ticks, int | float) or not isinstance(steps, int | float) or ticks <= 0:
+            continue
+        if steps / ticks >= CATCHUP_SHARE:
+            behind.append((int(agent), steps / ticks, float(lat.get("p50") or 0.0)))
+    if not behind:
+        return []
+    shares = [b[1] for b in behind]
+    p50 = [b[2] for b in behind]
+    who = _agents([b[0] for b in behind])
+    share = _span_of([f"{x:.0%}" for x in (min(shares), max(shares))])
+    late = _span_of([_seconds(x) for x in (min(p50), max(p50))])
+    their = "their" if len(behind) > 1 else "its"
+    return [f"the run fell behind real time: {who} took catch-up steps on {share} of {their} "
+            f"ticks (tick lateness p50 {late} at h = {_seconds(sc.run.dt)}): this machine did "
+            "not keep up with h, so the run is not the scenario's and its tail error says "
+            "little about the law; use a larger run.dt, fewer agents, a quieter machine or the "
+            "lock-step clock"]
+
+
+def _span_of(ends: list[str]) -> str:
+    """``["60%", "80%"]`` -> ``"60-80%"``; equal ends once."""
+    lo, hi = ends
+    if lo == hi:
+        return lo
+    unit = next((u for u in ("%", " ms", " s") if lo.endswith(u) and hi.endswith(u)), "")
+    return f"{lo.removesuffix(unit)}-{hi}" if unit else f"{lo} to {hi}"
+
+
+def _seconds(v: float) -> str:
+    return f"{v * 1e3:.3g} ms" if v < 1.0 else f"{v:.3g} s"
+
+
+def _agents(ids: list[int]) -> str:
+    if len(ids) == 1:
+        return f"agent {ids[0]}"
+    if ids == list(range(ids[0], ids[-1] + 1)):
+        return f"agents {ids[0]}-{ids[-1]}"
+    return f"agents {', '.join(map(str, ids))}"
 
 
 def behind_warnings(sc: Scenario, summary: dict) -> list[str]:
     """After a real-time run: agents that sent far fewer estimates (``messages`` per agent,
-    ``est_out``) than the run had rounds. Agents that a scenario event stops (leave, crash,
-    freeze) or that were restarted are not judged: they send fewer by design."""
+    ``est_out``) than the run had rounds, and agents that took catch-up steps on many of
+    their ticks (:func:`catchup_warnings`). Agents that a scenario event stops (leave, crash,
+    freeze) or that were restarted are not judged on their estimates: they send fewer by
+    design."""
     rounds = summary.get("rounds") or 0
     if summary.get("clock") != "real-time" or rounds <= 0:
         return []
@@ -127,11 +181,12 @@ def behind_warnings(sc: Scenario, summary: dict) -> list[str]:
         sent = m.get("est_out") if isinstance(m, dict) else None
         if int(agent) not in stopped and isinstance(sent, int) and sent < BEHIND_FRACTION * rounds:
             slow.append(f"agent {agent} sent {sent} estimates in {rounds} rounds")
+    out = catchup_warnings(sc, summary)
     if not slow:
-        return []
+        return out
     return [f"the run fell far behind real time ({'; '.join(slow)}): this machine did not keep "
             f"up with h = {sc.run.dt:g} s, so the run is not the scenario's; use a larger "
-            "run.dt, fewer agents or the lock-step clock"]
+            "run.dt, fewer agents or the lock-step clock", *out]
 
 
 #: real-time: a membership or network event carried out this long after its time [s] makes

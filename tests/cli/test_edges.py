@@ -583,3 +583,65 @@ def test_chaos_says_where_the_shortened_events_went(capsys):
     err = capsys.readouterr().err
     assert ("run.duration 30 s -> 0.2 s moves the events with it: leave of [6] at 6 s -> "
             "0.04 s; rejoin of [6] at 15 s -> 0.1 s") in err
+
+
+def lateness(ticks: int, steps: int, p50: float) -> dict:
+    return {"ticks": float(ticks), "catchup_steps": float(steps), "p50": p50, "p99": 3 * p50}
+
+
+def test_a_realtime_run_whose_ticks_were_mostly_catch_ups_warns_with_the_share():
+    from dat_mesh.spec.checks import behind_warnings
+    from tests.conftest import scenario
+
+    sc = scenario("rt_dat_six")
+    ok = {str(a): 790 for a in range(1, 7)}  # every agent sent its estimates ...
+    late = {str(a): lateness(800, 480 + 40 * a, 0.015 + 0.003 * a) for a in range(1, 7)}
+    (w,) = behind_warnings(sc, realtime_summary(ok, rounds=800, lateness=late))
+    # ... but as the issue measured it: 60-80 % of 800 ticks were catch-ups, p50 15-30 ms
+    assert ("the run fell behind real time: agents 1-6 took catch-up steps on 65-90% of their "
+            "ticks (tick lateness p50 18-33 ms at h = 5 ms)") in w
+    held = {str(a): lateness(800, 3, 0.0012) for a in range(1, 7)}  # a run that kept up
+    assert behind_warnings(sc, realtime_summary(ok, rounds=800, lateness=held)) == []
+    one = {**held, "4": lateness(800, 200, 0.006)}
+    (w,) = behind_warnings(sc, realtime_summary(ok, rounds=800, lateness=one))
+    assert "agent 4 took catch-up steps on 25% of its ticks (tick lateness p50 6 ms" in w
+    assert behind_warnings(sc, {**realtime_summary(ok, rounds=800, lateness=late),
+                                "clock": "lock-step"}) == []
+
+
+@pytest.mark.network
+@pytest.mark.realtime
+@pytest.mark.timeout(180)
+def test_a_realtime_run_that_cannot_keep_up_says_so(tmp_path, watch):
+    """Six agents at h = 0.5 ms (2 kHz) on two cores: no machine here keeps that up (1 kHz
+    needed catch-ups on 41 % of the ticks on a quiet one), so the warning must come."""
+    from tests.netutil import run_cli, summary
+
+    out = tmp_path / "rt"
+    r = run_cli("run", "rt", "--duration", "1", "--set", "run.dt=0.0005", "--out", str(out),
+                "--quiet", watch=watch)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    (w,) = [x for x in s["warnings"] if "catch-up steps" in x]
+    assert w in r.stderr and "of their ticks" in w and "at h = 0.5 ms" in w
+
+
+def test_compare_warns_when_the_runs_differ_in_length(capsys, tmp_path):
+    import json
+
+    for d in ("0.5", "0.2"):
+        assert main(["simulate", FIG4, "--duration", d, "--out", str(tmp_path / d), "--quiet",
+                     "--no-report", "--json"]) == 0
+    capsys.readouterr()
+    assert main(["compare", str(tmp_path / "0.5"), str(tmp_path / "0.2"), "--no-plot",
+                 "--json"]) == 0
+    cap = capsys.readouterr()
+    res = json.loads(cap.out)
+    (w,) = res["warnings"]
+    assert w == ("the runs differ in length (0.5: t = 0..0.499 s, 500 rounds; 0.2: t = "
+                 "0..0.199 s, 200 rounds): compared over the 200 rounds both recorded, "
+                 "t = 0..0.199 s, only")
+    assert f"dat-mesh compare: warning: {w}" in cap.err
+    assert main(["compare", str(tmp_path / "0.2"), str(tmp_path / "0.2"), "--no-plot",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["warnings"] == []
