@@ -2,12 +2,15 @@
 
 - the compose file validates against the Compose Specification's JSON Schema;
 - its topology is the scenario's (one service per agent, the injector, one run id, one router);
-- every service's command is accepted by the real parser of the program it runs;
+- every project service's command is accepted by the real parser of the program it runs;
+- the router is the official one (``eclipse/zenoh``, zenohd) started with the configuration
+  ``dat-mesh creds`` writes for the router identity (``-c /identity/zenohd.json5``);
 - it is secure: a one-shot `creds` service generates the run's credentials, every other service
   mounts only its own identity, read-only, and speaks mutual TLS to the router;
-- the same topology runs as local processes: the credentials, a standalone router, six agents
-  and the injector started by hand, and the supervisor attaching to them - equal to the
-  simulator.
+- the same topology runs as local processes: the credentials, the router (no zenohd here: that
+  configuration file loaded by zenoh's own ``Config.from_file``, the parser zenohd uses, into a
+  router-mode session), six agents and the injector started by hand, and the supervisor
+  attaching to them - equal to the simulator.
 
 The drill helpers here are shared with ``tests/net/test_netns.py`` (the same drill across network
 namespaces).
@@ -43,6 +46,7 @@ DOCKERFILE = ROOT / "Dockerfile"
 # CI clones the repository next to `shared/`, which holds the Compose Specification schema.
 SCHEMA = Path(__file__).resolve().parents[3] / "shared" / "schemas" / "compose-spec.json"
 DURATION = 1.0  # seconds of the drill (1000 lock-step rounds)
+ZENOH_IMAGE = "eclipse/zenoh:1.10.2"  # the zenoh version of eclipse-zenoh in pyproject.toml
 
 
 # ------------------------------------------------------------------ the compose file as data
@@ -66,6 +70,15 @@ def _words(v: str | list[str] | None) -> list[str]:
 def project_services(compose: dict) -> dict[str, dict]:
     """The services built from the project's Dockerfile."""
     return {n: s for n, s in compose["services"].items() if "build" in s}
+
+
+def zenohd_config_path(compose: dict) -> str:
+    """The configuration file the router service starts zenohd with (``-c FILE``)."""
+    svc = compose["services"]["router"]
+    assert svc.get("image") == ZENOH_IMAGE and "build" not in svc, svc
+    words = _words(svc.get("command"))
+    assert len(words) == 2 and words[0] in ("-c", "--config"), f"router command: {words}"
+    return words[1]
 
 
 def service_argv(svc: dict) -> list[str]:
@@ -108,12 +121,19 @@ def _flag(words: Sequence[str], flag: str) -> str | None:
     return next((words[i + 1] for i, w in enumerate(words[:-1]) if w == flag), None)
 
 
+def router_listen(compose: dict) -> str:
+    """Where the router listens: the `creds` service writes it into zenohd's configuration."""
+    words = service_argv(compose["services"]["creds"])
+    listen = _flag(words, "--router-listen")
+    assert listen is not None, f"the creds service sets no --router-listen: {words}"
+    return listen
+
+
 def router_listen_port(compose: dict) -> int:
-    words = service_argv(compose["services"]["router"])
-    assert words[:2] == ["dat-mesh", "router"], f"the router service runs {words}"
-    assert _flag(words, "--host") == "0.0.0.0", "in its container the router listens on 0.0.0.0"
-    port = _flag(words, "--port")
-    assert port is not None and port.isdigit(), f"the router's command sets no --port: {words}"
+    listen = router_listen(compose)
+    assert listen.startswith("tls/0.0.0.0:"), "in its container the router listens on 0.0.0.0"
+    port = listen.rsplit(":", 1)[1]
+    assert port.isdigit(), listen
     return int(port)
 
 
@@ -242,6 +262,36 @@ finally:
 """
 
 
+# zenohd's stand-in (there is no zenohd here): the router's configuration file, as the creds
+# service wrote it, read by zenoh's own parser into a session (its mode, router, is in the
+# file); it runs until SIGTERM, as `zenohd -c FILE` does
+ZENOHD = """
+import signal, sys, threading
+import zenoh
+
+config = zenoh.Config.from_file(sys.argv[1])
+session = zenoh.open(config)
+try:
+    print("zenohd stand-in: router listening on", config.get_json("listen/endpoints"), flush=True)
+    done = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: done.set())
+    while not done.wait(0.5):
+        pass
+finally:
+    session.close()
+"""
+
+
+def router_command(compose: dict, creds: Path) -> list[str]:
+    """The router service as a local process: its configuration file (the one the container
+    mounts at /identity, i.e. CREDS/router/) loaded into a router session."""
+    path = zenohd_config_path(compose)
+    assert path.startswith("/identity/"), path
+    assert identity_mount(compose["services"]["router"]) == "router"
+    return [sys.executable, "-c", ZENOHD, str(creds / "router" / path.removeprefix("/identity/"))]
+
+
 def local_commands(compose: dict, *, endpoint: str, run_id: str, out: Path, creds: Path,
                    router_host: str, router_port: int,
                    duration: float = DURATION) -> dict[str, list[str]]:
@@ -265,20 +315,17 @@ def local_commands(compose: dict, *, endpoint: str, run_id: str, out: Path, cred
                 w = str(creds / str(identity_mount(svc)))
             elif w.startswith("/scenarios/"):
                 w = str(host_path(w))
-            elif name == "router" and prev == "--host":
-                w = router_host
-            elif name == "router" and prev == "--port":
-                w = str(router_port)
+            elif prev == "--router-listen":
+                w = tcp_endpoint(router_port, router_host, "tls")
             local.append(w)
         if name == "creds":
             local += ["--host", router_host]  # the certificates must name the router's address
-        elif name == "router":
-            pass
         elif prog == "dat-mesh":
             local += ["--duration", str(duration), "--quiet"]
         else:
             local += ["--set", f"run.duration={duration}"]
         cmds[name] = [sys.executable, "-m", MODULES[prog], *local]
+    cmds["router"] = router_command(compose, creds)
     return cmds
 
 
@@ -306,7 +353,7 @@ def run_drill(procs: Procs, compose: dict, *, router_host: str, router_port: int
     procs.start("creds", cmds["creds"])  # one-shot, on the host that runs the drill
     assert procs.wait("creds", timeout=min(60.0, left())) == 0, procs.report()
     procs.start("router", where("router") + cmds["router"])
-    procs.wait_for_text("router", "listening on", timeout=min(40.0, left()))
+    procs.wait_for_text("router", "router listening on", timeout=min(40.0, left()))
     for n in others:
         procs.start(n, where(n) + cmds[n])
     want = sc.network.agents + (1 if sc.injections else 0)
@@ -361,7 +408,8 @@ def test_compose_topology_is_the_scenarios():
     port = router_listen_port(compose)
 
     projects = project_services(compose)
-    assert set(services) == set(projects), "every service runs the project's image"
+    assert set(services) - set(projects) == {"router"}, "every other service is the project's"
+    zenohd_config_path(compose)  # the official router, with the configuration creds writes
     parsed = {n: parse_service(n, service_argv(s)) for n, s in projects.items()}
     sup = parsed["supervisor"]
     assert sup.command == "run" and sup.attach and sup.router == f"tls/router:{port}"
@@ -371,7 +419,7 @@ def test_compose_topology_is_the_scenarios():
     assert all(n == f"agent{a.id}" for n, a in agents.items())
     assert ("injector" in parsed) == bool(sc.injections)
     for n, a in parsed.items():
-        if n in ("supervisor", "creds", "router"):
+        if n in ("supervisor", "creds"):
             continue
         assert a.scenario == sup.scenario, n  # one scenario ...
         assert a.run == sup.run_id, n  # ... one run id ...
@@ -381,12 +429,24 @@ def test_compose_topology_is_the_scenarios():
 
     for n, s in projects.items():
         assert s["build"] == "." and s.get("image") == projects["supervisor"].get("image"), n
-        if n not in ("router", "creds"):
+        if n != "creds":
             assert "./scenarios:/scenarios:ro" in s["volumes"], n
             assert "router" in s["depends_on"], n
     assert sup.out.startswith("/results/")
     assert "results:/results" in projects["supervisor"]["volumes"]
     assert "results" in compose["volumes"]
+
+
+def test_the_router_image_is_the_zenoh_the_project_speaks():
+    """zenohd and zenoh-python must agree on the protocol: the image's version is the one
+    pyproject.toml pins (1.10.x) and the one installed here."""
+    from importlib import metadata
+
+    tag = ZENOH_IMAGE.split(":")[1]
+    (pin,) = [d for d in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+              ["dependencies"] if d.startswith("eclipse-zenoh")]
+    assert re.fullmatch(r"eclipse-zenoh>=1\.10,<1\.11", pin) and tag.startswith("1.10.")
+    assert metadata.version("eclipse-zenoh").startswith("1.10.")
 
 
 def test_compose_is_secure_with_generated_credentials():
@@ -407,12 +467,14 @@ def test_compose_is_secure_with_generated_credentials():
         others = [v for v in svc.get("volumes", []) if "creds" in str(v) and v is not None
                   and not (isinstance(v, dict) and v.get("target") == "/identity")]
         assert not others, f"{name} mounts more of the credentials: {others}"
+        assert services[name]["depends_on"]["creds"]["condition"] == \
+            "service_completed_successfully", name
+        if name == "router":  # zenohd: its TLS and ACL are in the file of its identity
+            assert zenohd_config_path(compose) == "/identity/zenohd.json5"
+            continue
         a = parse_service(name, service_argv(svc))
         assert a.identity == "/identity" and not a.insecure, name
-        if name != "creds":
-            assert services[name]["depends_on"]["creds"]["condition"] == \
-                "service_completed_successfully", name
-        if name not in ("router", "supervisor"):
+        if name != "supervisor":
             assert a.connect.startswith("tls/router:"), name
 
 
@@ -421,8 +483,6 @@ def test_service_command_exists_in_the_cli(name):
     svc = load_compose()["services"][name]
     argv = service_argv(svc)
     a = parse_service(name, argv)
-    if name == "router":
-        return  # the router needs no scenario
     paths = [w for w in argv if w.startswith("/scenarios/")]
     assert paths, f"service {name} names no scenario"
     for p in paths:
