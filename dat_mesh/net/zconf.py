@@ -180,7 +180,7 @@ def agent_settings(
     if mode == "peer":
         # Peers must listen for each other's direct links: on loopback unless told otherwise
         # (the zenoh default, tcp/[::]:0, binds every interface). Several hosts need an
-        # explicit ``listen`` such as tls/0.0.0.0:0 (see the README).
+        # explicit ``listen`` such as tls/0.0.0.0:0 (docs/deployment.md).
         listen = listen or tcp_endpoint(0, "127.0.0.1", scheme_of(identity))
         _check_scheme("listen", listen, identity)
         s["listen/endpoints"] = [listen]

@@ -201,7 +201,7 @@ def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
     assert [e["kind"] for e in s["events"]] == ["crash", "rejoin"]
     assert det[0]["agent"] == 6 and set(det[0]["neighbours"]) == {"4", "5"}
     # detected within seconds even on a loaded machine (tens of ms on a quiet one: the precise
-    # latencies are in the summary and the README, not in a test)
+    # latencies are in the summary and docs/drills.md, not in a test)
     assert det[0]["max_neighbour_s"] < 3.0, det
     assert det[0]["liveliness_s"] is not None and det[0]["liveliness_s"] < 3.0, det
     assert [p["live"] for p in s["phases"]][1] == [1, 2, 3, 4, 5]
