@@ -383,9 +383,9 @@ def run(scenario: ScenarioLike, *, out: str | Path | None = None,
     check_recording_size(sc)  # the supervisor also runs the simulator as its oracle
     warn = _warner(warn)
     if insecure and (creds or identity):
-        raise DatMeshError("insecure excludes creds and identity")
+        raise DatMeshError("--insecure (insecure=True) excludes --creds and --identity")
     if creds and identity:
-        raise DatMeshError("creds (every identity) or identity (the supervisor's), not both")
+        raise DatMeshError("--creds (every identity) or --identity (the supervisor's), not both")
     d = Path(out) if out is not None else default_out(sc.name)
     if isinstance(scenario, Scenario):
         # built in code: the processes read it from a file, as they read any scenario
