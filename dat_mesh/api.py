@@ -327,8 +327,9 @@ def simulate(scenario: ScenarioLike, *, out: str | Path | None = None,
 #: and the processes' start-up [s] (3-8): the wall-time forecast of :func:`run_forecast`
 LOCKSTEP_RATE = (90.0, 480.0)
 START_UP_S = (3.0, 8.0)
-#: a forecast this long [s] is said before the run starts
-FORECAST_AT_S = 15.0
+#: a forecast whose longer end is this long [s] is said before the run starts (a 1 s Fig. 4
+#: run, 5-19 s, is not; a 3 s one, 9-41 s, is)
+FORECAST_AT_S = 20.0
 
 
 def run_forecast(sc: Scenario) -> tuple[float, float]:

@@ -125,7 +125,7 @@ def test_control_valid_from_its_arrival_capped():
     assert late[-1].d.tolist() == [0.0]  # expired: zero applied
     far = wire.Control(target=4, k=10**6, t=0.0, seq=2, d=[1.0], valid_for=0.2, active=True)
     assert not core.on_control(far, EPOCH) and core.drops.count("window") == 1
-    other = _core("rt_dat_six")  # no injection: not a target
+    other = _core("rt_dat_six", **{"run.injectable": []})  # no injection, no inject: not a target
     assert not other.on_control(ctrl, EPOCH) and other.drops.count("not_target") == 1
 
 
