@@ -29,7 +29,7 @@ def cmd_run(a: argparse.Namespace) -> int:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from dat_mesh.results.tables import LEGEND
+    from dat_mesh.results.legend import LEGEND
 
     r = sub.add_parser("run", help="run a scenario as networked processes over Zenoh",
                        epilog=f"The network table, per agent: est out / est in (estimates sent "

@@ -783,7 +783,7 @@ class Supervisor:
         output.write_summary(opts.out / "run.json", {
             "run_id": self.run_id, "endpoint": self.endpoint, "pid": os.getpid(),
             "creds": str(self.creds.root) if self.creds else None})
-        print(f"run {self.run_id} on {self.endpoint} (run.json and creds in {opts.out})",
+        print(f"run {self.run_id} on {self.endpoint} (written to {opts.out / 'run.json'})",
               file=sys.stderr, flush=True)
 
     # ------------------------------------------------------------ what the supervisor takes

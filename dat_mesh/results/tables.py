@@ -7,6 +7,7 @@ from rich.table import Table
 
 from dat_mesh.console import fit, fmt
 from dat_mesh.protocol.wire import EXPECTED_REASONS
+from dat_mesh.results.legend import FOOTNOTE
 from dat_mesh.spec.metrics import phase_outcome, summary_outcome
 
 
@@ -80,21 +81,6 @@ def phase_table(summary: dict) -> Table | None:
 #: before): re-sends crossing on the wire. Counted, never applied, no sign of trouble; the
 #: network table shows them apart from the drops that mean something.
 BENIGN_REASONS = frozenset(EXPECTED_REASONS | {"stale", "duplicate"})
-
-#: under the network table: what its two drop columns mean
-FOOTNOTE = ("late/dup: copies of rounds already past or superseded, re-sends crossing on the "
-            "wire (every healthy run has them; never applied). refused: drops that mean "
-            "something (auth, window, jump, equivocation, oversize, ...: `dat-mesh run --help`).")
-#: what each column of the network table counts (``dat-mesh run --help``)
-LEGEND = (
-    "late/dup: copies of rounds already past or superseded (re-sends crossing on the wire; "
-    "every healthy run has them, never applied). refused: messages dropped for a reason "
-    "that means something, by reason: auth (not sealed for this receiver in this run), "
-    "window (a round or time far from the receiver's), jump (an absurd sequence or "
-    "incarnation), equivocation (a second value for a round), oversize, schema, "
-    "not_target, command, ahead, ... (docs/architecture.md, Messages). tel gaps: telemetry "
-    "batches lost on the way to the supervisor.")
-
 
 def split_drops(drops: dict[str, int]) -> tuple[int, dict[str, int]]:
     """(benign copies, the drops that mean something by reason) of one receiver's counts."""
