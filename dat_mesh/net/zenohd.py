@@ -18,7 +18,6 @@ tests/procs/test_compose.py).
 
 from __future__ import annotations
 
-import base64
 import json
 import os
 from pathlib import Path
@@ -31,9 +30,6 @@ from dat_mesh.net.zconf import DEFAULT_LEASE_MS, router_settings
 ZENOHD_FILE = "zenohd.json5"
 #: where the router listens unless told: as ``dat-mesh router`` does (a container: 0.0.0.0)
 DEFAULT_LISTEN = "tls/127.0.0.1:7447"
-#: TLS settings that name a file, and the inline form zenoh also takes for each
-_INLINE = ("root_ca_certificate", "listen_private_key", "listen_certificate",
-           "connect_private_key", "connect_certificate")
 
 
 def parse_listen(endpoint: str) -> tuple[str, int]:
@@ -64,15 +60,9 @@ def zenohd_config(identity: Identity, listen: str = DEFAULT_LISTEN,
     """The router's zenoh configuration for ``identity`` (the run's ``router``), listening on
     ``listen``, with its certificates and key inline."""
     host, port = parse_listen(listen)
-    doc = nest(router_settings(port, host, lease_ms, identity))
-    tls = doc["transport"]["link"]["tls"]
-    for key in _INLINE:
-        path = Path(tls.pop(key))
-        try:
-            tls[f"{key}_base64"] = base64.b64encode(path.read_bytes()).decode("ascii")
-        except OSError as e:
-            raise ScenarioError("--identity", str(path), f"a readable file ({e.strerror})") from e
-    return doc
+    # Identity.zenoh_settings gives the certificates and the key inline already (the
+    # ``*_base64`` keys zenoh's TLS link reads), so the file names no path of this machine
+    return nest(router_settings(port, host, lease_ms, identity))
 
 
 def write_zenohd_config(creds: RunCredentials, listen: str = DEFAULT_LISTEN,
