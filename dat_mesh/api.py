@@ -80,7 +80,7 @@ class Summary:
     settling_time: float | None
     expected: str  # "track" or "fail"
     tracked: bool  # summary.json's "converged"
-    verdict: str  # "pass" or "fail": tracked as expected (or failed as expected)
+    verdict: str  # "pass", "fail" (tracked as expected or not) or "interrupted" (stopped early)
     outcome: str  # the verdict in words
     wall_seconds: float | None
     rounds_per_second: float | None

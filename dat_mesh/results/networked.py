@@ -27,6 +27,7 @@ from dat_mesh.results import evidence, output
 from dat_mesh.results.evidence import Evidence
 from dat_mesh.results.runs import summarize
 from dat_mesh.sim.simulator import Record
+from dat_mesh.spec import metrics
 from dat_mesh.spec.membership import Membership, apply_transition, schedule
 from dat_mesh.spec.scenario import Scenario, loads_scenario, with_overrides
 
@@ -169,6 +170,8 @@ def summary(core: SupervisorCore, ev: Evidence, rec: Record, counts: dict, wall:
                   rss_mb=core.rss_mb, restarts=core.restarts)
     s.update(fields)
     s["rounds"] = int(rec.rounds.size) if core.interrupted else rounds_done
+    if core.interrupted:  # over the rounds it ran: it stopped, it did not fail
+        s.update(metrics.interrupted(core.sc, rec.t, rec.error(), s))
     if core.hosts is not None:
         s["hosts"] = {"blocks": [f"{b[0]}..{b[-1]}" if b == list(range(b[0], b[-1] + 1)) else b
                                  for b in core.hosts.blocks],

@@ -30,7 +30,7 @@ import numpy as np
 
 from dat_mesh.errors import DatMeshError
 from dat_mesh.results import output
-from dat_mesh.spec.metrics import phase_outcome, summary_outcome
+from dat_mesh.spec.metrics import INTERRUPTED, phase_outcome, summary_outcome
 
 if TYPE_CHECKING:  # matplotlib is loaded when a figure is drawn: every CLI call imports this
     from matplotlib.axes import Axes
@@ -698,7 +698,7 @@ h1{font-size:1.4em;margin-bottom:.2em} h2{font-size:1.1em;margin-top:1.6em;borde
 table{border-collapse:collapse;margin:.5em 0;font-size:.9em}
 th,td{border:1px solid #ccc;padding:.25em .6em;text-align:right} th{background:#f3f3f3}
 td.l,th.l{text-align:left} .pass,.track{color:#137333;font-weight:600}
-.fail{color:#b3261e;font-weight:600}
+.fail{color:#b3261e;font-weight:600} .interrupted{color:#a05a00;font-weight:600}
 figure{margin:1em 0} figure img{max-width:100%;border:1px solid #eee}
 figcaption{font-size:.85em;color:#555} pre{background:#f7f7f7;padding:.6em;overflow:auto;
 font-size:.8em}
@@ -759,6 +759,8 @@ def _phase_mark(s: dict, p: dict) -> _Mark:
     """A phase's verdict in words, green when it is what the run expects."""
     v = str(p.get("verdict"))
     expected = str(s.get("expected", "track"))
+    if v == INTERRUPTED:
+        return _Mark(phase_outcome(expected, v), INTERRUPTED)
     return _Mark(phase_outcome(expected, v), "pass" if (v == "track") == (expected == "track")
                  else "fail")
 

@@ -10,6 +10,9 @@ from dat_mesh.protocol.wire import EXPECTED_REASONS
 from dat_mesh.results.legend import FOOTNOTE
 from dat_mesh.spec.metrics import phase_outcome, summary_outcome
 
+#: a verdict as the verdict table shows it (an interrupted run stopped: it did not fail)
+_VERDICT_MARKUP = {"pass": "[green]pass", "fail": "[red]fail", "interrupted": "[yellow]interrupted"}
+
 
 def verdict_table(summary: dict) -> Table:
     t = Table(title=f"{summary['scenario']} ({summary['mode']}, {summary['clock']})")
@@ -24,8 +27,8 @@ def verdict_table(summary: dict) -> Table:
         ("settling time [s]", fmt(summary["settling_time"])),
         ("expected", "track" if summary["expected"] == "track" else "fail (error above bound)"),
         ("tracked", "yes" if summary["converged"] else "no"),
-        ("verdict", ("[green]pass" if summary["verdict"] == "pass" else "[red]fail")
-         + f": {summary_outcome(summary)}"),
+        ("verdict", _VERDICT_MARKUP.get(summary["verdict"], "[red]fail")
+         + f": {escape(summary_outcome(summary))}"),
         ("wall seconds", fmt(summary.get("wall_seconds"), 3)),
     ]
     for k, v in rows:

@@ -77,10 +77,40 @@ def summary_outcome(summary: dict) -> str:
 
 
 def phase_outcome(expected: str, phase_verdict: str) -> str:
-    """A phase's "track"/"fail" in words, saying when failing is what the run expects."""
+    """A phase's "track"/"fail" in words, saying when failing is what the run expects (a
+    phase an interrupted run did not finish is "cut short")."""
+    if phase_verdict == INTERRUPTED:
+        return "cut short"
     if phase_verdict == "track":
         return "tracks" if expected == "track" else "tracks (expected to fail)"
     return "fails as expected" if expected == "fail" else "fails"
+
+
+#: the verdict of a run stopped before its horizon (SIGINT, SIGTERM, a supervisor that died)
+INTERRUPTED = "interrupted"
+
+
+def interrupted(sc: Scenario, t: np.ndarray, err: np.ndarray, judged: dict) -> dict:
+    """The verdict of a run stopped at ``t[-1]`` before its horizon, over the rounds it ran:
+    "interrupted", not "fail" (a run that stopped did not fail to track). ``judged`` is what
+    :func:`judge` said of those rounds; its figures stay (a tail window the run never reached
+    has no error), and the returned fields replace the verdict and its words, mark the phases
+    the cut shortened "interrupted", and add ``ran``: how far it got and the largest error over
+    its last stretch as long as the tail window (what the run showed before it stopped)."""
+    t_end = float(t[-1]) if t.size else 0.0
+    a, b = judged["tail_window"]
+    since = max(0.0, t_end - (b - a))
+    last = _nanmax(err[t >= since]) if t.size else math.nan
+    h = sc.run.dt
+    phases = [{**p, "verdict": INTERRUPTED} if p["end"] > t_end + h / 2 else p
+              for p in judged["phases"]]
+    words = (f"interrupted at t = {t_end:.4g} s of {sc.run.duration:g} s (round {t.size} of "
+             f"{sc.n_rounds}); ")
+    words += (f"largest error over its last {t_end - since:.3g} s {last:.3g}" if math.isfinite(last)
+              else "no finite error recorded")
+    return {"verdict": INTERRUPTED, "outcome": words, "phases": phases,
+            "ran": {"rounds": int(t.size), "t_end": t_end, "window": [since, t_end],
+                    "max_error": last}}
 
 
 def phase_bounds(sc: Scenario) -> list[float]:

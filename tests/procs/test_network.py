@@ -128,17 +128,23 @@ def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path, watch):
         gone, alive = psutil.wait_procs(kids, timeout=5)
         assert not alive, f"children alive 5 s after SIGTERM: {[p.pid for p in alive]}"
         t_kids = time.monotonic() - t0
-        proc.wait(timeout=60)
+        proc_out, _ = proc.communicate(timeout=60)
         print(f"\nall {len(pids)} children gone {t_kids:.2f} s after SIGTERM, the supervisor "
               f"{time.monotonic() - t0:.2f} s")
     finally:
         if proc.poll() is None:
             proc.kill()
-        proc.communicate()
+            proc.communicate()
     assert proc.returncode == 130
     s = summary(out)
     assert s["interrupted"] is True
     assert 0 < s["rounds"] < 30000
+    # it stopped, it did not fail: judged over the rounds it ran, none padded
+    assert s["verdict"] == "interrupted" and s["ran"]["rounds"] == s["rounds"]
+    assert s["outcome"].startswith("interrupted at t = ")
+    tr = read_trajectory(out / "trajectory.csv")
+    assert int(tr["round"].max()) + 1 == s["rounds"] and np.isfinite(tr["err"]).all()
+    assert "interrupted:" in proc_out  # the verdict table's cell (it may wrap after it)
     n = sum(1 for _ in iter_messages(out / "recording.mcap"))
     assert n > 1000
 

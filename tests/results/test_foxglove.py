@@ -208,7 +208,7 @@ def test_report_of_a_sigkilled_supervisor_says_what_was_recorded(tmp_path, watch
     s = summary(out)
     tr = read_trajectory(out / "trajectory.csv")
     rounds = int(tr["round"].max()) + 1
-    assert s["interrupted"] is True
+    assert s["interrupted"] is True and s["verdict"] == "interrupted"
     assert 0 < s["rounds"] == rounds < 30000
     # every agent ran every round of the cut horizon: no "agents out", no spike at the cut
     assert tr["running"].all() and tr["live"].all()
