@@ -98,6 +98,10 @@ def print_summary(out: Path, a: argparse.Namespace, summary: dict, wrote: str) -
         if summary["mode"] == "run":
             con.console.print(tables.network_table(summary))
             con.console.print(tables.network_legend(summary), style="dim")
+            for w in summary.get("adhoc_injections") or []:
+                con.console.print(f"ad hoc injection (dat-mesh inject): agents "
+                                  f"{','.join(map(str, w['agents']))} applied it over t = "
+                                  f"{w['start']:.3g}..{w['stop']:.3g} s ({w['rounds']} rounds)")
         con.console.print(f"wrote {wrote} in {out}")
     auto_report(out, a)
 

@@ -10,6 +10,8 @@ from dat_mesh.net.security import add_security_args
 
 
 def cmd_inject(a: argparse.Namespace) -> int:
+    import sys
+
     from dat_mesh.procs.adhoc import inject_adhoc
     from dat_mesh.spec.scenario import parse_set
 
@@ -18,8 +20,11 @@ def cmd_inject(a: argparse.Namespace) -> int:
                      params=parse_set(a.param), duration=a.duration, period=a.period,
                      mode=a.mode, identity=a.identity,
                      insecure=a.insecure, zenoh_config=a.zenoh_config, listen=a.listen,
-                     wait=a.wait)
-    print(f"sent {n} control samples")
+                     wait=a.wait, notify=lambda line: print(f"dat-mesh inject: {line}",
+                                                             file=sys.stderr, flush=True))
+    print(f"sent {n.sent} control samples to agents {','.join(map(str, n.agents))} over run "
+          f"time {n.start:.3g}..{n.stop:.3g} s; what they applied is the run's "
+          "adhoc_injections (summary.json, the run's console and report)")
     return 0
 
 
@@ -49,6 +54,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     ij.add_argument("--mode", choices=["peer", "client"], default="peer",
                     help="zenoh mode of this process (default peer)")
     ij.add_argument("--wait", type=float, default=10.0,
-                    help="seconds to wait for the run's metadata to answer (default 10)")
+                    help="seconds to wait for the run to answer with its clock started "
+                         "(default 10)")
     add_security_args(ij)
     ij.set_defaults(func=cmd_inject)

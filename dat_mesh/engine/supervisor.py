@@ -746,7 +746,10 @@ class SupervisorCore:
             seq=self._meta_seq, t=self.run_time(now), run=self.run_id, scenario=scenario_text,
             start=self.epoch or now, edges=[(i, j) for i, j in edges], live=live,
             info={"clock": self.sc.run.clock, "endpoint": endpoint, "overrides": overrides_json,
-                  "nonce": self.auth.nonce.hex() if self.auth.secure else ""})
+                  "nonce": self.auth.nonce.hex() if self.auth.secure else "",
+                  # before the start ``start`` is a placeholder: a tool that attaches to the
+                  # run (dat-mesh inject) waits for the clock
+                  "started": self.epoch is not None})
 
     # ------------------------------------------------------------ membership drills
     def drill_plan(self) -> list[DrillStep]:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -16,13 +18,24 @@ if TYPE_CHECKING:
     from dat_mesh.net.zconf import AgentMode
 
 
+@dataclass(frozen=True)
+class AdhocResult:
+    """What ``dat-mesh inject`` sent: samples, to which agents, over which run times [s]."""
+
+    sent: int
+    agents: list[int]
+    start: float
+    stop: float
+
+
 def inject_adhoc(*, scenario: Path, run_id: str, router: str, agents: list[int], kind: str,
                  params: dict, duration: float | None, period: float, mode: AgentMode = "peer",
                  identity: str | Path | None = None, insecure: bool = False,
                  zenoh_config: str | None = None, listen: str | None = None,
-                 wait: float = 10.0) -> int:
-    """Stream ``kind`` with ``params`` to ``agents`` until ``duration`` or Ctrl-C; returns the
-    number of samples sent. Samples carry the run's time, from the run's authenticated
+                 wait: float = 10.0, notify: Callable[[str], None] | None = None) -> AdhocResult:
+    """Stream ``kind`` with ``params`` to ``agents`` until ``duration`` or Ctrl-C, from the run
+    time at which the run's clock is found started; returns what was sent and over which run
+    times (``notify`` hears when it starts). Samples carry the run's time, from the run's authenticated
     metadata; no metadata within ``wait`` seconds means no run answered (a RuntimeFailure).
     A secure run accepts them only from its ``inject`` identity (``--identity CREDS/inject``)."""
     from dat_mesh.net.transport import ZenohTransport
@@ -48,7 +61,7 @@ def inject_adhoc(*, scenario: Path, run_id: str, router: str, agents: list[int],
     ident = identity_arg(identity, insecure)  # secure by default: an identity, or --insecure
     keyring = keyring_for(ident.dir if ident is not None else None, insecure, run_id)
 
-    async def main() -> int:
+    async def main() -> AdhocResult:
         import signal
         import time
 
@@ -61,10 +74,16 @@ def inject_adhoc(*, scenario: Path, run_id: str, router: str, agents: list[int],
         try:
             # the run's own clock: samples carry run time, which agents check against theirs
             try:
-                epoch = (await read_meta(tr, run_id, wait, keyring)).start
+                # the start epoch once the clock has started: samples sent before it are
+                # for rounds no agent is at yet (they were refused as ``window``)
+                epoch = (await read_meta(tr, run_id, wait, keyring, started=True)).start
             except RuntimeFailure as e:
                 raise RuntimeFailure(f"{e}; nothing was sent") from None
-            plan = plan_at(max(0.0, time.time() - epoch))
+            t0 = max(0.0, time.time() - epoch)
+            plan = plan_at(t0)
+            if notify is not None:
+                notify(f"run {run_id}'s clock is at t = {t0:.3g} s: injecting into agents "
+                       f"{','.join(map(str, sorted(agents)))}")
             cfg = InjectorConfig(run=run_id, scenario=plan, period=period, valid_for=5 * period,
                                  only=sorted(agents), duration=duration, token=False,
                                  keyring=keyring, identity=INJECT)
@@ -76,7 +95,7 @@ def inject_adhoc(*, scenario: Path, run_id: str, router: str, agents: list[int],
             await inj.run()
         finally:
             tr.close()
-        return inj.sent
+        return AdhocResult(inj.sent, sorted(agents), t0, max(t0, time.time() - epoch))
 
     if not (math.isfinite(wait) and wait > 0):
         raise ScenarioError("--wait", wait, "a positive number of seconds")

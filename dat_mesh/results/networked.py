@@ -24,6 +24,7 @@ from dat_mesh.protocol import segment as seg
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import UNCHECKED, Keyring
 from dat_mesh.results import evidence, output
+from dat_mesh.results.adhoc import adhoc_windows
 from dat_mesh.results.evidence import Evidence
 from dat_mesh.results.runs import summarize
 from dat_mesh.sim.simulator import Record
@@ -169,6 +170,9 @@ def summary(core: SupervisorCore, ev: Evidence, rec: Record, counts: dict, wall:
                   recorded_messages=recorded_messages,
                   rss_mb=core.rss_mb, restarts=core.restarts)
     s.update(fields)
+    # what `dat-mesh inject` did, as the agents applied it (the scenario's injections apart)
+    s["adhoc_injections"] = adhoc_windows(rec.t, np.arange(1, rec.x.shape[1] + 1), rec.d,
+                                          rec.running, s["injections"])
     s["rounds"] = int(rec.rounds.size) if core.interrupted else rounds_done
     if core.interrupted:  # over the rounds it ran: it stopped, it did not fail
         s.update(metrics.interrupted(core.sc, rec.t, rec.error(), s))

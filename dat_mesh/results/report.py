@@ -30,6 +30,7 @@ import numpy as np
 
 from dat_mesh.errors import DatMeshError
 from dat_mesh.results import output
+from dat_mesh.results.adhoc import adhoc_windows
 from dat_mesh.spec.metrics import INTERRUPTED, phase_outcome, summary_outcome
 
 if TYPE_CHECKING:  # matplotlib is loaded when a figure is drawn: every CLI call imports this
@@ -293,61 +294,19 @@ def injection_bands(summary: dict, t0: float, t_end: float) -> tuple[list[Band],
     return bands, whole
 
 
-ADHOC_MARGIN = 0.3  # s past a scenario window during which an agent may still apply its last sample
-ADHOC_GAP = 0.3  # s: samples closer than this belong to one ad-hoc injection
-
-
 def adhoc_bands(run: Run, summary: dict) -> list[Band]:
     """Windows in which an agent applied a nonzero d that no scenario injection explains:
-    injections made with ``dat-mesh inject`` during the run. Found in the trajectory's d
-    columns (what the agents applied); agents injected together share one band. Only for
-    networked runs whose summary lists the scenario's injections (a simulation has none)."""
+    injections made with ``dat-mesh inject`` during the run (:mod:`dat_mesh.results.adhoc`).
+    Only for networked runs whose summary lists the scenario's injections (a simulation has
+    none)."""
     if summary.get("mode") != "run" or "injections" not in summary:
         return []
     if not run.has("d") or run.t.size == 0:
         return []
-    active = np.any(np.nan_to_num(run.vec("d")) != 0.0, axis=2) & run.present
-    active &= ~_scenario_injection_mask(run, summary)
-    spans = [span + (int(run.agents[j]),) for j in range(run.agents.size)
-             for span in _spans(run.t, active[:, j])]
-    groups: list[tuple[list[float], list[int]]] = []  # ([start, stop], agents)
-    for t0, t1, a in sorted(spans):
-        g = next((g for g in groups if abs(g[0][0] - t0) <= ADHOC_GAP
-                  and abs(g[0][1] - t1) <= ADHOC_GAP), None)
-        if g is None:
-            groups.append(([t0, t1], [a]))
-        else:
-            g[0][1] = max(g[0][1], t1)
-            g[1].append(a)
-    return [Band(w[0], w[1], "adhoc", f"dat-mesh inject on {','.join(map(str, sorted(ags)))}")
-            for w, ags in groups]
-
-
-def _scenario_injection_mask(run: Run, summary: dict) -> np.ndarray:
-    """(R, N): rows inside a scenario injection's window (plus ADHOC_MARGIN) for its targets."""
-    mask = np.zeros(run.present.shape, bool)
-    for inj in summary.get("injections") or []:
-        if not isinstance(inj, dict):
-            continue
-        start = float(inj["start"]) if isinstance(inj.get("start"), int | float) else -math.inf
-        stop = float(inj["stop"]) if isinstance(inj.get("stop"), int | float) else math.inf
-        rows = (run.t >= start) & (run.t < stop + ADHOC_MARGIN)
-        tg = inj.get("targets")
-        cols = (np.isin(run.agents, _agents_of(tg)) if isinstance(tg, list)
-                else np.ones(run.agents.size, bool))  # "all" or a random draw: any agent
-        mask |= rows[:, None] & cols[None, :]
-    return mask
-
-
-def _spans(t: np.ndarray, on: np.ndarray) -> list[tuple[float, float]]:
-    """Maximal [t0, t1] over which ``on`` holds, bridging gaps shorter than ADHOC_GAP."""
-    idx = np.flatnonzero(on)
-    if idx.size == 0:
-        return []
-    cut = np.flatnonzero(np.diff(t[idx]) > ADHOC_GAP)
-    starts = np.r_[idx[0], idx[cut + 1]]
-    stops = np.r_[idx[cut], idx[-1]]
-    return [(float(t[a]), float(t[b])) for a, b in zip(starts, stops, strict=True) if b > a]
+    return [Band(w["start"], w["stop"], "adhoc",
+                 f"dat-mesh inject on {','.join(map(str, w['agents']))}")
+            for w in adhoc_windows(run.t, run.agents, run.vec("d"), run.present,
+                                   summary.get("injections") or [])]
 
 
 def event_times(summary: dict) -> list[float]:
