@@ -72,10 +72,14 @@ def horizon_warnings(sc: Scenario) -> list[str]:
     what a ``--duration`` shorter than the scenario's drops, named one by one."""
     T, h = sc.run.duration, sc.run.dt
     out = []
-    late = [describe_event(ev) for ev in sc.events if round(ev.t / h) >= sc.n_rounds]
+    late = [(j + 1, describe_event(ev)) for j, ev in enumerate(sc.events)
+            if round(ev.t / h) >= sc.n_rounds]
     if late:
+        j0 = late[0][0]
         out.append(f"{len(late)} event{'s' if len(late) > 1 else ''} past the horizon "
-                   f"(run.duration = {T:g} s) will not happen: {'; '.join(late)}")
+                   f"(run.duration = {T:g} s) will not happen: "
+                   f"{'; '.join(f'events[{j}] {what}' for j, what in late)} (to keep one, move "
+                   f"it: --set 'events[{j0}].t={T / 2:g}')")
     never = [f"injections[{j + 1}] ({inj.kind}, from {inj.start:g} s)"
              for j, inj in enumerate(sc.injections) if inj.start >= T]
     if never:

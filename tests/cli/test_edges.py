@@ -542,8 +542,9 @@ def test_a_duration_that_drops_events_says_which(capsys, tmp_path):
     rc, err, s = run_simulate(capsys, tmp_path, "fig6_leave_rejoin", "--duration", "4")
     assert rc == 0
     (w,) = [x for x in err.splitlines() if "warning" in x]
-    assert ("2 events past the horizon (run.duration = 4 s) will not happen: leave of [6] at "
-            "6 s; rejoin of [6] at 15 s") in w
+    assert ("2 events past the horizon (run.duration = 4 s) will not happen: events[1] leave "
+            "of [6] at 6 s; events[2] rejoin of [6] at 15 s (to keep one, move it: --set "
+            "'events[1].t=2')") in w
     assert s["warnings"] == [w.split("warning: ", 1)[1]]
 
 
