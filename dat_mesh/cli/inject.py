@@ -22,9 +22,9 @@ def cmd_inject(a: argparse.Namespace) -> int:
                      insecure=a.insecure, zenoh_config=a.zenoh_config, listen=a.listen,
                      wait=a.wait, notify=lambda line: print(f"dat-mesh inject: {line}",
                                                              file=sys.stderr, flush=True))
-    print(f"sent {n.sent} control samples to agents {','.join(map(str, n.agents))} over run "
-          f"time {n.start:.3g}..{n.stop:.3g} s; what they applied is the run's "
-          "adhoc_injections (summary.json, the run's console and report)")
+    print("\n".join(n.lines()))
+    print("every round the agents applied: the run's adhoc_injections (summary.json, its "
+          "console and report)")
     return 0
 
 

@@ -9,9 +9,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from dat_mesh.errors import RuntimeFailure, ScenarioError
+from dat_mesh.errors import RuntimeFailure, ScenarioError, WireError
 from dat_mesh.net.security import identity_arg
+from dat_mesh.protocol import wire
 from dat_mesh.protocol.identity import INJECT
+from dat_mesh.protocol.keyexpr import RunKeys
 from dat_mesh.spec.scenario import load_scenario, with_overrides
 
 if TYPE_CHECKING:
@@ -19,13 +21,51 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
+class Applied:
+    """What one agent's sampled telemetry (``tel/<i>``, at most 30 rows a second) showed of
+    the injection: rows of its window seen, rows with a nonzero d among them, the last d."""
+
+    rows: int = 0
+    nonzero: int = 0
+    last_d: tuple[float, ...] | None = None
+
+
+@dataclass(frozen=True)
 class AdhocResult:
-    """What ``dat-mesh inject`` sent: samples, to which agents, over which run times [s]."""
+    """What ``dat-mesh inject`` sent (samples, to which agents, over which run times [s]) and
+    what each agent's sampled telemetry showed it applied (``applied``)."""
 
     sent: int
     agents: list[int]
     start: float
     stop: float
+    applied: dict[int, Applied]
+
+    def lines(self) -> list[str]:
+        """What it sent, and what the agents applied, for people."""
+        who = ",".join(map(str, self.agents))
+        out = [f"sent {self.sent} control samples to agents {who} over run time "
+               f"{self.start:.3g}..{self.stop:.3g} s"]
+        for a in self.agents:
+            ap = self.applied.get(a, Applied())
+            if not ap.rows:
+                out.append(f"  agent {a}: no telemetry row of that window reached us")
+                continue
+            d = "" if ap.last_d is None else f"; last d = {list(ap.last_d)}"
+            out.append(f"  agent {a}: applied a nonzero d in {ap.nonzero} of {ap.rows} sampled "
+                       f"rows of that window{d}")
+        return out
+
+
+#: s to keep reading the agents' telemetry after the last sample: rows of the window's end
+TEL_GRACE = 0.5
+
+
+def _applied(rows: list[tuple[float, tuple[float, ...]]], t0: float, t1: float) -> Applied:
+    """The rows of run times [t0, t1] of one agent's sampled telemetry."""
+    mine = sorted(r for r in rows if t0 <= r[0] <= t1)
+    on = [d for _, d in mine if any(v != 0.0 for v in d)]
+    return Applied(len(mine), len(on), mine[-1][1] if mine else None)
 
 
 def inject_adhoc(*, scenario: Path, run_id: str, router: str, agents: list[int], kind: str,
@@ -79,6 +119,8 @@ def inject_adhoc(*, scenario: Path, run_id: str, router: str, agents: list[int],
                 epoch = (await read_meta(tr, run_id, wait, keyring, started=True)).start
             except RuntimeFailure as e:
                 raise RuntimeFailure(f"{e}; nothing was sent") from None
+            if epoch > time.time():  # a start epoch a moment ahead (the agents' start lead)
+                await asyncio.sleep(epoch - time.time())
             t0 = max(0.0, time.time() - epoch)
             plan = plan_at(t0)
             if notify is not None:
@@ -92,10 +134,31 @@ def inject_adhoc(*, scenario: Path, run_id: str, router: str, agents: list[int],
                 loop.add_signal_handler(s, inj.stop.set)
             inj.epoch = epoch
             inj.started.set()
+            seen: dict[int, list[tuple[float, tuple[float, ...]]]] = {a: [] for a in agents}
+            subs = [tr.subscribe(RunKeys(run_id).tel(a), on_tel(a, seen[a])) for a in agents]
             await inj.run()
+            t1 = max(t0, time.time() - epoch)
+            if duration is not None:  # the loop ends a moment after the injection's stop
+                t1 = min(t1, t0 + duration)
+            await asyncio.sleep(TEL_GRACE)  # the rows of the window's last instants
+            for sub in subs:
+                sub.close()
         finally:
             tr.close()
-        return AdhocResult(inj.sent, sorted(agents), t0, max(t0, time.time() - epoch))
+        applied = {a: _applied(rows, t0, t1) for a, rows in seen.items()}
+        return AdhocResult(inj.sent, sorted(agents), t0, t1, applied)
+
+    def on_tel(a: int, into: list[tuple[float, tuple[float, ...]]]):
+        def handler(key: str, payload: bytes, kind: str) -> None:
+            if kind != "put":
+                return
+            try:
+                msg = wire.decode_telemetry(keyring.open(key, payload), key_agent=a,
+                                            dim=sc.signals.dim)
+            except WireError:
+                return  # not ours to judge: the supervisor counts what its agents dropped
+            into.extend((r.t, tuple(r.d)) for r in msg.rows)
+        return handler
 
     if not (math.isfinite(wait) and wait > 0):
         raise ScenarioError("--wait", wait, "a positive number of seconds")

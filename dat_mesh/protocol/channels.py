@@ -24,7 +24,8 @@ agent-<i>      est/i, tel/i, status/i; token alive/agent/i/*    est/j of its nei
                                                                 cmd/all, meta/run
 injector       ctrl/t of its targets, status/injector;          tel/t, status/t of its targets,
                token alive/injector                             cmd/all, meta/run
-inject         ctrl/i of the injectable agents (as injector)    cmd/all, meta/run
+inject         ctrl/i of the injectable agents (as injector)    tel/i of the injectable agents,
+                                                                cmd/all, meta/run
 host-<h>       blk/h/b of its neighbouring hosts b, htel/h,     blk/b/h, cmd/all, meta/run
                hstatus/h; tokens alive/agent/a/* of its block
 supervisor     cmd/i, cmd/all, meta/run; token alive/supervisor everything (the monitor)
@@ -148,12 +149,14 @@ class RunChannels:
                 out += [Flow(f"htel/{h}", me, (SUPERVISOR,)), Flow(f"hstatus/{h}", me, (SUPERVISOR,))]
                 out += [Flow(f"alive/agent/{a}/*", me, token=True) for a in ids]
             return out
-        targets = set(self.targets)
+        targets, open_to = set(self.targets), set(self.injectable)
         for a in range(1, self.agents + 1):
             me = ident.agent(a)
             watchers = (SUPERVISOR, INJECTOR) if a in targets else (SUPERVISOR,)
+            # `inject` reads the sampled telemetry of the agents it may reach: what they applied
+            viewers = (*watchers, INJECT) if a in open_to else watchers
             out += [Flow(f"est/{a}", me, tuple(ident.agent(j) for j in self.neighbours[a])),
-                    Flow(f"tel/{a}", me, watchers), Flow(f"status/{a}", me, watchers),
+                    Flow(f"tel/{a}", me, viewers), Flow(f"status/{a}", me, watchers),
                     Flow(f"cmd/{a}", SUPERVISOR, (me,)),
                     Flow(f"alive/agent/{a}/*", me, token=True)]
         for a in self.injectable:

@@ -60,12 +60,22 @@ def test_inject_into_a_live_run_as_the_docs_say(tmp_path, watch):
                              capture_output=True, text=True, cwd=ROOT, env=env, timeout=120)
         watch.scan()
         assert inj.returncode == 0, inj.stderr
+        print(inj.stdout)
         assert "'s clock is at t = " in inj.stderr
-        said = re.fullmatch(r"sent (\d+) control samples to agents 2,5 over run time "
-                            r"([\d.]+)\.\.([\d.]+) s; .*adhoc_injections.*\n", inj.stdout)
+        said = re.match(r"sent (\d+) control samples to agents 2,5 over run time "
+                        r"([\d.]+)\.\.([\d.]+) s\n", inj.stdout)
         assert said, inj.stdout
         t0, t1 = float(said[2]), float(said[3])
         assert int(said[1]) > 0 and 1.9 <= t1 - t0 <= 4.0
+        # what the agents applied, from their sampled telemetry (at most 30 rows a second)
+        applied = {int(m[1]): (int(m[2]), int(m[3]), m[4]) for m in re.finditer(
+            r"  agent (\d): applied a nonzero d in (\d+) of (\d+) sampled rows of that "
+            r"window; last d = \[(.*)\]", inj.stdout)}
+        assert set(applied) == {2, 5}, inj.stdout
+        for a, (on, rows, last) in applied.items():
+            # the first rows may precede the first sample's arrival (a busy machine's delay)
+            assert rows > 0 and on >= rows // 2 and float(last) in (0.0, 1.5), (a, inj.stdout)
+        assert "adhoc_injections" in inj.stdout.splitlines()[-1]
         console, err = run.communicate(timeout=90)
         assert run.returncode == 0, err[-3000:]
     finally:

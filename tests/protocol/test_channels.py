@@ -98,6 +98,11 @@ def test_the_injector_seals_only_for_its_targets():
     assert ch.recipients("est/2") == ["agent-1", "agent-3", "supervisor"]
     assert ch.recipients("ctrl/5") == ["agent-5", "supervisor"]
     assert ch.role("inject").puts == ("seg/injector", "ctrl/2", "ctrl/5")
+    # `inject` reads the telemetry of the agents open to it (what they applied), nothing else
+    assert ch.role("inject").receives == ("cmd/all", "meta/run", "tel/2", "tel/5")
+    assert ch.recipients("tel/5") == ["supervisor", "injector"]
+    assert ch.recipients("status/5") == ch.recipients("tel/3") == ["supervisor"]
+    assert "tel/5" not in ch.role("injector").receives  # the injector serves agent 2 only
     assert ch.role("injector").puts == ("seg/injector", "ctrl/2", "status/injector")
     with pytest.raises(KeyError):
         ch.recipients("ctrl/3")  # nobody may put it
