@@ -145,8 +145,9 @@ def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path, watch):
     tr = read_trajectory(out / "trajectory.csv")
     assert int(tr["round"].max()) + 1 == s["rounds"] and np.isfinite(tr["err"]).all()
     assert "interrupted:" in proc_out  # the verdict table's cell (it may wrap after it)
+    # the recording holds what ran: every agent's estimates of every round it reached
     n = sum(1 for _ in iter_messages(out / "recording.mcap"))
-    assert n > 1000
+    assert n == s["recorded_messages"] and n >= 6 * s["rounds"], (n, s["rounds"])
 
 
 def test_malformed_estimates_are_dropped_and_counted(tmp_path, watch):
