@@ -13,7 +13,7 @@ def cmd_recover(a: argparse.Namespace) -> int:
     from dat_mesh.results.recorder import recover
 
     src = Path(a.recording)
-    if src.is_dir() and (src / "creds").is_dir():
+    if _own_creds(src):
         from dat_mesh.net.security import forget_secrets
 
         for f in forget_secrets(src / "creds"):  # a killed supervisor's run left them
@@ -43,3 +43,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     rc.add_argument("recording", help="a run directory, or a recording.mcap")
     rc.add_argument("--out", help="default: recording.recovered.mcap beside it")
     rc.set_defaults(func=cmd_recover)
+
+
+def _own_creds(run_dir: Path) -> bool:
+    """Whether ``run_dir/creds`` are credentials its run made for itself (its run.json says
+    so): those a user made with `dat-mesh creds` are theirs, never deleted."""
+    import json
+
+    if not (run_dir / "creds").is_dir():
+        return False
+    try:
+        info = json.loads((run_dir / "run.json").read_text())
+    except (OSError, ValueError):
+        return False
+    made = info.get("creds") if isinstance(info, dict) else None
+    return (isinstance(made, str) and info.get("creds_made_by_run") is True
+            and Path(made).resolve() == (run_dir / "creds").resolve())

@@ -782,7 +782,8 @@ class Supervisor:
         self.publish_meta()
         output.write_summary(opts.out / "run.json", {
             "run_id": self.run_id, "endpoint": self.endpoint, "pid": os.getpid(),
-            "creds": str(self.creds.root) if self.creds else None})
+            "creds": str(self.creds.root) if self.creds else None,
+            "creds_made_by_run": self.own_creds})
         print(f"run {self.run_id} on {self.endpoint} (written to {opts.out / 'run.json'})",
               file=sys.stderr, flush=True)
 
