@@ -8,15 +8,20 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, cast
 
+import numpy as np
+
+from dat_mesh.errors import DatMeshError
 from dat_mesh.model.graph import random_sparse_graph
-from dat_mesh.sim.simulator import simulate
-from dat_mesh.spec.scenario import Scenario, load_scenario, parse_scenario
+from dat_mesh.sim.simulator import Record, simulate
+from dat_mesh.spec.scenario import Scenario, load_scenario, parse_scenario, with_overrides
 
 if TYPE_CHECKING:
     from dat_mesh.net.zconf import AgentMode
+    from dat_mesh.procs.supervisor import RunOptions
     from dat_mesh.protocol import wire
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -103,56 +108,134 @@ def asyncio_sleep_lateness(h: float, seconds: float) -> dict:
             "p99_ms": float(np.percentile(a, 99) * 1e3), "max_ms": float(a.max() * 1e3)}
 
 
+def run_measured(opts: RunOptions) -> tuple[dict, dict[str, float]]:
+    """:func:`~dat_mesh.procs.supervisor.run_networked` (no network namespaces), with the
+    CPU seconds of every process over the rounds: the children's as the supervisor measured
+    them (``cpu_running_s``, from the start command to the end of the rounds) and the
+    supervisor's own (this process, all its threads) over the same span, sampled every 10 ms
+    beside it and interpolated at the span's ends."""
+    import asyncio
+    import threading
+
+    from dat_mesh.procs.supervisor import Supervisor
+
+    sc = load_scenario(opts.scenario_path)
+    if opts.overrides:
+        sc = with_overrides(sc, **opts.overrides)
+    sup = Supervisor(sc, opts, opts.scenario_path.read_text())
+    samples: list[tuple[float, float]] = []
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.wait(0.01):
+            samples.append((time.monotonic(), time.process_time()))
+
+    th = threading.Thread(target=sample, name="bench-cpu", daemon=True)
+    th.start()
+    try:
+        s = asyncio.run(sup.run())
+    finally:
+        stop.set()
+        th.join()
+    cpu = dict(s.get("cpu_running_s", {}))
+    if sup.t_start is not None and sup.t_end is not None and len(samples) > 1:
+        import numpy as np
+
+        ts, cs = np.asarray(samples).T
+        c0, c1 = np.interp([sup.t_start, sup.t_end], ts, cs)
+        cpu["supervisor"] = round(float(c1 - c0), 3)
+    return s, cpu
+
+
+def cpu_per_round(cpu: dict[str, float], rounds: int) -> dict[str, float | None]:
+    """CPU [ms] per round by process kind from :func:`run_measured`'s seconds: one agent
+    (the mean over the agents), all agents, the injector, the supervisor and the whole run."""
+    if rounds <= 0:
+        return {}
+    agents = [v for k, v in cpu.items() if k.startswith("agent")]
+    per = {"agent": sum(agents) / len(agents) if agents else None,
+           "agents": sum(agents) if agents else None,
+           "injector": cpu.get("injector"), "supervisor": cpu.get("supervisor")}
+    out: dict[str, float | None] = {k: None if v is None else 1e3 * v / rounds
+                                    for k, v in per.items()}
+    out["all"] = 1e3 * sum(cpu.values()) / rounds
+    return out
+
+
 def bench_lockstep(out: Path, *, seconds: float = 4.0, modes: tuple[AgentMode, ...] = ("peer", "client"),
-                   progress: bool = False) -> list[dict]:
-    """Lock-step rounds/s of the six-agent Fig. 4 run (the injector and the recording
-    included), per zenoh mode, next to what was measured just before it in the same mode:
-    the one-way hop latency, and the bare lock-step exchange on the same graph with
-    zenoh-python alone (threads) and with an asyncio hand-off and the codec (no law, checks,
-    telemetry or recording). The full run goes twice, secure (the default: mutual TLS and
-    message tags) and ``--insecure`` (plain TCP, as the bare exchanges), so that each ratio
-    compares like with like; ``total_s`` is the whole command, start-up and the end of the
-    recording included."""
+                   rounds_bare: int = 3000, progress: bool = False) -> list[dict]:
+    """Lock-step Fig. 4 (six agents, one process each, the injector and the recording), per
+    zenoh mode, beside the bare lock-step exchange on the same graph in the same session.
+
+    Per mode, in this order: the bare exchange on zenoh-python alone (threads, 8-byte
+    payloads), the full run secure (the default: mutual TLS, ACL, sealed messages), the same
+    ``--insecure``, the bare exchange again, then the bare exchange through the agents'
+    asyncio hand-off and codec. ``full_over_bare_zenoh`` compares the secure run with the mean
+    of the two bare zenoh runs around it (the machine's load drifts). CPU per round [ms] by
+    process kind (:func:`cpu_per_round`): the runs' processes over their rounds, and the bare
+    exchange's (per process, and the router: this process)."""
     from dat_mesh.cli.netbench import measure_hop_latency, measure_lockstep_floor
-    from dat_mesh.procs.supervisor import RunOptions, run_networked
+    from dat_mesh.procs.supervisor import RunOptions
 
     path = ROOT / "scenarios" / "fig4_ad_dat.toml"
     edges = [(i, j) for i, j in load_scenario(path).topology().edges_one_based()]
+    n = max(max(e) for e in edges)
     rows = []
     for mode in modes:
+        load0 = os.getloadavg()[0]
         hop = measure_hop_latency(mode, rate_hz=1000.0, duration_s=2.0)
-        raw = measure_lockstep_floor(edges, mode, rounds=3000, raw=True)
-        bare = measure_lockstep_floor(edges, mode, rounds=3000)
+        raw0 = measure_lockstep_floor(edges, mode, rounds=rounds_bare, raw=True)
         full: dict[str, dict] = {}
         for label in ("secure", "insecure"):
             t0 = time.perf_counter()
-            s = run_networked(RunOptions(scenario_path=path, out=out / f"lockstep-{mode}-{label}",
-                                         mode=mode, progress=progress, insecure=label == "insecure",
-                                         overrides={"run.duration": seconds}))
-            full[label] = {"summary": s, "total_s": time.perf_counter() - t0}
+            s, cpu = run_measured(RunOptions(
+                scenario_path=path, out=out / f"lockstep-{mode}-{label}", mode=mode,
+                progress=progress, insecure=label == "insecure",
+                overrides={"run.duration": seconds}))
+            full[label] = {"summary": s, "cpu": cpu_per_round(cpu, s["rounds"] or 0),
+                           "total_s": time.perf_counter() - t0}
+        raw1 = measure_lockstep_floor(edges, mode, rounds=rounds_bare, raw=True)
+        bare = measure_lockstep_floor(edges, mode, rounds=rounds_bare)
         s = full["secure"]["summary"]
         rps = s["rounds_per_second"] or 0.0
         rps_ins = full["insecure"]["summary"]["rounds_per_second"] or 0.0
+        raws = [r["rounds_per_s"] or 0.0 for r in (raw0, raw1)]
+        raw_rps = sum(raws) / 2
+        bare_rps = bare["rounds_per_s"] or 0.0
         hop_s = hop.get("p50_ms", float("nan")) / 1e3
         rss = [v for k, v in s["rss_mb"].items() if k.startswith("agent")]
-        raw_rps, bare_rps = raw["rounds_per_s"] or 0.0, bare["rounds_per_s"] or 0.0
-        rows.append({"mode": mode, "rounds": s["rounds"], "wall_s": s["wall_seconds"],
-                     "total_s": full["secure"]["total_s"],
-                     "rounds_per_s": rps, "insecure_rounds_per_s": rps_ins,
-                     "bare_zenoh_rounds_per_s": raw_rps,
-                     "bare_zenoh_cpu_ms_per_round": raw["cpu_ms_per_round"],
-                     "bare_asyncio_rounds_per_s": bare_rps,
-                     "bare_asyncio_cpu_ms_per_round": bare["cpu_ms_per_round"],
-                     "full_over_bare_zenoh": rps / raw_rps if raw_rps else None,
-                     "insecure_over_bare_zenoh": rps_ins / raw_rps if raw_rps else None,
-                     "full_over_bare_asyncio": rps / bare_rps if bare_rps else None,
-                     "hop_p50_ms": hop.get("p50_ms"),
-                     "hop_p99_ms": hop.get("p99_ms"), "efficiency": rps * hop_s,
-                     "max_abs_diff_x": s["simulator"]["max_abs_diff_x"],
-                     "insecure_max_abs_diff_x":
-                         full["insecure"]["summary"]["simulator"]["max_abs_diff_x"],
-                     "agent_rss_mb_max": max(rss) if rss else None,
-                     "resent": sum(m.get("resent", 0) for m in s["messages"].values())})
+        sec, ins = full["secure"]["cpu"], full["insecure"]["cpu"]
+
+        def per_process(r: dict) -> float:
+            return round(1e3 * r["cpu_workers_s"] / n / r["rounds"], 4)
+
+        rows.append({
+            "mode": mode, "rounds": s["rounds"], "wall_s": s["wall_seconds"],
+            "total_s": full["secure"]["total_s"],
+            "rounds_per_s": rps, "insecure_rounds_per_s": rps_ins,
+            "bare_zenoh_rounds_per_s": raw_rps, "bare_zenoh_runs": raws,
+            "bare_asyncio_rounds_per_s": bare_rps,
+            "full_over_bare_zenoh": rps / raw_rps if raw_rps else None,
+            "insecure_over_bare_zenoh": rps_ins / raw_rps if raw_rps else None,
+            "full_over_bare_asyncio": rps / bare_rps if bare_rps else None,
+            # CPU [ms] per round: one process of each kind, then the whole system
+            "cpu_ms_agent": sec.get("agent"), "cpu_ms_injector": sec.get("injector"),
+            "cpu_ms_supervisor": sec.get("supervisor"), "cpu_ms_all": sec.get("all"),
+            "insecure_cpu_ms_agent": ins.get("agent"),
+            "insecure_cpu_ms_supervisor": ins.get("supervisor"),
+            "insecure_cpu_ms_all": ins.get("all"),
+            "bare_zenoh_cpu_ms_process": per_process(raw1),
+            "bare_zenoh_cpu_ms_router": round(1e3 * raw1["cpu_router_s"] / raw1["rounds"], 4),
+            "bare_zenoh_cpu_ms_all": raw1["cpu_ms_per_round"],
+            "bare_asyncio_cpu_ms_process": per_process(bare),
+            "bare_asyncio_cpu_ms_all": bare["cpu_ms_per_round"],
+            "hop_p50_ms": hop.get("p50_ms"), "hop_p99_ms": hop.get("p99_ms"),
+            "efficiency": rps * hop_s,
+            "max_abs_diff_x": s["simulator"]["max_abs_diff_x"],
+            "insecure_max_abs_diff_x": full["insecure"]["summary"]["simulator"]["max_abs_diff_x"],
+            "agent_rss_mb_max": max(rss) if rss else None,
+            "resent": sum(m.get("resent", 0) for m in s["messages"].values()),
+            "loadavg_1min_before": load0, "loadavg_1min_after": os.getloadavg()[0]})
     return rows
 
 
@@ -207,63 +290,211 @@ def _bare_window(path: Path, t0: float, t1: float) -> dict:
             "p99_ms": float(np.percentile(a, 99) * 1e3), "max_ms": float(a.max() * 1e3)}
 
 
-def bench_realtime(out: Path, *, seconds: float = 8.0,
-                   periods: tuple[float, ...] = (0.001, 0.005, 0.02),
-                   compensate: tuple[bool, ...] = (True, False), progress: bool = False) -> list[dict]:
-    """Six real-time agents (rt_dat_six) at each period h, with and without compensation
-    (``run.compensate``): tick lateness of the agents next to a bare asyncio loop on the same
-    schedule in a process of its own over the same seconds (the same load), and the tail
-    error of the networked run against the simulator's at the same h. The tail is the
-    scenario's last 3 s (the run lasts at least 4 s)."""
-    import subprocess
+@dataclass(frozen=True)
+class RtRow:
+    """One row of ``bench realtime``: a real-time scenario at period ``h``, compensation on
+    or off (``run.compensate``), with further scenario overrides."""
 
-    import numpy as np
+    label: str
+    scenario: str
+    h: float
+    compensate: bool = True
+    overrides: tuple[tuple[str, object], ...] = ()
+
+
+#: The rows of ``bench realtime`` (issue goals: h = 5 ms for rt_dat_six and fig6_crash_rt,
+#: compensation on and off; the paper's h = 1 ms with six agents and the injector: Fig. 4
+#: in real time, its last 3 of 8 s as the tail).
+RT_ROWS = (
+    RtRow("rt_dat_six 5 ms", "rt_dat_six", 0.005, True),
+    RtRow("rt_dat_six 5 ms", "rt_dat_six", 0.005, False),
+    RtRow("fig6_crash_rt 5 ms", "fig6_crash_rt", 0.005, True),
+    RtRow("fig6_crash_rt 5 ms", "fig6_crash_rt", 0.005, False),
+    RtRow("fig4 real-time 1 ms", "fig4_ad_dat", 0.001, True,
+          (("run.clock", "real-time"), ("run.duration", 8.0), ("run.age_limit", 0.05),
+           ("expect.tail", [5.0, 8.0]))),
+)
+
+
+def rt_overrides(row: RtRow, seconds: float | None) -> dict[str, object]:
+    """The scenario overrides of one row; ``seconds`` shortens the run (the tail is then its
+    last 3 s)."""
+    ov: dict[str, object] = {**dict(row.overrides), "run.dt": row.h,
+                             "run.compensate": row.compensate}
+    if seconds is not None:
+        seconds = max(seconds, 4.0)
+        ov["run.duration"] = seconds
+        ov["expect.tail"] = [seconds - 3.0, seconds]
+    return ov
+
+
+def run_arrays(run_dir: Path, n: int, p: int) -> dict[str, np.ndarray]:
+    """A run directory's trajectory.csv as arrays: t (R,), live and err (R, N), z (R, N, p)
+    (the file holds every round of every agent, round by round; NaN where nothing came)."""
+    from dat_mesh.results.output import read_trajectory
+
+    tr = read_trajectory(run_dir / "trajectory.csv")
+    R = tr["round"].size // n
+    z = np.stack([tr[f"z_{q}"].reshape(R, n) for q in range(p)], axis=-1)
+    return {"t": tr["t"].reshape(R, n)[:, 0], "live": tr["live"].reshape(R, n) > 0,
+            "err": tr["err"].reshape(R, n), "z": z}
+
+
+def tracking_figures(sc: Scenario, run: dict[str, np.ndarray], sim: Record) -> dict:
+    """Tail error figures of a run (:func:`run_arrays`) beside the simulator's ``sim``.
+
+    ``tail_p99_error``: the 99th percentile over the tail's rounds of the round's largest
+    error (the max is one round: a single stall sets it; the p99 moves only with a steady
+    error). ``zsum_drift``: the largest |sum_i z_i - the simulator's sum_i z_i| (inf-norm over
+    dimensions) over the rounds where the run's live agents are the simulator's and all of
+    them reported; the coupling's antisymmetry (sum_i u_i = 0) is what keeps the average of
+    the x on the average of the references, so a drift of delta moves every x by delta / N.
+    ``zsum_drift_tail``: the same over the tail."""
+    from dat_mesh.spec.metrics import tail_window
+
+    a, b = tail_window(sc)
+    t = run["t"]
+    K = min(t.size, sim.t.size)
+    tail = (t[:K] >= a) & (t[:K] <= b)
+
+    def p99(err: np.ndarray) -> float | None:
+        e = np.where(np.isnan(err), -np.inf, err).max(axis=1)[tail]
+        e = e[np.isfinite(e)]
+        return float(np.percentile(e, 99)) if e.size else None
+
+    live, slive = run["live"][:K], sim.live[:K]
+    z = np.where(live[..., None], run["z"][:K], 0.0)
+    zs = np.where(slive[..., None], sim.z[:K], 0.0)
+    same = (live == slive).all(axis=1) & np.isfinite(z).all(axis=(1, 2))
+    drift = np.abs(z.sum(axis=1) - zs.sum(axis=1)).max(axis=1)
+    both = same & tail
+    return {"tail_p99_error": p99(run["err"][:K]), "sim_tail_p99_error": p99(sim.error()[:K]),
+            "zsum_drift": float(drift[same].max()) if same.any() else None,
+            "zsum_drift_tail": float(drift[both].max()) if both.any() else None,
+            "zsum_rounds_compared": int(same.sum())}
+
+
+def _lateness_figures(s: dict) -> dict:
+    """Tick lateness and catch-up over the agents' statuses (the lateness of every agent
+    process's last status)."""
+    lat = [v for v in s.get("lateness", {}).values() if v]
+    if not lat:
+        return {}
+    ticks = sum(v["ticks"] for v in lat)
+    catch = sum(v["catchup_steps"] for v in lat)
+    return {"lateness_p50_ms": 1e3 * float(np.median([v["p50"] for v in lat])),
+            "lateness_p99_ms": 1e3 * float(np.median([v["p99"] for v in lat])),
+            "lateness_p99_ms_worst": 1e3 * float(np.max([v["p99"] for v in lat])),
+            "lateness_max_ms": 1e3 * float(np.max([v["max"] for v in lat])),
+            "catchup_share": catch / ticks if ticks else None,
+            "steps_per_agent": ticks / len(lat)}
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return a / b if a is not None and b else None
+
+
+def bench_realtime(out: Path, *, runs: int = 5, seconds: float | None = None,
+                   rows: tuple[RtRow, ...] = RT_ROWS, progress: bool = False) -> list[dict]:
+    """Real-time runs, ``runs`` per row (:data:`RT_ROWS`), the rows taken in turn in each
+    round of runs (so that the machine's drifting load falls on every row alike): per row the
+    median and the worst tail error and their ratios to the simulator's at the same h, the
+    p99 error beside the max (:func:`tracking_figures`), the drift of sum(z_i) from the
+    simulator's, the share of catch-up steps and the agents' tick lateness, next to a bare
+    asyncio loop on the same schedule in a process of its own over the same run (the
+    machine's floor). ``seconds`` (None: each scenario's own duration) shortens every run.
+    Every run's figures are appended to ``out/realtime-runs.jsonl`` as it ends."""
+    import json
+    import statistics
+    import subprocess
 
     from dat_mesh.procs.supervisor import RunOptions, run_networked
 
-    seconds = max(seconds, 4.0)
-    rows = []
-    for h in periods:
-        for comp in compensate:
-            # the bare loop runs through the whole run in a process of its own; the ticks kept
-            # are those due while the agents ticked: the run's last `seconds` before its
-            # recording was last written (the agents' final telemetry, at the horizon)
-            d = out / f"realtime-{h:g}-{'comp' if comp else 'nocomp'}"
-            stop, data = out / f"bare-{d.name}.stop", out / f"bare-{d.name}.json"
-            out.mkdir(parents=True, exist_ok=True)
+    if runs < 1:
+        raise DatMeshError(f"bench realtime: --runs {runs}: expected 1 or more")
+    out.mkdir(parents=True, exist_ok=True)
+    sims: dict[int, tuple[Scenario, Record]] = {}
+    for r, row in enumerate(rows):
+        sc = with_overrides(load_scenario(ROOT / "scenarios" / f"{row.scenario}.toml"),
+                            **rt_overrides(row, seconds))
+        sims[r] = (sc, simulate(sc))
+    per_row: dict[int, list[dict]] = {r: [] for r in range(len(rows))}
+    for i in range(runs):
+        for r, row in enumerate(rows):
+            sc, sim = sims[r]
+            name = f"rt-{row.scenario}-{row.h:g}-{'comp' if row.compensate else 'nocomp'}-{i}"
+            d = out / name
+            stop, data = out / f"bare-{name}.stop", out / f"bare-{name}.json"
             stop.unlink(missing_ok=True)
-            bare_p = subprocess.Popen(_bare_loop_cmd(h, stop, data))
+            load0 = os.getloadavg()[0]
+            bare_p = subprocess.Popen(_bare_loop_cmd(row.h, stop, data))
             try:
                 s = run_networked(RunOptions(
-                    scenario_path=ROOT / "scenarios" / "rt_dat_six.toml", out=d,
-                    progress=progress,
-                    overrides={"run.duration": seconds, "run.dt": h, "run.compensate": comp,
-                               "expect.tail": [seconds - 3.0, seconds]}))
+                    scenario_path=ROOT / "scenarios" / f"{row.scenario}.toml", out=d,
+                    progress=progress, overrides=rt_overrides(row, seconds)))
             finally:
                 stop.touch()
                 bare_p.wait(timeout=60.0)
+            # the bare loop's ticks due while the agents ticked: the run's last `duration`
+            # seconds before its recording was last written (the final telemetry)
             end = (d / "recording.mcap").stat().st_mtime
-            bare = _bare_window(data, end - seconds, end - 0.2) if bare_p.returncode == 0 else {}
-            lat = [v for v in s["lateness"].values() if v]
-            p50 = float(np.median([v["p50"] for v in lat])) * 1e3 if lat else None
-            p99 = float(np.max([v["p99"] for v in lat])) * 1e3 if lat else None
-            p99_med = float(np.median([v["p99"] for v in lat])) * 1e3 if lat else None
-            ticks = float(np.mean([v["ticks"] for v in lat])) if lat else 0.0
-            catch = float(np.mean([v["catchup_steps"] for v in lat])) if lat else 0.0
-            err, sim = s["tail_max_error"], s["simulator"]["tail_max_error"]
-            bp99 = bare.get("p99_ms")
-            rows.append({"h": h, "compensate": comp, "target_hz": 1 / h,
-                         "ticks_per_agent": ticks, "achieved_hz": ticks / seconds,
-                         "catchup_steps_per_agent": catch,
-                         "lateness_p50_ms": p50, "lateness_p99_ms_median_agent": p99_med,
-                         "lateness_p99_ms_worst_agent": p99,
-                         "bare_asyncio_p50_ms": bare.get("p50_ms"), "bare_asyncio_p99_ms": bp99,
-                         "p99_over_bare": p99_med / bp99 if p99_med is not None and bp99 else None,
-                         "tail_max_error": err, "simulator_tail_max_error": sim,
-                         "error_over_simulator": err / sim if err is not None and sim else None,
-                         "verdict": s.get("verdict"),
-                         "loadavg_1min": os.getloadavg()[0]})
-    return rows
+            span = sc.run.duration
+            bare = _bare_window(data, end - span, end - 0.2) if bare_p.returncode == 0 else {}
+            fig = {"run": i, "dir": name, "verdict": s.get("verdict"),
+                   "tail_max_error": s["tail_max_error"],
+                   "sim_tail_max_error": s["simulator"]["tail_max_error"],
+                   **tracking_figures(sc, run_arrays(d, sc.network.agents, sc.signals.dim), sim),
+                   **_lateness_figures(s),
+                   "phase_errors": [ph["tail_max_error"] for ph in s.get("phases", [])],
+                   "bare_asyncio_p99_ms": bare.get("p99_ms"),
+                   "loadavg_1min_before": load0, "loadavg_1min_after": os.getloadavg()[0]}
+            per_row[r].append(fig)
+            with (out / "realtime-runs.jsonl").open("a") as f:
+                f.write(json.dumps({"row": row.label, "compensate": row.compensate, **fig}) + "\n")
+            if progress:
+                print(row.label, row.compensate, {k: fig[k] for k in (
+                    "tail_max_error", "tail_p99_error", "zsum_drift", "catchup_share")},
+                      flush=True)
+
+    def med(xs: list) -> float | None:
+        v = [x for x in xs if x is not None]
+        return float(statistics.median(v)) if v else None
+
+    def worst(xs: list) -> float | None:
+        v = [x for x in xs if x is not None]
+        return float(max(v)) if v else None
+
+    table = []
+    for r, row in enumerate(rows):
+        figs, (sc, _) = per_row[r], sims[r]
+        sim_tail = figs[0]["sim_tail_max_error"] if figs else None
+        sim_p99 = figs[0]["sim_tail_p99_error"] if figs else None
+
+        def col(key: str, figs: list[dict] = figs) -> list:
+            return [f.get(key) for f in figs]
+
+        tails = col("tail_max_error")
+        table.append({
+            "row": row.label, "h": row.h, "compensate": row.compensate, "runs": len(figs),
+            "duration_s": sc.run.duration,
+            "tail_error_median": med(tails), "tail_error_worst": worst(tails),
+            "sim_tail_error": sim_tail,
+            "median_over_sim": _ratio(med(tails), sim_tail),
+            "worst_over_sim": _ratio(worst(tails), sim_tail),
+            "p99_error_median": med(col("tail_p99_error")),
+            "p99_error_worst": worst(col("tail_p99_error")), "sim_p99_error": sim_p99,
+            "p99_median_over_sim": _ratio(med(col("tail_p99_error")), sim_p99),
+            "zsum_drift_median": med(col("zsum_drift")), "zsum_drift_worst": worst(col("zsum_drift")),
+            "catchup_share_median": med(col("catchup_share")),
+            "catchup_share_worst": worst(col("catchup_share")),
+            "lateness_p50_ms": med(col("lateness_p50_ms")),
+            "lateness_p99_ms": med(col("lateness_p99_ms")),
+            "lateness_p99_ms_worst": worst(col("lateness_p99_ms_worst")),
+            "bare_asyncio_p99_ms": med(col("bare_asyncio_p99_ms")),
+            "verdicts_failed": sum(1 for f in figs if f["verdict"] != "pass"),
+            "tail_errors": [round(x, 4) for x in tails if x is not None],
+            "loadavg_1min": [round(f["loadavg_1min_before"], 2) for f in figs]})
+    return table
 
 
 def threads_note() -> str:
