@@ -48,14 +48,15 @@ def cmd_bench(a: argparse.Namespace) -> int:
         table("recorder: received messages/s, six-agent lock-step stream (Fig. 4, 2000 rounds)",
               results["recorder"])
     if "lockstep" in which:
-        results["lockstep"] = bench.bench_lockstep(out, seconds=a.seconds)
+        results["lockstep"] = bench.bench_lockstep(out, seconds=a.seconds or 4.0)
         table("lock-step Fig. 4, six agents + injector + recording, next to the bare exchange "
               "in the same session (efficiency = rounds/s x hop p50)", results["lockstep"])
     if "realtime" in which:
-        results["realtime"] = bench.bench_realtime(out, seconds=a.seconds)
-        table("real-time, six agents (rt_dat_six) vs a bare asyncio loop", results["realtime"])
+        results["realtime"] = bench.bench_realtime(out, runs=a.runs, seconds=a.seconds)
+        table(f"real-time, {a.runs} runs per row, against the simulator at the same h and a "
+              "bare asyncio loop", results["realtime"])
     if "security" in which:
-        results["security"] = bench.bench_security(out, seconds=a.seconds)
+        results["security"] = bench.bench_security(out, seconds=a.seconds or 4.0)
         table("security: lock-step Fig. 4, secure (default) vs --insecure, medians", [
             {k: v for k, v in results["security"].items() if not k.startswith("runs_")}])
     if "scale" in which:
@@ -83,7 +84,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--sizes", type=int, nargs="+", default=[6, 1000, 100_000],
                    help="simulator benchmark: numbers of agents (default 6 1000 100000)")
     b.add_argument("--budget", type=float, default=2.0, help="seconds per simulator size")
-    b.add_argument("--seconds", type=float, default=4.0, help="simulated seconds per network run")
+    b.add_argument("--seconds", type=float, default=None,
+                   help="simulated seconds per network run (default 4; realtime: each "
+                        "scenario's own duration)")
+    b.add_argument("--runs", type=int, default=5, help="realtime: runs per row (default 5)")
     b.add_argument("--out", help="where the benchmark runs are written")
     b.add_argument("--minutes", type=float, default=10.0, help="soak: minutes of real time")
     b.add_argument("--scale-sizes", type=int, nargs="+", default=[6, 30, 100, 300, 1000],
