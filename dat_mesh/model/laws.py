@@ -17,6 +17,7 @@ run reproduce the simulator exactly.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -253,3 +254,43 @@ def _all_running(n: int) -> np.ndarray:
 
 def _scratch(s: int) -> np.ndarray:
     return np.zeros(max(1, s))  # xi-hat of one element: written, so one per call
+
+
+def step_row(params: LawParams, state: LawState, S: list[float], d: list[float],
+             h: float) -> tuple[LawState, list[float], list[float] | None, bool]:
+    """:func:`step` for one agent (n = 1) on Python floats: the same element functions
+    (:func:`dat_mesh.model.kernels.law_element`) in the same order, so the same bits, without
+    numpy's per-element cost (what a real-time agent pays every tick). S and d are (p,)
+    lists; returns the state at t_{k+1}, u_k, the observer's estimate (None for DAT) and
+    whether every value of the new state is finite. An exosystem of size s != 2 takes
+    :func:`step` (the array path)."""
+    law, g = params.law.code, params.gains
+    if law == kernels.AD_DAT and g.K.shape[0] != 2:
+        new, out = step(params, state, np.array([S]), np.array([d]), h)
+        return (new, out.u[0].tolist(), None if out.est is None else out.est[0].tolist(),
+                new.is_finite())
+    o = kernels.Dobc2(*(float(v) for v in kernels.dobc2(g)))  # floats, the same values
+    alpha, gamma, beta1, beta2 = g.alpha, g.gamma, g.beta1, g.beta2
+    z = state.z[0].tolist()
+    p = len(z)
+    w = state.w[0].tolist() if law == kernels.AD_DAT and state.w is not None else None
+    zh = state.zhat[0].tolist() if state.zhat is not None else [0.0] * p
+    dh = state.deltahat[0].tolist() if state.deltahat is not None else [0.0] * p
+    u = [0.0] * p
+    est = [0.0] * p
+    for q in range(p):
+        w0, w1 = (w[q][0], w[q][1]) if w is not None else (0.0, 0.0)
+        u[q], est[q], z[q], w0, w1, zh[q], dh[q] = kernels.law_element(
+            law, o, alpha, gamma, beta1, beta2, h, True, z[q], S[q], d[q], w0, w1, zh[q], dh[q])
+        if w is not None:
+            w[q] = [w0, w1]
+    finite = all(math.isfinite(v) for v in z)
+    if w is not None:
+        finite = finite and all(math.isfinite(a) and math.isfinite(b) for a, b in w)
+    if state.zhat is not None:
+        finite = finite and all(math.isfinite(v) for v in zh + dh)
+    new = LawState(np.array([z]), None if w is None else np.array([w]),
+                   None if state.zhat is None else np.array([zh]),
+                   None if state.deltahat is None else np.array([dh]))
+    return new, u, None if params.law.observer is None else est, finite
+

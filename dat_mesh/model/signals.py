@@ -117,6 +117,65 @@ class PhiClock:
         return x, phi
 
 
+class RowPhi:
+    """:class:`PhiClock` for one agent (a bank of n = 1) on Python floats: the same element
+    functions (:func:`~dat_mesh.model.kernels.anchored`, :func:`~dat_mesh.model.kernels.rotate`,
+    :func:`~dat_mesh.model.kernels.polynomial`) in :func:`~dat_mesh.model.kernels.phi_rows`'
+    order, so the same bits round by round, without numpy's per-element cost (what a
+    real-time agent pays every tick)."""
+
+    def __init__(self, bank: ReferenceBank, h: float):
+        if bank.n != 1:
+            raise DatMeshError(f"RowPhi is one agent's clock; the bank has {bank.n} agents")
+        self.h = float(h)
+        self.p, self.m = bank.dim, int(bank.amp.shape[2])
+        sh = np.empty_like(bank.omega)
+        ch = np.empty_like(bank.omega)
+        kernels.PLAIN.rotor_constants(bank.omega, self.h, sh, ch)
+        # per component q: its sinusoids' constants and running (amp sin, amp cos), floats
+        self._amp, self._om, self._ph = (a[0].tolist() for a in (bank.amp, bank.omega, bank.phase))
+        self._sh, self._ch = sh[0].tolist(), ch[0].tolist()
+        self._rs = [[0.0] * self.m for _ in range(self.p)]
+        self._rc = [[0.0] * self.m for _ in range(self.p)]
+        self._poly = np.ascontiguousarray(bank.poly[0]) if bank.poly.any() else None
+        self.last: int | None = None
+        self.phi_last: list[float] = [0.0] * self.p
+
+    def phi(self, k: int) -> list[float]:
+        """phi at round k, (p,) floats."""
+        if k == self.last:
+            return self.phi_last
+        fresh = self.last is None or k != self.last + 1
+        off = k % kernels.ANCHOR_EVERY
+        anchor = fresh or off == 0
+        h = self.h
+        ta = (k - off) * h
+        t = k * h
+        out = [0.0] * self.p
+        for q in range(self.p):
+            amp, om, ph0, sh, ch = self._amp[q], self._om[q], self._ph[q], self._sh[q], self._ch[q]
+            rs, rc = self._rs[q], self._rc[q]
+            val = 0.0
+            for j in range(self.m):
+                if anchor:
+                    s0, c0 = kernels.anchored(amp[j], om[j], ph0[j], ta, off, sh[j], ch[j])
+                else:
+                    s0, c0 = kernels.rotate(rs[j], rc[j], sh[j], ch[j])
+                rs[j] = s0
+                rc[j] = c0
+                val = val + s0
+            pv = kernels.polynomial(self._poly, q, t) if self._poly is not None else 0.0
+            out[q] = val + pv
+        self.last = int(k)
+        self.phi_last = out
+        return out
+
+    def x_phi(self, k: int, z: list[float]) -> tuple[list[float], list[float]]:
+        """(x, phi) at round k for the internal state z (p,): x = z + phi (eq. 5b)."""
+        ph = self.phi(k)
+        return [zq + pq for zq, pq in zip(z, ph, strict=True)], ph
+
+
 def _polyval(coef: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Horner evaluation of ascending coefficients (N, p, D+1) at t (scalar or (T,))."""
     tt = t[..., None, None]

@@ -135,6 +135,37 @@ def test_compiled_law_equals_plain_law_bitwise(kind, s):
         st = keep
 
 
+@pytest.mark.parametrize("kind, s", [("dat", 2), ("ad-dat", 2), ("ad-dat", 3), ("aa-dat", 2)])
+@pytest.mark.parametrize("p_dim", [1, 2])
+def test_one_agents_step_on_floats_equals_the_array_step_bitwise(kind, s, p_dim):
+    """laws.step_row (one agent, Python floats: what a real-time agent runs) has the bits of
+    laws.step (the kernels on arrays), round after round, and says when a value is not
+    finite."""
+    p = _params(kind, s)
+    rng = np.random.default_rng(7)
+    st = laws.initial_state(p, rng.uniform(-1, 1, (1, p_dim)))
+    if st.w is not None:
+        st = laws.LawState(st.z, rng.normal(size=st.w.shape))
+    if st.zhat is not None:
+        st = laws.LawState(st.z, None, rng.normal(size=(1, p_dim)), rng.normal(size=(1, p_dim)))
+    for _ in range(200):
+        S = rng.choice([-2.0, -0.5, 0.0, 1.0, 3.0], size=p_dim).tolist()
+        d = rng.normal(size=p_dim).tolist()
+        ref, out = laws.step(p, st, np.array([S]), np.array([d]), 1e-3)
+        new, u, est, finite = laws.step_row(p, st, S, d, 1e-3)
+        assert finite
+        for a, b in zip(ref.arrays(), new.arrays(), strict=True):
+            assert (a is None and b is None) or (a is not None and b is not None
+                                                 and np.array_equal(a, b))
+        assert u == out.u[0].tolist()
+        assert (est is None) == (out.est is None)
+        if est is not None and out.est is not None:
+            assert est == out.est[0].tolist()
+        st = new
+    _, _, _, finite = laws.step_row(p, st, [float("nan")] * p_dim, [0.0] * p_dim, 1e-3)
+    assert not finite
+
+
 @pytest.mark.parametrize("kind", ["dat", "ad-dat", "aa-dat"])
 def test_compiled_fused_pass_equals_plain_law_then_references_bitwise(kind):
     """The simulator's one pass (law, then phi and x of the next round) has the bits of an

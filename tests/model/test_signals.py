@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from dat_mesh.model import signals as sig
 from dat_mesh.spec.injection import dense, for_agent, resolve
@@ -109,3 +110,25 @@ def test_phi_clock_tracks_the_exact_references_and_is_a_function_of_the_round():
             assert np.array_equal(late(k)[0], got[k, 1])
         for k in (1799, 1799, 1800, 1800):  # asked twice: the same bits, no re-anchoring
             assert np.array_equal(late(k)[0], got[k, 1])
+
+
+def test_one_agents_clock_on_floats_has_the_phi_clocks_bits():
+    """RowPhi (one agent on Python floats: what a real-time agent runs) gives PhiClock's
+    bits in order, across anchors, out of order (a rejoin) and asked twice; polynomial
+    references (the formation) too; a bank of several agents is refused."""
+    from dat_mesh.errors import DatMeshError
+    from dat_mesh.model.signals import PhiClock, RowPhi
+
+    for name in ("fig4_ad_dat", "fig11_formation_ad_dat"):
+        sc = scenario(name)
+        h = sc.run.dt
+        for i in range(sc.network.agents):
+            bank = sc.reference_bank().subset([i])
+            ref, row = PhiClock(bank, h), RowPhi(bank, h)
+            z = np.random.default_rng(i).normal(size=(1, sc.signals.dim))
+            for k in [*range(600), 1000, 1001, 5000, 5000, 5001, 300, 301, 2**20 + 3]:
+                x, phi = ref.x_phi(k, z)
+                xr, phr = row.x_phi(k, z[0].tolist())
+                assert xr == x[0].tolist() and phr == phi[0].tolist()
+    with pytest.raises(DatMeshError, match="one agent"):
+        RowPhi(scenario("fig4_ad_dat").reference_bank(), 1e-3)
