@@ -14,6 +14,7 @@ one Control and publishes it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,7 +25,8 @@ from dat_mesh.spec.scenario import Scenario
 
 WINDOW = 1024  # lock-step rounds sent ahead of each target (refilled at half)
 RESEND = 64  # rounds re-sent when an agent says it waits for a control value
-#: Real-time: a window of control values leaves every RT_PERIOD s (or every tick, if longer).
+#: Real-time: a window of control values leaves every RT_PERIOD s (or every tick, if longer;
+#: shorter where a window could not cover it: :func:`rt_period`).
 #: One message per tick cost the injector, the agents and the supervisor a decode, a check and
 #: a record each, 1,200 a second in a six-agent run at h = 5 ms.
 RT_PERIOD = 0.05
@@ -99,9 +101,23 @@ class PacingCore:
     # ------------------------------------------------------------ real time
     def window(self, t: float, span: int) -> list[tuple[int, int, np.ndarray]]:
         """Real-time: every target's control values for the ``span`` ticks from the one of run
-        time t (tick int(t / h)), each evaluated at its tick's time: ``(agent, k0, (span, p))``."""
-        k0 = int(max(t, 0.0) / self.h)
+        time t (the tick due at t: a time a hair before k h, as a clock's arithmetic gives
+        for the period's start, counts as tick k, else the window ends a tick short of the
+        next one), each evaluated at its tick's time: ``(agent, k0, (span, p))``."""
+        k0 = math.floor(max(t, 0.0) / self.h + TICK_EPS)
         return [(a, k0, self.values(a, k0, k0 + span)) for a in self.targets]
+
+
+#: A time this close below k h (in ticks) is tick k (the real-time core's rule too).
+TICK_EPS = 1e-6
+
+
+def rt_period(h: float) -> float:
+    """Real-time: how often a window of control values leaves at step h: RT_PERIOD, or every
+    tick if longer, and short enough that a window (the period's ticks and one more, at most
+    ``wire.CTRL_SPAN_MAX``) covers every tick of the period: at h = 1 ms a 50 ms period
+    left 18 ticks of each 50 on the last value held."""
+    return min(max(RT_PERIOD, h), (CTRL_SPAN_MAX - 1) * h)
 
 
 def rt_span(period: float, h: float) -> int:

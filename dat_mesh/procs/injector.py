@@ -12,8 +12,9 @@ this process is its zenoh driver.
   and the value is sent again. The
   injector is off the per-round path: it receives one message per telemetry batch, not per
   round.
-- real-time: it streams a window of control values per target every period (RT_PERIOD,
-  50 ms: the period's ticks and one more, each evaluated at its tick's time); each is valid
+- real-time: it streams a window of control values per target every period (``rt_period``:
+  50 ms, shorter where a window could not cover it, e.g. 31 ms at h = 1 ms: the period's
+  ticks and one more, each evaluated at its tick's time); each is valid
   for ``valid_for`` seconds, so a dead feed expires at the agent instead of holding its last
   value.
 """
@@ -31,7 +32,7 @@ import numpy as np
 
 from dat_mesh.engine.commands import CommandGate
 from dat_mesh.engine.journal import Journal
-from dat_mesh.engine.pacing import RESEND, RT_PERIOD, WINDOW, PacingCore, Send, next_period, rt_span
+from dat_mesh.engine.pacing import RESEND, WINDOW, PacingCore, Send, next_period, rt_period, rt_span
 from dat_mesh.errors import WireError
 from dat_mesh.net.transport import Transport
 from dat_mesh.procs.segments import SegmentSink, pumping
@@ -53,7 +54,7 @@ VALID_FOR = 0.25  # real-time: a sample older than this expires at the agent (ap
 class InjectorConfig:
     run: str
     scenario: Scenario
-    period: float | None = None  # real-time: a window of values every period [s]; RT_PERIOD
+    period: float | None = None  # real-time: a window of values every period [s]; rt_period
     valid_for: float | None = None  # real-time validity of a sample [s]; default VALID_FOR
     only: list[int] | None = None  # 1-based agents to serve (default: every target in the plan)
     duration: float | None = None  # stop after this long (ad hoc injection)
@@ -171,7 +172,7 @@ class Injector:
         """Real-time: a window of values per target per period, on a drift-free schedule."""
         await self.started.wait()
         assert self.epoch is not None
-        period = self.cfg.period or max(RT_PERIOD, self.h)
+        period = self.cfg.period or rt_period(self.h)
         span = rt_span(period, self.h)
         valid = self.cfg.valid_for or max(VALID_FOR, 5 * period)
         n = 0
