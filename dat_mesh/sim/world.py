@@ -30,6 +30,7 @@ and the sequence guard must stop).
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import math
 import random
@@ -54,7 +55,7 @@ from dat_mesh.engine.lockstep import (
     Stalled,
     StepDone,
 )
-from dat_mesh.engine.pacing import RT_PERIOD, PacingCore, Send, next_period, rt_span
+from dat_mesh.engine.pacing import PacingCore, Send, next_period, rt_period, rt_span
 from dat_mesh.engine.realtime import RealtimeCore
 from dat_mesh.engine.telemetry import AGENT_SAMPLE_EVERY, Sampler
 from dat_mesh.errors import WireError
@@ -161,6 +162,7 @@ class Outcome:
     delivered: int = 0
     events: int = 0
     livelock: str = ""  # the event budget ran out: the run keeps busy without finishing
+    z: np.ndarray | None = None  # real time: (K, N, p) z of every row computed, NaN elsewhere
 
 
 class _Network:
@@ -614,6 +616,18 @@ class Jitter:
     pause: float = 0.0
 
 
+@dataclass(frozen=True)
+class Stalls:
+    """Whole-machine stalls: every ``every`` seconds on average (exponential gaps), the
+    machine stands still for a uniform [lo, hi] seconds; no process runs meanwhile (timers
+    and deliveries due in a stall happen at its end, in order). Measured on the shared 2-core
+    machine: five agents 38-47 ms late at the same instant."""
+
+    every: float = 0.0  # 0: none
+    lo: float = 0.020
+    hi: float = 0.045
+
+
 @dataclass
 class RtNode:
     """One real-time agent process: its core, its clock and what its driver keeps."""
@@ -638,9 +652,10 @@ class RealtimeWorld(_Network):
     """A real-time run of ``sc`` in virtual time: every agent a
     :class:`~dat_mesh.engine.realtime.RealtimeCore` on its own :class:`Clock` (``clocks[i]``;
     the same clock for every incarnation of agent i), waking ``jitter`` late for each of its
-    ticks; the injector's real-time pacing (:meth:`PacingCore.window` every RT_PERIOD on the drift-free
-    schedule of :func:`~dat_mesh.engine.pacing.next_period`); links as :class:`Net` and
-    ``faults`` say.
+    ticks, all of them held by the machine's ``stalls``; the injector's real-time pacing
+    (:meth:`PacingCore.window` every :func:`~dat_mesh.engine.pacing.rt_period` on the
+    drift-free schedule of :func:`~dat_mesh.engine.pacing.next_period`); links as
+    :class:`Net` and ``faults`` say.
 
     The supervisor's real-time enactment of the scenario's events, at their run time on the
     supervisor's clock (virtual time): leave, partition and heal are commands over the
@@ -653,7 +668,7 @@ class RealtimeWorld(_Network):
 
     def __init__(self, sc: Scenario, seed: int, *, net: Net = Net(), faults: tuple[Fault, ...] = (),
                  clocks: tuple[Clock, ...] = (), jitter: Jitter = Jitter(),
-                 max_time: float | None = None):
+                 stalls: Stalls = Stalls(), max_time: float | None = None):
         if sc.run.clock != "real-time":
             raise ValueError(f"scenario {sc.name!r} is {sc.run.clock}: the real-time world runs "
                              "real-time scenarios (--set run.clock=real-time)")
@@ -675,6 +690,16 @@ class RealtimeWorld(_Network):
         self.rows: list[tuple[int, int, np.ndarray, np.ndarray]] = []
         self.late: list[float] = []  # tick lateness on each process's clock [s]
         self.catchup_steps = 0
+        # the machine's stalls, [start, end) in virtual time, drawn once (none: no draw)
+        self.stalls: list[tuple[float, float]] = []
+        t = 0.0
+        while stalls.every > 0.0:
+            t += self.rng.expovariate(1.0 / stalls.every)
+            if t > self.max_time:
+                break
+            self.stalls.append((t, t + self.rng.uniform(stalls.lo, stalls.hi)))
+            t = self.stalls[-1][1]
+        self._stall_starts = [a for a, _ in self.stalls]
 
     def run(self) -> Outcome:
         z0 = initial_z(self.sc)
@@ -713,6 +738,8 @@ class RealtimeWorld(_Network):
             cell = k * self.n + i
             o.duplicates = len(cell) - len(np.unique(cell))
             o.x[k, i] = x
+            o.z = np.full_like(o.x, np.nan)
+            o.z[k, i] = z
         o.done = not o.failed and all(nd.gone or nd.frozen or nd.core.k >= self.K
                                       for nd in self.nodes.values())
         counts: dict[str, int] = {}
@@ -722,6 +749,23 @@ class RealtimeWorld(_Network):
         o.drops = counts
         o.lost = self.lost.as_dict()
         return o
+
+    def _stalled(self, t: float) -> float | None:
+        """The end of the machine stall that holds virtual time t, or None."""
+        q = bisect.bisect_right(self._stall_starts, t) - 1
+        if q >= 0 and t < self.stalls[q][1]:
+            return self.stalls[q][1]
+        return None
+
+    def _held(self, fn: Callable[..., None], *args: object) -> bool:
+        """In a machine stall nothing runs: ``fn(*args)`` again at its end (True)."""
+        if not self.stalls:
+            return False
+        end = self._stalled(self.now)
+        if end is None:
+            return False
+        self.at(end, fn, *args)
+        return True
 
     # ------------------------------------------------------------ processes
     def _spawn(self, i: int, inc: int, k0: int | None, state: laws.LawState) -> RtNode:
@@ -754,6 +798,8 @@ class RealtimeWorld(_Network):
         self.at(self.now + delay, change)
 
     def _tell_token(self, nd: RtNode, i: int, up: bool) -> None:
+        if self._held(self._tell_token, nd, i, up):
+            return
         if not (nd.gone or nd.frozen):
             nd.core.on_token(i, up)
 
@@ -769,6 +815,8 @@ class RealtimeWorld(_Network):
             t += rng.expovariate(1.0 / j.mean)
         if j.pause_p and rng.random() < j.pause_p:
             t += rng.uniform(0.0, j.pause)
+        if self.stalls:
+            t = self._stalled(t) or t
         if t < nd.timer_at:
             nd.timer_at = t
             self.at(t, self._timer, nd, t)
@@ -805,7 +853,7 @@ class RealtimeWorld(_Network):
             self.rows.append((act.k, i, act.x, act.z))
             self.late.append(now - core.due_at(act.k))
         elif isinstance(act, rtc.Ticked):
-            self.catchup_steps += act.steps - 1
+            self.catchup_steps += act.catchup
         elif isinstance(act, rtc.Checkpoint):
             self.checkpoints[i] = act.state
         elif isinstance(act, rtc.Token):
@@ -819,6 +867,8 @@ class RealtimeWorld(_Network):
 
     # ------------------------------------------------------------ the supervisor
     def _event(self, kind: str, i: int, state: str) -> None:
+        if self._held(self._event, kind, i, state):  # the supervisor stands still too
+            return
         nd = self.nodes.get(i)
         if kind in ("leave", "partition", "heal"):
             self.cmd_seq += 1
@@ -848,6 +898,8 @@ class RealtimeWorld(_Network):
         self._start(nd)
 
     def _deliver_cmd(self, i: int, cmd: str, seq: int) -> None:
+        if self._held(self._deliver_cmd, i, cmd, seq):
+            return
         nd = self.nodes.get(i)
         if nd is None or nd.gone or nd.frozen:
             self.lost.drop("no_receiver")
@@ -866,7 +918,7 @@ class RealtimeWorld(_Network):
     # ------------------------------------------------------------ the injector
     def _inject(self, n: int) -> None:
         """Period n of the injector's stream (its clock is the supervisor's)."""
-        period = max(RT_PERIOD, self.h)
+        period = rt_period(self.h)
         span = rt_span(period, self.h)
         t = self.now - EPOCH
         if t > self.sc.run.duration:
@@ -878,7 +930,8 @@ class RealtimeWorld(_Network):
             self._send(INJ, a, self._deliver_ctrl, (a, payload))
         n = next_period(n, t, period)
         late = self.rng.expovariate(1.0 / self.jitter.mean) if self.jitter.mean else 0.0
-        self.at(EPOCH + n * period + late, self._inject, n)
+        when = EPOCH + n * period + late
+        self.at((self._stalled(when) or when) if self.stalls else when, self._inject, n)
 
     # ------------------------------------------------------------ deliveries
     def _receiver(self, j: int) -> RtNode | None:
@@ -892,6 +945,8 @@ class RealtimeWorld(_Network):
         return nd
 
     def _deliver_est(self, j: int, sender: int, parcel: _Parcel) -> None:
+        if self._held(self._deliver_est, j, sender, parcel):
+            return
         nd = self._receiver(j)
         if nd is None:
             return
@@ -903,8 +958,12 @@ class RealtimeWorld(_Network):
         ok = msg is not None and core.on_estimate(msg, nd.clock.read(self.now))
         if not ok and drops.n != before + 1:
             self.out.uncounted += 1
+        if ok and core.waiting:  # a tick waits for its neighbours: the driver wakes up
+            self._poll(nd)
 
     def _deliver_ctrl(self, a: int, payload: bytes) -> None:
+        if self._held(self._deliver_ctrl, a, payload):
+            return
         nd = self._receiver(a)
         if nd is None:
             return

@@ -12,7 +12,7 @@ import pytest
 from dat_mesh.cli.main import main
 from dat_mesh.engine.lockstep import Knobs, Publish
 from dat_mesh.sim import chaos, simulator
-from dat_mesh.sim.world import Clock, Fault, Jitter, Net, RealtimeWorld, World
+from dat_mesh.sim.world import Clock, Fault, Jitter, Net, RealtimeWorld, Stalls, World
 from tests.conftest import scenario
 
 NOISY = Net(loss=0.2, dup=0.2, reorder=0.2)
@@ -185,6 +185,39 @@ def test_realtime_world_with_skew_and_jitter_converges_within_the_bound():
     assert out.duplicates == 0 and not np.isnan(out.x).any()  # every tick of every agent
     assert w.catchup_steps > 0 and max(w.late) > 0.005  # the pauses were felt and caught up
     assert out.lost["loss"] > 0
+
+
+@pytest.mark.parametrize("name", ["rt_dat_six", "fig6_crash_rt"])
+def test_realtime_ticks_whose_inputs_all_arrived_equal_the_simulator_bitwise(name):
+    """The receive deadline: every tick waits (up to half a tick) for its neighbours'
+    samples of its round and, at the start, for the injector's first window; with every
+    input on time (latencies under a millisecond, clock offsets of up to 1.5 ms at h = 5 ms)
+    each tick computes exactly the simulator's step: the run has its bits."""
+    sc = scenario(name, **{"run.duration": 2.0, "events": [], "expect.tail": [1.5, 2.0]})
+    rec = simulator.simulate(sc, record_every=1)
+    for clocks in ((), tuple(Clock(0.0006 * (i - 2.5)) for i in range(6))):
+        out = RealtimeWorld(sc, 0, clocks=clocks).run()
+        assert out.done and not np.isnan(out.x).any()
+        assert np.array_equal(out.x, rec.x)
+
+
+def test_realtime_world_whole_machine_stalls_hold_every_process_at_once():
+    """Stalls of 20-45 ms hold every process (timers and deliveries happen at their end):
+    every agent is late at the same instants and catches up. Coupling each neighbour round
+    once at its own round's values, waiting for the neighbours' rounds in the catch-up, stays
+    near the simulator (0.129 against 0.125 over these seeds' kin); the newest samples
+    (``run.compensate = false``) do not (0.36)."""
+    err = {}
+    for comp in (True, False):
+        sc = scenario("rt_dat_six", **{"run.compensate": comp})
+        w = RealtimeWorld(sc, 1, clocks=tuple(Clock(0.0008 * (i - 2.5)) for i in range(6)),
+                          jitter=JITTERY, stalls=Stalls(0.5))
+        out = w.run()
+        assert out.done and not out.failed and out.nonfinite == 0 and out.uncounted == 0
+        assert len(w.stalls) > 10 and all(0.02 <= b - a <= 0.045 for a, b in w.stalls)
+        assert max(w.late) > 0.02 and w.catchup_steps > 0
+        err[comp], sim = _tail(sc, out)
+    assert err[True] < 1.5 * sim < err[False], (err, sim)
 
 
 def test_realtime_world_clocks_are_the_processes_own():
