@@ -2,11 +2,12 @@
 
 Tick k is due at ``epoch + k h`` on the agent's own clock (drift-free: a late tick does not
 move the ones after it). At a poll, every tick due and not yet computed is computed (a late
-loop catches up with several steps of the fixed h), each with the newest estimate of every
-neighbour whose token is up and which arrived no longer than the age limit ago, and with the
-control value for that tick from the newest window while it is valid (``valid_for`` from its
-arrival, capped at :data:`CTRL_VALID_MAX`; a tick past the window keeps its last value);
-then the estimate of the next tick is published, with its backward difference ``xdot``.
+loop catches up with several steps of the fixed h), each with the samples of every neighbour
+whose token is up and whose newest sample arrived no longer than the age limit ago (which of
+them: "Compensation" below), and with the control value for that tick from the newest window
+while it is valid (``valid_for`` from its arrival, capped at :data:`CTRL_VALID_MAX`; a tick
+past the window keeps its last value); then the estimate of the next tick is published, with
+its backward difference ``xdot`` when asked.
 Whether a neighbour counts (its age) is judged by arrival on the receiver's clock, never by
 the sender's timestamps.
 
@@ -16,35 +17,38 @@ opposite signs, so the coupling adds up to nothing over the graph and the averag
 stays the average of the references. Taking each neighbour's newest estimate breaks that
 pairing: with clock offsets of a fraction of h, or a paused process, one end couples its
 neighbour's previous or next round, the other end the right one, and the average drifts. So
-each neighbour's sample of round r is coupled once, by its round (logical time: the round
-numbers of both ends count from the one epoch, so a clock offset or rate error changes when
-samples arrive, never what their round means), in our own tick's law:
+the ticks are time-triggered rounds, each neighbour round paired once, by its round (logical
+time: the round numbers of both ends count from the one epoch, so a clock offset or rate
+error changes when samples arrive, never what their round means):
 
-- at tick k the sample of round k, when in hand (a neighbour whose clock runs ahead has sent
-  round k + 1 already: it waits for tick k + 1);
-- a round r < k whose sample came after tick r (a neighbour behind us, or a pause) at the next
-  tick, as ``sigma(x_i(r) - x_j(r))``, the pair's value at its own round: the neighbour's x is
-  moved by our own motion since, ``x_j(r) + x_i(k) - x_i(r)`` (its age compensated exactly,
-  from our own history of :data:`COMP_HISTORY` rounds), at most :data:`MAX_PAIRS` rounds of a
-  neighbour a tick (a backlog after a pause is made up over the next ticks, not in one jolt);
-- a round that never came (lost) from the nearest sample held, moved first order by its
-  ``xdot`` with ``run.comp_ticks`` > 0 (bounded: at most comp_ticks ticks, xdot clipped to
+- every round computed is published (a catch-up's too), and the estimate of a first tick
+  (the start, a rejoin, a heal) before it;
+- the receive deadline: a tick whose inputs are not all in waits for them, until
+  :data:`RT_WAIT` h after it first found the tick due: the neighbours' samples of its round
+  and, at its first tick, the injector's first window. A neighbour a little late, or every
+  process catching up after a stall of the whole machine, sends them within a hop. A tick
+  whose inputs all came computes exactly the simulator's step (with every input on time the
+  run has the simulator's bits);
+- each round r of a neighbour is coupled once, at the pair of its own round
+  ``(x_i(r), x_j(r))`` (our own x from a history of at least :data:`COMP_HISTORY` rounds and
+  :data:`COMP_HISTORY_S`), with the simulator's arithmetic (``couple_edges``: edge (a, b),
+  a < b, adds sigma(x_a - x_b) at a and subtracts it at b): a round that missed our tick's
+  deadline at the next tick that has it, so both ends apply the same values, each once;
+  at most :data:`MAX_PAIRS` rounds of a neighbour a tick;
+- a round overtaken on the way by a newer one (the guard calls it stale) is still taken
+  while it is to be paired; one still missing when the round after it came max(RT_WAIT h, h)
+  ago is lost: filled from the nearest sample, moved first order by its ``xdot`` with
+  ``run.comp_ticks`` > 0 (bounded: at most comp_ticks ticks, xdot clipped to
   :data:`XDOT_CLIP`), as is otherwise (``comp_ticks`` is 0 by default: the first-order step
-  measured no better in the simulated world, the consensus term of x's motion chatters);
-- nothing for a neighbour whose next round is due now and has not come (it is coupled when
-  it comes); a round more than a tick overdue (a stalled delivery: a process that was not
-  running receives nothing either) is coupled once at the pair's value of the newest sample,
-  instead of nothing and a backlog made up later (a jolt measured in real runs).
+  measured no better in the simulated world, the consensus term of x's motion chatters).
+  Only a lost round breaks the pairing (zenoh's links keep order and lose nothing; the
+  simulated world's can).
 
-A catch-up publishes the rounds it computes on the way (the last :data:`CATCHUP_PUBLISH`
-of them), not only the last: its neighbours had none of them while it was late, and couple
-each (the rest they fill from the nearest sample).
-
-Rounds further back than COMP_HISTORY are given up. Whether a neighbour counts at all is
+Rounds further back than the history are given up. Whether a neighbour counts at all is
 still its token and the age of its newest sample by arrival (``run.age_limit``). With
-compensation off a tick couples each neighbour's newest sample, whatever its round. A
-derivative that is not (p,) finite values within :data:`XDOT_MAX` is dropped
-(``derivative``) and never applied; the x it came with is taken.
+compensation off a tick couples each neighbour's newest sample, whatever its round, and
+publishes its last round only. A derivative that is not (p,) finite values within
+:data:`XDOT_MAX` is dropped (``derivative``) and never applied; the x it came with is taken.
 
 What the core decides besides: which estimates and control values are taken (a window of
 :data:`RT_WINDOW_S` around our own tick, :class:`~dat_mesh.protocol.wire.SequenceGuard`,
@@ -52,29 +56,33 @@ equivocation: a second, different value for the round in hand from the same inca
 which membership commands are obeyed (leave, partition, heal, only near an event of that
 kind for this agent); what a partition cuts (estimates neither in nor out, the token
 withdrawn, the estimates held forgotten) and a heal restores; when to checkpoint; where a
-rejoin starts (the tick due when it starts). The arithmetic is :func:`dat_mesh.model.laws.step`
-and :func:`dat_mesh.model.laws.coupling_from_neighbours` with phi from
-:class:`~dat_mesh.model.signals.PhiClock`, as in the lock-step core and the simulator.
+rejoin starts (the tick due when it starts). The arithmetic is the simulator's on Python
+floats (a real-time agent pays it every tick): :func:`dat_mesh.model.laws.step_row`, the
+coupling sum edge by edge with :func:`dat_mesh.model.kernels.sigma`, phi from
+:class:`~dat_mesh.model.signals.RowPhi`; the same element functions in the same order as
+the lock-step core's arrays and the simulator's compiled kernels, so the same bits.
 
 A driver passes ``now`` (its clock, in seconds, the same clock the epoch is given in) to
 every call and carries out what :meth:`RealtimeCore.poll` returns; :attr:`deadline` is when
-the next tick is due. The asyncio agent passes its monotonic clock, the simulated world each
-process's own skewed clock.
+the next tick is due, or, while :attr:`waiting`, the tick's receive deadline (the driver
+polls again then, or as soon as a sample arrives). The asyncio agent passes its monotonic
+clock, the simulated world each process's own skewed clock.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from dat_mesh.engine.lockstep import EST_AHEAD, INFINITY, Failed, StepDone, agent_step
-from dat_mesh.model import laws
-from dat_mesh.model.signals import PhiClock
+from dat_mesh.engine.lockstep import EST_AHEAD, INFINITY, Failed, StepDone
+from dat_mesh.model import kernels, laws
+from dat_mesh.model.signals import RowPhi
 from dat_mesh.protocol import wire
 from dat_mesh.spec.injection import injectable
+from dat_mesh.spec.injection import resolve as resolve_injections
 from dat_mesh.spec.scenario import Scenario
 
 #: Estimates and control values for ticks further than this from ours are dropped [s].
@@ -100,13 +108,24 @@ XDOT_CLIP = 1e3
 #: The published xdot is the backward difference smoothed over ~1 / XDOT_EMA ticks: x's
 #: consensus term chatters from tick to tick, and the raw difference extrapolated it.
 XDOT_EMA = 0.2
-#: Rounds of each neighbour's samples (and of our own x) kept for compensation.
+#: Rounds of each neighbour's samples (and of our own x) kept for compensation: at least
+#: this many, and at least COMP_HISTORY_S of them (a whole-machine stall of 45 ms is 45
+#: rounds at h = 1 ms, and each of them is still to be paired when it comes).
 COMP_HISTORY = 8
-#: The most rounds of one neighbour coupled in one tick: its next one and one of a backlog.
-MAX_PAIRS = 2
-#: A catch-up publishes the rounds it computes on the way, at most this many (the last),
-#: besides its last: a starved process must not spend its few slices publishing a backlog.
-CATCHUP_PUBLISH = 2
+COMP_HISTORY_S = 0.1
+#: The most rounds of one neighbour coupled in one tick (its own and a backlog's).
+MAX_PAIRS = 64
+#: The receive deadline inside a tick, as a share of h: a tick whose neighbours' samples of
+#: its round are not all in waits for them until this long after it first found the tick
+#: due (a neighbour that was late by a little, or everyone catching up after a stall of the
+#: whole machine, sends them within a hop); then it goes on without them. At most h / 2, so
+#: a catch-up still gains half a tick per tick.
+RT_WAIT = 0.5
+#: A tick found due more than this late [s] does not wait: the neighbours' rounds pace a
+#: catch-up (a whole-machine stall of 45 ms is caught up that way, in the simulated world
+#: tail errors of 0.127 against 0.73 without), but a machine that cannot run its ticks as
+#: fast as lock-step rounds would never catch up so.
+WAIT_BEHIND_MAX = 0.1
 
 
 # ------------------------------------------------------------------------- actions
@@ -122,11 +141,12 @@ class Publish:
 
 @dataclass(frozen=True)
 class Ticked:
-    """Ticks up to k - 1 are computed, ``steps`` of them at this poll (more than one: the
-    loop was late and caught up)."""
+    """Ticks up to k - 1 are computed, ``steps`` of them at this poll; ``catchup`` of them
+    while a later tick was due too (the loop was late and caught up)."""
 
     k: int
     steps: int
+    catchup: int = 0
 
 
 @dataclass(frozen=True)
@@ -194,23 +214,33 @@ class RealtimeCore:
         self.K = sc.n_rounds
         self.age_limit = sc.run.age_limit
         self.params = sc.law_params()
-        self.phi_clock = PhiClock(sc.reference_bank().subset([self.i]), self.h)
+        self.phi_clock = RowPhi(sc.reference_bank().subset([self.i]), self.h)
         self.all_nbrs: list[int] = sc.topology().neighbours(self.i)  # 0-based, ascending
         self.nbr_set = set(self.all_nbrs)
         self.injectable = self.agent in injectable(sc)
+        # the injector streams control values to the scenario's targets from the start
+        self.targeted = any(self.i in inj.targets for inj in resolve_injections(sc))
         self.rt_window = max(EST_AHEAD, int(math.ceil(RT_WINDOW_S / self.h)))
         self.k = self.start_round if self.start_round is not None and self.start_round >= 0 else 0
         self.latest: dict[int, tuple[float, np.ndarray, int]] = {}  # j -> (arrived, x, k)
         self.compensate = sc.run.compensate
         self.comp_ticks = sc.run.comp_ticks
-        # j -> round -> (x, xdot or None): the last COMP_HISTORY rounds of each neighbour
-        self.hist: dict[int, dict[int, tuple[np.ndarray, np.ndarray | None]]] = {}
+        # j -> round -> (x, xdot or None, arrival): the last `history` rounds of each neighbour
+        self.hist: dict[int, dict[int, tuple[list[float], np.ndarray | None, float]]] = {}
         #: how neighbour samples were coupled (see the module's "Compensation"): at their
         #: own tick (exact), at a later one (late), a lost round from the nearest sample
-        #: (filled), none this tick (waiting), the newest (as_is: compensation off)
-        self.comp = {"exact": 0, "late": 0, "filled": 0, "waiting": 0, "as_is": 0}
+        #: (filled), none this tick (waiting), the newest (as_is: compensation off); ticks
+        #: that went on at their receive deadline without a neighbour's round (deadline)
+        self.comp = {"exact": 0, "late": 0, "filled": 0, "waiting": 0, "as_is": 0,
+                     "deadline": 0}
         self._xdot: np.ndarray | None = None  # what we publish as our xdot (smoothed)
-        self.own: dict[int, np.ndarray] = {}  # round -> our x, the last COMP_HISTORY rounds
+        self.own: dict[int, list[float]] = {}  # round -> our x, the last `history` rounds
+        self.history = max(COMP_HISTORY, int(math.ceil(COMP_HISTORY_S / self.h)))
+        self.rt_wait = RT_WAIT * self.h
+        self._wait_from: tuple[int, float] | None = None  # (tick, when it was first due)
+        self.waiting = False  # the tick due waits for neighbours' samples (until deadline)
+        self._published: int | None = None  # the newest round whose estimate we published
+        self._since = 0  # the first round published since we (re)connected (start, heal)
         self.next_round: dict[int, int] = {}  # j -> the first of j's rounds not yet coupled
         self.est_inc: dict[int, int] = {}
         # (arrived, valid, k0, d): the newest window of control values, d of shape (span, p)
@@ -264,6 +294,8 @@ class RealtimeCore:
             self.drops.drop(reason, f"agent {msg.sender} round {msg.k} (at tick {self.k})", key)
             return False
         refused = self.guard.check(("est", j), msg.k, msg.seq, msg.inc)
+        if refused == "stale" and self._unpaired(j, msg):
+            return self._late_copy(j, msg, now, key)
         if refused is not None:
             self.drops.drop(refused, f"agent {msg.sender} round {msg.k}", key)
             return False
@@ -290,9 +322,39 @@ class RealtimeCore:
         self.est_inc[j] = msg.inc
         self.latest[j] = (now, x, msg.k)  # age by arrival, on our clock
         hist = self.hist.setdefault(j, {})
-        hist[msg.k] = (x, xdot)
-        if len(hist) > COMP_HISTORY:
-            del hist[min(hist)]
+        hist[msg.k] = (x.tolist(), xdot, now)  # floats: the pairs' arithmetic is on scalars
+        if len(hist) > self.history:  # the oldest in (rounds come in order, but late copies)
+            del hist[next(iter(hist))]
+        return True
+
+    def _unpaired(self, j: int, msg: wire.Estimate) -> bool:
+        """An older round of j's current incarnation, overtaken on the way by a newer one,
+        that is still to be paired (compensation): worth taking, whatever the guard's order."""
+        hist = self.hist.get(j)
+        return (self.compensate and hist is not None and bool(hist)
+                and self.est_inc.get(j) == msg.inc and msg.k >= self.next_round.get(j, msg.k)
+                and msg.k > self.latest[j][2] - self.history)
+
+    def _late_copy(self, j: int, msg: wire.Estimate, now: float, key: str | None) -> bool:
+        """Take an overtaken round (:meth:`_unpaired`) into j's history alone (its newest
+        sample stays the newest); a second, different value for a round in hand is
+        equivocation, the same again a duplicate."""
+        hist = self.hist[j]
+        x = np.asarray(msg.x, float).tolist()
+        got = hist.get(msg.k)
+        if got is not None:
+            reason = "duplicate" if got[0] == x else "equivocation"
+            if reason == "equivocation":
+                self.equivocators.add(msg.sender)
+            self.drops.drop(reason, f"agent {msg.sender} round {msg.k}", key)
+            return False
+        if not all(math.isfinite(v) for v in x):  # the decoder refuses these: a bug if here
+            self.drops.drop("non_finite", f"agent {msg.sender} round {msg.k}", key)
+            return False
+        hist[msg.k] = (x, None, now)
+        if len(hist) > self.history:
+            del hist[next(iter(hist))]
+        self.msgs["est_in"] += 1
         return True
 
     def on_control(self, msg: wire.Control, now: float, key: str | None = None) -> bool:
@@ -368,38 +430,47 @@ class RealtimeCore:
             out.append(Checkpoint(self.k, self.state))
             self.last_checkpoint = now
         due = min(self.K - 1, self._due(now))
-        steps = 0
+        steps = catchup = 0
+        self.waiting = False
+        if self.compensate and self._published != self.k and not self.partitioned:
+            # the start, a rejoin, a heal: the estimate of our first tick goes first, the
+            # neighbours' ticks wait for it as ours waits for theirs
+            x0, _ = self.phi_clock.x_phi(self.k, self.state.z[0].tolist())
+            out.append(Publish(self.k, np.array(x0), None))
+            if self._published is None or self._published < self.k - 1:
+                self._since = self.k  # (re)connected: pairs from here
+            self._published = self.k
+        until = INFINITY
         while self.k <= due:
             k = self.k
             nbrs = [j for j in self.live_nbrs()
                     if j in self.latest and now - self.latest[j][0] <= self.age_limit]
-            x, phi = self.phi_clock.x_phi(k, self.state.z)
-            d = np.zeros(self.p)
+            if self.compensate and self.rt_wait > 0 and self._behind(k, nbrs, now):
+                # the receive deadline: a neighbour's sample of round k is still on its way
+                if self._wait_from is None or self._wait_from[0] != k:
+                    self._wait_from = (k, now)
+                until = self._wait_from[1] + self.rt_wait
+                if now - self.due_at(k) > WAIT_BEHIND_MAX:
+                    until = now  # too far behind to be paced by the neighbours: go on
+                if now < until - DUE_EPS * h:  # a driver woken at the deadline finds it past
+                    self.waiting = True
+                    break
+                self.comp["deadline"] += 1
+            x, phi = self.phi_clock.x_phi(k, self.state.z[0].tolist())
+            d = [0.0] * self.p
             if self.ctrl_latest is not None:
                 arrived, valid, k0, dv = self.ctrl_latest
                 if now - arrived <= valid:
-                    d = dv[min(max(k - k0, 0), len(dv) - 1)]
+                    d = dv[min(max(k - k0, 0), len(dv) - 1)].tolist()
             if self.compensate:
-                xk = x[0]
-                if steps and due - k < CATCHUP_PUBLISH and not self.partitioned:
-                    # a catch-up: the rounds it computes on the way are published too, so
-                    # that the neighbours couple each of them (they had none while we were late)
-                    out.append(Publish(k, xk, None))
-                self.own[k] = xk
-                if len(self.own) > COMP_HISTORY:
-                    del self.own[min(self.own)]
-                vals: list[np.ndarray] = []
-                ids: list[int] = []
-                for j in nbrs:
-                    for v in self._pairs(j, k, xk):
-                        vals.append(v)
-                        ids.append(j)
-                done = self._step(k, x, phi, vals, d, ids)
-                if isinstance(done, StepDone) and len(ids) != len(set(ids)):
-                    done = replace(done, nbrs=tuple(sorted(set(ids))))
-            else:
+                self.own[k] = x
+                if len(self.own) > self.history:
+                    del self.own[next(iter(self.own))]  # rounds go in in order
+                S, ids = self._coupling(k, x, nbrs, now)
+            else:  # each neighbour's newest sample, whatever its round
                 self.comp["as_is"] += len(nbrs)
-                done = self._step(k, x, phi, [self.latest[j][1] for j in nbrs], d, nbrs)
+                S, ids = self._sum([(j, x, self.hist[j][self.latest[j][2]][0]) for j in nbrs])
+            done = self._law(k, x, phi, S, d, ids)
             out.append(done)
             if isinstance(done, Failed):
                 self.phase = Phase.FINISHED
@@ -407,66 +478,135 @@ class RealtimeCore:
                 return out
             self.k = k + 1
             steps += 1
+            if k < due:
+                catchup += 1
+            if self.compensate and not self.partitioned:
+                # every round, a catch-up's too: each is paired by the neighbours' ticks
+                xn, _ = self.phi_clock.x_phi(self.k, self.state.z[0].tolist())
+                out.append(Publish(self.k, np.array(xn), self._next_xdot(xn, x)))
+                self._published = self.k
         if steps:
-            out.append(Ticked(self.k, steps))
-            if not self.partitioned:
-                xn, _ = self.phi_clock.x_phi(self.k, self.state.z)
-                xdot = None
-                if self.compensate and self.comp_ticks:
-                    d = (xn[0] - x[0]) / h
-                    e = self._xdot
-                    xdot = self._xdot = d if e is None else e + XDOT_EMA * (d - e)
-                out.append(Publish(self.k, xn[0], xdot))
+            out.append(Ticked(self.k, steps, catchup))
+            if not self.compensate and not self.partitioned:
+                xn, _ = self.phi_clock.x_phi(self.k, self.state.z[0].tolist())
+                out.append(Publish(self.k, np.array(xn), None))
         if self.k >= self.K:
             return self._finish(out, Done(self.k))
-        self.deadline = epoch + self.k * h
+        self.deadline = until if self.waiting else epoch + self.k * h
         return out
 
-    def _pairs(self, j: int, k: int, xk: np.ndarray) -> list[np.ndarray]:
-        """The values of neighbour j to couple at tick k (our x is ``xk``), each the x_j
-        whose ``sigma(xk - x_j)`` is the pair's value at its own round (the module's
-        "Compensation"); an empty list while j's next round has not come."""
+    def _behind(self, k: int, nbrs: list[int], now: float) -> bool:
+        """Whether an input of tick k is still to come: a counted neighbour's sample of round
+        k (:meth:`_awaited`), or, at our first tick, a live neighbour's first sample or the
+        injector's first window of control values (a target)."""
+        if any(self._awaited(j, k, now) for j in nbrs):
+            return True
+        if k != self.start_round:
+            return False
+        return (self.targeted and self.ctrl_latest is None) or any(
+            j not in self.hist for j in self.live_nbrs())
+
+    def _awaited(self, j: int, k: int, now: float) -> bool:
+        """Whether neighbour j's sample of round k may still come: not in hand and not paired,
+        and j's newest is older, or the round after it came only just now (it may have
+        overtaken this one on the way; a round missing longer than that is lost)."""
+        if k < self.next_round.get(j, k):
+            return False
+        return self._may_come(j, k, now)
+
+    def _may_come(self, j: int, r: int, now: float) -> bool:
+        """Neighbour j's round r is not in hand, and j's newest is older or the round after r
+        came only just now."""
+        hist = self.hist[j]
+        if r in hist:
+            return False
+        return self.latest[j][2] < r or now - self._next_arrival(hist, r) < max(self.rt_wait,
+                                                                               self.h)
+
+    def _next_xdot(self, xn: list[float], x: list[float]) -> np.ndarray | None:
+        """The xdot published with x(k + 1): the backward difference, smoothed (only with
+        ``run.comp_ticks``, else None: left out)."""
+        if not self.comp_ticks:
+            return None
+        diff = (np.array(xn) - np.array(x)) / self.h
+        e = self._xdot
+        self._xdot = diff if e is None else e + XDOT_EMA * (diff - e)
+        return self._xdot
+
+    def _coupling(self, k: int, xk: list[float], nbrs: list[int],
+                  now: float) -> tuple[list[float], list[int]]:
+        """S_i of tick k (eq. 5c) from the pairs of :meth:`_pairs`: each edge's term
+        ``sigma(x_a(r) - x_b(r))`` (a < b) of its round r, added at a and subtracted at b, as
+        the simulator's :func:`~dat_mesh.model.kernels.couple_edges` does, in ascending
+        neighbour order: a tick whose neighbours' round-k samples are all in has the
+        simulator's sum, bit for bit. Also the neighbours coupled, one id per term."""
+        return self._sum([(j, xi, xj) for j in nbrs for xi, xj in self._pairs(j, k, xk, now)])
+
+    def _sum(self, terms: list[tuple[int, list[float], list[float]]]) -> tuple[list[float], list[int]]:
+        """S_i over edge terms (neighbour j, x_i, x_j) in their order: edge (a, b), a < b,
+        adds sigma(x_a - x_b) at a and subtracts it at b (``couple_edges``' arithmetic)."""
+        p, i = self.p, self.i
+        sw, width = self.params.sw, self.params.width
+        S = [0.0] * p
+        for j, xi, xj in terms:
+            if j < i:  # edge (j, i): S_i -= sigma(x_j - x_i)
+                for q in range(p):
+                    S[q] = S[q] - kernels.sigma(xj[q] - xi[q], sw, width)
+            else:  # edge (i, j): S_i += sigma(x_i - x_j)
+                for q in range(p):
+                    S[q] = S[q] + kernels.sigma(xi[q] - xj[q], sw, width)
+        return S, [j for j, _, _ in terms]
+
+    def _pairs(self, j: int, k: int, xk: list[float],
+               now: float) -> list[tuple[list[float], list[float]]]:
+        """The pairs (x_i(r), x_j(r)) of neighbour j to couple at tick k (our x is ``xk``):
+        every round r of j not yet coupled up to k, each once, at its own round's values (the
+        module's "Compensation"); at most MAX_PAIRS rounds (a backlog beyond is made up at
+        the next ticks); empty while j's next round has not come."""
         hist = self.hist.get(j)
         if not hist:
             self.comp["waiting"] += 1
             return []
-        upto = min(k, max(hist))
-        start = max(self.next_round.get(j, upto), upto - COMP_HISTORY + 1)
+        upto = min(k, self.latest[j][2])  # its newest round
+        # a new neighbour (or one back) from its first round that is not before our own
+        # first since we (re)connected: both ends pair from the same round
+        first = max(min(hist), self._since) if j not in self.next_round else 0
+        start = max(self.next_round.get(j, first), upto - self.history + 1)
         upto = min(upto, start + MAX_PAIRS - 1)
-        if start > upto and start < k:
-            # a round more than a tick overdue (a stalled delivery, a paused neighbour): the
-            # pair of its newest sample, once for that round, rather than nothing and a
-            # backlog to make up later
-            m = max(hist)
-            self.next_round[j] = start + 1
-            self.comp["filled"] += 1
-            own = self.own.get(m)
-            xm = hist[m][0]
-            return [xm if own is None else xm + (xk - own)]
         if start > upto:
             self.comp["waiting"] += 1
             return []
         self.next_round[j] = upto + 1
-        out = []
+        out: list[tuple[list[float], list[float]]] = []
         for r in range(start, upto + 1):
             got = hist.get(r)
-            if got is not None and r == k:
-                self.comp["exact"] += 1
-                out.append(got[0])
-                continue
+            if got is None and self._may_come(j, r, now):
+                # it may still come (overtaken on the way): wait for it (a lost round is
+                # filled after that)
+                self.next_round[j] = r
+                if not out:
+                    self.comp["waiting"] += 1
+                break
             if got is not None:
-                self.comp["late"] += 1
+                self.comp["exact" if r == k else "late"] += 1
                 xr = got[0]
-            else:  # lost: the nearest sample held (a later one first), moved to round r
+            else:  # lost (a later round of j is in: links keep order): the nearest sample
                 self.comp["filled"] += 1
                 m = min(hist, key=lambda q: (abs(q - r), -q))
-                xm, xdot = hist[m]
+                xm, xdot, _ = hist[m]
                 xr = xm
                 if xdot is not None and abs(r - m) <= self.comp_ticks:
-                    xr = xm + (r - m) * self.h * np.clip(xdot, -XDOT_CLIP, XDOT_CLIP)
+                    moved = np.asarray(xm) + (r - m) * self.h * np.clip(xdot, -XDOT_CLIP, XDOT_CLIP)
+                    xr = moved.tolist()
             own = self.own.get(r)
-            out.append(xr if own is None else xr + (xk - own))
+            out.append((xk if own is None else own, xr))
         return out
+
+    @staticmethod
+    def _next_arrival(hist: dict[int, tuple[list[float], np.ndarray | None, float]],
+                      r: int) -> float:
+        """When the first round after r in ``hist`` arrived (there is one: r <= the newest)."""
+        return hist[min(q for q in hist if q > r)][2]
 
     def _due(self, now: float) -> int:
         """The newest tick due at ``now``."""
@@ -481,13 +621,17 @@ class RealtimeCore:
         out.append(last)
         return out
 
-    def _step(self, k: int, x: np.ndarray, phi: np.ndarray, nbr_x: list[np.ndarray],
-              d: np.ndarray, nbrs: list[int]) -> StepDone | Failed:
-        """The law for tick k: the same step as lock-step's (:func:`agent_step`)."""
-        new, done = agent_step(self.params, self.state, self.agent, self.h, k, x, phi, nbr_x,
-                               d, nbrs)
-        if isinstance(done, Failed):
-            self.detail = done.detail
-        else:
-            self.state = new
-        return done
+    def _law(self, k: int, x: list[float], phi: list[float], S: list[float], d: list[float],
+             ids: list[int]) -> StepDone | Failed:
+        """The law for tick k with the coupling sum S (p,) made here: the step of
+        :func:`~dat_mesh.engine.lockstep.agent_step` after its coupling sum, on floats
+        (:func:`~dat_mesh.model.laws.step_row`: the same bits)."""
+        new, u, est, finite = laws.step_row(self.params, self.state, S, d, self.h)
+        if not finite:
+            self.detail = (f"agent {self.agent}: state became non-finite at round {k}"
+                           " (refusing to publish it)")
+            return Failed(k, self.detail)
+        pre, self.state = self.state, new
+        xhat = None if pre.zhat is None else pre.zhat[0] + np.array(phi)
+        return StepDone(k, np.array(x), pre.z[0], np.array(phi), np.array(u), np.array(d),
+                        None if est is None else np.array(est), xhat, tuple(sorted(set(ids))))

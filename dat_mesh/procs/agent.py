@@ -638,7 +638,10 @@ class Agent(LockstepDriving):
                 if await self._realtime_action(act):
                     return
             self.k, self.state = core.k, core.state
-            await _sleep_until(core.deadline)
+            if core.waiting:  # its neighbours' samples of the tick: woken by their arrival
+                await self._sleep_until_woken(max(0.0, core.deadline - time.monotonic()))
+            else:
+                await _sleep_until(core.deadline)
 
     async def _realtime_action(self, act: rtc.Action) -> bool:
         """Carry out one action of the real-time core; True when the loop is over."""
@@ -650,7 +653,7 @@ class Agent(LockstepDriving):
                            list(act.nbrs))
             self.lateness.add(time.monotonic() - core.due_at(act.k))
         elif isinstance(act, rtc.Ticked):
-            self.lateness.catchup_steps += max(0, act.steps - 1)
+            self.lateness.catchup_steps += act.catchup
             if act.k % 1000 < act.steps:
                 self.publish_status()
         elif isinstance(act, rtc.Publish):

@@ -26,10 +26,15 @@ from tests.conftest import scenario
 EPOCH = 100.0  # the driver's clock reads 100 s at run time 0
 
 
-def _core(name: str = "rt_dat_six", agent: int = 4, start: int | None = 0, **ov) -> RealtimeCore:
+def _core(name: str = "rt_dat_six", agent: int = 4, start: int | None = 0, wait: bool = False,
+          **ov) -> RealtimeCore:
+    """A started core whose neighbours' tokens are up; ``wait`` false: no receive deadline
+    (its ticks never wait for samples that no neighbour of a unit test sends)."""
     sc = scenario(name, **ov)
     z0 = initial_z(sc)[agent - 1: agent]
     core = RealtimeCore(sc, agent, 0, laws.initial_state(sc.law_params(), z0), start)
+    if not wait:
+        core.rt_wait = 0.0
     for j in core.all_nbrs:
         core.on_token(j, True)
     core.start(EPOCH)
@@ -49,17 +54,20 @@ def _of(acts: list, kind: type) -> list:
 def test_ticks_on_the_drift_free_schedule_and_catch_up_when_late():
     core = _core()
     h = core.h
-    assert core.poll(EPOCH - 0.001) == [] and core.deadline == EPOCH
+    # before the first tick: its estimate goes out (the neighbours' first ticks wait for it)
+    (first,) = core.poll(EPOCH - 0.001)
+    assert isinstance(first, Publish) and first.k == 0 and core.deadline == EPOCH
     acts = core.poll(EPOCH + 2.5 * h)  # three ticks due: 0, 1, 2
     assert [a.k for a in _of(acts, StepDone)] == [0, 1, 2]
-    assert _of(acts, Ticked) == [Ticked(3, 3)]
-    # the rounds computed on the way are published too (the neighbours couple each of them)
+    assert _of(acts, Ticked) == [Ticked(3, 3, 2)]  # two of them while a later one was due
+    # every round computed is published (the neighbours pair each)
     assert [p.k for p in _of(acts, Publish)] == [1, 2, 3] and core.k == 3
+    assert first.x[0] == _of(acts, StepDone)[0].x[0]
     assert [p.x[0] for p in _of(acts, Publish)[:2]] == [s.x[0] for s in _of(acts, StepDone)[1:]]
     assert core.deadline == pytest.approx(EPOCH + 3 * h)  # not moved by the lateness
     assert core.poll(EPOCH + 2.9 * h) == []  # nothing due yet
-    long = _core()  # a long catch-up: the last CATCHUP_PUBLISH rounds on the way, then the last
-    assert [p.k for p in _of(long.poll(EPOCH + 5.5 * h), Publish)] == [4, 5, 6]
+    long = _core()  # a long catch-up publishes every round too
+    assert [p.k for p in _of(long.poll(EPOCH + 5.5 * h), Publish)] == list(range(7))
     off = _core(**{"run.compensate": False})  # without compensation: the last round only
     assert [p.k for p in _of(off.poll(EPOCH + 2.5 * h), Publish)] == [3]
 
@@ -85,7 +93,7 @@ def test_estimates_count_by_their_arrival_on_our_clock_not_the_senders_t():
     steps = _of(core.poll(t_old), StepDone)
     assert steps and all(j not in s.nbrs for s in steps if s.k * h > age + 1e-12)
     assert core.on_estimate(_est(j + 1, core.k, 2), t_old)
-    nxt = _of(core.poll(EPOCH + core.k * h), StepDone)
+    nxt = _of(core.poll(EPOCH + (core.k + 1) * h), StepDone)
     assert nxt and j in nxt[0].nbrs
 
 
@@ -202,9 +210,11 @@ def test_non_finite_state_fails_and_publishes_nothing():
     j = core.all_nbrs[0]
     core.on_estimate(_est(j + 1, 0, 1), EPOCH)
     core.latest[j] = (EPOCH, np.array([np.nan]), 0)  # past the decoder (it refuses NaN)
-    core.hist[j][0] = (np.array([np.nan]), None)  # the round the tick takes
+    core.hist[j][0] = ([np.nan], None, EPOCH)  # the round the tick takes
     acts = core.poll(EPOCH)
-    assert _of(acts, Failed) and not _of(acts, Publish) and core.deadline == np.inf
+    assert _of(acts, Failed) and core.deadline == np.inf
+    # the first tick's own estimate went out before its step (finite); nothing after it
+    assert [a.k for a in _of(acts, Publish)] == [0] and isinstance(acts[-1], Failed)
     assert core.poll(EPOCH + 1.0) == []
 
 
@@ -216,8 +226,10 @@ def test_the_horizon_is_done():
 
 
 # ------------------------------------------------------------------ compensation
-def _coupled(core: RealtimeCore, j: int, k: int, xk: float = 0.0) -> list[float]:
-    return [float(v[0]) for v in core._pairs(j, k, np.array([xk]))]
+def _coupled(core: RealtimeCore, j: int, k: int, xk: float = 0.0,
+             now: float = EPOCH + 1.0) -> list[float]:
+    """The x_j of the pairs neighbour j gives tick k (our x: ``xk``)."""
+    return [xj[0] for _, xj in core._pairs(j, k, [xk], now)]
 
 
 def test_a_tick_couples_the_neighbours_sample_of_its_own_round():
@@ -241,35 +253,90 @@ def test_a_tick_couples_the_neighbours_sample_of_its_own_round():
             assert core.comp["as_is"] == 1
 
 
-def test_a_late_round_is_coupled_once_at_its_own_value_and_nothing_twice():
+def test_a_late_round_is_coupled_once_at_its_own_rounds_values():
     """A neighbour behind us: its round r comes after our tick r. It is coupled at the next
-    tick, moved by our own motion since round r (so that the pair's value is the one at
-    round r); a tick with nothing new couples nothing of it; a backlog after a pause is made
-    up at most MAX_PAIRS rounds a tick."""
+    tick as the pair (x_i(r), x_j(r)) of its own round; a tick with nothing new couples
+    nothing of it; a backlog after a pause is made up at once, each round once."""
     core = _core()
     j = core.all_nbrs[0]
-    core.own.update({5: np.array([1.0]), 6: np.array([1.5]), 7: np.array([2.0])})
+    core.own.update({5: [1.0], 6: [1.5], 7: [2.0], 8: [2.5], 9: [3.0], 10: [3.5]})
     core.on_estimate(_est(j + 1, 5, 1, x=0.25), EPOCH)
-    assert _coupled(core, j, 5, 1.0) == [0.25]  # on time
+    assert core._pairs(j, 5, [1.0], EPOCH) == [([1.0], [0.25])]  # on time
     assert _coupled(core, j, 6, 1.5) == []  # round 6 not here yet: waiting, not 5 again
     core.on_estimate(_est(j + 1, 6, 2, x=0.5), EPOCH)
-    assert _coupled(core, j, 7, 2.0) == pytest.approx([0.5 + (2.0 - 1.5)])  # round 6, late
+    assert core._pairs(j, 7, [2.0], EPOCH) == [([1.5], [0.5])]  # round 6, late, its own pair
     for r in (7, 8, 9, 10):  # a pause: four rounds at once
         core.on_estimate(_est(j + 1, r, r, x=0.1 * r), EPOCH)
-    assert len(_coupled(core, j, 10, 0.0)) == rtc.MAX_PAIRS
-    assert core.next_round[j] == 7 + rtc.MAX_PAIRS
-    assert core.comp["exact"] == 1 and core.comp["late"] == 1 + rtc.MAX_PAIRS
-    assert core.comp["waiting"] == 1
+    pairs = core._pairs(j, 10, [3.5], EPOCH)
+    assert pairs == [(core.own[r], [0.1 * r]) for r in (7, 8, 9, 10)]
+    assert core.next_round[j] == 11 and _coupled(core, j, 10) == []
+    assert core.comp["exact"] == 2 and core.comp["late"] == 4 and core.comp["waiting"] == 2
 
 
-def test_a_lost_round_is_filled_from_the_nearest_sample_first_order_within_comp_ticks():
+def test_a_tick_sums_its_pairs_as_the_simulators_edges_do():
+    """The pairs' sum is couple_edges' arithmetic: edge (a, b), a < b, adds sigma(x_a - x_b)
+    at a and subtracts it at b; with every neighbour's sample of the round in, the same bits
+    as the simulator's coupling sum (laws.coupling_from_neighbours)."""
+    core = _core("rt_dat_six", agent=4)  # neighbours 2, 3 (below) and 5, 6 (above)
+    xs = {1: 0.31, 2: -0.42, 4: 1.7, 5: 0.05}
+    for n, (j, x) in enumerate(sorted(xs.items())):
+        core.on_estimate(_est(j + 1, 0, n + 1, x=x), EPOCH)
+    xi = 0.123456789
+    S, ids = core._coupling(0, [xi], sorted(xs), EPOCH)
+    ref = laws.coupling_from_neighbours(np.array([xi]), [np.array([xs[j]]) for j in sorted(xs)],
+                                        core.params.sw, core.params.width, core.i, sorted(xs))
+    assert S == ref.tolist() and ids == sorted(xs)
+
+
+def test_a_tick_waits_for_its_neighbours_samples_until_the_receive_deadline():
+    """The receive deadline inside the tick: a tick whose neighbour's sample of its round is
+    still on the way waits (no step; the driver polls again at the deadline or when a sample
+    comes); the sample comes and the tick couples it exactly; a neighbour that misses the
+    deadline is left out of that tick and paired when its sample comes."""
+    core = _core(wait=True)
+    h, nbrs = core.h, core.all_nbrs
+    for j in nbrs:
+        core.on_estimate(_est(j + 1, 0, 1, x=0.1 * j), EPOCH)
+    assert [s.k for s in _of(core.poll(EPOCH), StepDone)] == [0]
+    for j in nbrs[:-1]:
+        core.on_estimate(_est(j + 1, 1, 2, x=0.2 * j), EPOCH + h)
+    t1 = EPOCH + h + 1e-4
+    acts = core.poll(t1)
+    assert not _of(acts, StepDone) and core.waiting
+    assert core.deadline == pytest.approx(t1 + rtc.RT_WAIT * h)
+    core.on_estimate(_est(nbrs[-1] + 1, 1, 2, x=0.3), t1 + 1e-4)
+    (step,) = _of(core.poll(t1 + 1e-4), StepDone)
+    assert step.k == 1 and set(step.nbrs) == set(nbrs) and not core.waiting
+    assert core.comp["exact"] == 2 * len(nbrs) and core.comp["deadline"] == 0
+    # tick 2: the last neighbour misses the deadline
+    for j in nbrs[:-1]:
+        core.on_estimate(_est(j + 1, 2, 3, x=0.2 * j), EPOCH + 2 * h)
+    t2 = EPOCH + 2 * h
+    assert not _of(core.poll(t2), StepDone)
+    (step,) = _of(core.poll(t2 + rtc.RT_WAIT * h), StepDone)
+    assert step.k == 2 and nbrs[-1] not in step.nbrs and core.comp["deadline"] == 1
+    core.on_estimate(_est(nbrs[-1] + 1, 2, 3, x=0.3), t2 + rtc.RT_WAIT * h)
+    core.on_estimate(_est(nbrs[-1] + 1, 3, 4, x=0.3), t2 + rtc.RT_WAIT * h)
+    assert _coupled(core, nbrs[-1], 3) == [0.3, 0.3]  # round 2 late, then its round 3
+
+
+def test_a_round_overtaken_on_the_way_is_still_paired_and_a_lost_one_filled():
+    """Round r arriving after r + 1 (the guard calls it stale) is still taken while it is to
+    be paired; a round missing while the next came long enough ago is lost: filled from the
+    nearest sample, first order by its xdot within comp_ticks (a fast one clipped)."""
     core = _core(**{"run.comp_ticks": 2})
     j, h = core.all_nbrs[0], core.h
-    core.on_estimate(_est(j + 1, 10, 1, x=1.0, xdot=[4.0]), EPOCH)
+    core.on_estimate(_est(j + 1, 10, 1, x=1.0), EPOCH)
     assert _coupled(core, j, 10) == [1.0]
-    core.on_estimate(_est(j + 1, 12, 2, x=2.0, xdot=[1e5]), EPOCH)  # 11 lost; fast: clipped
-    assert _coupled(core, j, 12) == pytest.approx([2.0 - h * rtc.XDOT_CLIP, 2.0])
-    assert core.comp == {"exact": 2, "late": 0, "filled": 1, "waiting": 0, "as_is": 0}
+    core.on_estimate(_est(j + 1, 12, 3, x=2.0), EPOCH)
+    assert _coupled(core, j, 12, now=EPOCH) == []  # 11 may still come: round 12 just came
+    assert core.on_estimate(_est(j + 1, 11, 2, x=1.5), EPOCH)  # overtaken, and taken
+    assert core.drops.total == 0 and _coupled(core, j, 12, now=EPOCH) == [1.5, 2.0]
+    assert not core.on_estimate(_est(j + 1, 11, 2, x=1.5), EPOCH)  # paired: now it is stale
+    core.on_estimate(_est(j + 1, 14, 4, x=3.0, xdot=[1e5]), EPOCH)  # 13 lost; fast: clipped
+    assert _coupled(core, j, 14, now=EPOCH + 2 * h) == pytest.approx([3.0 - h * rtc.XDOT_CLIP,
+                                                                      3.0])
+    assert core.comp["filled"] == 1
     plain = _core()  # comp_ticks 0, the default: the nearest sample as is
     plain.on_estimate(_est(j + 1, 10, 1, x=1.0, xdot=[4.0]), EPOCH)
     assert _coupled(plain, j, 10) == [1.0]
@@ -302,10 +369,11 @@ def test_a_nan_derivative_past_the_decoder_is_dropped_too():
 def test_the_published_xdot_is_the_smoothed_backward_difference():
     core = _core(**{"run.comp_ticks": 2})
     acts = core.poll(EPOCH)
-    (pub,) = _of(acts, Publish)
+    first, pub = _of(acts, Publish)  # the first tick's own estimate, then the next tick's
     (step,) = _of(acts, StepDone)
+    assert first.k == 0 and first.xdot is None
     assert pub.xdot == pytest.approx((pub.x - step.x) / core.h)  # the first: the difference
-    assert _of(_core().poll(EPOCH), Publish)[0].xdot is None  # comp_ticks 0: left out
+    assert _of(_core().poll(EPOCH), Publish)[-1].xdot is None  # comp_ticks 0: left out
 
 
 def test_a_vanished_neighbours_rounds_are_forgotten():
