@@ -345,11 +345,13 @@ def tracking_figures(sc: Scenario, run: dict[str, np.ndarray], sim: Record) -> d
 
     ``tail_p99_error``: the 99th percentile over the tail's rounds of the round's largest
     error (the max is one round: a single stall sets it; the p99 moves only with a steady
-    error). ``zsum_drift``: the largest |sum_i z_i - the simulator's sum_i z_i| (inf-norm over
+    error). The drift of sum(z): |sum_i z_i - the simulator's sum_i z_i| (inf-norm over
     dimensions) over the rounds where the run's live agents are the simulator's and all of
     them reported; the coupling's antisymmetry (sum_i u_i = 0) is what keeps the average of
     the x on the average of the references, so a drift of delta moves every x by delta / N.
-    ``zsum_drift_tail``: the same over the tail."""
+    ``zsum_drift``: its median over the tail (a lasting drift: a pairing broken for good);
+    ``zsum_drift_max``: its largest over the run (a transient too: an edge's term applied
+    at one end a tick before the other); ``zsum_drift_tail``: its largest over the tail."""
     from dat_mesh.spec.metrics import tail_window
 
     a, b = tail_window(sc)
@@ -369,7 +371,8 @@ def tracking_figures(sc: Scenario, run: dict[str, np.ndarray], sim: Record) -> d
     drift = np.abs(z.sum(axis=1) - zs.sum(axis=1)).max(axis=1)
     both = same & tail
     return {"tail_p99_error": p99(run["err"][:K]), "sim_tail_p99_error": p99(sim.error()[:K]),
-            "zsum_drift": float(drift[same].max()) if same.any() else None,
+            "zsum_drift": float(np.median(drift[both])) if both.any() else None,
+            "zsum_drift_max": float(drift[same].max()) if same.any() else None,
             "zsum_drift_tail": float(drift[both].max()) if both.any() else None,
             "zsum_rounds_compared": int(same.sum())}
 
@@ -485,6 +488,7 @@ def bench_realtime(out: Path, *, runs: int = 5, seconds: float | None = None,
             "p99_error_worst": worst(col("tail_p99_error")), "sim_p99_error": sim_p99,
             "p99_median_over_sim": _ratio(med(col("tail_p99_error")), sim_p99),
             "zsum_drift_median": med(col("zsum_drift")), "zsum_drift_worst": worst(col("zsum_drift")),
+            "zsum_drift_max_worst": worst(col("zsum_drift_max")),
             "catchup_share_median": med(col("catchup_share")),
             "catchup_share_worst": worst(col("catchup_share")),
             "lateness_p50_ms": med(col("lateness_p50_ms")),

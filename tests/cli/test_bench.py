@@ -21,7 +21,7 @@ def test_a_run_equal_to_the_simulator_has_its_figures_and_no_drift(tmp_path):
     fig = bench.tracking_figures(sc, run, rec)
     assert fig["tail_p99_error"] == fig["sim_tail_p99_error"]
     assert 0 < fig["tail_p99_error"] <= summary["tail_max_error"]
-    assert fig["zsum_drift"] == 0.0 and fig["zsum_drift_tail"] == 0.0
+    assert fig["zsum_drift"] == fig["zsum_drift_max"] == fig["zsum_drift_tail"] == 0.0
     assert fig["zsum_rounds_compared"] == sc.n_rounds
 
 
@@ -37,6 +37,10 @@ def test_a_bias_of_the_states_shows_as_drift_and_a_one_round_jolt_in_the_max_onl
     run["err"][k3 + 100, 2] = 2.0
     fig = bench.tracking_figures(sc, run, rec)
     assert fig["zsum_drift"] == pytest.approx(0.3) and fig["zsum_drift_tail"] == pytest.approx(0.3)
+    run["z"][20, 1, 0] += 5.0  # one round's transient: the max, not the tail's median
+    fig = bench.tracking_figures(sc, run, rec)
+    assert fig["zsum_drift_max"] == pytest.approx(5.0) and fig["zsum_drift"] == pytest.approx(0.3)
+    run["z"][20, 1, 0] -= 5.0
     assert abs(fig["tail_p99_error"] - fig["sim_tail_p99_error"]) < 1e-3  # the jolt was 2
     # rows that did not all arrive are left out of the comparison, not counted as drift
     run["z"][10, 4, 0] = np.nan
