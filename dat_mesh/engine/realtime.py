@@ -544,18 +544,21 @@ class RealtimeCore:
 
     def _sum(self, terms: list[tuple[int, list[float], list[float]]]) -> tuple[list[float], list[int]]:
         """S_i over edge terms (neighbour j, x_i, x_j) in their order: edge (a, b), a < b,
-        adds sigma(x_a - x_b) at a and subtracts it at b (``couple_edges``' arithmetic)."""
-        p, i = self.p, self.i
-        sw, width = self.params.sw, self.params.width
-        S = [0.0] * p
+        adds sigma(x_a - x_b) at a and subtracts it at b (``couple_edges``' arithmetic:
+        ``S - g`` is ``S + (-g)`` in IEEE arithmetic, so each term's signed value is added)."""
+        S = [0.0] * self.p
         for j, xi, xj in terms:
-            if j < i:  # edge (j, i): S_i -= sigma(x_j - x_i)
-                for q in range(p):
-                    S[q] = S[q] - kernels.sigma(xj[q] - xi[q], sw, width)
-            else:  # edge (i, j): S_i += sigma(x_i - x_j)
-                for q in range(p):
-                    S[q] = S[q] + kernels.sigma(xi[q] - xj[q], sw, width)
+            for q, t in enumerate(self._term(j, xi, xj)):
+                S[q] = S[q] + t
         return S, [j for j, _, _ in terms]
+
+    def _term(self, j: int, xi: list[float], xj: list[float]) -> list[float]:
+        """Edge (i, j)'s signed term in S_i: -sigma(x_j - x_i) for j < i (the edge (j, i)),
+        +sigma(x_i - x_j) for j > i."""
+        sw, width = self.params.sw, self.params.width
+        if j < self.i:
+            return [-kernels.sigma(b - a, sw, width) for a, b in zip(xi, xj, strict=True)]
+        return [kernels.sigma(a - b, sw, width) for a, b in zip(xi, xj, strict=True)]
 
     def _pairs(self, j: int, k: int, xk: list[float],
                now: float) -> list[tuple[list[float], list[float]]]:
