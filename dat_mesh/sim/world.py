@@ -72,11 +72,12 @@ class _Parcel:
     receiver, with the receivers' own decoder (the same bytes decode to the same message
     everywhere, so the others take that result)."""
 
-    __slots__ = ("msg", "payload")
+    __slots__ = ("flows", "msg", "payload")
 
     def __init__(self, payload: bytes) -> None:
         self.payload = payload
         self.msg: wire.Estimate | None = None
+        self.flows: tuple = ()  # the running-sums prototype's sums, beside the payload
 
 
 _ENDS = (Phase.SERVING, Phase.FINISHED)
@@ -668,7 +669,8 @@ class RealtimeWorld(_Network):
 
     def __init__(self, sc: Scenario, seed: int, *, net: Net = Net(), faults: tuple[Fault, ...] = (),
                  clocks: tuple[Clock, ...] = (), jitter: Jitter = Jitter(),
-                 stalls: Stalls = Stalls(), max_time: float | None = None):
+                 stalls: Stalls = Stalls(), max_time: float | None = None,
+                 core_type: type[RealtimeCore] = RealtimeCore):
         if sc.run.clock != "real-time":
             raise ValueError(f"scenario {sc.name!r} is {sc.run.clock}: the real-time world runs "
                              "real-time scenarios (--set run.clock=real-time)")
@@ -677,6 +679,7 @@ class RealtimeWorld(_Network):
             raise ValueError(f"{len(clocks)} clocks for {self.n} agents")
         self.clocks = clocks or tuple(Clock() for _ in range(self.n))
         self.jitter = jitter
+        self.core_type = core_type  # a prototype's core (engine/realtime_sums.py) or the core
         self.max_time = max_time if max_time is not None else EPOCH + sc.run.duration + 5.0
         self.nodes: dict[int, RtNode] = {}
         self._all_nodes: list[RtNode] = []
@@ -769,8 +772,8 @@ class RealtimeWorld(_Network):
 
     # ------------------------------------------------------------ processes
     def _spawn(self, i: int, inc: int, k0: int | None, state: laws.LawState) -> RtNode:
-        core = RealtimeCore(self.sc, i + 1, inc, state, k0, drops=wire.DropCounter(f"agent {i + 1}"),
-                            checkpoints=True)
+        core = self.core_type(self.sc, i + 1, inc, state, k0,
+                              drops=wire.DropCounter(f"agent {i + 1}"), checkpoints=True)
         nd = RtNode(core, inc, self.clocks[i])
         self._all_nodes.append(nd)
         self.nodes[i] = nd
@@ -847,6 +850,7 @@ class RealtimeWorld(_Network):
                                            nd.inc, None if act.xdot is None else act.xdot.tolist())
             self._capture(i, payload)
             parcel = _Parcel(payload)
+            parcel.flows = getattr(act, "flows", ())
             for j in self.nbrs[i]:
                 self._send(i, j, self._deliver_est, (j, i, parcel))
         elif isinstance(act, StepDone):
@@ -958,6 +962,8 @@ class RealtimeWorld(_Network):
         ok = msg is not None and core.on_estimate(msg, nd.clock.read(self.now))
         if not ok and drops.n != before + 1:
             self.out.uncounted += 1
+        if ok and parcel.flows:
+            core.on_flows(sender, parcel.flows)  # type: ignore[attr-defined]
         if ok and core.waiting:  # a tick waits for its neighbours: the driver wakes up
             self._poll(nd)
 
