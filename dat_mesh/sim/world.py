@@ -610,11 +610,15 @@ class Clock:
 @dataclass(frozen=True)
 class Jitter:
     """How late a process wakes for its timer [s]: an exponential delay of mean ``mean``,
-    and with probability ``pause_p`` a pause of up to ``pause`` (a busy machine)."""
+    and with probability ``pause_p`` a pause of up to ``pause`` (a busy machine); and what a
+    tick costs it: ``step_cost`` [s] of its time per step computed (0: nothing), during which
+    it sends and receives nothing (a process whose CPU a tick outlasts, as on two cores
+    shared by eight processes)."""
 
     mean: float = 0.0
     pause_p: float = 0.0
     pause: float = 0.0
+    step_cost: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -643,6 +647,7 @@ class RtNode:
     #: which commands it obeys, as a real-time agent process's (engine/commands.py)
     commands: CommandGate = field(default_factory=lambda: CommandGate(
         frozenset(rtc.MEMBERSHIP_COMMANDS), who="a real-time agent"))
+    busy_until: float = 0.0  # computing its ticks (Jitter.step_cost) until then
 
 
 EPOCH = 0.3  # the supervisor's start epoch (its clock; the processes read their own)
@@ -813,7 +818,7 @@ class RealtimeWorld(_Network):
         if core.deadline == math.inf or nd.gone or nd.frozen:
             return
         j, rng = self.jitter, self.rng
-        t = max(self.now, nd.clock.when(core.deadline))
+        t = max(self.now, nd.busy_until, nd.clock.when(core.deadline))
         if j.mean:
             t += rng.expovariate(1.0 / j.mean)
         if j.pause_p and rng.random() < j.pause_p:
@@ -833,13 +838,27 @@ class RealtimeWorld(_Network):
     def _poll(self, nd: RtNode) -> None:
         if nd.gone or nd.frozen:
             return
+        if nd.busy_until > self.now:  # still computing: it looks again when done
+            self.at(nd.busy_until, self._poll, nd)
+            return
         core = nd.core
         now = nd.clock.read(self.now)
+        cost, steps = self.jitter.step_cost, 0
         for act in core.poll(now):
-            self._act(nd, act, now)
+            if cost and isinstance(act, rtc.Publish):  # sent once the steps before it are done
+                self.at(self.now + steps * cost, self._act_later, nd, act, now + steps * cost)
+            else:
+                self._act(nd, act, now + steps * cost)
+            steps += isinstance(act, StepDone)
             if nd.gone:
                 return
+        if cost and steps:
+            nd.busy_until = self.now + steps * cost
         self._arm(nd)
+
+    def _act_later(self, nd: RtNode, act: rtc.Action, now: float) -> None:
+        if not (nd.gone or nd.frozen):
+            self._act(nd, act, now)
 
     def _act(self, nd: RtNode, act: rtc.Action, now: float) -> None:
         core = nd.core
@@ -953,6 +972,9 @@ class RealtimeWorld(_Network):
             return
         nd = self._receiver(j)
         if nd is None:
+            return
+        if nd.busy_until > self.now:  # it reads its messages once its ticks are done
+            self.at(nd.busy_until, self._deliver_est, j, sender, parcel)
             return
         self.out.delivered += 1
         core = nd.core

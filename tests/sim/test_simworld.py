@@ -205,8 +205,7 @@ def test_realtime_world_whole_machine_stalls_hold_every_process_at_once():
     """Stalls of 20-45 ms hold every process (timers and deliveries happen at their end):
     every agent is late at the same instants and catches up. Coupling each neighbour round
     once at its own round's values, waiting for the neighbours' rounds in the catch-up, stays
-    near the simulator (0.129 against 0.125 over these seeds' kin); the newest samples
-    (``run.compensate = false``) do not (0.36)."""
+    near the simulator; the newest samples (``run.compensate = false``) do not."""
     err = {}
     for comp in (True, False):
         sc = scenario("rt_dat_six", **{"run.compensate": comp})
@@ -218,6 +217,27 @@ def test_realtime_world_whole_machine_stalls_hold_every_process_at_once():
         assert max(w.late) > 0.02 and w.catchup_steps > 0
         err[comp], sim = _tail(sc, out)
     assert err[True] < 1.5 * sim < err[False], (err, sim)
+
+
+def test_realtime_world_processes_whose_ticks_cost_most_of_a_step():
+    """Each step costs a process 0.6 h of its time (it sends and reads nothing meanwhile),
+    with stalls of the whole machine: neighbours' rounds come several ticks late and in
+    bursts. A tick couples a late neighbour provisionally from its newest sample and makes
+    the term exact when the round comes (at most DEBT_MAX a tick); the catch-up waits for
+    the neighbours only while it gains: closer to the simulator than the newest samples
+    (measured over seeds 0-3: 0.17-0.26 against 0.28-0.39; pairing without provisional
+    terms had given 2.2, the earlier compensation 0.98)."""
+    err = {}
+    for comp in (True, False):
+        sc = scenario("rt_dat_six", **{"run.compensate": comp})
+        w = RealtimeWorld(sc, 1, clocks=tuple(Clock(0.0008 * (i - 2.5)) for i in range(6)),
+                          jitter=Jitter(0.0005, 0.01, 0.02, step_cost=0.6 * sc.run.dt),
+                          stalls=Stalls(0.5))
+        out = w.run()
+        assert out.done and not out.failed and out.nonfinite == 0 and out.uncounted == 0
+        err[comp], sim = _tail(sc, out)
+    assert err[True] < 2.0 * sim < err[False] + sim, (err, sim)
+    assert err[True] < err[False]
 
 
 def test_realtime_world_clocks_are_the_processes_own():
