@@ -27,8 +27,11 @@ error changes when samples arrive, never what their round means):
   :data:`RT_WAIT` h after it first found the tick due: the neighbours' samples of its round
   and, at its first tick, the injector's first window. A neighbour a little late, or every
   process catching up after a stall of the whole machine, sends them within a hop. A tick
-  whose inputs all came computes exactly the simulator's step (with every input on time the
-  run has the simulator's bits);
+  found due late waits only in a catch-up that gains on the clock (a tick found due later
+  than the one before it, which had to wait, goes on at once): a machine too slow to pace a
+  catch-up by the neighbours' rounds goes on without them every other tick. A tick whose
+  inputs all came computes exactly the simulator's step (with every input on time the run
+  has the simulator's bits);
 - each round r of a neighbour is coupled once, at the pair of its own round
   ``(x_i(r), x_j(r))`` (our own x from a history of at least :data:`COMP_HISTORY` rounds and
   :data:`COMP_HISTORY_S`), with the simulator's arithmetic (``couple_edges``: edge (a, b),
@@ -115,17 +118,15 @@ COMP_HISTORY = 8
 COMP_HISTORY_S = 0.1
 #: The most rounds of one neighbour coupled in one tick (its own and a backlog's).
 MAX_PAIRS = 64
+#: The most of a neighbour's owed corrections (exact term less provisional) applied in one
+#: tick, per component: about one coupling term's worth.
+DEBT_MAX = 1.0
 #: The receive deadline inside a tick, as a share of h: a tick whose neighbours' samples of
 #: its round are not all in waits for them until this long after it first found the tick
 #: due (a neighbour that was late by a little, or everyone catching up after a stall of the
 #: whole machine, sends them within a hop); then it goes on without them. At most h / 2, so
 #: a catch-up still gains half a tick per tick.
 RT_WAIT = 0.5
-#: A tick found due more than this late [s] does not wait: the neighbours' rounds pace a
-#: catch-up (a whole-machine stall of 45 ms is caught up that way, in the simulated world
-#: tail errors of 0.127 against 0.73 without), but a machine that cannot run its ticks as
-#: fast as lock-step rounds would never catch up so.
-WAIT_BEHIND_MAX = 0.1
 
 
 # ------------------------------------------------------------------------- actions
@@ -232,12 +233,17 @@ class RealtimeCore:
         #: (filled), none this tick (waiting), the newest (as_is: compensation off); ticks
         #: that went on at their receive deadline without a neighbour's round (deadline)
         self.comp = {"exact": 0, "late": 0, "filled": 0, "waiting": 0, "as_is": 0,
-                     "deadline": 0}
+                     "deadline": 0, "provisional": 0, "corrected": 0}
+        # j -> round -> the provisional term applied for it (its round had not come)
+        self.prov: dict[int, dict[int, list[float]]] = {}
+        self.debt: dict[int, list[float]] = {}  # j -> corrections still to apply
         self._xdot: np.ndarray | None = None  # what we publish as our xdot (smoothed)
         self.own: dict[int, list[float]] = {}  # round -> our x, the last `history` rounds
         self.history = max(COMP_HISTORY, int(math.ceil(COMP_HISTORY_S / self.h)))
         self.rt_wait = RT_WAIT * self.h
         self._wait_from: tuple[int, float] | None = None  # (tick, when it was first due)
+        self._late_seen = INFINITY  # how late the last tick was when first found due
+        self._waited = -1  # the last tick that had to wait for its inputs
         self.waiting = False  # the tick due waits for neighbours' samples (until deadline)
         self._published: int | None = None  # the newest round whose estimate we published
         self._since = 0  # the first round published since we (re)connected (start, heal)
@@ -319,6 +325,8 @@ class RealtimeCore:
         if self.est_inc.get(j) != msg.inc:
             self.hist.pop(j, None)  # a new incarnation: its predecessor's rounds are no guide
             self.next_round.pop(j, None)
+            self.prov.pop(j, None)
+            self.debt.pop(j, None)
         self.est_inc[j] = msg.inc
         self.latest[j] = (now, x, msg.k)  # age by arrival, on our clock
         hist = self.hist.setdefault(j, {})
@@ -384,6 +392,8 @@ class RealtimeCore:
         self.latest.pop(j, None)
         self.hist.pop(j, None)
         self.next_round.pop(j, None)
+        self.prov.pop(j, None)
+        self.debt.pop(j, None)
 
     def refuse_command(self, cmd: str, t_run: float | None) -> str | None:
         """Why membership command ``cmd`` is not obeyed at run time ``t_run`` (None: not
@@ -404,6 +414,8 @@ class RealtimeCore:
             self.latest.clear()
             self.hist.clear()
             self.next_round.clear()
+            self.prov.clear()
+            self.debt.clear()
             return [Token(False)]
         elif cmd == "heal" and self.partitioned:
             self.partitioned = False
@@ -448,12 +460,18 @@ class RealtimeCore:
             if self.compensate and self.rt_wait > 0 and self._behind(k, nbrs, now):
                 # the receive deadline: a neighbour's sample of round k is still on its way
                 if self._wait_from is None or self._wait_from[0] != k:
-                    self._wait_from = (k, now)
+                    # wait when on time, or in a catch-up that gains on the clock: a tick
+                    # found due later than the one before it, which had to wait, loses
+                    # ground (a machine too slow to pace a catch-up by its neighbours'
+                    # rounds goes on without them, every other tick)
+                    late = now - self.due_at(k)
+                    losing = late > self._late_seen and self._waited == k - 1
+                    self._late_seen = late
+                    self._wait_from = (k, now if late <= self.rt_wait or not losing else -INFINITY)
                 until = self._wait_from[1] + self.rt_wait
-                if now - self.due_at(k) > WAIT_BEHIND_MAX:
-                    until = now  # too far behind to be paced by the neighbours: go on
                 if now < until - DUE_EPS * h:  # a driver woken at the deadline finds it past
                     self.waiting = True
+                    self._waited = k
                     break
                 self.comp["deadline"] += 1
             x, phi = self.phi_clock.x_phi(k, self.state.z[0].tolist())
@@ -535,12 +553,52 @@ class RealtimeCore:
 
     def _coupling(self, k: int, xk: list[float], nbrs: list[int],
                   now: float) -> tuple[list[float], list[int]]:
-        """S_i of tick k (eq. 5c) from the pairs of :meth:`_pairs`: each edge's term
+        """S_i of tick k (eq. 5c), in ascending neighbour order: each edge's term
         ``sigma(x_a(r) - x_b(r))`` (a < b) of its round r, added at a and subtracted at b, as
-        the simulator's :func:`~dat_mesh.model.kernels.couple_edges` does, in ascending
-        neighbour order: a tick whose neighbours' round-k samples are all in has the
-        simulator's sum, bit for bit. Also the neighbours coupled, one id per term."""
-        return self._sum([(j, xi, xj) for j in nbrs for xi, xj in self._pairs(j, k, xk, now)])
+        the simulator's :func:`~dat_mesh.model.kernels.couple_edges` does (a tick whose
+        neighbours' round-k samples are all in has the simulator's sum, bit for bit); for a
+        round that came late the difference between its exact term and the provisional one
+        applied at its own tick; for a neighbour whose round k has not come, a provisional
+        term from its newest sample (made exact when the round comes). Also the neighbours
+        coupled, one id per term."""
+        terms: list[tuple[int, list[float]]] = []
+        for j in nbrs:
+            prov = self.prov.setdefault(j, {})
+            debt = self.debt.get(j)
+            for r, xi, xj, exact in self._pairs_from(j, k, xk, now):
+                t = self._term(j, xi, xj)
+                p = prov.pop(r, None)
+                if p is None:
+                    terms.append((j, t))
+                elif exact:  # its provisional term is in already: owe the difference
+                    debt = [d + a - b for d, a, b in zip(debt or [0.0] * self.p, t, p,
+                                                         strict=True)]
+                    self.comp["corrected"] += 1
+                # (lost, with a provisional term in: it stands)
+            if debt is not None:
+                # the corrections, at most DEBT_MAX a tick: a backlog of them (a neighbour
+                # many rounds late) would jolt the state as a backlog of pairs did
+                pay = [min(max(d, -DEBT_MAX), DEBT_MAX) for d in debt]
+                terms.append((j, pay))
+                rest = [d - q for d, q in zip(debt, pay, strict=True)]
+                if any(rest):
+                    self.debt[j] = rest
+                else:
+                    self.debt.pop(j, None)
+            if self.next_round.get(j, k) <= k and k not in prov:
+                # round k not in hand: provisionally its newest sample's (as the newest
+                # samples had it), corrected when round k comes
+                t = self._term(j, xk, self.hist[j][self.latest[j][2]][0])
+                prov[k] = t
+                terms.append((j, t))
+                self.comp["provisional"] += 1
+            while prov and next(iter(prov)) <= k - self.history:
+                del prov[next(iter(prov))]  # given up: the provisional term stands
+        S = [0.0] * self.p
+        for _, t in terms:
+            for q in range(self.p):
+                S[q] = S[q] + t[q]
+        return S, [j for j, _ in terms]
 
     def _sum(self, terms: list[tuple[int, list[float], list[float]]]) -> tuple[list[float], list[int]]:
         """S_i over edge terms (neighbour j, x_i, x_j) in their order: edge (a, b), a < b,
@@ -562,10 +620,16 @@ class RealtimeCore:
 
     def _pairs(self, j: int, k: int, xk: list[float],
                now: float) -> list[tuple[list[float], list[float]]]:
-        """The pairs (x_i(r), x_j(r)) of neighbour j to couple at tick k (our x is ``xk``):
-        every round r of j not yet coupled up to k, each once, at its own round's values (the
-        module's "Compensation"); at most MAX_PAIRS rounds (a backlog beyond is made up at
-        the next ticks); empty while j's next round has not come."""
+        """The pairs (x_i(r), x_j(r)) of :meth:`_pairs_from`."""
+        return [(xi, xj) for _, xi, xj, _ in self._pairs_from(j, k, xk, now)]
+
+    def _pairs_from(self, j: int, k: int, xk: list[float],
+                    now: float) -> list[tuple[int, list[float], list[float], bool]]:
+        """The rounds of neighbour j to couple at tick k (our x is ``xk``), each as (r,
+        x_i(r), x_j(r), whether x_j(r) came): every round r of j not yet coupled up to k,
+        each once, at its own round's values (the module's "Compensation"), a lost one from
+        the nearest sample; at most MAX_PAIRS rounds (a backlog beyond is made up at the
+        next ticks); empty while j's next round has not come."""
         hist = self.hist.get(j)
         if not hist:
             self.comp["waiting"] += 1
@@ -580,7 +644,7 @@ class RealtimeCore:
             self.comp["waiting"] += 1
             return []
         self.next_round[j] = upto + 1
-        out: list[tuple[list[float], list[float]]] = []
+        out: list[tuple[int, list[float], list[float], bool]] = []
         for r in range(start, upto + 1):
             got = hist.get(r)
             if got is None and self._may_come(j, r, now):
@@ -602,7 +666,7 @@ class RealtimeCore:
                     moved = np.asarray(xm) + (r - m) * self.h * np.clip(xdot, -XDOT_CLIP, XDOT_CLIP)
                     xr = moved.tolist()
             own = self.own.get(r)
-            out.append((xk if own is None else own, xr))
+            out.append((r, xk if own is None else own, xr, got is not None))
         return out
 
     @staticmethod

@@ -314,10 +314,42 @@ def test_a_tick_waits_for_its_neighbours_samples_until_the_receive_deadline():
     t2 = EPOCH + 2 * h
     assert not _of(core.poll(t2), StepDone)
     (step,) = _of(core.poll(t2 + rtc.RT_WAIT * h), StepDone)
-    assert step.k == 2 and nbrs[-1] not in step.nbrs and core.comp["deadline"] == 1
+    assert step.k == 2 and core.comp["deadline"] == 1
+    # coupled provisionally from its newest sample (round 1), made exact when round 2 comes
+    assert nbrs[-1] in step.nbrs and core.comp["provisional"] == 1 and 2 in core.prov[nbrs[-1]]
     core.on_estimate(_est(nbrs[-1] + 1, 2, 3, x=0.3), t2 + rtc.RT_WAIT * h)
     core.on_estimate(_est(nbrs[-1] + 1, 3, 4, x=0.3), t2 + rtc.RT_WAIT * h)
     assert _coupled(core, nbrs[-1], 3) == [0.3, 0.3]  # round 2 late, then its round 3
+
+
+def test_a_provisional_term_and_its_correction_add_up_to_the_exact_one():
+    """A neighbour's round that missed its tick is coupled provisionally from its newest
+    sample; when the round comes, the difference to its exact term is owed and paid at most
+    DEBT_MAX a tick, so that over the ticks the edge carries exactly the pairs' terms (what
+    keeps the coupling's sum zero) without a jolt."""
+    core = _core()
+    j = core.all_nbrs[-1]  # above agent 4: S_i += sigma(x_i - x_j)
+    core.own.update({1: [0.2], 2: [0.25], 3: [0.3]})
+    core.on_estimate(_est(j + 1, 0, 1, x=0.1), EPOCH)
+    core.next_round[j] = 1
+    S1, ids1 = core._coupling(1, [0.2], [j], EPOCH + 1.0)  # round 1 not here: provisional
+    prov = core._term(j, [0.2], [0.1])
+    assert S1 == prov and ids1 == [j] and core.prov[j] == {1: prov}
+    core.on_estimate(_est(j + 1, 1, 2, x=0.9), EPOCH + 1.0)  # far from the sample held
+    core.on_estimate(_est(j + 1, 2, 3, x=0.95), EPOCH + 1.0)
+    exact1, exact2 = core._term(j, [0.2], [0.9]), core._term(j, [0.25], [0.95])
+    owed = exact1[0] - prov[0]
+    assert abs(owed) > rtc.DEBT_MAX  # more than a tick may pay
+    S2, _ = core._coupling(2, [0.25], [j], EPOCH + 2.0)
+    pay = max(-rtc.DEBT_MAX, min(rtc.DEBT_MAX, owed))
+    assert S2 == [exact2[0] + pay] and core.debt[j] == [owed - pay]
+    core.on_estimate(_est(j + 1, 3, 4, x=0.9), EPOCH + 2.0)
+    S3, _ = core._coupling(3, [0.3], [j], EPOCH + 3.0)
+    exact3 = core._term(j, [0.3], [0.9])
+    assert S3 == [exact3[0] + (owed - pay)] and j not in core.debt
+    total = S1[0] + S2[0] + S3[0]
+    assert total == pytest.approx(exact1[0] + exact2[0] + exact3[0], abs=1e-15)
+    assert core.comp["provisional"] == 1 and core.comp["corrected"] == 1
 
 
 def test_a_round_overtaken_on_the_way_is_still_paired_and_a_lost_one_filled():
