@@ -222,7 +222,10 @@ class Injector:
             tr.subscribe(keys.status(a + 1), self.on_status)
         tr.watch_liveliness(keys.alive_agents(), self.on_liveliness)
         tr.declare_publisher(keys.status_injector(), block=True)
-        self.auth.declare_puts(RunChannels.of_scenario(self.sc))
+        # an ad-hoc injection (`dat-mesh inject`) puts only its targets' control values: its
+        # keys may be for fewer agents than the scenario file it was given opens to it
+        self.auth.declare_puts(RunChannels.of_scenario(self.sc), None if self.cfg.only is None
+                               else {*(f"ctrl/{a}" for a in self.cfg.only), "status/injector"})
         tr.subscribe(keys.cmd_all(), self.on_command)
         if self.cfg.token:
             tr.declare_token(keys.alive_injector())

@@ -35,7 +35,7 @@ import os
 import secrets
 import struct
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final
@@ -97,10 +97,12 @@ class Keyring:
             raise DatMeshError(f"{key}: {len(out)} recipients, at most {MAX_TAGS}")
         self._recipients[key] = out
 
-    def declare_puts(self, channels: RunChannels) -> None:
-        """Declare the recipients of every key this identity puts, from the run's table."""
+    def declare_puts(self, channels: RunChannels, only: Collection[str] | None = None) -> None:
+        """Declare the recipients of every key this identity puts, from the run's table
+        (``only``: of those keys, e.g. ``ctrl/2`` for `dat-mesh inject` into agent 2)."""
         for f in channels.flows:
-            if not f.token and ident.on_wire(f.sender) == self.me:
+            if not f.token and ident.on_wire(f.sender) == self.me \
+                    and (only is None or f.key in only):
                 self.set_recipients(f"dat/{self.run}/{f.key}", channels.recipients(f.key))
 
     def seal(self, key: str, payload: bytes) -> bytes:
@@ -161,7 +163,7 @@ class _Insecure(Keyring):
     def set_recipients(self, key: str, recipients: Iterable[str]) -> None:
         pass
 
-    def declare_puts(self, channels: RunChannels) -> None:
+    def declare_puts(self, channels: RunChannels, only: Collection[str] | None = None) -> None:
         pass
 
     def seal(self, key: str, payload: bytes) -> bytes:
