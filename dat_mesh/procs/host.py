@@ -53,7 +53,7 @@ from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.net.transport import Token, Transport
 from dat_mesh.procs.driving import LockstepDriving
-from dat_mesh.procs.segments import SegmentSink, pumping
+from dat_mesh.procs.segments import SegmentSink, process_sink, pumping
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import INSECURE, Keyring
@@ -359,14 +359,9 @@ class Host(LockstepDriving):
 
     # ---------------------------------------------------------------- lifecycle
     def _sink(self) -> SegmentSink:
-        publish = None
-        if self.cfg.segments is None:
-            key = self.keys.seg(self.journal.identity)
-            self.tr.declare_publisher(key, block=True)
-
-            def publish(chunk: bytes) -> None:
-                self.tr.put(key, self.auth.seal(key, chunk))
-        return SegmentSink(self.journal, self.cfg.segments, publish, self._locked)
+        """The journal's way out: the run's segments folder, or the supervisor over zenoh."""
+        return process_sink(self.journal, self.cfg.segments, self.tr,
+                            self.keys.seg(self.journal.identity), self.auth.seal, self._locked)
 
     async def run(self) -> int:
         self.journal.event("begin", time.time_ns(), session=self.tr.session_id(),

@@ -35,7 +35,7 @@ from dat_mesh.engine.journal import Journal
 from dat_mesh.engine.pacing import RESEND, WINDOW, PacingCore, Send, next_period, rt_period, rt_span
 from dat_mesh.errors import WireError
 from dat_mesh.net.transport import Transport
-from dat_mesh.procs.segments import SegmentSink, pumping
+from dat_mesh.procs.segments import SegmentSink, process_sink, pumping
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import INSECURE, Keyring
@@ -191,14 +191,9 @@ class Injector:
             n = next_period(n, t, period)
 
     def _sink(self) -> SegmentSink:
-        publish = None
-        if self.cfg.segments is None:
-            key = self.keys.seg(ident.on_wire(self.cfg.identity))
-            self.tr.declare_publisher(key, block=True)
-
-            def publish(chunk: bytes) -> None:
-                self.tr.put(key, self.auth.seal(key, chunk))
-        return SegmentSink(self.journal, self.cfg.segments, publish)
+        """The journal's way out: the run's segments folder, or the supervisor over zenoh."""
+        return process_sink(self.journal, self.cfg.segments, self.tr,
+                            self.keys.seg(ident.on_wire(self.cfg.identity)), self.auth.seal)
 
     async def run(self) -> int:
         self.journal.event("begin", time.time_ns(), session=self.tr.session_id(), pid=os.getpid())

@@ -17,6 +17,7 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 from dat_mesh.engine.journal import FLUSH_EVERY, Journal
 from dat_mesh.protocol.segment import segment_name
@@ -84,6 +85,21 @@ class SegmentSink:
             if self.fd is not None:
                 os.close(self.fd)
                 self.fd = None
+
+
+def process_sink(journal: Journal, folder: Path | None, tr: Any, key: str,
+                 seal: Callable[[str, bytes], bytes],
+                 locked: Callable[[], contextlib.AbstractContextManager[object]] | None = None
+                 ) -> SegmentSink:
+    """A child process's sink: the run's segments folder, or (a process started by hand, no
+    folder) its chunks sealed for the supervisor on ``key`` (``seg/<identity>``), reliably."""
+    publish = None
+    if folder is None:
+        tr.declare_publisher(key, block=True)
+
+        def publish(chunk: bytes) -> None:
+            tr.put(key, seal(key, chunk))
+    return SegmentSink(journal, folder, publish, locked)
 
 
 @contextlib.contextmanager

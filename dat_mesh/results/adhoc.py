@@ -13,7 +13,8 @@ ADHOC_MARGIN = 0.3  # s past a scenario window during which an agent may still a
 ADHOC_GAP = 0.3  # s: samples closer than this belong to one ad-hoc injection
 
 
-def _agents_of(v: object) -> list[int]:
+def agents_of(v: object) -> list[int]:
+    """The agent ids in a summary field (one id or a list of them; anything else: none)."""
     if isinstance(v, int | float):
         return [int(v)]
     if isinstance(v, list | tuple):
@@ -32,7 +33,7 @@ def scenario_mask(t: np.ndarray, agents: np.ndarray, injections: Sequence[object
         stop = float(inj["stop"]) if isinstance(inj.get("stop"), int | float) else math.inf
         rows = (t >= start) & (t < stop + ADHOC_MARGIN)
         tg = inj.get("targets")
-        cols = (np.isin(agents, _agents_of(tg)) if isinstance(tg, list)
+        cols = (np.isin(agents, agents_of(tg)) if isinstance(tg, list)
                 else np.ones(agents.size, bool))
         mask |= rows[:, None] & cols[None, :]
     return mask

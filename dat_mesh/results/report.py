@@ -30,7 +30,7 @@ import numpy as np
 
 from dat_mesh.errors import DatMeshError
 from dat_mesh.results import output
-from dat_mesh.results.adhoc import adhoc_windows
+from dat_mesh.results.adhoc import adhoc_windows, agents_of
 from dat_mesh.spec.metrics import INTERRUPTED, phase_outcome, summary_outcome
 
 if TYPE_CHECKING:  # matplotlib is loaded when a figure is drawn: every CLI call imports this
@@ -220,14 +220,6 @@ class Band:
     label: str
 
 
-def _agents_of(v: object) -> list[int]:
-    if isinstance(v, int | float):
-        return [int(v)]
-    if isinstance(v, list | tuple):
-        return [int(a) for a in v if isinstance(a, int | float)]
-    return []
-
-
 def membership_bands(summary: dict, t_end: float) -> list[Band]:
     """Windows during which an agent is out: from ``summary["events"]`` (leave/crash/freeze/
     partition until rejoin/heal or the end) if present, else from the agents missing in
@@ -239,7 +231,7 @@ def membership_bands(summary: dict, t_end: float) -> list[Band]:
         evs = [e for e in events if isinstance(e, dict) and isinstance(e.get("t"), int | float)]
         for ev in sorted(evs, key=lambda e: float(e["t"])):
             kind = str(ev.get("kind", ""))
-            for a in _agents_of(ev.get("agents", ev.get("agent"))):
+            for a in agents_of(ev.get("agents", ev.get("agent"))):
                 if kind in _OUT_KINDS and a not in opened:
                     opened[a] = (float(ev["t"]), kind)
                 elif kind in _BACK_KINDS and a in opened:
@@ -251,10 +243,10 @@ def membership_bands(summary: dict, t_end: float) -> list[Band]:
         n = summary.get("agents")
         everyone = set(range(1, int(n) + 1)) if isinstance(n, int) else set()
         for p in phases:
-            everyone |= set(_agents_of(p.get("live")))
+            everyone |= set(agents_of(p.get("live")))
         current: dict[int, float] = {}
         steps: list[tuple[float, set[int]]] = [
-            (float(p["start"]), set(_agents_of(p.get("live")))) for p in phases
+            (float(p["start"]), set(agents_of(p.get("live")))) for p in phases
             if isinstance(p.get("start"), int | float)]
         for t_here, live in steps + [(t_end, everyone)]:
             for a in sorted(everyone):
