@@ -65,6 +65,21 @@ def decode_block(payload: bytes, *, key_from: int, key_to: int, rows: int, dim: 
     return obj
 
 
+def block_round(payload: bytes) -> int | None:
+    """The round ``k`` of a block message, or None when it is no block message; bounded as
+    :func:`decode_block` is, for a reader that does not know the block's shape (the evidence
+    counting a host's rounds)."""
+    if len(payload) > _BLK_BASE + 8 * BLOCK_MAX_ROWS * 8:
+        return None
+    try:
+        obj = _top(_unpackb(payload, max_str_len=FIELD_STR, max_bin_len=len(payload),
+                            max_array_len=8, max_map_len=FIELD_MAP, max_ext_len=0))
+    except Exception:
+        return None
+    k = obj.get("k") if isinstance(obj, dict) else None
+    return k if type(k) is int and k >= 0 else None
+
+
 #: The arrays of a host's telemetry batch, in order; ``est`` (d-hat or delta-hat) only for a
 #: law with an observer, ``xhat`` only for AA-DAT.
 HOST_TEL_FIELDS: Final = ("x", "z", "phi", "u", "d", "est", "xhat")

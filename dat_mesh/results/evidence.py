@@ -40,6 +40,7 @@ from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import segment as seg
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import Keyring
+from dat_mesh.protocol.blocks import block_round
 from dat_mesh.protocol.channels import sender_of
 from dat_mesh.protocol.keyexpr import parse_key
 from dat_mesh.protocol.segment import DROP_HEAD, Chunk
@@ -152,7 +153,9 @@ class Evidence:
         self.status: list[tuple[str, int, bytes, int]] = []
         self.events: dict[str, list[tuple[int, str, dict]]] = defaultdict(list)
         self.arrivals: dict[tuple[str, str], Counter[int]] = defaultdict(Counter)  # (recv, key)
-        self.own_rounds: dict[str, Counter[int]] = defaultdict(Counter)  # agent -> bucket -> rounds
+        # recorder (agent or host) -> bucket -> rounds it sent, for the flood rate
+        self.own_rounds: dict[str, Counter[int]] = defaultdict(Counter)
+        self.host_k: dict[str, int] = {}  # host -> the last round counted in own_rounds
         self.opened: dict[bytes, bytes | None] = {}  # sealed -> payload (None: not authentic)
         self.authenticated = auth.secure
         self.untrusted_claims: set[int] = set()  # agents whose rows contradict the evidence
@@ -322,6 +325,12 @@ def _sealed(ev: Evidence, who: str, sent: bool, key: str, sealed: bytes, t: int,
         ev.wire_sent.append((t, key, payload, hash(sealed)))
     elif not refused:
         ev.wire_taken.append((t, key, payload, hash(sealed)))
+    if sent and parts.kind == "blk" and ident.host_of(who) is not None:
+        # a host sends one block a round to each neighbouring host: count the round once
+        k = block_round(payload)
+        if k is not None and ev.host_k.get(who) != k:
+            ev.host_k[who] = k
+            ev.own_rounds[who][int(t // BUCKET_NS)] += 1
     if parts.kind == "est" and parts.agent is not None:
         try:
             m = wire.decode_estimate(payload, key_agent=parts.agent, dim=ev.p)

@@ -334,3 +334,36 @@ def test_aa_dat_records_equal_the_simulator(tmp_path):
     run = make_run(sc)
     ev, rec, _ = run.judge(run.write(tmp_path / "segments"))
     assert np.array_equal(rec.x, run.ref.x) and ev.findings == {}
+
+
+@pytest.mark.parametrize("burst", [0, 10_000])
+def test_hosts_in_lock_step_faster_than_the_flood_floor_are_no_flood(tmp_path, burst):
+    """Two hosts at 2,000 rounds a second each send one block a round to the other: twice the
+    floor, but within their own round rate. A burst of copies beyond it is a flood."""
+    sc = scenario("fig4_ad_dat", **{"run.duration": 0.5, "run.hosts": 2})
+    secrets = RunSecrets.new(RUN)
+    names = [ident.host(0), ident.host(1)]
+    rings = {w: secrets.keyring(w) for w in names}
+    for kr in rings.values():
+        kr.declare_puts(RunChannels.of_scenario(sc))
+    journals = {w: Journal(RUN, w, 0) for w in names}
+    rows = np.zeros((3, 1))
+    for k in range(2000):  # one second at 0.5 ms a round
+        t = T0 + k * 500_000
+        for h, other in ((0, 1), (1, 0)):
+            key = K_.blk(h, other)
+            sealed = rings[ident.host(h)].seal(key, wire.encode_block(h, other, k, k + 1, rows))
+            journals[ident.host(h)].sent(key, sealed, t)
+            journals[ident.host(other)].took(key, sealed, t + 1000)
+            if h == 0 and k == 1000:
+                for m in range(burst):
+                    journals[ident.host(1)].dropped(key, "duplicate", sealed, t + 2000 + m)
+    folder = tmp_path / "segments"
+    folder.mkdir()
+    for w, j in journals.items():
+        (folder / seg.segment_name(w, 0)).write_bytes(j.close(T0 + 2000 * 500_000))
+    ev = evidence.gather(sc, RUN, folder, secrets.keyring(ident.SUPERVISOR),
+                         np.zeros((sc.n_rounds, 6, 1)), T0 / 1e9)
+    floods = {(f.sender, tuple(sorted(f.receivers))) for f in ev.findings.values()
+              if f.reason == "flood"}
+    assert floods == ({("host-0", ("host-1",))} if burst else set())
