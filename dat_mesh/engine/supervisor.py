@@ -23,7 +23,7 @@ import logging
 import math
 import signal
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -35,8 +35,8 @@ from dat_mesh.protocol.auth import INSECURE, Keyring
 from dat_mesh.protocol.channels import sender_of
 from dat_mesh.protocol.keyexpr import RunKeys
 from dat_mesh.spec.injection import resolve as resolve_injections
-from dat_mesh.spec.membership import Transition, schedule
-from dat_mesh.spec.scenario import NET_KINDS, Scenario
+from dat_mesh.spec.membership import Transition
+from dat_mesh.spec.scenario import Scenario
 
 log = logging.getLogger("dat_mesh.procs.supervisor")
 
@@ -217,38 +217,6 @@ class Abort:
 
 
 Assessment = Progress | Finished | Abort
-
-
-@dataclass(frozen=True)
-class DrillStep:
-    """One step of the membership drills: at run time ``t``, a membership transition
-    (``event``), a real-time rejoin's early start (``prespawn``), or a packet-level fault
-    (``net``: scenario event index and "on" / "off")."""
-
-    t: float
-    order: int
-    what: Literal["event", "prespawn", "net"]
-    transition: Transition | None = None
-    net: tuple[int, str] | None = None
-
-
-@dataclass(frozen=True)
-class Enact:
-    """What enacting one membership event at agent ``agent`` means for its process.
-
-    ``expect_exit``: its process is to end (nobody's failure); ``wait_paused``: lock-step,
-    first wait until it reports it paused at round ``k``; ``command``: send it this command;
-    ``signal``: then deliver this signal to its process; ``rejoin``: a new incarnation (a
-    predecessor still running is killed first).
-    """
-
-    agent: int
-    k: int
-    expect_exit: bool = False
-    wait_paused: bool = False
-    command: wire.CommandName | None = None
-    signal: int | None = None
-    rejoin: bool = False
 
 
 # ------------------------------------------------------------------------- the core
@@ -590,19 +558,17 @@ class SupervisorCore:
         self.restarting += 1
         return [Restart(a, pol.backoff * (2 ** n), n + 1)]
 
-    def restarted(self, r: Restart, now: float) -> list[str]:
-        """A decided restart is carried out now: the new incarnation's extra arguments."""
+    def restarted(self, r: Restart, now: float) -> int:
+        """A decided restart is carried out now: the new incarnation (it resumes from its
+        checkpoint where the run is; see :class:`dat_mesh.engine.drills.Drills`)."""
         self.restarting -= 1
         inc = self.next_incarnation(r.agent)
-        extra = ["--incarnation", str(inc), "--start-round", "-1", "--resume"]
-        if self.epoch is not None:
-            extra += ["--epoch", repr(self.epoch)]
         t = self.run_time(now)
         self.enacted.append({"t": t, "round": None, "kind": "restart", "agents": [r.agent],
                              "state": "preserved", "t_enacted": t, "attempt": r.attempt})
         log.warning("restarted agent %d (attempt %d of %d)", r.agent, r.attempt,
                     self.sc.run.restart.max_restarts)
-        return extra
+        return inc
 
     def restart_dropped(self) -> None:
         """A decided restart will not happen (the run is stopping)."""
@@ -751,71 +717,7 @@ class SupervisorCore:
                   # run (dat-mesh inject) waits for the clock
                   "started": self.epoch is not None})
 
-    # ------------------------------------------------------------ membership drills
-    def drill_plan(self) -> list[DrillStep]:
-        """The scenario's events as steps at their run time, in order: membership
-        transitions (lock-step: at their round), real-time rejoins' early starts, and the
-        packet-level faults."""
-        h = self.sc.run.dt
-        rt = self.sc.run.clock == "real-time"
-        steps: list[DrillStep] = []
-        for i, ev in enumerate(schedule(self.sc)):
-            steps.append(DrillStep(ev.k * h, i, "event", ev))
-            if rt and ev.kind == "rejoin":
-                # start the new process early, so the rejoin happens at its instant and not
-                # after a Python start-up; it joins by itself at that instant
-                steps.append(DrillStep(max(0.0, ev.k * h - PRESPAWN_S), i, "prespawn", ev))
-        for i, sev in enumerate(self.sc.events):
-            if sev.kind in NET_KINDS:
-                steps.append(DrillStep(sev.t, 10_000 + i, "net", net=(i, "on")))
-                if sev.kind == "netloss" and sev.until is not None:
-                    steps.append(DrillStep(min(sev.until, self.sc.run.duration), 10_000 + i,
-                                           "net", net=(i, "off")))
-        steps.sort(key=lambda s: (s.t, s.order, s.what != "prespawn"))
-        return steps
-
-    def enact(self, kind: str, a: int, k: int) -> Enact | None:
-        """What one membership event means for agent a's process (None: nothing to do).
-
-        lock-step: agents apply the schedule themselves; a leaving agent exits on its own, a
-        crashing or freezing one pauses at its round and is then SIGKILLed / SIGSTOPped, and
-        a rejoin starts a new incarnation at the rejoin round. real-time: leave = a command,
-        crash = SIGKILL, freeze = SIGSTOP, partition / heal = commands, rejoin = a new
-        incarnation at the current tick."""
-        lock = self.sc.run.clock == "lock-step"
-        if self.hosts is not None and kind in ("leave", "rejoin", "partition", "heal"):
-            return None  # the host applies the schedule to its rows itself
-        if kind in ("leave", "crash", "freeze"):
-            sig = {"crash": signal.SIGKILL, "freeze": signal.SIGSTOP}.get(kind)
-            cmd: wire.CommandName | None = "leave" if kind == "leave" and not lock else None
-            return Enact(a, k, expect_exit=True, wait_paused=lock, command=cmd, signal=sig)
-        if kind == "rejoin":
-            return Enact(a, k, rejoin=True)
-        if kind in ("partition", "heal") and not lock:
-            return Enact(a, k, command="partition" if kind == "partition" else "heal")
-        return None
-
-    def rejoin_args(self, a: int, k: int, state: str) -> list[str]:
-        """A rejoin's new incarnation: its extra arguments (lock-step: at round k)."""
-        lock = self.sc.run.clock == "lock-step"
-        inc = self.next_incarnation(a)
-        extra = ["--incarnation", str(inc), "--start-round", str(k if lock else -1)]
-        if self.epoch is not None:
-            extra += ["--epoch", repr(self.epoch)]
-        if state == "preserved":
-            extra.append("--resume")
-        return extra
-
-    def prespawn_args(self, a: int, tr: Transition) -> tuple[int, list[str]]:
-        """A real-time rejoin started early: its incarnation and extra arguments (it joins
-        by itself at the rejoin instant)."""
-        inc = self.views[a].incarnation + 1
-        extra = ["--incarnation", str(inc), "--start-at", repr(tr.k * self.sc.run.dt),
-                 "--epoch", repr(self.epoch)]
-        if tr.state == "preserved":
-            extra.append("--resume")
-        return inc, extra
-
+    # ------------------------------------------------------------ membership drills (engine/drills.py)
     def enacted_event(self, t_ev: float, tr: Transition, agents: list[int], now: float) -> None:
         self.enacted.append({"t": t_ev, "round": tr.k, "kind": tr.kind, "agents": agents,
                              "state": tr.state, "t_enacted": self.run_time(now)})

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from dat_mesh.engine import drills
 from dat_mesh.engine import supervisor as core
 from dat_mesh.engine.journal import Journal
 from dat_mesh.engine.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, RoleKind, SupervisorCore
@@ -52,7 +53,6 @@ from dat_mesh.protocol.identity import INJECTOR, ROUTER, SUPERVISOR
 from dat_mesh.results import networked as results
 from dat_mesh.results import output
 from dat_mesh.results.recorder import Recorder
-from dat_mesh.spec.membership import Transition
 from dat_mesh.spec.scenario import Scenario, load_scenario, with_overrides
 
 if TYPE_CHECKING:
@@ -127,6 +127,7 @@ class Supervisor:
         self.scenario_text = scenario_text
         self.run_id = opts.run_id or f"{sc.name}-{uuid.uuid4().hex[:6]}"
         self.core = SupervisorCore(sc, self.run_id, spawns=opts.spawn)
+        self.drills = drills.Drills(self.core)
         self.keys = self.core.keys
         self.children: dict[Role, Child] = {}
         self.stop_event = asyncio.Event()
@@ -241,16 +242,6 @@ class Supervisor:
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(self.wake.wait(), timeout)
 
-    async def _until(self, cond, timeout: float, step: float = 0.1) -> bool:
-        """Wait until ``cond()`` (a decision of the core) holds, the run stops, or
-        ``timeout`` s; whether it holds."""
-        deadline = time.monotonic() + timeout
-        while not cond():
-            if self.stop_event.is_set() or time.monotonic() > deadline:
-                return False
-            await self._nap(step)
-        return True
-
     # ------------------------------------------------------------ processes
     def _agent_argv(self, a: int, extra: list[str] | None = None) -> list[str]:
         argv = [*self._where(f"agent{a}"), sys.executable, "-m", "agents",
@@ -363,8 +354,9 @@ class Supervisor:
             if c.returncode is None or c.reported:
                 continue
             c.reported = True
-            for r in self.core.on_exit(role, c.returncode, c.tail(), time.time()):
-                self._bg.append(asyncio.ensure_future(self._restart(r)))
+            now = time.time()
+            for r in self.core.on_exit(role, c.returncode, c.tail(), now):
+                self.drills.restart(r, now)
             left = {a: keys for a, keys in self.core.tokens_of(role).items() if keys}
             if left:
                 self._bg.append(asyncio.ensure_future(self._outlived(left)))
@@ -378,18 +370,6 @@ class Supervisor:
         for a, keys in self.core.outlived(left, time.time()):
             self.send("gone", None, agent=a, keys=list[wire.Scalar](keys))
         self.wake.set()
-
-    async def _restart(self, r: core.Restart) -> None:
-        try:
-            await asyncio.sleep(r.delay)
-            if self.stop_event.is_set():
-                self.core.restart_dropped()
-                return
-            await self._until(lambda: self.core.token_gone(r.agent), 3.0, 0.02)
-        except asyncio.CancelledError:
-            self.core.restart_dropped()
-            raise
-        await self.spawn_agent(r.agent, self.core.restarted(r, time.time()))
 
     # ------------------------------------------------------------ phases
     async def wait_live(self) -> None:
@@ -453,99 +433,50 @@ class Supervisor:
 
     # ------------------------------------------------------------ membership drills
     async def enact_events(self) -> None:
-        """Carry out the core's drill plan: each step at its round (lock-step) or its time
-        (real-time); see :meth:`SupervisorCore.enact` for what each event means."""
-        h = self.sc.run.dt
-        rt = self.sc.run.clock == "real-time"
-        for step in self.core.drill_plan():
-            if self.stop_event.is_set():
+        """Carry out what the drills decide (:class:`dat_mesh.engine.drills.Drills`): the
+        plan's steps at their round or time, rejoins in their order, restarts; until the run
+        stops."""
+        d = self.drills
+        while not self.stop_event.is_set():
+            self.check_children()  # exits first: a rejoin waits on its predecessor's
+            for act in d.poll(time.time()):
+                await self._carry_out(act)
+            delay = d.due(time.time()) - time.time()
+            if delay == math.inf:
+                delay = 0.25  # nothing due: a restart may be decided meanwhile
+            await self._nap(min(max(delay, 0.0), 0.25))
+
+    async def _carry_out(self, act: drills.Action) -> None:
+        if isinstance(act, drills.Spawn):
+            inc = act.incarnation
+            if act.early:
+                role = Role.of_agent(inc.agent)
+                c = await spawn(role.label, self._agent_argv(inc.agent, inc.argv()),
+                                self.opts.out / "logs" / f"{ident.agent(inc.agent)}.{inc.inc}.log",
+                                forks=self.forks)
+                self.prespawned[inc.agent] = (inc.inc, c)
+            else:
+                await self.spawn_agent(inc.agent, inc.argv())
+        elif isinstance(act, drills.Adopt):
+            got = self.prespawned.pop(act.agent, None)
+            if got is not None:
+                self._adopt(Role.of_agent(act.agent), got[1])
+        elif isinstance(act, drills.ExpectExit):
+            self._expect_exit(act.role, self.children.get(act.role))
+        elif isinstance(act, drills.Signal):
+            child = self.children.get(act.role)
+            if child is None or child.returncode is not None:
                 return
-            if step.what == "net" and not rt:
-                k = int(round(step.t / h))
-                while not self.stop_event.is_set() and not self.core.reached(k):
-                    await self._nap(0.05)
-            if rt:
-                assert self.epoch is not None
-                delay = self.epoch + step.t - time.time()
-                if delay > 0:
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(self.stop_event.wait(), delay)
-                    if self.stop_event.is_set():
-                        return
-            if step.net is not None:
-                await self._enact_net(step.t, *step.net)
-                continue
-            tr = step.transition
-            assert tr is not None
-            if tr.kind in ("netsplit", "netheal"):
-                continue  # enacted by its "net" step; the schedule has it for membership
-            agents = [int(a) + 1 for a in tr.agents]
-            if step.what == "prespawn":
-                for a in agents:
-                    await self._prespawn(a, tr)
-                continue
-            await asyncio.gather(*(self._enact(tr.kind, a, tr.k, tr.state) for a in agents))
-            self.core.enacted_event(step.t, tr, agents, time.time())
-
-    async def _prespawn(self, a: int, tr: Transition) -> None:
-        if not self.opts.spawn:
-            return
-        inc, extra = self.core.prespawn_args(a, tr)
-        c = await spawn(Role.of_agent(a).label, self._agent_argv(a, extra),
-                        self.opts.out / "logs" / f"{ident.agent(a)}.{inc}.log", forks=self.forks)
-        self.prespawned[a] = (inc, c)
-
-    async def _enact(self, kind: str, a: int, k: int, state: str) -> None:
-        act = self.core.enact(kind, a, k)
-        if act is None:
-            return
-        if act.rejoin:
-            await self._rejoin(a, k, state)
-            return
-        role = self.core.role_of(a)
-        child = self.children.get(role)
-        if role.kind is RoleKind.HOST and act.signal is not None and child is not None \
-                and not child.expected_exit:
-            assert self.core.blocks is not None and role.number is not None
-            b = self.core.blocks[role.number]
-            log.warning("%s of agent %d is a %s of %s: it takes the whole block (agents %d-%d)",
-                        kind, a, kind, role.label, b[0], b[-1])
-        if act.expect_exit:
-            if child is None:
-                return  # not ours (attached): it leaves by itself
-            self._expect_exit(role, child)
-        if act.wait_paused:
-            # ... or until its process is gone: on a host, a block's agents pause one by one,
-            # and another agent's event may already have killed the host. Waiting on for the
-            # statuses that died with it held the drill 120 s (2 runs in 25 under load).
-            await self._until(lambda: self.core.paused(a, k)
-                              or (child is not None and child.returncode is not None), 120.0)
-        if act.command is not None:
-            self.send(act.command, a)
-        if act.signal is not None and child is not None:
-            child.signal(act.signal)
-
-    async def _rejoin(self, a: int, k: int, state: str) -> None:
-        """A new incarnation of agent a; a frozen (or paused) predecessor gives way."""
-        role = Role.of_agent(a)
-        child = self.children.get(role)
-        if a in self.prespawned:  # real-time: started early, it joins at the instant itself
-            inc, new = self.prespawned.pop(a)
-            if child is not None and child.returncode is None:
-                self._expect_exit(role, child)
-                child.signal(signal.SIGKILL)
-            self.core.next_incarnation(a, inc)
-            self._adopt(role, new)
-            return
-        if child is not None and child.returncode is None:
-            self._expect_exit(role, child)
-            child.signal(signal.SIGKILL)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(child.proc.wait(), 5.0)
-        await self._until(lambda: self.core.token_gone(a), 3.0, 0.02)
-        extra = self.core.rejoin_args(a, k, state)
-        if self.opts.spawn:
-            await self.spawn_agent(a, extra)
+            if act.role.kind is RoleKind.HOST:
+                assert self.core.blocks is not None and act.role.number is not None
+                b = self.core.blocks[act.role.number]
+                log.warning("%s of %s takes its whole block (agents %d-%d)",
+                            signal.Signals(act.sig).name, act.role.label, b[0], b[-1])
+            child.signal(act.sig)
+        elif isinstance(act, drills.Send):
+            self.send(act.cmd, act.target)
+        elif isinstance(act, drills.NetFault):
+            await self._enact_net(act.t, act.index, act.phase)
 
     # ------------------------------------------------------------ packet-level faults
     async def _start_router(self) -> str:
@@ -884,7 +815,7 @@ class Supervisor:
             log.error("membership drill failed: %s", e)
             self.core.failure(f"membership drill failed: {e}", time.time())
         finally:
-            self.core.pending_events = False
+            self.drills.stop()
             self.wake.set()
 
     def _interrupt(self) -> None:
@@ -894,6 +825,7 @@ class Supervisor:
     async def _shutdown(self) -> None:
         """Stop agents (command, then signals), close the recording, the session, the router."""
         self.core.stopping = True
+        self.drills.stop()
         for f in self._bg:
             f.cancel()
         try:

@@ -266,9 +266,7 @@ def test_restart_policy_decides_a_delayed_restart_with_a_new_incarnation() -> No
     (r,) = c.on_exit(Role.of_agent(2), 1, "", T0 + 0.1)
     assert r == Restart(2, 0.25, 1)
     assert not c.done()  # a restart is on its way
-    extra = c.restarted(r, T0 + 0.5)
-    assert extra[:5] == ["--incarnation", "1", "--start-round", "-1", "--resume"]
-    assert extra[5:] == ["--epoch", repr(c.epoch)]
+    assert c.restarted(r, T0 + 0.5) == 1
     assert c.views[2].incarnation == 1 and c.views[2].state == "unknown"
     assert c.enacted[-1]["kind"] == "restart" and c.enacted[-1]["attempt"] == 1
     c.on_spawn(Role.of_agent(2), 202)
@@ -297,37 +295,6 @@ def test_progress_is_the_newest_round_every_running_agent_reported() -> None:
     assert isinstance(got, Progress) and got.k == 11 and got.K == c.sc.n_rounds
     assert "live 6/6" in got.info and c.current_error() == (10, 0.0)
     assert c.reached(10) and not c.reached(11)
-
-
-# ------------------------------------------------------------------------- drills
-def test_drill_plan_and_what_each_event_means_in_lock_step_and_real_time() -> None:
-    lock = SupervisorCore(scenario("fig6_leave_rejoin"), RUN)
-    steps = lock.drill_plan()
-    assert [(s.what, s.transition.kind) for s in steps if s.transition] == [
-        ("event", "leave"), ("event", "rejoin")]
-    assert [s.t for s in steps] == sorted(s.t for s in steps)
-    leave = lock.enact("leave", 6, 6000)
-    assert leave is not None and leave.wait_paused and leave.expect_exit
-    assert leave.command is None and leave.signal is None  # it exits by itself at its round
-    crash = lock.enact("crash", 6, 6000)
-    assert crash is not None and crash.wait_paused and crash.signal == signal.SIGKILL
-    assert lock.enact("partition", 6, 10) is None  # scheduled: agents apply it themselves
-    assert lock.rejoin_args(6, 15000, "preserved") == [
-        "--incarnation", "1", "--start-round", "15000", "--resume"]
-    rt = SupervisorCore(scenario("fig6_crash_rt"), RUN)
-    steps = rt.drill_plan()
-    kinds = [(s.what, s.transition.kind) for s in steps if s.transition]
-    assert ("prespawn", "rejoin") in kinds and kinds.index(("prespawn", "rejoin")) < kinds.index(
-        ("event", "rejoin"))
-    crash = rt.enact("crash", 6, 1200)
-    assert crash is not None and not crash.wait_paused and crash.signal == signal.SIGKILL
-    leave = rt.enact("leave", 6, 1200)
-    assert leave is not None and leave.command == "leave"
-    part = rt.enact("partition", 6, 10)
-    assert part is not None and part.command == "partition" and not part.expect_exit
-    rt.start(T0)
-    inc, extra = rt.prespawn_args(6, steps[-1].transition)  # type: ignore[arg-type]
-    assert inc == 1 and extra[:2] == ["--incarnation", "1"] and "--start-at" in extra
 
 
 # ------------------------------------------------------------------------- the verdict
