@@ -10,6 +10,7 @@ from typing import Any
 
 def cmd_chaos(a: argparse.Namespace) -> int:
     from dat_mesh import console as con
+    from dat_mesh.engine.drills import Knobs as DrillKnobs
     from dat_mesh.engine.lockstep import Knobs
     from dat_mesh.sim import chaos
     from dat_mesh.spec.scenario import load_scenario
@@ -18,8 +19,14 @@ def cmd_chaos(a: argparse.Namespace) -> int:
     base = chaos.shorten(full, a.duration)
     _warn_moved(full, base)
     off = set(a.disable or [])
-    knobs = Knobs(resend="resend" not in off, answer_limit="answer-limit" not in off,
-                  answer_next="answer-next" not in off)
+    knobs: chaos.Broken = Knobs(resend="resend" not in off,
+                                answer_limit="answer-limit" not in off,
+                                answer_next="answer-next" not in off)
+    if "token-wait" in off:
+        if len(off) > 1:
+            raise SystemExit("dat-mesh chaos: --disable token-wait (the supervisor's rule) "
+                             "goes alone, not with an agent's")
+        knobs = DrillKnobs(await_token=False)
     extra = (f" --duration {a.duration:g}" if a.duration != chaos.DURATION else "") + "".join(
         f" --disable {d}" for d in (a.disable or []))
     if a.replay is not None:
@@ -97,7 +104,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     ch.add_argument("--jobs", type=int, default=1,
                     help="worker processes (default 1; the results do not depend on it)")
     ch.add_argument("--disable", action="append",
-                    choices=["resend", "answer-limit", "answer-next"],
-                    help=argparse.SUPPRESS)  # break the core on purpose: the campaign's own test
+                    choices=["resend", "answer-limit", "answer-next", "token-wait"],
+                    help=argparse.SUPPRESS)  # break a rule on purpose: the campaign's own test
     ch.add_argument("--json", action="store_true", help="print the results as JSON")
     ch.set_defaults(func=cmd_chaos)

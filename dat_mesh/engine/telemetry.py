@@ -11,7 +11,9 @@ a status or a wait can send it first (:meth:`Sampler.flush`): the last word is n
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar, cast
+
+from dat_mesh.protocol import wire
 
 #: an agent's sampled rows [s]: 30 a second
 AGENT_SAMPLE_EVERY = 1 / 30
@@ -42,3 +44,25 @@ class Sampler(Generic[T]):
         """The held row, if any (sent now: before a stop, a status, a wait)."""
         row, self.pending = self.pending, None
         return row
+
+
+def telemetry_row(law: str, h: float, k: int, x: Any, z: Any, phi: Any, u: Any, d: Any,
+                  est: Any, xhat: Any, ids: list[int]) -> dict:
+    """Round k's row as ``tel/<i>`` carries it (vectors as lists; the observer's estimate as
+    ``dhat`` for AD-DAT, ``deltahat`` and ``xhat`` for AA-DAT)."""
+    row = {"k": k, "t": k * h, "z": z.tolist(), "x": x.tolist(), "phi": phi.tolist(),
+           "u": u.tolist(), "d": d.tolist(), "nbrs": ids}
+    if law == "ad-dat":
+        row["dhat"] = est.tolist()
+    elif law == "aa-dat":
+        row["deltahat"] = est.tolist()
+        row["xhat"] = xhat.tolist()
+    return row
+
+
+def telemetry_payload(agent: int, seq: int, inc: int, row: dict) -> bytes:
+    """One sampled row of agent ``agent`` as the payload of ``tel/<agent>`` (the row stays a
+    plain dict: encode() packs it as it is)."""
+    return wire.encode(wire.Telemetry.model_construct(
+        v=wire.VERSION, sender=agent, seq=seq, inc=inc, rows=cast("list[wire.TelemetryRow]",
+                                                                   [row])))

@@ -62,7 +62,7 @@ from dat_mesh.engine.realtime import (  # noqa: F401  (the real-time windows, re
     RT_WINDOW_S,
     RealtimeCore,
 )
-from dat_mesh.engine.telemetry import AGENT_SAMPLE_EVERY, Sampler
+from dat_mesh.engine.telemetry import AGENT_SAMPLE_EVERY, Sampler, telemetry_payload, telemetry_row
 from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.model import laws
@@ -516,14 +516,7 @@ class Agent(LockstepDriving):
             self._publish_sample(self._row(*due))
 
     def _row(self, k, x, z, phi, u, d, est, xhat, ids: list[int]) -> dict:
-        row = {"k": k, "t": k * self.h, "z": z.tolist(), "x": x.tolist(), "phi": phi.tolist(),
-               "u": u.tolist(), "d": d.tolist(), "nbrs": ids}
-        if self.params.kind == "ad-dat":
-            row["dhat"] = est.tolist()
-        elif self.params.kind == "aa-dat":
-            row["deltahat"] = est.tolist()
-            row["xhat"] = xhat.tolist()
-        return row
+        return telemetry_row(self.params.kind, self.h, k, x, z, phi, u, d, est, xhat, ids)
 
     def flush_telemetry(self) -> None:
         """The newest row on ``tel/<i>`` now (before a stop, a status, a wait)."""
@@ -537,12 +530,9 @@ class Agent(LockstepDriving):
 
     def _publish_sample(self, row: dict) -> None:
         self.tel_seq += 1
-        # the row stays a plain dict: encode() packs it as it is
-        msg = wire.Telemetry.model_construct(v=wire.VERSION, sender=self.cfg.agent, seq=self.tel_seq,
-                                             inc=self.cfg.incarnation,
-                                             rows=cast("list[wire.TelemetryRow]", [row]))
+        payload = telemetry_payload(self.cfg.agent, self.tel_seq, self.cfg.incarnation, row)
         key = self.keys.tel(self.cfg.agent)
-        sealed = self.auth.seal(key, wire.encode(msg))
+        sealed = self.auth.seal(key, payload)
         self.tr.put(key, sealed)
         self.journal.sent(key, sealed, time.time_ns())
         self.msgs["tel_out"] += 1

@@ -13,7 +13,14 @@ in :class:`dat_mesh.sim.world.World`. Invariants, per run:
   the agents it waits for;
 - ``finite``: no non-finite state, ever;
 - ``counted``: every message a receiver did not accept is counted under a reason;
-- ``verdicts``: the per-phase verdicts equal the simulator's.
+- ``verdicts``: the per-phase verdicts equal the simulator's;
+- ``supervised``: the supervisor's core (:class:`dat_mesh.engine.supervisor.SupervisorCore`
+  and its drills, :mod:`dat_mesh.engine.drills`, which enact the membership events in the
+  world as in a networked run) caught nothing (a second session under an agent's token, a
+  forged message) and carried out every drill step.
+
+A lock-step schedule also draws how long a killed process's token outlives it (the router's
+notice of the closed connection, 1-30 ms): what the rejoin's wait for the old token is for.
 
 A real-time scenario (``run.clock = "real-time"``) keeps its duration (its bound is judged
 over its tail) and runs in :class:`dat_mesh.sim.world.RealtimeWorld`: every schedule also
@@ -43,13 +50,17 @@ from typing import Any
 
 import numpy as np
 
+from dat_mesh.engine import drills as dr
 from dat_mesh.engine.lockstep import Knobs, Memo
 from dat_mesh.sim import simulator
 from dat_mesh.sim.world import Clock, Fault, Jitter, Net, Outcome, RealtimeWorld, World
 from dat_mesh.spec import metrics
 from dat_mesh.spec.scenario import Scenario, with_overrides
 
-INVARIANTS = ("equal", "no_deadlock", "finite", "counted", "verdicts")
+INVARIANTS = ("equal", "no_deadlock", "finite", "counted", "verdicts", "supervised")
+#: a deliberately broken rule, what a campaign must catch: an agent's (lock-step engine) or
+#: the supervisor's (its drills)
+Broken = Knobs | dr.Knobs
 RT_INVARIANTS = ("converges", "ran", "finite", "counted")
 #: real-time schedules: clock offsets up to this [s] and rate errors up to this (hosts kept
 #: by NTP on one network), tick jitter of mean up to RT_JITTER [s], pauses up to RT_PAUSE [s]
@@ -76,6 +87,9 @@ class Schedule:
     members: tuple[dict[str, Any], ...]  # extra scenario events (t, kind, agents, state)
     clocks: tuple[Clock, ...] = ()  # real time: each process's clock (kept when shrinking)
     jitter: Jitter = Jitter()  # real time: how late processes wake for their ticks
+    #: lock-step: how long a killed process's token outlives it (the router's notice of the
+    #: closed connection) [s]; kept when shrinking
+    close: float = Net().kill_delay
 
     def items(self) -> list[tuple[str, int]]:
         """Every fault as (list, index): what shrinking removes one at a time."""
@@ -85,7 +99,7 @@ class Schedule:
     def keep(self, items: list[tuple[str, int]]) -> Schedule:
         f = tuple(x for i, x in enumerate(self.faults) if ("f", i) in items)
         m = tuple(x for i, x in enumerate(self.members) if ("m", i) in items)
-        return Schedule(self.seed, f, m, self.clocks, self.jitter)
+        return Schedule(self.seed, f, m, self.clocks, self.jitter, self.close)
 
     def describe(self) -> list[str]:
         out = [f"clock of agent {i + 1}: offset {c.offset * 1e3:+.2f} ms, rate {c.rate * 1e6:+.0f} ppm"
@@ -95,6 +109,8 @@ class Schedule:
             out.append(f"tick jitter: mean {j.mean * 1e3:.2f} ms, pauses up to "
                        f"{j.pause * 1e3:.0f} ms at {j.pause_p:.1%} of wake-ups")
         out += [_fault_text(f) for f in self.faults]
+        if not self.clocks and self.members:
+            out.append(f"a killed process's token outlives it by {self.close * 1e3:.1f} ms")
         out += [f"{e['kind']} of agent {e['agents'][0]} at t = {e['t']:.3f} s"
                 + (f" ({e['state']})" if e["kind"] == "rejoin" else "") for e in self.members]
         return out
@@ -162,7 +178,8 @@ def draw(sc: Scenario, seed: int, members: bool = True) -> Schedule:
             faults.append(Fault("partition", t0, min(t1, t0 + 0.2), group=group))
         else:
             faults.append(Fault("rogue", t0, t1, a=rng.randrange(n), amount=rng.uniform(100, 3000)))
-    return Schedule(seed, tuple(faults), tuple(_draw_members(sc, rng) if members else ()))
+    drawn = tuple(_draw_members(sc, rng) if members else ())
+    return Schedule(seed, tuple(faults), drawn, close=rng.uniform(0.001, 0.03))
 
 
 def draw_rt(sc: Scenario, seed: int) -> Schedule:
@@ -251,7 +268,7 @@ def _reference(sc: Scenario) -> simulator.Record:
     return rec
 
 
-def run_one(base: Scenario, sched: Schedule, knobs: Knobs | None = None,
+def run_one(base: Scenario, sched: Schedule, knobs: Broken | None = None,
             memo: Memo | None = None) -> RunResult:
     """Run ``sched`` on the shortened scenario ``base``; check every invariant. ``memo``:
     the arithmetic already done by earlier schedules of the campaign (see Memo)."""
@@ -259,7 +276,9 @@ def run_one(base: Scenario, sched: Schedule, knobs: Knobs | None = None,
         return run_one_rt(base, sched)
     sc = with_members(base, sched.members)
     t = time.perf_counter()
-    out = World(sc, sched.seed, net=Net(), faults=sched.faults, knobs=knobs,
+    out = World(sc, sched.seed, net=Net(kill_delay=sched.close), faults=sched.faults,
+                knobs=knobs if isinstance(knobs, Knobs) else None,
+                drills=knobs if isinstance(knobs, dr.Knobs) else None,
                 max_time=bound(sc), memo=memo).run()
     wall = time.perf_counter() - t
     rec = _reference(sc)
@@ -332,6 +351,8 @@ def check(sc: Scenario, rec: simulator.Record, out: Outcome) -> dict[str, str]:
         bad["finite"] = out.failed[0] if out.failed else f"{out.nonfinite} non-finite rows"
     if out.uncounted:
         bad["counted"] = f"{out.uncounted} messages neither accepted nor counted"
+    if out.supervisor:
+        bad["supervised"] = out.supervisor[0]
     if "equal" not in bad:
         v_sim, v_world = _verdicts(sc, rec), _verdicts(sc, dataclasses.replace(rec, x=out.x))
         if v_sim != v_world:
@@ -345,7 +366,7 @@ def _verdicts(sc: Scenario, rec: simulator.Record) -> list[str]:
 
 
 # ------------------------------------------------------------------------- shrinking
-def shrink(base: Scenario, sched: Schedule, knobs: Knobs | None = None,
+def shrink(base: Scenario, sched: Schedule, knobs: Broken | None = None,
            memo: Memo | None = None) -> Schedule:
     """The fewest faults that still fail (greedy: drop one, keep it dropped if still failing)."""
     items = sched.items()
@@ -398,7 +419,7 @@ class Campaign:
                 "virtual_seconds": self.virtual, "ok": self.ok}
 
 
-def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Knobs | None = None,
+def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Broken | None = None,
              progress=None, max_failures: int = 3, cli_extra: str = "",
              jobs: int = 1) -> Campaign:
     """Run ``n`` schedules (seeds seed .. seed + n - 1); shrink up to ``max_failures``.
@@ -436,7 +457,7 @@ def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Knobs | Non
 CHUNK = 10  # schedules a worker runs per task
 
 
-def _results(base: Scenario, seeds: range, knobs: Knobs | None, memo: Memo,
+def _results(base: Scenario, seeds: range, knobs: Broken | None, memo: Memo,
              jobs: int) -> Iterator[tuple[int, RunResult]]:
     """(seed, result) in seed order, computed here or by ``jobs`` worker processes."""
     if jobs <= 1:
@@ -458,7 +479,7 @@ _WORKER_MEMO: dict[str, Memo] = {}
 
 
 def _run_chunk(base: Scenario, seeds: list[int],
-               knobs: Knobs | None) -> list[tuple[int, RunResult]]:
+               knobs: Broken | None) -> list[tuple[int, RunResult]]:
     """A worker's share: its own memo, kept across the chunks it is given."""
     logging.getLogger("dat_mesh").setLevel(logging.ERROR)
     memo = _WORKER_MEMO.get(base.name)
@@ -467,7 +488,7 @@ def _run_chunk(base: Scenario, seeds: list[int],
     return [(s, run_one(base, draw(base, s), knobs, memo)) for s in seeds]
 
 
-def replay(base: Scenario, seed: int, keep: str | None, knobs: Knobs | None = None) -> RunResult:
+def replay(base: Scenario, seed: int, keep: str | None, knobs: Broken | None = None) -> RunResult:
     """Run exactly the schedule of ``seed`` (with only the faults ``keep`` names)."""
     logging.getLogger("dat_mesh").setLevel(logging.ERROR)
     return run_one(base, parse_keep(draw(base, seed), keep), knobs)

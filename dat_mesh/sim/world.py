@@ -16,16 +16,23 @@ token lasts until the lease runs out. A rogue node taps the estimates on the net
 sends hostile ones: garbage, malformed, exact replays, far-future rounds, absurd sequence
 numbers and incarnation jumps.
 
-The scenario's membership events are handled as the supervisor does in lock-step: an agent
-pauses at its round by itself; a rejoin spawns a new core with incarnation + 1 at the rejoin
-round, once the predecessor's token is gone, fresh (:func:`dat_mesh.spec.membership.rejoin_z`)
-or with the predecessor's checkpoint.
+The scenario's membership events are enacted by the supervisor's own engines, as in a
+networked run: a :class:`~dat_mesh.engine.supervisor.SupervisorCore` follows the agents'
+sampled telemetry, their statuses, their tokens (one per session, as the router shows them)
+and their processes' exits, and :class:`~dat_mesh.engine.drills.Drills` decides: an agent
+pauses at its round by itself and says so; the drills SIGKILL or SIGSTOP it, and a rejoin
+starts a new incarnation (incarnation + 1, at the rejoin round, fresh
+(:func:`dat_mesh.spec.membership.rejoin_z`) or from the checkpoint at the pause) once the
+predecessor's exit and then its token's withdrawal are seen. A killed process's token
+outlives it by ``Net.kill_delay`` (the router's notice of the closed connection), by the
+lease when a partition cuts it off. So fault campaigns judge the supervisor's rules too.
 
 What is modelled more simply than the processes: telemetry and status reach the injector as
-typed values (with the link's latency and loss), not encoded batches; there is no
-supervisor process (the world enacts its lock-step decisions); no message authentication
-(the rogue has no keys and forges no values: what it sends is what the decoder, the windows
-and the sequence guard must stop).
+typed values (with the link's latency and loss) and the supervisor as encoded samples over a
+lossless link; no message authentication (the rogue has no keys and forges no values: what
+it sends is what the decoder, the windows and the sequence guard must stop). The real-time
+world (:class:`RealtimeWorld`) still enacts its scenario's events itself, by commands and
+signals at their instants.
 """
 
 from __future__ import annotations
@@ -34,11 +41,14 @@ import bisect
 import heapq
 import math
 import random
+import signal
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
+from dat_mesh.engine import drills as dr
 from dat_mesh.engine import realtime as rtc
 from dat_mesh.engine.commands import CommandGate
 from dat_mesh.engine.lockstep import (
@@ -57,14 +67,15 @@ from dat_mesh.engine.lockstep import (
 )
 from dat_mesh.engine.pacing import PacingCore, Send, next_period, rt_period, rt_span
 from dat_mesh.engine.realtime import RealtimeCore
-from dat_mesh.engine.telemetry import AGENT_SAMPLE_EVERY, Sampler
+from dat_mesh.engine.supervisor import Role, SupervisorCore
+from dat_mesh.engine.telemetry import AGENT_SAMPLE_EVERY, Sampler, telemetry_payload, telemetry_row
 from dat_mesh.errors import WireError
 from dat_mesh.model import laws
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.spec.injection import injectable
-from dat_mesh.spec.membership import Transition, initial_z, rejoin_z, schedule
-from dat_mesh.spec.scenario import Scenario
+from dat_mesh.spec.membership import initial_z, rejoin_z
+from dat_mesh.spec.scenario import Scenario, with_overrides
 
 
 class _Parcel:
@@ -102,6 +113,7 @@ class Net:
     reorder_delay: float = 0.004
     token_delay: float = 0.001  # a token change reaches every observer this much later
     kill_delay: float = 0.002  # a killed process's token vanishes this much later
+    reap_delay: float = 0.001  # the supervisor learns of a child's exit this much later
     lease: float = 0.05  # a frozen process's token lasts this long
     spawn_delay: float = 0.005  # a new incarnation starts this long after the token is gone
 
@@ -139,10 +151,13 @@ class Node:
     inc: int
     seq: int = 0
     #: its rows on the wire, sampled as the agent process samples them (virtual time)
-    sampler: Sampler[int] = field(default_factory=lambda: Sampler(AGENT_SAMPLE_EVERY))
+    sampler: Sampler[StepDone] = field(default_factory=lambda: Sampler(AGENT_SAMPLE_EVERY))
     started: bool = False
-    frozen: bool = False
+    frozen: bool = False  # paused at its round (waiting for its signal) or SIGSTOPped
     gone: bool = False
+    token: bool = False  # its session's token is up (as the supervisor will learn it)
+    tel_seq: int = 0
+    status_seq: int = 0
     timer_at: float = math.inf  # the pending timer, so a poll does not schedule it twice
 
 
@@ -164,6 +179,8 @@ class Outcome:
     events: int = 0
     livelock: str = ""  # the event budget ran out: the run keeps busy without finishing
     z: np.ndarray | None = None  # real time: (K, N, p) z of every row computed, NaN elsewhere
+    #: lock-step: what the supervisor's core refused or caught, and its drills left undone
+    supervisor: list[str] = field(default_factory=list)
 
 
 class _Network:
@@ -286,13 +303,12 @@ class World(_Network):
 
     def __init__(self, sc: Scenario, seed: int, *, net: Net = Net(), faults: tuple[Fault, ...] = (),
                  knobs: Knobs | None = None, max_time: float | None = None,
-                 memo: Memo | None = None):
+                 memo: Memo | None = None, drills: dr.Knobs | None = None):
         super().__init__(sc, seed, net, faults)
         self.knobs = knobs or Knobs()
         self.memo = memo
         self.max_time = max_time if max_time is not None else 10.0 + 0.1 * self.K * self.h * 1000
         self.max_events = 200 * self.K * self.n  # a clean run takes about 7 per agent a round
-        self.sched = schedule(sc)
         self.injectable = injectable(sc)
         self.nodes: dict[int, Node] = {}
         self.tokens: set[int] = set()  # agents whose token is up (as the router sees it)
@@ -302,17 +318,27 @@ class World(_Network):
         self.out = Outcome(np.full((self.K, self.n, self.p), np.nan), False, 0.0)
         self.rows: list[tuple[int, int, np.ndarray, np.ndarray]] = []  # (k, agent, x, z)
         self._all_nodes: list[Node] = []  # every incarnation, for the drop counts
-        self.rejoins_pending = 0
         self.owner: dict[int, Node] = {}  # agent -> the process whose token is up
         self.settled = False
+        # the supervisor: its core's books and its drills, fed what the process is fed
+        # (a real-time scenario in this world runs in lock-step: so do its drills)
+        self.sup = SupervisorCore(sc if sc.run.clock == "lock-step" else
+                                  with_overrides(sc, **{"run.clock": "lock-step"}), "world")
+        self.drills = dr.Drills(self.sup, drills)
+        self.spawning = 0  # incarnations started and not yet up
+        self.drill_at = math.inf  # the pending drill timer
+        self.pids = 0
 
     # ------------------------------------------------------------ the event heap
     def run(self) -> Outcome:
         """Run until every agent is done (or stalled, failed, or time is up)."""
         z0 = initial_z(self.sc)
         params = self.sc.law_params()
+        self.sup.start(0.0)
         for i in range(self.n):
+            self._adopt(i)
             self._spawn(i, 0, 0, laws.initial_state(params, z0[i:i + 1]))
+        self._drive()
         for f in self.faults:
             if f.kind == "rogue":
                 self.at(f.t0, self._rogue, f)
@@ -339,8 +365,9 @@ class World(_Network):
                    for nd in self.nodes.values()) and not self._pending_rejoins()
 
     def _pending_rejoins(self) -> bool:
-        """A rejoin still to spawn: the run is not over while a leaver will come back."""
-        return self.rejoins_pending > 0
+        """A drill step still to carry out (a leaver will come back) or an incarnation
+        starting: the run is not over."""
+        return self.spawning > 0 or not self.drills.finished
 
     def _outcome(self) -> Outcome:
         o = self.out
@@ -362,6 +389,11 @@ class World(_Network):
                 counts[r] = counts.get(r, 0) + c
         o.drops = counts
         o.lost = self.lost.as_dict()
+        o.supervisor = [f"{i['reason']} on {i['key']}: {i['detail']} (x{i['count']})"
+                        for i in self.sup.intrusions]
+        o.supervisor += [f"drill not carried out: {w}" for w in self.drills.describe()]
+        if self.drills.step is not None or self.drills.plan:
+            o.supervisor.append(f"drill steps left: {len(self.drills.plan) + 1}")
         return o
 
     # ------------------------------------------------------------ processes
@@ -376,11 +408,20 @@ class World(_Network):
         core.on_injector_token(True, self.now)
         self._token(i, True, 0.0, nd)
 
+    def _adopt(self, i: int) -> None:
+        """Agent i's process is started (the supervisor's books: it is ours)."""
+        self.pids += 1
+        self.sup.on_spawn(Role.of_agent(i + 1), self.pids)
+
     def _token(self, i: int, up: bool, delay: float, nd: Node) -> None:
         """Agent i's token (held by process ``nd``) appears / vanishes after ``delay``;
         observers learn it later. A token already gone, or taken over by a newer incarnation,
-        does not vanish again (a frozen process's lease runs out after it was killed)."""
+        does not vanish again (a frozen process's lease runs out after it was killed). The
+        supervisor sees each session's token, as the router shows it."""
         def change() -> None:
+            if nd.token != up:
+                nd.token = up
+                self.at(self.now + self.net.token_delay, self._sup_token, i, nd.inc, up)
             if up:
                 self.owner[i] = nd
             elif self.owner.get(i) is nd:
@@ -461,62 +502,132 @@ class World(_Network):
 
     def _row(self, nd: Node, act: StepDone) -> None:
         """Round k's row: sampled on the wire as the agent process samples it (the injector
-        paces its windows by the samples)."""
+        paces its windows by the samples, the supervisor follows progress by them)."""
         self.rows.append((act.k, nd.core.i, act.x, act.z))  # checked at the end, at once
-        due = nd.sampler.offer(self.now, act.k)
+        due = nd.sampler.offer(self.now, act)
         if due is not None:
-            self._send(nd.core.i, INJ, self._progress, (nd.core.i, due + 1))
+            self._sample(nd, due)
 
     def _flush(self, nd: Node) -> None:
         """The held row, before a stop or an exit (the agent's flush_telemetry)."""
-        k = nd.sampler.flush()
-        if k is not None:
-            self._send(nd.core.i, INJ, self._progress, (nd.core.i, k + 1))
+        due = nd.sampler.flush()
+        if due is not None:
+            self._sample(nd, due)
+
+    def _sample(self, nd: Node, act: StepDone) -> None:
+        i = nd.core.i
+        self._send(i, INJ, self._progress, (i, act.k + 1))
+        nd.tel_seq += 1
+        row = telemetry_row(self.sc.law.kind, self.h, act.k, act.x, act.z, act.phi, act.u,
+                            act.d, act.est, act.xhat, [j + 1 for j in act.nbrs])
+        self._to_sup(self.sup.keys.tel(i + 1), telemetry_payload(i + 1, nd.tel_seq, nd.inc, row))
 
     # ------------------------------------------------------------ membership (supervisor)
     def _exit(self, nd: Node, act: Exit) -> None:
-        """A scheduled leave / crash / freeze paused at its round: enact it, then the rejoin."""
+        """A scheduled leave / crash / freeze paused at its round, as the agent process does:
+        its checkpoint, then its status (``stopped`` at round k); a leaver exits, a crash or
+        freeze waits for the supervisor's signal. The supervisor's drills do the rest."""
         i = nd.core.i
         self.checkpoints[i] = nd.core.state
         kind = act.kinds[0]
-        if kind == "freeze":
-            nd.frozen = True
-            self._token(i, False, self.net.lease, nd)
-            t_gone = self.now + self.net.lease
-        else:
-            nd.gone = True
-            self._token(i, False, self.net.kill_delay if kind == "crash" else 0.0, nd)
-            t_gone = self.now + self.net.kill_delay
-        rj = self._next_rejoin(i, act.k)
-        if rj is None:
+        nd.status_seq += 1
+        self._to_sup(self.sup.keys.status(i + 1), wire.encode(wire.Status.model_construct(
+            v=wire.VERSION, sender=i + 1, seq=nd.status_seq, t=act.k * self.h, inc=nd.inc,
+            state="stopped", rounds=act.k, drops={}, msgs={}, lateness={},
+            detail=f"{kind} at round {act.k}", halt=cast("wire.HaltCause", kind),
+            halt_round=act.k, ctrl_wait=None, equivocators=[])))
+        nd.frozen = True  # it computes nothing more
+        if "leave" in act.kinds:
+            self._end(nd, 0, 0.0)
+
+    def _end(self, nd: Node, rc: int, token_delay: float) -> None:
+        """Process ``nd`` ends with exit code ``rc``: its token vanishes ``token_delay``
+        later; the supervisor sees the exit (its driver's check of its children)."""
+        if nd.gone:
             return
-        if kind == "freeze":
-            t_gone = self.now + self.net.kill_delay  # the rejoin kills the frozen predecessor
-            self.at(self.now, self._kill_frozen, nd)
-        t_spawn = t_gone + self.net.token_delay + self.net.spawn_delay
-        self.rejoins_pending += 1
-        self.at(t_spawn, self._rejoin, i, rj, nd.inc + 1)
+        nd.gone = True
+        self._token(nd.core.i, False, token_delay, nd)
+        self.at(self.now + self.net.reap_delay, self._sup_exit, nd.core.i, nd, rc)
 
-    def _kill_frozen(self, nd: Node) -> None:
-        if not nd.gone:
-            nd.gone = True
-            self._token(nd.core.i, False, self.net.kill_delay, nd)
+    # ------------------------------------------------------------ the supervisor
+    def _to_sup(self, key: str, payload: bytes) -> None:
+        """A sample towards the supervisor: the slowest link's latency, no loss (a status
+        that says "paused" is what a drill waits for; a process re-sends it until then)."""
+        self.at(self.now + self.net.lat_hi, self._sup_sample, key, payload)
 
-    def _next_rejoin(self, i: int, k: int) -> Transition | None:
-        for tr in self.sched:
-            if tr.kind == "rejoin" and tr.k >= k and i in tr.agents:
-                return tr
-        return None
+    def _sup_sample(self, key: str, payload: bytes) -> None:
+        self.sup.on_sample(key, payload, self.now)
+        self._drive()
 
-    def _rejoin(self, i: int, tr: Transition, inc: int) -> None:
-        self.rejoins_pending -= 1
+    def _sup_token(self, i: int, inc: int, up: bool) -> None:
+        self.sup.on_token(self.sup.keys.alive_agent(i + 1, f"w{inc}"), up, self.now)
+        self._drive()
+
+    def _sup_exit(self, i: int, nd: Node, rc: int) -> None:
+        for r in self.sup.on_exit(Role.of_agent(i + 1), rc, "", self.now):
+            self.drills.restart(r, self.now)
+        self._drive()
+
+    def _drive(self) -> None:
+        """Carry out what the drills decide now; poll them again when they are due."""
+        for act in self.drills.poll(self.now):
+            self._carry_out(act)
+        due = self.drills.due(self.now)
+        if due < self.drill_at:
+            self.drill_at = due
+            self.at(due, self._drill_timer, due)
+
+    def _drill_timer(self, when: float) -> None:
+        if self.drill_at == when:
+            self.drill_at = math.inf
+            self._drive()
+
+    def _carry_out(self, act: dr.Action) -> None:
+        if isinstance(act, dr.Spawn):
+            inc = act.incarnation
+            if inc.start_round is None or act.early:
+                raise NotImplementedError("the lock-step world starts incarnations at a round")
+            self._adopt(inc.agent - 1)
+            self.spawning += 1
+            self.at(self.now + self.net.spawn_delay, self._rejoin, inc)
+        elif isinstance(act, dr.Signal):
+            nd = self.nodes.get(act.role.number - 1) if act.role.number is not None else None
+            if nd is None or nd.gone:
+                return
+            if act.sig == signal.SIGKILL:
+                self._end(nd, -signal.SIGKILL, self._close_delay(nd.core.i))
+            elif act.sig == signal.SIGSTOP:
+                nd.frozen = True
+                self._token(nd.core.i, False, self.net.lease, nd)
+        elif isinstance(act, dr.Send | dr.Adopt):
+            raise NotImplementedError(f"{act}: a real-time drill in the lock-step world")
+        # ExpectExit: the core's books already say so; NetFault: the scenario's packet-level
+        # faults are nftables rules of a --netns run (the world's own faults are its Fault list)
+
+    def _close_delay(self, i: int) -> float:
+        """How long a killed agent's token outlives it: the router sees the connection close
+        after ``kill_delay`` (plus a delay spike on its links); an agent cut off by a
+        partition cannot tell it, and its token lasts until the lease runs out."""
+        delay = self.net.kill_delay
+        for f in self.faults:
+            if f.active(self.now):
+                if f.kind == "partition" and i in f.group:
+                    return max(delay, self.net.lease)
+                if f.kind == "spike" and f.a == i:
+                    delay += f.amount
+        return delay
+
+    def _rejoin(self, inc: dr.Incarnation) -> None:
+        self.spawning -= 1
+        i = inc.agent - 1
         params = self.sc.law_params()
         ck = self.checkpoints.get(i)
-        if tr.state == "preserved" and ck is not None:
+        if inc.resume and ck is not None:
             state = ck
         else:
-            state = laws.initial_state(params, rejoin_z(self.sc, i, inc)[None])
-        self._spawn(i, inc, tr.k, state)
+            state = laws.initial_state(params, rejoin_z(self.sc, i, inc.inc)[None])
+        assert inc.start_round is not None
+        self._spawn(i, inc.inc, inc.start_round, state)
 
     def _node(self, i: int) -> Node | None:
         nd = self.nodes.get(i)

@@ -414,3 +414,25 @@ def test_chaos_realtime_skewed_clocks_that_broke_convergence_now_pass(capsys):
     assert "pass" in capsys.readouterr().out
     off = chaos.run_one_rt(scenario("rt_dat_six", **{"run.compensate": False}), sched)
     assert set(off.failed) == {"converges"} and "tail error" in off.failed["converges"]
+
+
+def test_chaos_catches_a_supervisor_that_rejoins_under_the_old_token(capsys):
+    """The supervisor's rule broken on purpose: a rejoin no longer waits until the killed
+    predecessor's token is gone. The world drives the supervisor's core and drills, so the
+    campaign sees what a networked run saw (the neighbours keep the old incarnation, the new
+    one is never taken, the run stalls) and names the second session under the token; the
+    replay it prints fails the same way, and the same schedule with the rule intact passes."""
+    argv = ["chaos", "scenarios/fig4_ad_dat.toml", "--schedules", "8", "--seed", "0",
+            "--disable", "token-wait"]
+    assert main(argv) == 1
+    out = capsys.readouterr().out
+    replay = next(line.split("replay: ", 1)[1] for line in out.splitlines() if "replay: " in line)
+    assert "--disable token-wait" in replay
+    assert main(shlex.split(replay)[1:]) == 1
+    again = capsys.readouterr().out
+    assert "FAIL supervised" in again and "a second session holds agent" in again
+    assert "FAIL no_deadlock" in again
+    words = shlex.split(replay)
+    seed, keep = int(words[words.index("--replay") + 1]), words[words.index("--keep") + 1]
+    base = chaos.shorten(scenario("fig4_ad_dat"))
+    assert not chaos.replay(base, seed, keep).failed  # the rule intact: the same faults pass
