@@ -26,16 +26,19 @@ both carry the actions out, so fault campaigns judge these rules too.
 from __future__ import annotations
 
 import enum
+import logging
 import math
 import signal
 from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
-from dat_mesh.engine.supervisor import PRESPAWN_S, Restart, Role, SupervisorCore
+from dat_mesh.engine.supervisor import PRESPAWN_S, Restart, Role, RoleKind, SupervisorCore
 from dat_mesh.protocol import wire
 from dat_mesh.spec.membership import Transition, schedule
 from dat_mesh.spec.scenario import NET_KINDS
+
+log = logging.getLogger("dat_mesh.procs.supervisor")
 
 #: a rejoin waits this long for a killed predecessor to end, then this long for its token [s]
 EXIT_WAIT = 5.0
@@ -248,6 +251,7 @@ class Drills:
         self.tasks: list[_Task] = []  # the current step's
         self.restarts: list[_Task] = []
         self.early: set[int] = set()  # agents with a process started early, not yet adopted
+        self.signalled: set[Role] = set()  # the current step's processes signalled
         self.stopped = False
         if not self.plan:
             core.pending_events = False
@@ -351,6 +355,7 @@ class Drills:
                                                  resume=tr.state == "preserved"), early=True))
             return True
         self.tasks = []
+        self.signalled = set()
         for a in agents:
             act = enact(core, tr.kind, a, tr.k)
             if act is None:
@@ -418,8 +423,15 @@ class Drills:
                 return
             if act.command is not None:
                 out.append(Send(act.command, a))
-            if act.signal is not None and self._running(a):
-                out.append(Signal(core.role_of(a), act.signal))
+            role = core.role_of(a)
+            if act.signal is not None and self._running(a) and role not in self.signalled:
+                self.signalled.add(role)  # a host's block: its first agent's event takes it
+                if role.kind is RoleKind.HOST:
+                    assert core.blocks is not None and role.number is not None
+                    b = core.blocks[role.number]
+                    log.warning("%s of agent %d is a %s of %s: it takes the whole block "
+                                "(agents %d-%d)", t.kind, a, t.kind, role.label, b[0], b[-1])
+                out.append(Signal(role, act.signal))
             t.state = State.DONE
             return
         if t.state is State.BACKOFF:

@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 from dat_mesh.engine import drills
 from dat_mesh.engine import supervisor as core
 from dat_mesh.engine.journal import Journal
-from dat_mesh.engine.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, RoleKind, SupervisorCore
+from dat_mesh.engine.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, SupervisorCore
 from dat_mesh.errors import RuntimeFailure
 from dat_mesh.net.security import DEFAULT_HOSTS, Identity, RunCredentials
 from dat_mesh.net.transport import RouterHandle, ZenohTransport, open_router
@@ -465,14 +465,8 @@ class Supervisor:
             self._expect_exit(act.role, self.children.get(act.role))
         elif isinstance(act, drills.Signal):
             child = self.children.get(act.role)
-            if child is None or child.returncode is not None:
-                return
-            if act.role.kind is RoleKind.HOST:
-                assert self.core.blocks is not None and act.role.number is not None
-                b = self.core.blocks[act.role.number]
-                log.warning("%s of %s takes its whole block (agents %d-%d)",
-                            signal.Signals(act.sig).name, act.role.label, b[0], b[-1])
-            child.signal(act.sig)
+            if child is not None and child.returncode is None:
+                child.signal(act.sig)
         elif isinstance(act, drills.Send):
             self.send(act.cmd, act.target)
         elif isinstance(act, drills.NetFault):

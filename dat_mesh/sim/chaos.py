@@ -31,7 +31,7 @@ events only. Invariants (:data:`RT_INVARIANTS`):
 - ``converges``: where the simulator's tail error is within the scenario's bound, the
   world's is too (x of every agent against the simulator's targets over the tail window);
 - ``ran``: every agent that is to run reaches the horizon;
-- ``finite`` and ``counted``, as above.
+- ``finite``, ``counted`` and ``supervised``, as above.
 
 A failing schedule is shrunk (greedy delta debugging over its fault list: drop a fault,
 keep it dropped while the run still fails) and printed with a one-line replay command.
@@ -61,7 +61,7 @@ INVARIANTS = ("equal", "no_deadlock", "finite", "counted", "verdicts", "supervis
 #: a deliberately broken rule, what a campaign must catch: an agent's (lock-step engine) or
 #: the supervisor's (its drills)
 Broken = Knobs | dr.Knobs
-RT_INVARIANTS = ("converges", "ran", "finite", "counted")
+RT_INVARIANTS = ("converges", "ran", "finite", "counted", "supervised")
 #: real-time schedules: clock offsets up to this [s] and rate errors up to this (hosts kept
 #: by NTP on one network), tick jitter of mean up to RT_JITTER [s], pauses up to RT_PAUSE [s]
 #: with probability up to RT_PAUSE_P. (Offsets persist, unlike jitter: one agent's ticks
@@ -290,7 +290,7 @@ def run_one_rt(sc: Scenario, sched: Schedule) -> RunResult:
     """Run the real-time schedule ``sched`` on ``sc``; check every real-time invariant."""
     t = time.perf_counter()
     out = RealtimeWorld(sc, sched.seed, net=Net(), faults=sched.faults, clocks=sched.clocks,
-                        jitter=sched.jitter).run()
+                        jitter=sched.jitter).run()  # (no broken rule here: lock-step only)
     wall = time.perf_counter() - t
     rec = _reference(sc)
     return RunResult(sched.seed, check_rt(sc, rec, out), wall, out.t_end, sc.n_rounds,
@@ -323,6 +323,8 @@ def check_rt(sc: Scenario, rec: simulator.Record, out: Outcome) -> dict[str, str
         bad["finite"] = out.failed[0] if out.failed else f"{out.nonfinite} non-finite rows"
     if out.uncounted:
         bad["counted"] = f"{out.uncounted} messages neither accepted nor counted"
+    if out.supervisor:
+        bad["supervised"] = out.supervisor[0]
     return bad
 
 

@@ -31,8 +31,7 @@ What is modelled more simply than the processes: telemetry and status reach the 
 typed values (with the link's latency and loss) and the supervisor as encoded samples over a
 lossless link; no message authentication (the rogue has no keys and forges no values: what
 it sends is what the decoder, the windows and the sequence guard must stop). The real-time
-world (:class:`RealtimeWorld`) still enacts its scenario's events itself, by commands and
-signals at their instants.
+world (:class:`RealtimeWorld`) drives the same core and drills on the supervisor's clock.
 """
 
 from __future__ import annotations
@@ -389,11 +388,7 @@ class World(_Network):
                 counts[r] = counts.get(r, 0) + c
         o.drops = counts
         o.lost = self.lost.as_dict()
-        o.supervisor = [f"{i['reason']} on {i['key']}: {i['detail']} (x{i['count']})"
-                        for i in self.sup.intrusions]
-        o.supervisor += [f"drill not carried out: {w}" for w in self.drills.describe()]
-        if self.drills.step is not None or self.drills.plan:
-            o.supervisor.append(f"drill steps left: {len(self.drills.plan) + 1}")
+        o.supervisor = _supervisor_findings(self.sup, self.drills)
         return o
 
     # ------------------------------------------------------------ processes
@@ -689,6 +684,15 @@ class World(_Network):
         self._sends(self.pacing.resend(a, k))
 
 
+def _supervisor_findings(sup: SupervisorCore, drills: dr.Drills) -> list[str]:
+    """What the supervisor's core caught, and the drill steps it left undone."""
+    out = [f"{i['reason']} on {i['key']}: {i['detail']} (x{i['count']})" for i in sup.intrusions]
+    out += [f"drill not carried out: {w}" for w in drills.describe()]
+    if drills.step is not None or drills.plan:
+        out.append(f"drill steps left: {len(drills.plan) + (drills.step is not None)}")
+    return out
+
+
 def _may_act(core: LockstepCore, k: int) -> bool:
     """Whether an input of round k can let ``core`` act: a waiting round completes only
     with its own round's inputs (most arrive ahead: a window of control values, a faster
@@ -754,6 +758,7 @@ class RtNode:
     seq: int = 0
     frozen: bool = False
     gone: bool = False
+    token: bool = False  # its session's token is up (as the supervisor will learn it)
     timer_at: float = math.inf
     #: which commands it obeys, as a real-time agent process's (engine/commands.py)
     commands: CommandGate = field(default_factory=lambda: CommandGate(
@@ -774,19 +779,21 @@ class RealtimeWorld(_Network):
     drift-free schedule of :func:`~dat_mesh.engine.pacing.next_period`); links as
     :class:`Net` and ``faults`` say.
 
-    The supervisor's real-time enactment of the scenario's events, at their run time on the
+    The scenario's events are the supervisor's drills (:class:`~dat_mesh.engine.drills.Drills`
+    over a :class:`~dat_mesh.engine.supervisor.SupervisorCore`), at their run time on the
     supervisor's clock (virtual time): leave, partition and heal are commands over the
     network (each agent judges them on its own clock); a crash kills the process (its token
-    vanishes ``kill_delay`` later), a freeze stops it (the token lasts the lease); a rejoin
-    starts a new incarnation at the tick due then, fresh or from the last checkpoint (a
-    frozen predecessor is killed first). Estimates reaching a partitioned agent are counted
+    vanishes ``kill_delay`` later), a freeze stops it (the token lasts the lease); a rejoin's
+    process is started early and joins at the tick due at its instant, once its
+    predecessor's token is gone (a frozen predecessor is killed first), fresh or from the
+    last checkpoint. Estimates reaching a partitioned agent are counted
     by the network (``partitioned``): its links are cut, they are no drop of its own.
     """
 
     def __init__(self, sc: Scenario, seed: int, *, net: Net = Net(), faults: tuple[Fault, ...] = (),
                  clocks: tuple[Clock, ...] = (), jitter: Jitter = Jitter(),
                  stalls: Stalls = Stalls(), max_time: float | None = None,
-                 core_type: type[RealtimeCore] = RealtimeCore):
+                 core_type: type[RealtimeCore] = RealtimeCore, drills: dr.Knobs | None = None):
         if sc.run.clock != "real-time":
             raise ValueError(f"scenario {sc.name!r} is {sc.run.clock}: the real-time world runs "
                              "real-time scenarios (--set run.clock=real-time)")
@@ -809,6 +816,13 @@ class RealtimeWorld(_Network):
         self.rows: list[tuple[int, int, np.ndarray, np.ndarray]] = []
         self.late: list[float] = []  # tick lateness on each process's clock [s]
         self.catchup_steps = 0
+        # the supervisor: its core's books and its drills, on its own clock (virtual time)
+        self.sup = SupervisorCore(sc, "world")
+        self.drills = dr.Drills(self.sup, drills)
+        self.drill_at = math.inf
+        self.early: dict[int, dr.Incarnation] = {}  # rejoins started early, not yet adopted
+        self.token_down_at: dict[int, float] = {}  # agent -> when its last token went
+        self.pids = 0
         # the machine's stalls, [start, end) in virtual time, drawn once (none: no draw)
         self.stalls: list[tuple[float, float]] = []
         t = 0.0
@@ -824,14 +838,15 @@ class RealtimeWorld(_Network):
         z0 = initial_z(self.sc)
         params = self.sc.law_params()
         for i in range(self.n):
+            self._adopt(i)
             self._spawn(i, 0, 0, laws.initial_state(params, z0[i:i + 1]))
         for i in range(self.n):
             self.at(EPOCH / 2, self._start, self.nodes[i])  # "start", with the epoch
         if self.pacing.targets:
             self.at(EPOCH, self._inject, 0)
-        for ev in self.sc.events:
-            for a in ev.agents:
-                self.at(EPOCH + ev.t, self._event, ev.kind, a - 1, ev.state)
+        epoch = self.sup.start(0.0)  # the scenario's events are its drills' steps
+        assert epoch == EPOCH
+        self._drive()
         for f in self.faults:
             if f.kind == "rogue":
                 self.at(f.t0, self._rogue, f)
@@ -867,6 +882,7 @@ class RealtimeWorld(_Network):
                 counts[r] = counts.get(r, 0) + c
         o.drops = counts
         o.lost = self.lost.as_dict()
+        o.supervisor = _supervisor_findings(self.sup, self.drills)
         return o
 
     def _stalled(self, t: float) -> float | None:
@@ -902,8 +918,19 @@ class RealtimeWorld(_Network):
         nd.core.start(EPOCH)  # the supervisor's epoch, read on this process's clock
         self._arm(nd)
 
+    def _adopt(self, i: int) -> None:
+        """Agent i's process is started (the supervisor's books: it is ours)."""
+        self.pids += 1
+        self.sup.on_spawn(Role.of_agent(i + 1), self.pids)
+
     def _token(self, i: int, up: bool, delay: float, nd: RtNode) -> None:
+        if not up:
+            self.token_down_at[i] = self.now + delay
+
         def change() -> None:
+            if nd.token != up:
+                nd.token = up
+                self.at(self.now + self.net.token_delay, self._sup_token, i, nd.inc, up)
             if up:
                 self.owner[i] = nd
             elif self.owner.get(i) is nd:
@@ -996,39 +1023,78 @@ class RealtimeWorld(_Network):
             self.out.failed.append(act.detail)
         elif isinstance(act, rtc.Exit):
             self.checkpoints[i] = core.state
-            nd.gone = True
-            self._token(i, False, 0.0, nd)
+            self._end(nd, 0, 0.0)
 
     # ------------------------------------------------------------ the supervisor
-    def _event(self, kind: str, i: int, state: str) -> None:
-        if self._held(self._event, kind, i, state):  # the supervisor stands still too
+    def _end(self, nd: RtNode, rc: int, token_delay: float) -> None:
+        """Process ``nd`` ends with exit code ``rc``; its token vanishes ``token_delay`` later."""
+        if nd.gone:
             return
-        nd = self.nodes.get(i)
-        if kind in ("leave", "partition", "heal"):
-            self.cmd_seq += 1
-            self._send(SUP, i, self._deliver_cmd, (i, kind, self.cmd_seq))
-        elif kind == "crash" and nd is not None and not nd.gone:
-            nd.gone = True
-            self._token(i, False, self.net.kill_delay, nd)
-        elif kind == "freeze" and nd is not None and not nd.gone:
-            nd.frozen = True
-            self._token(i, False, self.net.lease, nd)
-        elif kind == "rejoin":
-            delay = 0.0
-            if nd is not None and not nd.gone:  # a frozen predecessor is killed first
-                nd.gone = True
-                self._token(i, False, self.net.kill_delay, nd)
-                delay = self.net.kill_delay + self.net.token_delay
-            self.at(self.now + delay + self.net.spawn_delay, self._rejoin, i, state,
-                    (nd.inc + 1) if nd is not None else 1)
+        nd.gone = True
+        self._token(nd.core.i, False, token_delay, nd)
+        self.at(self.now + self.net.reap_delay, self._sup_exit, nd.core.i, rc)
 
-    def _rejoin(self, i: int, state: str, inc: int) -> None:
+    def _sup_token(self, i: int, inc: int, up: bool) -> None:
+        self.sup.on_token(self.sup.keys.alive_agent(i + 1, f"w{inc}"), up, self.now)
+
+    def _sup_exit(self, i: int, rc: int) -> None:
+        for r in self.sup.on_exit(Role.of_agent(i + 1), rc, "", self.now):
+            self.drills.restart(r, self.now)
+        self._drive()
+
+    def _drive(self) -> None:
+        """Carry out what the drills decide now, on the supervisor's clock (virtual time;
+        a machine stall holds the supervisor too); poll them again when they are due."""
+        if self._held(self._drive):
+            return
+        for act in self.drills.poll(self.now):
+            self._carry_out(act)
+        due = self.drills.due(self.now)
+        if due < self.drill_at:
+            self.drill_at = due
+            self.at(due, self._drill_timer, due)
+
+    def _drill_timer(self, when: float) -> None:
+        if self.drill_at == when:
+            self.drill_at = math.inf
+            self._drive()
+
+    def _carry_out(self, act: dr.Action) -> None:
+        if isinstance(act, dr.Send):
+            _, cmd = self.sup.command(act.cmd, act.target, self.now)
+            self._send(SUP, act.target - 1, self._deliver_cmd, (act.target - 1, act.cmd, cmd.seq))
+        elif isinstance(act, dr.Signal):
+            assert act.role.number is not None
+            nd = self.nodes.get(act.role.number - 1)
+            if nd is None or nd.gone:
+                return
+            if act.sig == signal.SIGKILL:
+                self._end(nd, -signal.SIGKILL, self.net.kill_delay)
+            elif act.sig == signal.SIGSTOP:
+                nd.frozen = True
+                self._token(nd.core.i, False, self.net.lease, nd)
+        elif isinstance(act, dr.Spawn):
+            inc = act.incarnation
+            self._adopt(inc.agent - 1)
+            if act.early:  # it sets up, then joins by itself at its instant (the Adopt)
+                self.early[inc.agent - 1] = inc
+            else:  # a restart, or a rejoin without an early start: at the tick due then
+                self.at(self.now + self.net.spawn_delay, self._rejoin, inc)
+        elif isinstance(act, dr.Adopt):
+            inc = self.early.pop(act.agent - 1)
+            # it joins once its predecessor's token is gone (the agent waits for that itself)
+            gone = self.token_down_at.get(act.agent - 1, 0.0) + self.net.token_delay
+            self.at(max(self.now, gone) + self.net.spawn_delay, self._rejoin, inc)
+        # ExpectExit: the core's books already say so; NetFault: see World._carry_out
+
+    def _rejoin(self, inc: dr.Incarnation) -> None:
+        i = inc.agent - 1
         ck = self.checkpoints.get(i)
-        if state == "preserved" and ck is not None:
+        if inc.resume and ck is not None:
             st = ck
         else:
-            st = laws.initial_state(self.sc.law_params(), rejoin_z(self.sc, i, inc)[None])
-        nd = self._spawn(i, inc, None, st)
+            st = laws.initial_state(self.sc.law_params(), rejoin_z(self.sc, i, inc.inc)[None])
+        nd = self._spawn(i, inc.inc, None, st)
         self._start(nd)
 
     def _deliver_cmd(self, i: int, cmd: str, seq: int) -> None:
