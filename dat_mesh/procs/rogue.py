@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import random
 import sys
 import time
@@ -77,6 +78,7 @@ EQUIVOCATE_TIMES = 5  # equivocate: this many times, a few rounds apart
 STOP_AT = 0.85  # the forged stop on cmd/all, last
 FLOOD = 5_000
 FUZZ = 2_000
+ROGUE_NICE = 10  # the rogue's CPU priority below the run's (os.nice increment)
 
 
 def bare(data: bytes) -> bytes:
@@ -410,6 +412,10 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     report: dict = {"identity": a.identity, "connected": False, "sent": {}}
+    # Below the run's processes on the CPU: a drill measures the runtime's defences, not an
+    # attacker that shares the 2 cores and wins them (on its own machine it would not have
+    # them). What it sends is the same; what the receivers pay for it still shows.
+    os.nice(ROGUE_NICE)
     try:
         from dat_mesh.net.security import Identity
         from dat_mesh.net.transport import ZenohTransport
