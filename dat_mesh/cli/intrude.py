@@ -44,6 +44,9 @@ RUN_ID = "intrude"
 INSIDER = 3  # the agent whose identity the insider holds
 
 
+ROGUE_NICE = 10  # a real-time drill's rogues: their CPU priority below the run's (os.nice)
+
+
 def _rogue(role: str, *extra: str, families: tuple[str, ...] | None = None) -> tuple[str, list[str]]:
     """A rogue companion of the drill's run (every attack family unless ``families``)."""
     if families is None:
@@ -77,6 +80,12 @@ def intrude_drill(path: Path, out: Path, *, duration: float, overrides: dict,
             _rogue("outsider", "--replay-from", str(warm / "recording.mcap"))], base),
     ]
     results: dict = {"scenario": path.stem, "clock": clock, "runs": {}}
+    if clock == "real-time":
+        # below the run on the CPU: a real-time verdict must judge the defences, not an
+        # attacker that shares the cores and takes them (a lock-step one does not depend on
+        # the CPU, and there a rogue starved by other work would strike after the run ended)
+        plans = [(lb, d, ins, [(r, [*argv, "--nice", str(ROGUE_NICE)]) for r, argv in rg], ov)
+                 for lb, d, ins, rg, ov in plans]
     for label, d, insecure, rogues, ov in plans:
         s = run_networked(RunOptions(scenario_path=path, out=d, overrides=ov, progress=progress,
                                      mode=mode, run_id=RUN_ID, insecure=insecure,

@@ -78,7 +78,6 @@ EQUIVOCATE_TIMES = 5  # equivocate: this many times, a few rounds apart
 STOP_AT = 0.85  # the forged stop on cmd/all, last
 FLOOD = 5_000
 FUZZ = 2_000
-ROGUE_NICE = 10  # the rogue's CPU priority below the run's (os.nice increment)
 
 
 def bare(data: bytes) -> bytes:
@@ -399,6 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--replay-from", help="raw capture or recording.mcap of another run")
     p.add_argument("--report", required=True, help="JSON report of what was sent")
     p.add_argument("--timeout", type=float, default=120.0, help="give up after this long [s]")
+    p.add_argument("--nice", type=int, default=0,
+                   help="lower this process's CPU priority by this much (os.nice)")
     return p
 
 
@@ -412,10 +413,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     report: dict = {"identity": a.identity, "connected": False, "sent": {}}
-    # Below the run's processes on the CPU: a drill measures the runtime's defences, not an
-    # attacker that shares the 2 cores and wins them (on its own machine it would not have
-    # them). What it sends is the same; what the receivers pay for it still shows.
-    os.nice(ROGUE_NICE)
+    if a.nice:  # a real-time drill's rogue, below the run on the CPU (cli/intrude.py)
+        os.nice(a.nice)
     try:
         from dat_mesh.net.security import Identity
         from dat_mesh.net.transport import ZenohTransport
