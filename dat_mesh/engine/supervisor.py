@@ -133,7 +133,7 @@ class AgentView:
     halt: wire.HaltCause | None = None
     halt_round: int | None = None
     equivocators: set[int] = field(default_factory=set)  # senders it says it caught (a claim)
-    latest: dict | None = None  # its newest sampled row (progress and the console's error)
+    latest: wire.TelemetryRow | None = None  # its newest sampled row (the console's error)
     top: int = -1  # the newest round it sampled
     # the newest round its authenticated samples claimed, believed or not: it bounds how far
     # the others can be (see telemetry_limit), never how far it can be itself
@@ -339,7 +339,7 @@ class SupervisorCore:
                             f"the run can be at {limit} at most", key)
             return
         if last.k >= v.top:
-            v.latest = last.model_dump()
+            v.latest = last  # (a dump of each sampled row was a tenth of the intake)
             v.top = last.k
         v.rounds = max(v.rounds, last.k + 1)
 
@@ -686,8 +686,8 @@ class SupervisorCore:
                 and v.state != "stopped"]
         if not rows:
             return k, math.nan
-        x = np.array([r["x"] for r in rows])
-        phi = np.array([r["phi"] for r in rows])
+        x = np.array([r.x for r in rows])
+        phi = np.array([r.phi for r in rows])
         return k, float(np.abs(x - phi.mean(axis=0)).max())
 
     # ------------------------------------------------------------ what the supervisor says

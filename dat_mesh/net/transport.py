@@ -117,7 +117,7 @@ class Subscription:
 class LoopBridge:
     """Hands samples from foreign threads to one asyncio loop, one wake-up per burst."""
 
-    __slots__ = ("_dq", "_loop", "_scheduled", "closed", "delivered")
+    __slots__ = ("_dq", "_loop", "_scheduled", "closed", "coalesce", "delivered")
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
@@ -125,6 +125,9 @@ class LoopBridge:
         self._scheduled = False
         self.closed = False
         self.delivered = 0
+        #: > 0: wake the loop at most once per this many seconds (what arrives meanwhile is
+        #: handled together); 0: at once. See :meth:`Transport.coalesce_deliveries`.
+        self.coalesce = 0.0
 
     @property
     def loop(self) -> asyncio.AbstractEventLoop:
@@ -139,10 +142,13 @@ class LoopBridge:
         if not self._scheduled:
             self._scheduled = True
             try:
-                self._loop.call_soon_threadsafe(self._drain)
+                self._loop.call_soon_threadsafe(self._drain if not self.coalesce else self._later)
             except RuntimeError:  # the loop is closed: nobody will ever read these
                 self.closed = True
                 self._dq.clear()
+
+    def _later(self) -> None:
+        self._loop.call_later(self.coalesce, self._drain)
 
     def _drain(self) -> None:
         self._scheduled = False
@@ -236,6 +242,13 @@ class Transport(ABC):
     def _check_open(self) -> None:
         if self._closed:
             raise RuntimeFailure(f"{self!r} is closed")
+
+    def coalesce_deliveries(self, seconds: float) -> None:
+        """Hand what arrives to the handlers at most once per ``seconds`` (a listener that
+        needs no millisecond latency: the supervisor). Each wake-up of the loop costs more
+        than a handler; handled one by one, the supervisor's ~190 samples a second of a
+        lock-step run were most of its CPU."""
+        self._bridge_for_caller().coalesce = seconds
 
     def _bridge_for_caller(self) -> LoopBridge:
         try:

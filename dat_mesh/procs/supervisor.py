@@ -59,6 +59,10 @@ if TYPE_CHECKING:
     from dat_mesh.net.netns import Hosts
     from dat_mesh.procs.live import LiveView  # imported at run time only for --live (foxglove-sdk)
 
+#: the supervisor takes what arrived at most every this many seconds: it follows progress,
+#: statuses and tokens, none of which needs a faster answer (net/transport.py)
+DELIVERY_BATCH = 0.05
+
 log = logging.getLogger("dat_mesh.procs.supervisor")
 
 #: children's resident memory is sampled this often [s] (the summary keeps each one's peak)
@@ -690,6 +694,7 @@ class Supervisor:
         self.tr = ZenohTransport.open(
             agent_config(self.endpoint, opts.mode, self.sc.network.lease_ms,
                          override=opts.zenoh_config, identity=self._id(SUPERVISOR)), loop)
+        self.tr.coalesce_deliveries(DELIVERY_BATCH)
         self._set_up_keys()
         if self.own_creds and self.creds is not None:
             # router and session open, keys loaded: every secret leaves the disk

@@ -110,7 +110,7 @@ def test_a_supervisor_that_fell_behind_believes_telemetry_again() -> None:
             c.on_sample(c.keys.tel(a), tel(a, k0, k0 + 100, seq=2 + s), T0)
     assert c.drops.count("ahead") == 1  # the first batch after the pause, agent 1's
     assert all(v.top == 999 for v in c.views.values())
-    assert c.views[2].latest is not None and c.views[2].latest["k"] == 999
+    assert c.views[2].latest is not None and c.views[2].latest.k == 999
     # an agent's own claim does not raise its own limit: alone, far ahead, it is refused
     c.on_sample(c.keys.tel(3), tel(3, 5000, 5100, seq=9), T0)
     c.on_sample(c.keys.tel(3), tel(3, 5100, 5200, seq=10), T0)
