@@ -214,6 +214,53 @@ class _Network:
     def _deliver_est(self, j: int, sender: int, parcel: _Parcel) -> None:
         raise NotImplementedError
 
+    # ------------------------------------------------------------ the supervisor
+    def _supervise(self, sc: Scenario, knobs: dr.Knobs | None) -> None:
+        """The supervisor of the run: its core's books and its drills, fed what the process
+        is fed (samples, each session's token as the router shows it, exits)."""
+        self.sup = SupervisorCore(sc, "world")
+        self.drills = dr.Drills(self.sup, knobs)
+        self.drill_at = math.inf  # the pending drill timer
+        self.pids = 0
+
+    def _held(self, fn: Callable[..., None], *args: object) -> bool:
+        """Whether a machine stall holds ``fn(*args)`` back (the real-time world's)."""
+        return False
+
+    def _adopt(self, i: int) -> None:
+        """Agent i's process is started (the supervisor's books: it is ours)."""
+        self.pids += 1
+        self.sup.on_spawn(Role.of_agent(i + 1), self.pids)
+
+    def _sup_token(self, i: int, inc: int, up: bool) -> None:
+        self.sup.on_token(self.sup.keys.alive_agent(i + 1, f"w{inc}"), up, self.now)
+        self._drive()
+
+    def _sup_exit(self, i: int, rc: int) -> None:
+        for r in self.sup.on_exit(Role.of_agent(i + 1), rc, "", self.now):
+            self.drills.restart(r, self.now)
+        self._drive()
+
+    def _drive(self) -> None:
+        """Carry out what the drills decide now, on the supervisor's clock (virtual time; a
+        machine stall holds the supervisor too); poll them again when they are due."""
+        if self._held(self._drive):
+            return
+        for act in self.drills.poll(self.now):
+            self._carry_out(act)
+        due = self.drills.due(self.now)
+        if due < self.drill_at:
+            self.drill_at = due
+            self.at(due, self._drill_timer, due)
+
+    def _drill_timer(self, when: float) -> None:
+        if self.drill_at == when:
+            self.drill_at = math.inf
+            self._drive()
+
+    def _carry_out(self, act: dr.Action) -> None:
+        raise NotImplementedError
+
     def _decoded(self, drops: wire.DropCounter, sender: int, parcel: _Parcel) -> wire.Estimate | None:
         """The parcel's estimate, decoded once for all its receivers; None, counted under its
         reason at this receiver, when it does not decode."""
@@ -319,14 +366,10 @@ class World(_Network):
         self._all_nodes: list[Node] = []  # every incarnation, for the drop counts
         self.owner: dict[int, Node] = {}  # agent -> the process whose token is up
         self.settled = False
-        # the supervisor: its core's books and its drills, fed what the process is fed
         # (a real-time scenario in this world runs in lock-step: so do its drills)
-        self.sup = SupervisorCore(sc if sc.run.clock == "lock-step" else
-                                  with_overrides(sc, **{"run.clock": "lock-step"}), "world")
-        self.drills = dr.Drills(self.sup, drills)
+        self._supervise(sc if sc.run.clock == "lock-step" else
+                        with_overrides(sc, **{"run.clock": "lock-step"}), drills)
         self.spawning = 0  # incarnations started and not yet up
-        self.drill_at = math.inf  # the pending drill timer
-        self.pids = 0
 
     # ------------------------------------------------------------ the event heap
     def run(self) -> Outcome:
@@ -402,11 +445,6 @@ class World(_Network):
             core.on_token(j, True, self.now)
         core.on_injector_token(True, self.now)
         self._token(i, True, 0.0, nd)
-
-    def _adopt(self, i: int) -> None:
-        """Agent i's process is started (the supervisor's books: it is ours)."""
-        self.pids += 1
-        self.sup.on_spawn(Role.of_agent(i + 1), self.pids)
 
     def _token(self, i: int, up: bool, delay: float, nd: Node) -> None:
         """Agent i's token (held by process ``nd``) appears / vanishes after ``delay``;
@@ -542,7 +580,7 @@ class World(_Network):
             return
         nd.gone = True
         self._token(nd.core.i, False, token_delay, nd)
-        self.at(self.now + self.net.reap_delay, self._sup_exit, nd.core.i, nd, rc)
+        self.at(self.now + self.net.reap_delay, self._sup_exit, nd.core.i, rc)
 
     # ------------------------------------------------------------ the supervisor
     def _to_sup(self, key: str, payload: bytes) -> None:
@@ -553,29 +591,6 @@ class World(_Network):
     def _sup_sample(self, key: str, payload: bytes) -> None:
         self.sup.on_sample(key, payload, self.now)
         self._drive()
-
-    def _sup_token(self, i: int, inc: int, up: bool) -> None:
-        self.sup.on_token(self.sup.keys.alive_agent(i + 1, f"w{inc}"), up, self.now)
-        self._drive()
-
-    def _sup_exit(self, i: int, nd: Node, rc: int) -> None:
-        for r in self.sup.on_exit(Role.of_agent(i + 1), rc, "", self.now):
-            self.drills.restart(r, self.now)
-        self._drive()
-
-    def _drive(self) -> None:
-        """Carry out what the drills decide now; poll them again when they are due."""
-        for act in self.drills.poll(self.now):
-            self._carry_out(act)
-        due = self.drills.due(self.now)
-        if due < self.drill_at:
-            self.drill_at = due
-            self.at(due, self._drill_timer, due)
-
-    def _drill_timer(self, when: float) -> None:
-        if self.drill_at == when:
-            self.drill_at = math.inf
-            self._drive()
 
     def _carry_out(self, act: dr.Action) -> None:
         if isinstance(act, dr.Spawn):
@@ -816,13 +831,9 @@ class RealtimeWorld(_Network):
         self.rows: list[tuple[int, int, np.ndarray, np.ndarray]] = []
         self.late: list[float] = []  # tick lateness on each process's clock [s]
         self.catchup_steps = 0
-        # the supervisor: its core's books and its drills, on its own clock (virtual time)
-        self.sup = SupervisorCore(sc, "world")
-        self.drills = dr.Drills(self.sup, drills)
-        self.drill_at = math.inf
+        self._supervise(sc, drills)
         self.early: dict[int, dr.Incarnation] = {}  # rejoins started early, not yet adopted
         self.token_down_at: dict[int, float] = {}  # agent -> when its last token went
-        self.pids = 0
         # the machine's stalls, [start, end) in virtual time, drawn once (none: no draw)
         self.stalls: list[tuple[float, float]] = []
         t = 0.0
@@ -917,11 +928,6 @@ class RealtimeWorld(_Network):
     def _start(self, nd: RtNode) -> None:
         nd.core.start(EPOCH)  # the supervisor's epoch, read on this process's clock
         self._arm(nd)
-
-    def _adopt(self, i: int) -> None:
-        """Agent i's process is started (the supervisor's books: it is ours)."""
-        self.pids += 1
-        self.sup.on_spawn(Role.of_agent(i + 1), self.pids)
 
     def _token(self, i: int, up: bool, delay: float, nd: RtNode) -> None:
         if not up:
@@ -1033,31 +1039,6 @@ class RealtimeWorld(_Network):
         nd.gone = True
         self._token(nd.core.i, False, token_delay, nd)
         self.at(self.now + self.net.reap_delay, self._sup_exit, nd.core.i, rc)
-
-    def _sup_token(self, i: int, inc: int, up: bool) -> None:
-        self.sup.on_token(self.sup.keys.alive_agent(i + 1, f"w{inc}"), up, self.now)
-
-    def _sup_exit(self, i: int, rc: int) -> None:
-        for r in self.sup.on_exit(Role.of_agent(i + 1), rc, "", self.now):
-            self.drills.restart(r, self.now)
-        self._drive()
-
-    def _drive(self) -> None:
-        """Carry out what the drills decide now, on the supervisor's clock (virtual time;
-        a machine stall holds the supervisor too); poll them again when they are due."""
-        if self._held(self._drive):
-            return
-        for act in self.drills.poll(self.now):
-            self._carry_out(act)
-        due = self.drills.due(self.now)
-        if due < self.drill_at:
-            self.drill_at = due
-            self.at(due, self._drill_timer, due)
-
-    def _drill_timer(self, when: float) -> None:
-        if self.drill_at == when:
-            self.drill_at = math.inf
-            self._drive()
 
     def _carry_out(self, act: dr.Action) -> None:
         if isinstance(act, dr.Send):
