@@ -403,8 +403,10 @@ class Supervisor:
         assert self.tr is not None
         key, msg = self.core.command(cmd, target, time.time(), **args)
         sealed = self.auth.seal(key, wire.encode(msg))
+        # stamped before the put: the receiver can act on it (and record that) before put returns
+        t_ns = time.time_ns()
         self.tr.put(key, sealed)
-        self.journal.sent(key, sealed, time.time_ns())
+        self.journal.sent(key, sealed, t_ns)
 
     async def start_clock(self) -> None:
         epoch = self.core.start(time.time())

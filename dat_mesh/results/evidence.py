@@ -531,10 +531,17 @@ def _check_samples(ev: Evidence) -> None:
                         f"telemetry round {row.k}: {why}", t, who)
 
 
+#: how much earlier than the supervisor's record of its stop an agent may stamp the halt it
+#: caused: the two stamps come from two processes, the receiver's taken once it acted, the
+#: sender's about when it put; hosts kept by NTP agree within milliseconds
+STOP_SLACK_NS = 100_000_000
+
+
 def _check_statuses(ev: Evidence) -> None:
     """Statuses are claims: a halt by command the supervisor never sent, an accusation the
     record does not bear out, name their writer."""
-    stops = [t for t, cmd, _, _ in ev.sent_cmds if cmd == "stop"]
+    # a stop and the status it caused are stamped by two processes, perhaps two machines' clocks
+    stops = [t - STOP_SLACK_NS for t, cmd, _, _ in ev.sent_cmds if cmd == "stop"]
     equivocators = {f.sender for f in ev.findings.values() if f.reason == "equivocation"}
     for who, t, payload, h in ev.status:
         try:

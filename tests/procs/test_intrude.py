@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import random
+import signal
 import subprocess
 import time
 from collections import Counter
@@ -138,19 +139,18 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
     sc = scenario("fig4_ad_dat")
     nbrs = [j + 1 for j in sc.topology().neighbours(2)]
     out = tmp_path / "fuzz"
-    # 12 s of lock-step rounds, so the run outlasts the fuzz and the counting of its last
-    # messages: with 6 s, under two CPU burners, the run once ended while the last 0.35 % of
-    # them were still on their way through the router (undecodable 88,261 of 88,560)
     # the insider's copy of agent 3's identity: the run's credentials made beforehand (a run
     # that makes its own holds every secret in memory and hands each to its process only)
     creds = tmp_path / "creds"
     r = run_cli("creds", scenario_path("fig4_ad_dat"), "--run-id", "fuzz", "--out", str(creds),
                 watch=watch)
     assert r.returncode == 0, r.stderr[-3000:]
-    # (h = 2 ms: half the rounds over the same 12 s, still outlasting the fuzz; the rounds'
-    # count, not h, is what costs wall time in lock-step. The sign law chatters more at 2 ms:
-    # the simulator's tail is 0.071, so the bound is 0.1)
-    proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--duration", "12",
+    # A lock-step run's wall time is its rounds over the machine's speed, so a fixed horizon
+    # either ends before the fuzz is counted (12 s of rounds did, once the run got faster) or
+    # wastes minutes. 60 s at h = 2 ms (30,000 rounds) outlasts the fuzz on any machine; it
+    # is interrupted once the last of the fuzz is counted, and judged on the rounds it ran.
+    # (The sign law chatters more at 2 ms: the simulator's tail is 0.071, so the bound is 0.1.)
+    proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--duration", "60",
                                      "--set", "run.dt=0.002", "--set", "expect.error_bound=0.1",
                                      "--out", str(out), "--quiet", "--run-id", "fuzz",
                                      "--creds", str(creds)),
@@ -204,8 +204,9 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
         time.sleep(2.0)  # let the last ones be counted
         assert proc.poll() is None, "the run ended before the last of the fuzz was counted"
         rss1 = {a: agents[a].memory_info().rss for a in nbrs}
+        proc.send_signal(signal.SIGINT)  # Ctrl-C: the run stops, writes its record, judges it
         _, err = proc.communicate(timeout=300)
-        assert proc.returncode == 0, err[-3000:]
+        assert proc.returncode == 130, err[-3000:]
     finally:
         if session is not None:
             session.close()
@@ -218,7 +219,10 @@ def test_fuzz_100k_payloads_into_a_live_run_none_applied_all_counted(tmp_path, w
         for reason, n in expected.items():
             assert got.get(reason, 0) == n, (a, reason, got, dict(expected))
         assert (rss1[a] - rss0[a]) / 2**20 < 10, (a, rss0[a], rss1[a])
-    assert s["simulator"]["max_abs_diff_x"] == 0.0 and s["verdict"] == "pass"
+    # the rounds it ran equal the simulator's, and it says it was stopped, not that it failed
+    assert s["interrupted"] and s["verdict"] == "interrupted", s["verdict_reasons"]
+    assert s["rounds"] > 1000 and s["simulator"]["max_abs_diff_x"] == 0.0
+    assert not s["intrusions"] or {i["sender"] for i in s["intrusions"]} == {"agent-3"}
     assert sum(expected.values()) == 100_000
 
 

@@ -186,6 +186,29 @@ def test_a_status_that_frames_others_names_its_writer_only(tmp_path, own):
     assert np.array_equal(rec.x, run.ref.x)
 
 
+def test_a_halt_stamped_just_before_the_stop_record_is_no_false_stop(tmp_path):
+    """On Ctrl-C the supervisor sends stop; an agent on the other core halts and stamps its
+    status before the supervisor's own record of the put (measured: agents 2 and 4 of an
+    interrupted run, named false-stop). Two processes' stamps of one exchange: not a claim."""
+    sc = fig4()
+    K = sc.n_rounds
+
+    def halt(run, k, rings):
+        if k == K - 1:
+            key = K_.status(3)
+            st_ = wire.encode(wire.Status(sender=3, seq=99, t=k * sc.run.dt, state="stopped",
+                                          rounds=K, halt="command", halt_round=K - 1))
+            sealed = rings["agent-3"].seal(key, st_)
+            # the stop is recorded at T0 + K h: this status 2 ms before it
+            run.journals["agent-3"].sent(key, sealed, T0 + K * H_NS - 2_000_000)
+            run.journals[ident.SUPERVISOR].took(key, sealed, T0 + K * H_NS - 1_000_000)
+
+    run = make_run(sc, tamper=halt)
+    ev, rec, _ = run.judge(run.write(tmp_path / "segments"))
+    assert ev.findings == {}
+    assert np.array_equal(rec.x, run.ref.x)
+
+
 # ------------------------------------------------------------------------- evidence
 def test_equivocation_with_a_higher_seq_is_named_whatever_the_stale_copy(tmp_path):
     """The insider seals another x for agent 3's round 150 with a seq above the genuine one:
