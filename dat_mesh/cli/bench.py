@@ -211,7 +211,7 @@ def bench_lockstep(out: Path, *, seconds: float = 4.0, modes: tuple[AgentMode, .
 
         rows.append({
             "mode": mode, "rounds": s["rounds"], "wall_s": s["wall_seconds"],
-            "total_s": full["secure"]["total_s"],
+            "total_s": full["secure"]["total_s"], "judged_s": s.get("judged_seconds"),
             "rounds_per_s": rps, "insecure_rounds_per_s": rps_ins,
             "bare_zenoh_rounds_per_s": raw_rps, "bare_zenoh_runs": raws,
             "bare_asyncio_rounds_per_s": bare_rps,

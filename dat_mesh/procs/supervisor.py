@@ -590,10 +590,17 @@ class Supervisor:
     # ------------------------------------------------------------ results
     def summary(self, wall: float) -> dict:
         """Judge the run from its segments: summary.json, trajectory.csv, recording.mcap."""
+        from dat_mesh.results.evidence import collector_paused
+
+        with collector_paused():
+            return self._summary(wall)
+
+    def _summary(self, wall: float) -> dict:
         from dat_mesh.results.evidence import foreign_commands, verdict_reasons
         from dat_mesh.results.merge import write_recording
 
         ref = self.reference.result() if self.reference is not None else None
+        t0 = time.perf_counter()  # after the reference: what the judging itself costs
         auth = self.auth if self.auth.secure else UNCHECKED
         ev, rec, counts = results.judge(self.core, self.seg_dir, auth, ref)
         self.recorded = write_recording(self.opts.out / "recording.mcap", ev, rec, self._meta,
@@ -613,6 +620,8 @@ class Supervisor:
             s["aborted"] = self.aborted
             reasons.append(f"the run could not go on: {self.aborted}")
         self.judge_integrity(s, s.pop("intrusions", []), reasons, results.command_halts(ev))
+        # reading the segments, checking every tag, the record, the recording, the verdict
+        s["judged_seconds"] = round(time.perf_counter() - t0, 3)
         output.write_summary(self.opts.out / "summary.json", s)
         output.write_trajectory(self.opts.out / "trajectory.csv", rec, self.sc.offsets())
         return s

@@ -10,6 +10,7 @@ credentials. ``agent-<i>`` (1-based), ``host-<h>`` (an agent host, 0-based), ``i
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Final, Literal
 
 from dat_mesh.errors import DatMeshError
@@ -44,6 +45,7 @@ def host(h: int) -> str:
     return f"host-{h}"
 
 
+@lru_cache(maxsize=4096)  # a run has tens of identities; a record names one per entry
 def parse(name: str) -> Parsed | None:
     """``agent-3`` -> Parsed("agent", 3), ``injector`` -> Parsed("injector"); None for anything
     that is no identity of a run (``agent-03``, ``agent-0``, ``host-x``...)."""

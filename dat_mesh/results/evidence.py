@@ -26,9 +26,11 @@ they covered; the rounds they held come from the other processes' records where 
 
 from __future__ import annotations
 
+import gc
 import math
 from collections import Counter, defaultdict
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,7 +44,7 @@ from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import Keyring
 from dat_mesh.protocol.blocks import block_round
 from dat_mesh.protocol.channels import sender_of
-from dat_mesh.protocol.keyexpr import parse_key
+from dat_mesh.protocol.keyexpr import KeyParts, parse_key
 from dat_mesh.protocol.segment import DROP_HEAD, Chunk
 from dat_mesh.sim.simulator import Record
 from dat_mesh.spec.membership import Membership, apply_transition, schedule
@@ -157,6 +159,10 @@ class Evidence:
         self.own_rounds: dict[str, Counter[int]] = defaultdict(Counter)
         self.host_k: dict[str, int] = {}  # host -> the last round counted in own_rounds
         self.opened: dict[bytes, bytes | None] = {}  # sealed -> payload (None: not authentic)
+        # a run has tens of keys and each estimate sits in its sender's record and in each of
+        # its receivers': parsed and decoded once each (bounded, as ``opened`` is)
+        self.keys: dict[str, tuple[KeyParts, str] | None] = {}  # key -> (parts, sender)
+        self.decoded: dict[bytes, tuple[wire.Estimate, np.ndarray, bytes] | None] = {}
         self.authenticated = auth.secure
         self.untrusted_claims: set[int] = set()  # agents whose rows contradict the evidence
         self.sent_by: dict[str, set[int]] = defaultdict(set)  # wire sender -> hashes it sent
@@ -170,6 +176,31 @@ class Evidence:
         self.refused: list[tuple[int, str, str, bytes]] = []  # (t_ns, key, reason, head)
 
     # ------------------------------------------------------------ helpers
+    def key(self, key: str) -> tuple[KeyParts, str] | None:
+        """A key of this run parsed, with the identity that alone may seal on it ("?": none)."""
+        if key in self.keys:
+            return self.keys[key]
+        parts = parse_key(key)
+        out = None if parts is None or parts.run != self.run else (parts, sender_of(parts) or "?")
+        if len(self.keys) < 100_000:
+            self.keys[key] = out
+        return out
+
+    def estimate(self, payload: bytes, agent: int) -> tuple[wire.Estimate, np.ndarray, bytes] | None:
+        """An estimate payload on ``est/<agent>`` decoded, with its x as an array and as bytes."""
+        got = self.decoded.get(payload, False)
+        if got is not False:
+            return got  # type: ignore[return-value]  # a cached result (None: undecodable)
+        try:
+            m = wire.decode_estimate(payload, key_agent=agent, dim=self.p)
+            x = np.asarray(m.x, float)
+            out: tuple[wire.Estimate, np.ndarray, bytes] | None = (m, x, x.tobytes())
+        except WireError:
+            out = None
+        if len(self.decoded) < 2_000_000:
+            self.decoded[payload] = out
+        return out
+
     def run_time(self, t_ns: int) -> float | None:
         return None if self.epoch is None else t_ns / 1e9 - self.epoch
 
@@ -249,6 +280,27 @@ def _chunks(folder: Path, run: str, ev: Evidence) -> dict[tuple[str, int], list[
 def gather(sc: Scenario, run: str, folder: Path, auth: Keyring, phi: np.ndarray,
            epoch: float | None) -> Evidence:
     """Read and check every segment of ``folder``: the evidence of the run."""
+    with collector_paused():
+        return _gather(sc, run, folder, auth, phi, epoch)
+
+
+@contextmanager
+def collector_paused() -> Iterator[None]:
+    """The cycle collector off while a run is judged: millions of small objects live until
+    the verdict, none in a cycle, and with the collector on its passes over them took as long
+    as the reading (measured: 2 s of 4 for a 7,000-round Fig. 4 run). Judge the whole run
+    inside it, record and recording too: a collection after ``gather`` pays the same."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def _gather(sc: Scenario, run: str, folder: Path, auth: Keyring, phi: np.ndarray,
+            epoch: float | None) -> Evidence:
     ev = Evidence(sc, run, auth, phi, epoch)
     for (who, _inc), chunks in sorted(_chunks(folder, run, ev).items()):
         for c in chunks:
@@ -303,10 +355,10 @@ def _take_record(ev: Evidence, who: str, inc: int, r: list[Any]) -> None:
 def _sealed(ev: Evidence, who: str, sent: bool, key: str, sealed: bytes, t: int,
             refused: bool = False) -> None:
     """A sealed message in ``who``'s record: evidence once its notary tag checks out."""
-    parts = parse_key(key)
-    if parts is None or parts.run != ev.run:
+    got = ev.key(key)
+    if got is None:
         return
-    sender = sender_of(parts) or "?"
+    parts, sender = got
     if sent:
         if ident.on_wire(who) == sender:
             ev.sent_by[sender].add(hash(sealed))
@@ -332,11 +384,9 @@ def _sealed(ev: Evidence, who: str, sent: bool, key: str, sealed: bytes, t: int,
             ev.host_k[who] = k
             ev.own_rounds[who][int(t // BUCKET_NS)] += 1
     if parts.kind == "est" and parts.agent is not None:
-        try:
-            m = wire.decode_estimate(payload, key_agent=parts.agent, dim=ev.p)
-        except WireError:
-            return
-        _estimate(ev, who, sent, m, t, refused)
+        est = ev.estimate(payload, parts.agent)
+        if est is not None:
+            _estimate(ev, who, sent, *est, t, refused)
     elif parts.kind == "cmd" and sent and who == ident.SUPERVISOR:
         try:
             c = wire.decode_command(payload)
@@ -362,15 +412,14 @@ def _sealed(ev: Evidence, who: str, sent: bool, key: str, sealed: bytes, t: int,
         ev.status.append((who, t, payload, hash(sealed)))
 
 
-def _estimate(ev: Evidence, who: str, sent: bool, m: wire.Estimate, t: int, refused: bool) -> None:
+def _estimate(ev: Evidence, who: str, sent: bool, m: wire.Estimate, x: np.ndarray, b: bytes,
+              t: int, refused: bool) -> None:
     if not 0 <= m.k < ev.K:
         return
     e = ev.est.get((m.sender, m.inc, m.k))
     if e is None:
         e = ev.est[(m.sender, m.inc, m.k)] = _Est(t=t)
         ev.by_round[(m.sender, m.k)].append(e)
-    x = np.asarray(m.x, float)
-    b = x.tobytes()
     e.values.setdefault(b, x)
     if sent and ident.agent_of(who) == m.sender:
         e.sent.add(b)
@@ -471,7 +520,7 @@ def _check_rows(ev: Evidence) -> None:
     for a, rows in ev.rows.items():
         bad = 0
         first = ""
-        for k, row in rows.items():
+        for k, row in _suspect_rows(ev, a, rows):
             x, z, phi = (np.asarray(row[i], float) for i in (3, 4, 5))
             why = _row_contradiction(ev, a, k, x, z, phi)
             if why:
@@ -482,6 +531,32 @@ def _check_rows(ev: Evidence) -> None:
             ev.find(ident.agent(a), "claim", f"dat/{ev.run}/tel/{a}",
                     f"{bad} row(s) of its record contradict the evidence (first: {first})",
                     count=bad)
+
+
+def _suspect_rows(ev: Evidence, a: int, rows: dict[int, list[Any]]) -> list[tuple[int, list[Any]]]:
+    """The rows of agent a that :func:`_row_contradiction` must look at, in their order: the
+    checks that need no per-row lookup run on all rows at once (a run has 10^4-10^6 rows)."""
+    items = list(rows.items())
+    try:
+        X, Z, P = (np.array([r[i] for _, r in items], float) for i in (3, 4, 5))
+    except (ValueError, TypeError):
+        return items  # ragged or not numbers: row by row
+    if not X.shape == Z.shape == P.shape == (len(items), ev.p):
+        return items
+    ks = np.fromiter((k for k, _ in items), int, len(items))
+    ref = ev.phi[ks, a - 1]
+    with np.errstate(invalid="ignore"):
+        ok = (np.isfinite(X).all(1) & np.isfinite(Z).all(1) & np.isfinite(P).all(1)
+              & ((Z + P).view(np.uint64) == X.view(np.uint64)).all(1)  # bit for bit, as sent
+              & (~np.isfinite(ref).all(1) | (np.abs(P - ref).max(1) <= PHI_TOL)))
+    out = []
+    for i, (k, r) in enumerate(items):
+        if ok[i]:
+            own = [e for e in ev.by_round.get((a, k), ()) if e.sent]
+            if not own or any(X[i].tobytes() in e.sent for e in own):
+                continue
+        out.append((k, r))
+    return out
 
 
 def _row_contradiction(ev: Evidence, a: int, k: int, x: np.ndarray, z: np.ndarray,
