@@ -120,13 +120,17 @@ class Finding:
                 "t": self.t, "receivers": sorted(self.receivers)}
 
 
-@dataclass
+#: an estimate as the evidence keeps it: sender, incarnation, round, x, x's bytes
+_Decoded = tuple[int, int, int, np.ndarray, bytes]
+
+
+@dataclass(slots=True)  # one per agent-round of the run
 class _Est:
     """The distinct values one sender sealed for one round of one incarnation."""
 
     values: dict[bytes, np.ndarray] = field(default_factory=dict)  # x bytes -> x
     sent: set[bytes] = field(default_factory=set)  # values its own process recorded sending
-    taken: dict[bytes, set[str]] = field(default_factory=lambda: defaultdict(set))
+    taken: dict[bytes, set[str]] = field(default_factory=dict)  # x bytes -> who took it
     first_taken: dict[str, bytes] = field(default_factory=dict)  # receiver -> first value taken
     t: int = 0
 
@@ -162,7 +166,7 @@ class Evidence:
         # a run has tens of keys and each estimate sits in its sender's record and in each of
         # its receivers': parsed and decoded once each (bounded, as ``opened`` is)
         self.keys: dict[str, tuple[KeyParts, str] | None] = {}  # key -> (parts, sender)
-        self.decoded: dict[bytes, tuple[wire.Estimate, np.ndarray, bytes] | None] = {}
+        self.decoded: dict[bytes, _Decoded | None] = {}
         self.authenticated = auth.secure
         self.untrusted_claims: set[int] = set()  # agents whose rows contradict the evidence
         self.sent_by: dict[str, set[int]] = defaultdict(set)  # wire sender -> hashes it sent
@@ -186,15 +190,15 @@ class Evidence:
             self.keys[key] = out
         return out
 
-    def estimate(self, payload: bytes, agent: int) -> tuple[wire.Estimate, np.ndarray, bytes] | None:
-        """An estimate payload on ``est/<agent>`` decoded, with its x as an array and as bytes."""
+    def estimate(self, payload: bytes, agent: int) -> _Decoded | None:
+        """An estimate payload on ``est/<agent>``: sender, incarnation, round, x and x's bytes."""
         got = self.decoded.get(payload, False)
         if got is not False:
             return got  # type: ignore[return-value]  # a cached result (None: undecodable)
         try:
             m = wire.decode_estimate(payload, key_agent=agent, dim=self.p)
             x = np.asarray(m.x, float)
-            out: tuple[wire.Estimate, np.ndarray, bytes] | None = (m, x, x.tobytes())
+            out: _Decoded | None = (m.sender, m.inc, m.k, x, x.tobytes())
         except WireError:
             out = None
         if len(self.decoded) < 2_000_000:
@@ -306,6 +310,7 @@ def _gather(sc: Scenario, run: str, folder: Path, auth: Keyring, phi: np.ndarray
         for c in chunks:
             for r in c.recs:
                 _take_record(ev, who, c.inc, r)
+            c.recs = []  # taken: what is kept is in ev (a run's records are 10^5-10^7)
     for (who, inc), info in ev.segments.items():
         a = ident.agent_of(who)
         if a is not None:
@@ -412,20 +417,20 @@ def _sealed(ev: Evidence, who: str, sent: bool, key: str, sealed: bytes, t: int,
         ev.status.append((who, t, payload, hash(sealed)))
 
 
-def _estimate(ev: Evidence, who: str, sent: bool, m: wire.Estimate, x: np.ndarray, b: bytes,
-              t: int, refused: bool) -> None:
-    if not 0 <= m.k < ev.K:
+def _estimate(ev: Evidence, who: str, sent: bool, sender: int, inc: int, k: int, x: np.ndarray,
+              b: bytes, t: int, refused: bool) -> None:
+    if not 0 <= k < ev.K:
         return
-    e = ev.est.get((m.sender, m.inc, m.k))
+    e = ev.est.get((sender, inc, k))
     if e is None:
-        e = ev.est[(m.sender, m.inc, m.k)] = _Est(t=t)
-        ev.by_round[(m.sender, m.k)].append(e)
+        e = ev.est[(sender, inc, k)] = _Est(t=t)
+        ev.by_round[(sender, k)].append(e)
     e.values.setdefault(b, x)
-    if sent and ident.agent_of(who) == m.sender:
+    if sent and ident.agent_of(who) == sender:
         e.sent.add(b)
         ev.own_rounds[who][int(t // BUCKET_NS)] += 1
     elif not refused:
-        e.taken[b].add(who)
+        e.taken.setdefault(b, set()).add(who)
         e.first_taken.setdefault(who, b)
 
 
