@@ -668,10 +668,32 @@ class Supervisor:
             if self.t_start is not None:
                 wall = (self.t_end or time.monotonic()) - self.t_start
             await self._shutdown()
-        s = self.summary(wall)
+        before = self._judging_is_interruptible(loop)
+        try:
+            s = self.summary(wall)
+        finally:
+            for sig, handler in before.items():
+                signal.signal(sig, handler)
         if self.aborted is not None:
             raise RuntimeFailure(f"{self.aborted}\n(summary.json written: verdict {s['verdict']})")
         return s
+
+    def _judging_is_interruptible(self, loop: asyncio.AbstractEventLoop) -> dict:
+        """Judging holds the loop (tens of seconds for a long run), so the loop's handlers
+        would keep a Ctrl-C or SIGTERM waiting until it ends: from here either stops the
+        process at once (KeyboardInterrupt, through every ``finally``). The segments stay:
+        ``dat-mesh recover`` judges them later."""
+        def stop_now(signum: int, _frame: object) -> None:
+            raise KeyboardInterrupt(signal.Signals(signum).name)
+
+        before = {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.remove_signal_handler(sig)
+            before[sig] = signal.signal(sig, stop_now)
+        if self.opts.progress or self.core.interrupted:
+            print(f"judging the run from its segments (Ctrl-C again stops now; `dat-mesh "
+                  f"recover {self.opts.out}` judges it later)", file=sys.stderr, flush=True)
+        return before
 
     async def _reference_made(self, timeout: float = 60.0) -> None:
         """Wait, before the start, for the simulator's reference made in the background.
@@ -829,6 +851,8 @@ class Supervisor:
             self.wake.set()
 
     def _interrupt(self) -> None:
+        if not self.core.interrupted:  # in its own record: `recover` reads it from there
+            self.journal.event("interrupted", time.time_ns())
         self.core.interrupted = True
         self.stop_event.set()
 

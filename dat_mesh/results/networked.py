@@ -274,7 +274,9 @@ def rebuild_from_segments(run_dir: Path) -> dict:
     core.epoch = meta.start
     ev, rec, counts = judge(core, folder, UNCHECKED, None)
     sup = ev.segments.get((ident.SUPERVISOR, 0))
-    core.interrupted = sup is None or not sup.clean_end  # the supervisor did not finish
+    # the supervisor did not finish, or was stopped (Ctrl-C, SIGTERM) and said so in its record
+    core.interrupted = sup is None or not sup.clean_end or any(
+        name == "interrupted" for _, name, _ in ev.events.get(ident.SUPERVISOR, []))
     if core.interrupted:  # as judge() cuts a run it knew was interrupted
         rec = truncate_record(rec, last_complete_round(sc, rec) + 1)
     t1 = max((i.t1 for i in ev.segments.values() if i.t1 is not None), default=None)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -148,6 +149,43 @@ def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path, watch):
     # the recording holds what ran: every agent's estimates of every round it reached
     n = sum(1 for _ in iter_messages(out / "recording.mcap"))
     assert n == s["recorded_messages"] and n >= 6 * s["rounds"], (n, s["rounds"])
+
+
+def test_a_second_ctrl_c_stops_the_judging_and_recover_judges_later(tmp_path, watch):
+    """Judging a long run takes seconds and holds the supervisor's loop: the second Ctrl-C
+    must stop it there and then (it once waited for the whole judging, SIGTERM too), leaving
+    the segments for `dat-mesh recover`, which judges the rounds that ran."""
+    import queue
+
+    out = tmp_path / "twice"
+    proc = subprocess.Popen(cli_argv("run", scenario_path("fig4_ad_dat"), "--out", str(out),
+                                     "--quiet"), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(ln) for ln in proc.stderr], daemon=True).start()
+    try:
+        # ~4,000 rounds recorded: judging them takes a second or more on any machine
+        started(proc, out, watch, 7, min_bytes=25_000_000, timeout=180)
+        proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + 120
+        seen: list[str] = []
+        while not any("judging the run" in ln for ln in seen):
+            assert time.monotonic() < deadline and proc.poll() is None, seen[-20:]
+            with contextlib.suppress(queue.Empty):
+                seen.append(lines.get(timeout=0.5))
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert rc == 130
+    assert not (out / "summary.json").exists()  # stopped while judging
+    assert "dat-mesh recover" in "".join(seen)  # the line says how to judge it later
+    r = run_cli("recover", str(out), watch=watch, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert s["interrupted"] is True and s["rounds"] > 1000 and s["verdict"] == "interrupted"
 
 
 def test_malformed_estimates_are_dropped_and_counted(tmp_path, watch):
