@@ -43,13 +43,14 @@ from dat_mesh.net.security import DEFAULT_HOSTS, Identity, RunCredentials
 from dat_mesh.net.transport import RouterHandle, ZenohTransport, open_router
 from dat_mesh.net.zconf import AgentMode, agent_config
 from dat_mesh.procs.forkserver import ForkServer
+from dat_mesh.procs.launch import Launch
 from dat_mesh.procs.segments import SegmentSink
 from dat_mesh.procs.spawn import Child, child_env, spawn, stop_all
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import UNCHECKED, Keyring
 from dat_mesh.protocol.channels import RunChannels
-from dat_mesh.protocol.identity import INJECTOR, ROUTER, SUPERVISOR
+from dat_mesh.protocol.identity import ROUTER, SUPERVISOR
 from dat_mesh.results import networked as results
 from dat_mesh.results import output
 from dat_mesh.results.recorder import Recorder
@@ -165,6 +166,7 @@ class Supervisor:
         self._secrets: dict[str, dict[str, bytes]] | None = None
         self.hosts: Hosts | None = None  # netns.Hosts of a --netns run (set by run_networked)
         self.router_child: Child | None = None  # --netns: the router, a process on the hub
+        self.launch: Launch  # the children's command lines (made once the credentials are)
         self.forks: ForkServer | None = None  # the run's fork server, when it has one
         self._losses: dict[int, str] = {}  # netloss event index -> installed fault
         self._router_starts = 0
@@ -247,54 +249,6 @@ class Supervisor:
             await asyncio.wait_for(self.wake.wait(), timeout)
 
     # ------------------------------------------------------------ processes
-    def _agent_argv(self, a: int, extra: list[str] | None = None) -> list[str]:
-        argv = [*self._where(f"agent{a}"), sys.executable, "-m", "agents",
-                "--scenario", str(self.opts.scenario_path),
-                "--id", str(a), "--run", self.run_id, "--connect", self.endpoint,
-                "--mode", self.opts.mode, "--checkpoint-dir", str(self.opts.out / "state")]
-        return argv + self._common_args(ident.agent(a)) + (extra or [])
-
-    def _where(self, host: str) -> list[str]:
-        """The words in front of a child's command: ``ip netns exec NS`` in a --netns run."""
-        return [] if self.hosts is None else self.hosts.prefix(host)
-
-    def _security_args(self, who: str) -> list[str]:
-        if self.creds is None:
-            return ["--insecure"]  # _credentials() leaves no creds to spawn with unless insecure
-        if self._secrets is None:  # the user's credentials (--creds): theirs to keep
-            return ["--identity", str(self.creds.root / who)]
-        # this run's own: the identity's secrets go back on disk for the process about to
-        # start, which deletes them once it has read them
-        self.creds.restore(who, self._secrets)
-        return ["--identity", str(self.creds.root / who), "--consume-identity"]
-
-    def _common_args(self, who: str) -> list[str]:
-        """Options every child gets: its own identity directory only (or --insecure), where
-        its record goes, the user's zenoh file, the scenario overrides."""
-        args = self._security_args(who) + ["--segments", str(self.seg_dir)]
-        if self.opts.zenoh_config:
-            args += ["--zenoh-config", self.opts.zenoh_config]
-        if self.hosts is not None and self.opts.mode == "peer":
-            # --netns: peers dial each other on the bridge, not on their own loopback
-            args += ["--listen", f"{'tcp' if self.creds is None else 'tls'}/0.0.0.0:0"]
-        for k, v in self.opts.overrides.items():
-            args += ["--set", f"{k}={json.dumps(v)}"]
-        return args
-
-    def _host_argv(self, h: int) -> list[str]:
-        """An agent host: the block of host h in one process, with its own identity."""
-        argv = [*self._where(f"host{h}"), sys.executable, "-m", "agents",
-                "--scenario", str(self.opts.scenario_path),
-                "--host", str(h), "--run", self.run_id, "--connect", self.endpoint,
-                "--mode", self.opts.mode]
-        return argv + self._common_args(ident.host(h))
-
-    def _injector_argv(self) -> list[str]:
-        argv = [*self._where("injector"), sys.executable, "-m", "injector",
-                "--scenario", str(self.opts.scenario_path),
-                "--run", self.run_id, "--connect", self.endpoint, "--mode", self.opts.mode]
-        return argv + self._common_args(INJECTOR)
-
     def _adopt(self, role: Role, c: Child) -> None:
         """``c`` is now role's process (an earlier one retires)."""
         old = self.children.get(role)
@@ -307,7 +261,7 @@ class Supervisor:
         inc = self.views[a].incarnation if extra else 0
         name = f"{ident.agent(a)}.log" if not extra else f"{ident.agent(a)}.{inc}.log"
         role = Role.of_agent(a)
-        c = await spawn(role.label, self._agent_argv(a, extra), self.opts.out / "logs" / name,
+        c = await spawn(role.label, self.launch.agent(a, extra), self.opts.out / "logs" / name,
                         forks=self.forks)
         self._adopt(role, c)
         return c
@@ -316,12 +270,12 @@ class Supervisor:
         if self.core.blocks is not None:  # agent hosts: one process per block, no injector
             for h in range(len(self.core.blocks)):
                 role = Role.of_host(h)
-                self._adopt(role, await spawn(role.label, self._host_argv(h),
+                self._adopt(role, await spawn(role.label, self.launch.host(h),
                                               self.opts.out / "logs" / f"{ident.host(h)}.log",
                                               forks=self.forks))
             return
         if self.core.injections:
-            self._adopt(INJECTOR_ROLE, await spawn(INJECTOR_ROLE.label, self._injector_argv(),
+            self._adopt(INJECTOR_ROLE, await spawn(INJECTOR_ROLE.label, self.launch.injector(),
                                                    self.opts.out / "logs" / "injector.log",
                                                    forks=self.forks))
         for a in self.views:
@@ -341,7 +295,7 @@ class Supervisor:
                     self.creds.copy_identity(who, copies / who, self._secrets)
         for name, argv in self.opts.companions:
             role = Role.companion(name)
-            c = await spawn(name, self._where("hub") + [a.format(**fill) for a in argv],
+            c = await spawn(name, self.launch.where("hub") + [a.format(**fill) for a in argv],
                             self.opts.out / "logs" / f"{name}.log", forks=self.forks)
             c.expected_exit = True
             self._adopt(role, c)
@@ -457,7 +411,7 @@ class Supervisor:
             inc = act.incarnation
             if act.early:
                 role = Role.of_agent(inc.agent)
-                c = await spawn(role.label, self._agent_argv(inc.agent, inc.argv()),
+                c = await spawn(role.label, self.launch.agent(inc.agent, inc.argv()),
                                 self.opts.out / "logs" / f"{ident.agent(inc.agent)}.{inc.inc}.log",
                                 forks=self.forks)
                 self.prespawned[inc.agent] = (inc.inc, c)
@@ -484,11 +438,7 @@ class Supervisor:
         listening on the bridge address; returns its endpoint once it accepts connections."""
         assert self.hosts is not None
         host = self.hosts.addr("hub")
-        argv = [*self._where("router"), sys.executable, "-m", "dat_mesh.cli.main", "router",
-                "--host", host, "--port", str(NETNS_ROUTER_PORT),
-                "--lease-ms", str(self.sc.network.lease_ms), *self._security_args(ROUTER)]
-        if self.opts.zenoh_config:
-            argv += ["--zenoh-config", self.opts.zenoh_config]
+        argv = self.launch.router(host, NETNS_ROUTER_PORT, self.sc.network.lease_ms)
         self._router_starts += 1
         self.router_child = await spawn(ROUTER_ROLE.label, argv, self.opts.out / "logs" /
                                         f"router.{self._router_starts}.log")
@@ -716,6 +666,8 @@ class Supervisor:
 
         opts = self.opts
         self.creds = self._credentials()
+        self.launch = Launch(opts.scenario_path, self.run_id, opts.mode, opts.out, self.seg_dir,
+                             opts.zenoh_config, dict(opts.overrides), self.creds, hosts=self.hosts)
         if self.hosts is not None:
             self.endpoint = await self._start_router()
         elif opts.router is None:
@@ -724,6 +676,7 @@ class Supervisor:
             self.endpoint = router.endpoint
         else:
             self.endpoint = opts.router
+        self.launch.endpoint = self.endpoint
         self.tr = ZenohTransport.open(
             agent_config(self.endpoint, opts.mode, self.sc.network.lease_ms,
                          override=opts.zenoh_config, identity=self._id(SUPERVISOR)), loop)
@@ -731,7 +684,7 @@ class Supervisor:
         self._set_up_keys()
         if self.own_creds and self.creds is not None:
             # router and session open, keys loaded: every secret leaves the disk
-            self._secrets = self.creds.take_secrets()
+            self._secrets = self.launch.secrets = self.creds.take_secrets()
         self.open_live()
         if self.live is not None:
             self.live_rec = Recorder(None, live=self.live, align_samples=True)

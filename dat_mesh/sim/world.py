@@ -43,7 +43,7 @@ import random
 import signal
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 
@@ -186,6 +186,9 @@ class _Network:
     """What both worlds share: the event heap, the links and their faults, the rogue."""
 
     nodes: dict
+    owner: dict  # agent -> the process whose token is up
+    tokens: set[int]  # agents whose token is up
+    checkpoints: dict[int, laws.LawState]  # agent -> its last checkpoint
 
     def __init__(self, sc: Scenario, seed: int, net: Net, faults: tuple[Fault, ...]):
         self.sc = sc
@@ -260,6 +263,59 @@ class _Network:
 
     def _carry_out(self, act: dr.Action) -> None:
         raise NotImplementedError
+
+    # ------------------------------------------------------------ processes and their tokens
+    def _poll(self, nd: Any) -> None:
+        raise NotImplementedError
+
+    def _tell_token(self, nd: Any, i: int, up: bool) -> None:
+        raise NotImplementedError
+
+    def _end(self, nd: Any, rc: int, token_delay: float) -> None:
+        """Process ``nd`` ends with exit code ``rc``: its token vanishes ``token_delay``
+        later; the supervisor sees the exit (its driver's check of its children)."""
+        if nd.gone:
+            return
+        nd.gone = True
+        self._token(nd.core.i, False, token_delay, nd)
+        self.at(self.now + self.net.reap_delay, self._sup_exit, nd.core.i, rc)
+
+    def _token(self, i: int, up: bool, delay: float, nd: Any) -> None:
+        """Agent i's token (held by process ``nd``) appears / vanishes after ``delay``;
+        observers learn it later. A token already gone, or taken over by a newer incarnation,
+        does not vanish again (a frozen process's lease runs out after it was killed). The
+        supervisor sees each session's token, as the router shows it."""
+        def change() -> None:
+            if nd.token != up:
+                nd.token = up
+                self.at(self.now + self.net.token_delay, self._sup_token, i, nd.inc, up)
+            if up:
+                self.owner[i] = nd
+            elif self.owner.get(i) is nd:
+                del self.owner[i]
+            else:
+                return
+            (self.tokens.add if up else self.tokens.discard)(i)
+            for j, other in self.nodes.items():
+                if j != i and not other.gone:
+                    self.at(self.now + self.net.token_delay, self._tell_token, other, i, up)
+            self._token_changed(i, up)
+        self.at(self.now + delay, change)
+
+    def _token_changed(self, i: int, up: bool) -> None:
+        """What else follows agent i's token appearing or vanishing (the lock-step world's)."""
+
+    def _timer(self, nd: Any, when: float) -> None:
+        if nd.timer_at == when:  # an earlier one may have taken its place
+            nd.timer_at = math.inf
+            self._poll(nd)
+
+    def _rejoin_state(self, i: int, inc: dr.Incarnation) -> laws.LawState:
+        """A rejoining agent's state: its checkpoint where it resumes, else a fresh start."""
+        ck = self.checkpoints.get(i)
+        if inc.resume and ck is not None:
+            return ck
+        return laws.initial_state(self.sc.law_params(), rejoin_z(self.sc, i, inc.inc)[None])
 
     def _decoded(self, drops: wire.DropCounter, sender: int, parcel: _Parcel) -> wire.Estimate | None:
         """The parcel's estimate, decoded once for all its receivers; None, counted under its
@@ -446,29 +502,10 @@ class World(_Network):
         core.on_injector_token(True, self.now)
         self._token(i, True, 0.0, nd)
 
-    def _token(self, i: int, up: bool, delay: float, nd: Node) -> None:
-        """Agent i's token (held by process ``nd``) appears / vanishes after ``delay``;
-        observers learn it later. A token already gone, or taken over by a newer incarnation,
-        does not vanish again (a frozen process's lease runs out after it was killed). The
-        supervisor sees each session's token, as the router shows it."""
-        def change() -> None:
-            if nd.token != up:
-                nd.token = up
-                self.at(self.now + self.net.token_delay, self._sup_token, i, nd.inc, up)
-            if up:
-                self.owner[i] = nd
-            elif self.owner.get(i) is nd:
-                del self.owner[i]
-            else:
-                return
-            (self.tokens.add if up else self.tokens.discard)(i)
-            for j, other in self.nodes.items():
-                if j != i and not other.gone:
-                    self.at(self.now + self.net.token_delay, self._tell_token, other, i, up)
-            if up:
-                self.at(self.now + self.net.token_delay, self._sends, self.pacing.on_token(i))
-            self.at(self.now + self.net.token_delay, self._maybe_start, i)
-        self.at(self.now + delay, change)
+    def _token_changed(self, i: int, up: bool) -> None:
+        if up:
+            self.at(self.now + self.net.token_delay, self._sends, self.pacing.on_token(i))
+        self.at(self.now + self.net.token_delay, self._maybe_start, i)
 
     def _tell_token(self, nd: Node, i: int, up: bool) -> None:
         if nd.gone or nd.frozen:
@@ -502,10 +539,6 @@ class World(_Network):
             nd.timer_at = core.deadline
             self.at(core.deadline, self._timer, nd, core.deadline)
 
-    def _timer(self, nd: Node, when: float) -> None:
-        if nd.timer_at == when:  # an earlier one may have taken its place
-            nd.timer_at = math.inf
-            self._poll(nd)
 
     def _act(self, nd: Node, act: object) -> None:
         core = nd.core
@@ -573,14 +606,6 @@ class World(_Network):
         if "leave" in act.kinds:
             self._end(nd, 0, 0.0)
 
-    def _end(self, nd: Node, rc: int, token_delay: float) -> None:
-        """Process ``nd`` ends with exit code ``rc``: its token vanishes ``token_delay``
-        later; the supervisor sees the exit (its driver's check of its children)."""
-        if nd.gone:
-            return
-        nd.gone = True
-        self._token(nd.core.i, False, token_delay, nd)
-        self.at(self.now + self.net.reap_delay, self._sup_exit, nd.core.i, rc)
 
     # ------------------------------------------------------------ the supervisor
     def _to_sup(self, key: str, payload: bytes) -> None:
@@ -630,14 +655,8 @@ class World(_Network):
     def _rejoin(self, inc: dr.Incarnation) -> None:
         self.spawning -= 1
         i = inc.agent - 1
-        params = self.sc.law_params()
-        ck = self.checkpoints.get(i)
-        if inc.resume and ck is not None:
-            state = ck
-        else:
-            state = laws.initial_state(params, rejoin_z(self.sc, i, inc.inc)[None])
         assert inc.start_round is not None
-        self._spawn(i, inc.inc, inc.start_round, state)
+        self._spawn(i, inc.inc, inc.start_round, self._rejoin_state(i, inc))
 
     def _node(self, i: int) -> Node | None:
         nd = self.nodes.get(i)
@@ -929,25 +948,10 @@ class RealtimeWorld(_Network):
         nd.core.start(EPOCH)  # the supervisor's epoch, read on this process's clock
         self._arm(nd)
 
-    def _token(self, i: int, up: bool, delay: float, nd: RtNode) -> None:
+    def _token(self, i: int, up: bool, delay: float, nd: Any) -> None:
         if not up:
             self.token_down_at[i] = self.now + delay
-
-        def change() -> None:
-            if nd.token != up:
-                nd.token = up
-                self.at(self.now + self.net.token_delay, self._sup_token, i, nd.inc, up)
-            if up:
-                self.owner[i] = nd
-            elif self.owner.get(i) is nd:
-                del self.owner[i]
-            else:
-                return
-            (self.tokens.add if up else self.tokens.discard)(i)
-            for j, other in self.nodes.items():
-                if j != i and not other.gone:
-                    self.at(self.now + self.net.token_delay, self._tell_token, other, i, up)
-        self.at(self.now + delay, change)
+        super()._token(i, up, delay, nd)
 
     def _tell_token(self, nd: RtNode, i: int, up: bool) -> None:
         if self._held(self._tell_token, nd, i, up):
@@ -973,11 +977,6 @@ class RealtimeWorld(_Network):
             nd.timer_at = t
             self.at(t, self._timer, nd, t)
 
-    def _timer(self, nd: RtNode, when: float) -> None:
-        if nd.timer_at != when:
-            return
-        nd.timer_at = math.inf
-        self._poll(nd)
 
     def _poll(self, nd: RtNode) -> None:
         if nd.gone or nd.frozen:
@@ -1032,13 +1031,6 @@ class RealtimeWorld(_Network):
             self._end(nd, 0, 0.0)
 
     # ------------------------------------------------------------ the supervisor
-    def _end(self, nd: RtNode, rc: int, token_delay: float) -> None:
-        """Process ``nd`` ends with exit code ``rc``; its token vanishes ``token_delay`` later."""
-        if nd.gone:
-            return
-        nd.gone = True
-        self._token(nd.core.i, False, token_delay, nd)
-        self.at(self.now + self.net.reap_delay, self._sup_exit, nd.core.i, rc)
 
     def _carry_out(self, act: dr.Action) -> None:
         if isinstance(act, dr.Send):
@@ -1070,12 +1062,7 @@ class RealtimeWorld(_Network):
 
     def _rejoin(self, inc: dr.Incarnation) -> None:
         i = inc.agent - 1
-        ck = self.checkpoints.get(i)
-        if inc.resume and ck is not None:
-            st = ck
-        else:
-            st = laws.initial_state(self.sc.law_params(), rejoin_z(self.sc, i, inc.inc)[None])
-        nd = self._spawn(i, inc.inc, None, st)
+        nd = self._spawn(i, inc.inc, None, self._rejoin_state(i, inc))
         self._start(nd)
 
     def _deliver_cmd(self, i: int, cmd: str, seq: int) -> None:
