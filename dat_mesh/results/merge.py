@@ -24,26 +24,28 @@ BATCH = 200
 
 
 def _rows(rec: Record, k0: int, k1: int, law: str) -> dict[int, list[dict]]:
-    """Per agent, the rows of rounds k0..k1-1 it was running, as the derived channels read them."""
+    """Per agent, the rows of rounds k0..k1-1 it was running, as the derived channels read them
+    (a batch's arrays made lists at once: a row at a time cost a third of a long run's writing)."""
+    est_name = "dhat" if law == "ad-dat" else "deltahat"
+    x, t = rec.x[k0:k1], rec.t[k0:k1].tolist()
+    keep = rec.running[k0:k1] & np.isfinite(x).all(axis=-1)
+    phi, d = rec.phi[k0:k1], np.nan_to_num(rec.d[k0:k1])
+    extra = [(name, a[k0:k1], np.isfinite(a[k0:k1]).all(axis=-1))
+             for name, a in ((est_name, rec.est), ("xhat", rec.xhat)) if a is not None]
     out: dict[int, list[dict]] = {}
-    for i in range(rec.x.shape[1]):
-        ks = np.nonzero(rec.running[k0:k1, i])[0] + k0
+    for i in range(x.shape[1]):
+        ks = np.nonzero(keep[:, i])[0]
         if not ks.size:
             continue
-        rows = []
-        for k in ks:
-            x = rec.x[k, i]
-            if not np.isfinite(x).all():
-                continue
-            row = {"k": int(k), "t": float(rec.t[k]), "x": x.tolist(),
-                   "phi": rec.phi[k, i].tolist(), "d": np.nan_to_num(rec.d[k, i]).tolist()}
-            if rec.est is not None and np.isfinite(rec.est[k, i]).all():
-                row["dhat" if law == "ad-dat" else "deltahat"] = rec.est[k, i].tolist()
-            if rec.xhat is not None and np.isfinite(rec.xhat[k, i]).all():
-                row["xhat"] = rec.xhat[k, i].tolist()
-            rows.append(row)
-        if rows:
-            out[i + 1] = rows
+        xs, phis, ds = x[ks, i].tolist(), phi[ks, i].tolist(), d[ks, i].tolist()
+        rows = [{"k": k0 + int(b), "t": t[b], "x": xs[n], "phi": phis[n], "d": ds[n]}
+                for n, b in enumerate(ks.tolist())]
+        for name, a, ok in extra:
+            vals, oks = a[ks, i].tolist(), ok[ks, i].tolist()
+            for row, v, good in zip(rows, vals, oks, strict=True):
+                if good:
+                    row[name] = v
+        out[i + 1] = rows
     return out
 
 
