@@ -747,14 +747,17 @@ def agent_step(p: laws.LawParams, pre: laws.LawState, agent: int, h: float, k: i
     simulator's order, then the law's forward-Euler step (eq. 5 / 6 + 8 / 24 + 25), in plain
     Python: the calls the simulator's bits are made of. The new state, and the step's
     telemetry, or Failed (the state is left as it was) when it became non-finite."""
-    S = laws.coupling_from_neighbours(x[0], nbr_x, p.sw, p.width, agent - 1, nbrs)[None]
-    new, res = laws.step(p, pre, S, d[None], h)
-    if not new.is_finite():
+    # on Python floats (laws.coupling_row, laws.step_row): the array path's bits at a quarter
+    # of its cost per round (numpy's per-element indexing of (1, p) arrays)
+    S = laws.coupling_row(x[0].tolist(), [xj.tolist() for xj in nbr_x], p.sw, p.width,
+                          agent - 1, nbrs)
+    new, u, est, finite = laws.step_row(p, pre, S, d.tolist(), h)
+    if not finite:
         return pre, Failed(k, f"agent {agent}: state became non-finite at round {k}"
                               " (refusing to publish it)")
     xhat = None if pre.zhat is None else pre.zhat[0] + phi[0]
-    return new, StepDone(k, x[0], pre.z[0], phi[0], res.u[0], d,
-                         None if res.est is None else res.est[0], xhat, tuple(nbrs))
+    return new, StepDone(k, x[0], pre.z[0], phi[0], np.array(u), d,
+                         None if est is None else np.array(est), xhat, tuple(nbrs))
 
 
 def _exit_rounds(sched: list) -> dict[int, set[int]]:

@@ -62,6 +62,24 @@ def coupling_from_neighbours(x_self: np.ndarray, x_nbrs: list[np.ndarray], sw: i
     return S[0]
 
 
+def coupling_row(x_self: list[float], x_nbrs: list[list[float]], sw: int, width: float,
+                 self_id: int, nbr_ids: list[int]) -> list[float]:
+    """:func:`coupling_from_neighbours` on Python floats, the same bits: the simulator's edge
+    order (the lower neighbours first, then the higher ones, each in the order given), edge
+    (a, b), a < b, adding sigma(x_a - x_b) at a and subtracting it at b."""
+    S = [0.0] * len(x_self)
+    for lower in (True, False):
+        for xj, j in zip(x_nbrs, nbr_ids, strict=True):
+            if (j < self_id) != lower:
+                continue
+            for q, (a, b) in enumerate(zip(x_self, xj, strict=True)):
+                if lower:
+                    S[q] -= kernels.sigma(b - a, sw, width)
+                else:
+                    S[q] += kernels.sigma(a - b, sw, width)
+    return S
+
+
 @lru_cache(maxsize=256)
 def _local_edges(self_id: int, ids: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
     """One agent's edges over local rows (0 = itself, q + 1 = neighbour q) in the simulator's

@@ -226,3 +226,21 @@ def test_fresh_state_is_a_pure_function_of_seed_agent_incarnation():
     a = laws.fresh_z0(1, 6, 1, 2, 0.0, 1.0)
     assert np.array_equal(a, laws.fresh_z0(1, 6, 1, 2, 0.0, 1.0))
     assert not np.array_equal(a, laws.fresh_z0(1, 6, 2, 2, 0.0, 1.0))
+
+
+@pytest.mark.parametrize("sw, width", [(0, 0.0), (1, 0.05), (2, 0.1)])
+def test_coupling_row_has_the_array_paths_bits(sw, width):
+    """laws.coupling_row (Python floats: what a lock-step agent runs each round) gives the bits
+    of coupling_from_neighbours, which runs the simulator's edge kernel: neighbours below and
+    above, in order or not, ties with x_i (sigma(0)), dimensions 1-3."""
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        p, m, me = int(rng.integers(1, 4)), int(rng.integers(0, 7)), int(rng.integers(0, 10))
+        ids = [int(j) for j in rng.choice([j for j in range(12) if j != me], m, replace=False)]
+        if rng.random() < 0.7:
+            ids.sort()
+        x = np.round(rng.uniform(-5, 5, p), int(rng.integers(1, 8)))
+        nbrs = [np.where(rng.random(p) < 0.3, x, rng.uniform(-5, 5, p)) for _ in ids]
+        want = laws.coupling_from_neighbours(x, nbrs, sw, width, me, ids)
+        got = laws.coupling_row(x.tolist(), [v.tolist() for v in nbrs], sw, width, me, ids)
+        assert np.array(got).tobytes() == want.tobytes()
