@@ -68,15 +68,14 @@ def coupling_row(x_self: list[float], x_nbrs: list[list[float]], sw: int, width:
     order (the lower neighbours first, then the higher ones, each in the order given), edge
     (a, b), a < b, adding sigma(x_a - x_b) at a and subtracting it at b."""
     S = [0.0] * len(x_self)
-    for lower in (True, False):
-        for xj, j in zip(x_nbrs, nbr_ids, strict=True):
-            if (j < self_id) != lower:
-                continue
-            for q, (a, b) in enumerate(zip(x_self, xj, strict=True)):
-                if lower:
-                    S[q] -= kernels.sigma(b - a, sw, width)
-                else:
-                    S[q] += kernels.sigma(a - b, sw, width)
+    below = [(xj, True) for xj, j in zip(x_nbrs, nbr_ids, strict=True) if j < self_id]
+    above = [(xj, False) for xj, j in zip(x_nbrs, nbr_ids, strict=True) if j >= self_id]
+    for xj, lower in below + above:
+        for q, (a, b) in enumerate(zip(x_self, xj, strict=True)):
+            if lower:  # edge (j, i): sigma(x_j - x_i) subtracted at i
+                S[q] -= kernels.sigma(b - a, sw, width)
+            else:  # edge (i, j): sigma(x_i - x_j) added at i
+                S[q] += kernels.sigma(a - b, sw, width)
     return S
 
 

@@ -265,6 +265,22 @@ class _Network:
         raise NotImplementedError
 
     # ------------------------------------------------------------ processes and their tokens
+    def _signal(self, act: dr.Signal) -> None:
+        """The drills' signal to an agent's process: SIGKILL ends it (its token outlives it
+        by :meth:`_close_delay`), SIGSTOP freezes it (its token lasts the lease)."""
+        nd = self.nodes.get(act.role.number - 1) if act.role.number is not None else None
+        if nd is None or nd.gone:
+            return
+        if act.sig == signal.SIGKILL:
+            self._end(nd, -signal.SIGKILL, self._close_delay(nd.core.i))
+        elif act.sig == signal.SIGSTOP:
+            nd.frozen = True
+            self._token(nd.core.i, False, self.net.lease, nd)
+
+    def _close_delay(self, i: int) -> float:
+        """How long agent i's killed process's token outlives it (the router's notice)."""
+        return self.net.kill_delay
+
     def _poll(self, nd: Any) -> None:
         raise NotImplementedError
 
@@ -539,7 +555,6 @@ class World(_Network):
             nd.timer_at = core.deadline
             self.at(core.deadline, self._timer, nd, core.deadline)
 
-
     def _act(self, nd: Node, act: object) -> None:
         core = nd.core
         i = core.i
@@ -626,14 +641,7 @@ class World(_Network):
             self.spawning += 1
             self.at(self.now + self.net.spawn_delay, self._rejoin, inc)
         elif isinstance(act, dr.Signal):
-            nd = self.nodes.get(act.role.number - 1) if act.role.number is not None else None
-            if nd is None or nd.gone:
-                return
-            if act.sig == signal.SIGKILL:
-                self._end(nd, -signal.SIGKILL, self._close_delay(nd.core.i))
-            elif act.sig == signal.SIGSTOP:
-                nd.frozen = True
-                self._token(nd.core.i, False, self.net.lease, nd)
+            self._signal(act)
         elif isinstance(act, dr.Send | dr.Adopt):
             raise NotImplementedError(f"{act}: a real-time drill in the lock-step world")
         # ExpectExit: the core's books already say so; NetFault: the scenario's packet-level
@@ -977,7 +985,6 @@ class RealtimeWorld(_Network):
             nd.timer_at = t
             self.at(t, self._timer, nd, t)
 
-
     def _poll(self, nd: RtNode) -> None:
         if nd.gone or nd.frozen:
             return
@@ -1037,15 +1044,7 @@ class RealtimeWorld(_Network):
             _, cmd = self.sup.command(act.cmd, act.target, self.now)
             self._send(SUP, act.target - 1, self._deliver_cmd, (act.target - 1, act.cmd, cmd.seq))
         elif isinstance(act, dr.Signal):
-            assert act.role.number is not None
-            nd = self.nodes.get(act.role.number - 1)
-            if nd is None or nd.gone:
-                return
-            if act.sig == signal.SIGKILL:
-                self._end(nd, -signal.SIGKILL, self.net.kill_delay)
-            elif act.sig == signal.SIGSTOP:
-                nd.frozen = True
-                self._token(nd.core.i, False, self.net.lease, nd)
+            self._signal(act)
         elif isinstance(act, dr.Spawn):
             inc = act.incarnation
             self._adopt(inc.agent - 1)
