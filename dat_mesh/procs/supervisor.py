@@ -29,6 +29,7 @@ import signal
 import sys
 import time
 import uuid
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -470,17 +471,22 @@ class Supervisor:
         elif ev.kind == "netheal":
             await asyncio.to_thread(self.hosts.heal, names)
         elif ev.kind == "router_restart":
-            await self._restart_router()
+            await self._restart_router(lambda: self.core.enacted_net(t_ev, i, phase, t_begun,
+                                                                     time.time()))
+            return
         self.core.enacted_net(t_ev, i, phase, t_begun, time.time())
 
-    async def _restart_router(self) -> None:
-        """SIGKILL the router process and start a new one on the same port."""
+    async def _restart_router(self, killed: Callable[[], None]) -> None:
+        """SIGKILL the router process and start a new one on the same port. The restart is
+        enacted once the old one is dead (``killed``): a lock-step run may reach its horizon
+        while the new one starts, and the summary still names the restart."""
         old = self.router_child
         assert old is not None
         old.expected_exit = True
         old.signal(signal.SIGKILL)
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(old.proc.wait(), 10.0)
+        killed()
         await self._start_router()
 
     def done(self) -> bool:

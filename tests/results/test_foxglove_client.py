@@ -27,7 +27,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from dat_mesh.engine.telemetry import AGENT_SAMPLE_EVERY
 from dat_mesh.net.zconf import free_port
+from dat_mesh.procs.supervisor import DELIVERY_BATCH
 from dat_mesh.results.output import read_trajectory
 from tests.conftest import ROOT
 from tests.netutil import cli_argv, summary
@@ -131,30 +133,35 @@ def test_a_foxglove_client_decodes_every_channel_and_sees_the_runs_figures(tmp_p
     assert not s["interrupted"] and s["simulator"]["max_abs_diff_x"] == 0.0
     agents = s["agents"]
     x = tr["x_0"].reshape(-1, agents)
-    err = tr["err"].reshape(-1, agents)
     rounds = tr["round"].reshape(-1, agents)[:, 0].astype(int)
     assert (rounds == np.arange(rounds.size)).all()
     # The live view's frames carry each running agent's newest sampled row (tel/<i> is sampled
-    # at most 30 times a second, at each agent's own rounds), labelled the oldest of their
-    # rounds: each agent's x in frame k is exactly its x at a round from k until the next frame
+    # at most once per AGENT_SAMPLE_EVERY at each agent's own rounds, and the supervisor takes
+    # them in batches of DELIVERY_BATCH), labelled the oldest of their rounds: each agent's x in
+    # frame k is exactly its x at a round from k on, no further on than the rounds run in one
+    # sample period and one batch (twice, at the run's mean rate, for a margin). Measured: up
+    # to 36 rounds at 873 rounds/s, often the next frame's own round.
+    near = int(2 * s["rounds_per_second"] * (AGENT_SAMPLE_EVERY + DELIVERY_BATCH)) + 8
     frames = by_topic["/derived/x"]
-    ks = [m["k"] for m in frames] + [rounds.size]
     at: dict[int, list[int]] = {}  # frame k -> the round each agent's value is from
-    for m, nxt in zip(frames, ks[1:], strict=True):
+    for m in frames:
         k = m["k"]
         at[k] = []
         for a in range(1, agents + 1):
             v = m["x"][f"a{a}"][0]
-            r = [j for j in range(k, max(nxt, k + 1)) if x[j, a - 1] == v]
-            assert r, (k, a, v)
+            r = [j for j in range(k, min(k + near, rounds.size)) if x[j, a - 1] == v]
+            assert r, (k, a, v, near)
             at[k].append(r[0])
-    # the tracking error of a frame is each agent's, against the centroid of reference values
-    # of rounds a few ms apart: measured 0.004 at most from the trajectory's (phi moves slowly)
+    # the tracking error of a frame is each agent's distance to the centroid of the frame's own
+    # rows' references, which are of the rounds found above: exactly that, from the trajectory
+    phi = tr["phi_0"].reshape(-1, agents)
     errors = by_topic["/derived/error"]
     for m in errors:
+        rs = at[m["k"]]
+        c = float(np.mean([phi[r, i] for i, r in enumerate(rs)]))
         for a in range(1, agents + 1):
-            want = err[at[m["k"]][a - 1], a - 1]
-            assert m["per_agent"][f"a{a}"] == pytest.approx(want, abs=0.02), (m["k"], a)
+            want = abs(float(x[rs[a - 1], a - 1]) - c)
+            assert m["per_agent"][f"a{a}"] == pytest.approx(want, abs=1e-9), (m["k"], a)
     a, b = s["tail_window"]
     tail = [m["max"] for m in errors if a <= m["t"] <= b]
     assert tail, "the client saw no round of the tail window"
