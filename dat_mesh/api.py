@@ -378,7 +378,9 @@ def run(scenario: ScenarioLike, *, out: str | Path | None = None,
     from dat_mesh.spec.catalog import resolve
     from dat_mesh.spec.scenario import dumps_toml
 
-    ov = dict(overrides)
+    # the processes take the overrides as JSON on their command lines: numpy's scalars and
+    # arrays (a sweep's values) as the plain numbers and lists they stand for
+    ov = {k: _plain(v) for k, v in overrides.items()}
     _timing(ov, duration, clock)
     sc = _scenario(scenario, ov)  # fail fast, before any process starts
     check_recording_size(sc)  # the supervisor also runs the simulator as its oracle
@@ -418,6 +420,20 @@ def run(scenario: ScenarioLike, *, out: str | Path | None = None,
         raise DatMeshError(f"{d}: the run wrote no trajectory.csv (see {d / 'logs'})")
     return Result(sc, Summary.from_dict(output.clean(summary)),
                   Trajectory.from_columns(output.read_trajectory(traj)), d)
+
+
+def _plain(v: Any) -> Any:
+    """An override value as JSON holds it: numpy scalars and arrays, tuples and mappings
+    made plain Python, recursively."""
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, Mapping):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    return v
 
 
 def default_out(name: str) -> Path:

@@ -147,14 +147,17 @@ def test_run_returns_the_networked_result_equal_to_the_simulator(tmp_path, watch
     from dat_mesh.net.zconf import free_port
 
     port = free_port()
-    r = dat_mesh.run("fig4", duration=0.3, out=tmp_path / "net", port=port)
+    # a sweep's value, as numpy gives it: the processes take it as the number it stands for
+    r = dat_mesh.run("fig4", duration=0.3, out=tmp_path / "net", port=port,
+                     law={"alpha": np.float32(9.5)})
     watch.scan()
     s = r.summary
     assert s.mode == "run" and s.rounds == 300 and not s.interrupted
     assert s.max_abs_diff_x == 0.0 and s.raw["security"]["mode"] == "mtls-acl"
     assert json.loads((tmp_path / "net" / "run.json").read_text())["endpoint"] == (
         f"tls/127.0.0.1:{port}")
-    sim = dat_mesh.simulate("fig4", duration=0.3)
+    assert r.scenario.law.alpha == 9.5
+    sim = dat_mesh.simulate("fig4", duration=0.3, law={"alpha": 9.5})
     assert r.trajectory.shape == sim.trajectory.shape
     np.testing.assert_array_equal(r.trajectory.x, sim.trajectory.x)
     np.testing.assert_array_equal(r.trajectory.dhat, sim.trajectory.dhat)
