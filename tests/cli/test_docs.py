@@ -99,6 +99,22 @@ def test_the_cheap_commands_run_as_printed(where, words, tmp_path, monkeypatch, 
     assert "warning" not in err or "drill" in words, f"{where}: {err}"
 
 
+def inline_api_calls() -> list[tuple[str, str]]:
+    """The API calls the pages show inline (`` `Scenario.load(...)` ``), with their page."""
+    return [(p.name, m.group(1)) for p in PAGES
+            for m in re.finditer(r"`((?:dat_mesh\.)?Scenario\.load\([^`]*\))`", p.read_text())]
+
+
+def test_the_inline_api_calls_run_as_printed():
+    import dat_mesh
+
+    calls = inline_api_calls()
+    assert calls, "the pages show no inline Scenario.load call"
+    for where, call in calls:
+        sc = eval(call, {"dat_mesh": dat_mesh, "Scenario": dat_mesh.Scenario})  # noqa: S307
+        assert isinstance(sc, dat_mesh.Scenario), (where, call)
+
+
 def test_the_quick_start_is_two_commands():
     text = (ROOT / "README.md").read_text()
     quick = text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
