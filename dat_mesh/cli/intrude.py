@@ -143,12 +143,16 @@ def _sent(run: dict) -> dict[str, int]:
 def rogue_link(secure: bool, role: str, report: dict) -> str:
     """Whether a rogue got a link, read against what the run's security promises: in the
     secure run the outsider (no credentials) must be refused at the link, and that reads as
-    the drill's expected outcome, not as a failure; anyone else refused is one."""
+    the drill's expected outcome, not as a failure, where the router was there to refuse it
+    (its port answered); anyone else refused is one."""
     if report.get("connected"):
         if secure and role == "outsider":
             return f"[bold red]{role}: connected without credentials[/]"
         return f"{role}: connected" + (" (it holds a genuine identity)" if role == "insider" else "")
     error = escape(_clip(report.get("error", "no report")))
+    if secure and role == "outsider" and report.get("listening") is False:
+        return (f"[bold red]{role}: could not reach the router[/] (nothing answered on its port, "
+                f"so nothing was refused; {error})")
     if secure and role == "outsider":
         return (f"[green]{role}: refused at the link, as expected[/] (no certificate: mutual TLS "
                 f"turned it away; {error})")

@@ -56,6 +56,7 @@ failing process announces; the default 10 s would take ~8.5 s).
 from __future__ import annotations
 
 import json
+import re
 import socket
 from collections.abc import Mapping
 from pathlib import Path
@@ -85,6 +86,22 @@ def tcp_endpoint(port: int, host: str = "127.0.0.1", scheme: str = "tcp") -> str
     if type(port) is not int or not 0 <= port <= 65535:
         raise ScenarioError("port", port, "an integer in 0..65535")
     return f"{scheme}/{host}:{port}"
+
+
+def accepts(host: str, port: int, timeout: float = 0.5) -> bool:
+    """Whether a TCP listener answers on host:port right now (a router is up there)."""
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+        return True
+    except OSError:
+        return False
+
+
+def endpoint_accepts(endpoint: str) -> bool | None:
+    """:func:`accepts` for a zenoh locator ``tcp/host:port`` or ``tls/host:port`` (None: not
+    one of those)."""
+    m = re.fullmatch(r"(?:tcp|tls)/\[?([^\]]+?)\]?:(\d+)", endpoint.split("#", 1)[0])
+    return None if m is None else accepts(m.group(1), int(m.group(2)))
 
 
 def scheme_of(identity: Identity | None) -> str:

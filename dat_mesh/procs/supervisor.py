@@ -42,7 +42,7 @@ from dat_mesh.engine.supervisor import INJECTOR_ROLE, ROUTER_ROLE, Role, Supervi
 from dat_mesh.errors import RuntimeFailure
 from dat_mesh.net.security import DEFAULT_HOSTS, Identity, RunCredentials
 from dat_mesh.net.transport import RouterHandle, ZenohTransport, open_router
-from dat_mesh.net.zconf import AgentMode, agent_config
+from dat_mesh.net.zconf import AgentMode, accepts, agent_config
 from dat_mesh.procs.forkserver import ForkServer
 from dat_mesh.procs.launch import Launch
 from dat_mesh.procs.segments import SegmentSink
@@ -84,17 +84,6 @@ NETNS_ROUTER_PORT = 7447  # --netns: free by construction, the hub namespace is 
 #: zenoh's 1-4 s, so a healed split or a restarted router is rejoined within about a second
 NETNS_ZENOH = {"connect": {"retry": {"period_init_ms": 200, "period_max_ms": 1000,
                                      "period_increase_factor": 2}}}
-
-
-def _accepts(host: str, port: int) -> bool:
-    """Whether a TCP listener answers on host:port (the router is up)."""
-    import socket
-
-    try:
-        socket.create_connection((host, port), timeout=0.5).close()
-        return True
-    except OSError:
-        return False
 
 
 @dataclass
@@ -444,7 +433,7 @@ class Supervisor:
         self.router_child = await spawn(ROUTER_ROLE.label, argv, self.opts.out / "logs" /
                                         f"router.{self._router_starts}.log")
         deadline = time.monotonic() + 30.0
-        while not await asyncio.to_thread(_accepts, host, NETNS_ROUTER_PORT):
+        while not await asyncio.to_thread(accepts, host, NETNS_ROUTER_PORT):
             if self.router_child.returncode is not None or time.monotonic() > deadline:
                 raise RuntimeFailure(f"the router on {host}:{NETNS_ROUTER_PORT} did not come up:"
                                      f"\n{self.router_child.tail()}")

@@ -56,6 +56,52 @@ def test_an_unexpected_refusal_or_link_is_flagged():
     assert rogue_link(True, "insider", {"connected": False, "error": "x"}).startswith(
         "[bold red]insider: could not connect")
     assert "connected without credentials" in rogue_link(True, "outsider", {"connected": True})
+    # no router on the port: nothing refused the outsider, so nothing was shown
+    down = rogue_link(True, "outsider", {"connected": False, "error": REFUSED, "listening": False})
+    assert down.startswith("[bold red]outsider: could not reach the router")
+    up = rogue_link(True, "outsider", {"connected": False, "error": REFUSED, "listening": True})
+    assert up.startswith("[green]outsider: refused at the link, as expected")
+
+
+def test_a_rogue_says_whether_a_router_was_there_to_refuse_it(tmp_path):
+    """The outsider's report, from the rogue's real entry point and a real zenoh session:
+    against a port where nothing listens it says so; against a listener that does not speak
+    its TLS (a bare TCP socket) it says something was there to turn it away."""
+    import contextlib
+    import json
+    import socket
+    import threading
+
+    from dat_mesh.net.zconf import free_port
+    from dat_mesh.procs import rogue
+
+    def report(endpoint: str) -> dict:
+        out = tmp_path / "report.json"
+        assert rogue.main(["--connect", endpoint, "--run", "r", "--report", str(out),
+                           "--families", "", "--timeout", "5"]) == 0
+        return json.loads(out.read_text())
+
+    none = report(f"tls/127.0.0.1:{free_port()}")
+    assert none["connected"] is False and none["listening"] is False, none
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(8)
+        s.settimeout(0.2)
+        stop = threading.Event()
+
+        def hang_up() -> None:  # a router that turns every connection away at once
+            while not stop.is_set():
+                with contextlib.suppress(OSError):
+                    s.accept()[0].close()
+
+        t = threading.Thread(target=hang_up, daemon=True)
+        t.start()
+        try:
+            there = report(f"tls/127.0.0.1:{s.getsockname()[1]}")
+        finally:
+            stop.set()
+            t.join(5)
+    assert there["connected"] is False and there["listening"] is True, there
 
 
 def test_intrude_cells_wrap_between_words_at_80_columns():

@@ -52,6 +52,7 @@ def test_intrude_drill_secure_holds_and_insecure_shows_the_damage(tmp_path, watc
     # the outsider is refused at the link (mutual TLS); the insider's authenticated garbage
     # is dropped by the decoders and its replays from the earlier run fail authentication
     assert sec["rogues"]["outsider"]["connected"] is False
+    assert sec["rogues"]["outsider"]["listening"] is True  # refused by a router that was there
     assert sec["rogues"]["insider"]["connected"] is True
     assert sec["agent_drops"].get("auth", 0) > 0, sec["agent_drops"]
     assert sec["agent_drops"].get("undecodable", 0) > 0, sec["agent_drops"]
