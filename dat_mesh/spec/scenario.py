@@ -198,7 +198,8 @@ class LawSection(_Model):
     @model_validator(mode="after")
     def _needs(self) -> LawSection:
         if self.switch != "sign" and self.width <= 0:
-            raise ValueError(f"switch {self.switch!r} needs width > 0")
+            raise _Bad("width", self.width, f"a width > 0 for switch = {self.switch!r} (Remark 11: "
+                       "the sigmoid's boundary layer, e.g. law.width = 0.01)")
         if self.kind == "ad-dat" and self.observer is None:
             raise ValueError("law 'ad-dat' needs a [law.observer] table with A, C, K")
         if self.kind == "aa-dat" and self.eso is None:

@@ -109,6 +109,17 @@ def test_a_string_is_not_a_number():
     assert "run.seed = 1.0: expected a valid integer" in str(e)
 
 
+def test_a_sigmoid_switch_without_a_width_names_the_width():
+    from dat_mesh.spec.scenario import with_overrides
+
+    sc = load_scenario(SCENARIOS / "fig4_ad_dat.toml")
+    with pytest.raises(ScenarioError) as e:
+        with_overrides(sc, law={"switch": "tanh"})
+    assert e.value.field == "law.width" and e.value.value == 0.0
+    assert "a width > 0 for switch = 'tanh'" in str(e.value) and "law.width = 0.01" in str(e.value)
+    assert with_overrides(sc, law={"switch": "tanh", "width": 0.01}).law.width == 0.01
+
+
 def test_integers_are_floats_and_arrays_are_pairs():
     from dat_mesh.spec.scenario import loads_scenario
 
