@@ -514,3 +514,8 @@ def test_compose_topology_as_local_processes(tmp_path):
         s = run_drill(procs, compose, router_host="127.0.0.1", router_port=free_port(),
                       out=tmp_path / "run")
     assert_equals_simulator(s)
+    # the compose run is the secure one: mutual TLS through the router, deny-by-default ACL,
+    # the supervisor holding the identities `dat-mesh creds` made, not its own
+    assert s["security"]["mode"] == "mtls-acl" and s["security"]["link"] == "tls"
+    assert s["security"]["access_control"] == "deny-by-default"
+    assert s["security"]["generated"] is False
