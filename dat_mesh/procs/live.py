@@ -8,7 +8,10 @@ second of message time (receive time for raw channels, run time t for derived on
 are skipped here, never in the file), so a lock-step run that records thousands of estimates
 per second costs the server a few dozen sends per channel. Decimating by message time rather
 than by arrival keeps the derived plots evenly sampled although their rounds arrive in bursts
-(one telemetry batch per agent every few dozen rounds).
+(one telemetry batch per agent every few dozen rounds). The derived channels of a round (x,
+centroid, error, disturbance: one log time) are decimated as one frame, so a client's plots show
+the same rounds whichever channel it subscribed to first; events and membership changes are
+never skipped.
 """
 
 from __future__ import annotations
@@ -18,8 +21,10 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-#: Messages per second per channel sent to clients; events are never skipped.
+#: Messages per second per channel sent to clients
 RATE_HZ = 30.0
+#: channels whose every message is sent (rare, and each one says something new)
+NEVER_SKIPPED = frozenset({"/derived/events", "/derived/membership"})
 
 
 class LiveView:
@@ -36,7 +41,7 @@ class LiveView:
         self.port = int(self.server.port)
         self.min_gap_ns = int(1e9 / rate_hz)
         self._channels: dict[str, Any] = {}
-        self._last: dict[str, int] = {}  # topic -> log time of the last message sent
+        self._last: dict[str, int] = {}  # topic (or "/derived") -> log time of the last let through
         self.sent = 0
         self.closed = False
 
@@ -46,10 +51,7 @@ class LiveView:
 
     def publish(self, topic: str, schema_name: str, schema: bytes, data: bytes, log_time: int) -> None:
         """Mirror one recorded message (JSON bytes), decimated per channel by message time."""
-        if self.closed:
-            return
-        last = self._last.get(topic)
-        if last is not None and 0 <= log_time - last < self.min_gap_ns and topic != "/derived/events":
+        if self.closed or not self.admit(topic, log_time):
             return
         ch = self._channels.get(topic)
         if ch is None:
@@ -58,9 +60,20 @@ class LiveView:
                 schema=self._fg.Schema(name=schema_name, encoding="jsonschema", data=schema))
         if not ch.has_sinks():
             return  # nobody subscribed: no work
-        self._last[topic] = log_time
         ch.log(data, log_time=log_time)
         self.sent += 1
+
+    def admit(self, topic: str, log_time: int) -> bool:
+        """Whether a message of ``topic`` at ``log_time`` [ns] goes out: one per ``1 / rate_hz``
+        of message time per channel, a round's derived channels (one log time) as one."""
+        if topic in NEVER_SKIPPED:
+            return True
+        key = "/derived" if topic.startswith("/derived/") else topic
+        last = self._last.get(key)
+        if last is not None and last != log_time and 0 <= log_time - last < self.min_gap_ns:
+            return False
+        self._last[key] = log_time
+        return True
 
     def close(self) -> None:
         if self.closed:

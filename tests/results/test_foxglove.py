@@ -405,3 +405,32 @@ def test_an_agent_gone_for_the_grace_no_longer_holds_rounds_back(tmp_path):
         rec.record(key, payload, kind, log_time=now)
     assert rec.derived is not None and rec.derived.done_k == 999  # before the end of the file
     rec.close()
+
+
+def test_live_view_decimates_a_rounds_derived_channels_as_one_frame():
+    """x, centroid and error of one round (one log time) go out together or not at all,
+    whichever the client subscribed to first; events and membership changes always go out;
+    a raw channel is decimated on its own."""
+    from dat_mesh.procs.live import LiveView
+
+    view = LiveView(free_port())
+    try:
+        gap = view.min_gap_ns
+        frame = ("/derived/x", "/derived/centroid", "/derived/error")
+        got = {t: [] for t in frame}
+        # an error channel seen first, as after a late subscription, then frames every gap / 4
+        assert view.admit("/derived/error", 1_000)
+        got["/derived/error"].append(1_000)
+        for i in range(1, 40):
+            ns = 1_000 + i * gap // 4
+            for t in frame:
+                if view.admit(t, ns):
+                    got[t].append(ns)
+        assert got["/derived/x"] == got["/derived/centroid"] == got["/derived/error"][1:]
+        assert len(got["/derived/x"]) == 9  # one frame per gap of message time
+        assert all(view.admit("/derived/membership", 5_000 + i) for i in range(3))
+        assert all(view.admit("/derived/events", 5_000 + i) for i in range(3))
+        assert view.admit("dat/r/tel/1", 10) and not view.admit("dat/r/tel/1", 11)
+        assert view.admit("dat/r/tel/2", 11)  # another raw channel: its own budget
+    finally:
+        view.close()

@@ -156,7 +156,13 @@ def test_a_foxglove_client_decodes_every_channel_and_sees_the_runs_figures(tmp_p
     # rows' references, which are of the rounds found above: exactly that, from the trajectory
     phi = tr["phi_0"].reshape(-1, agents)
     errors = by_topic["/derived/error"]
+    # the client subscribes channel by channel: an error frame it got before its x channel's
+    # subscription took hold has no x frame beside it, and that is only at the start
+    assert all(m["k"] < min(at) for m in errors if m["k"] not in at), (min(at), [
+        m["k"] for m in errors if m["k"] not in at][:5])
     for m in errors:
+        if m["k"] not in at:
+            continue
         rs = at[m["k"]]
         c = float(np.mean([phi[r, i] for i, r in enumerate(rs)]))
         for a in range(1, agents + 1):
