@@ -34,12 +34,16 @@ def cmd_chaos(a: argparse.Namespace) -> int:
         sched = chaos.parse_keep(chaos.draw(base, a.replay), a.keep)
         if a.json:
             print(json.dumps({"seed": a.replay, "failed": r.failed, "faults": sched.describe(),
-                              "drops": r.drops, "virtual_seconds": r.t_virtual}, indent=2))
+                              "drops": r.drops, "virtual_seconds": r.t_virtual,
+                              "tail_errors": r.tails}, indent=2))
         else:
             for line in sched.describe() or ["no faults"]:
                 print(f"  {line}")
             for inv, why in r.failed.items():
                 print(f"FAIL {inv}: {why}")
+            if r.tails is not None:
+                w, m = r.tails
+                print(f"tail error {w:.4g} (the simulator's {m:.4g}: {w / m:.2f}x)")
             print("pass" if not r.failed else "fail", f"({r.t_virtual:.3f} s virtual, "
                   f"{r.wall:.2f} s wall)")
         return 1 if r.failed else 0
@@ -82,6 +86,11 @@ def _chaos_table(c: Any) -> None:
     t.caption = (f"slowest run: seed {c.slowest[1]}, {c.slowest[0]:.2f} s wall; "
                  f"{c.virtual:.1f} s virtual in {c.wall:.1f} s wall")
     con.console.print(con.fit(t))
+    tr = c.tail_ratio()
+    if tr is not None:
+        print(f"tail error over the simulator's: median {tr['median']:.2f}x, p90 {tr['p90']:.2f}x, "
+              f"worst {tr['max']:.2f}x (seed {tr['worst_seed']}); within {tr['factor']:g}x in "
+              f"{tr['within']} of {tr['of']} schedules")
     for f in c.failures:
         print(f"seed {f['seed']}: " + "; ".join(f"{k}: {v}" for k, v in f["invariants"].items()))
         for line in f["faults"]:

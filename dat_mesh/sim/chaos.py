@@ -62,6 +62,9 @@ INVARIANTS = ("equal", "no_deadlock", "finite", "counted", "verdicts", "supervis
 #: the supervisor's (its drills)
 Broken = Knobs | dr.Knobs
 RT_INVARIANTS = ("converges", "ran", "finite", "counted", "supervised")
+#: real time: the factor over the simulator's tail error a campaign's figures are read
+#: against (the goal: every schedule within it); measured and printed, not an invariant
+RT_FACTOR = 2.0
 #: real-time schedules: clock offsets up to this [s] and rate errors up to this (hosts kept
 #: by NTP on one network), tick jitter of mean up to RT_JITTER [s], pauses up to RT_PAUSE [s]
 #: with probability up to RT_PAUSE_P. (Offsets persist, unlike jitter: one agent's ticks
@@ -252,6 +255,8 @@ class RunResult:
     t_virtual: float
     rounds: int
     drops: dict[str, int] = field(default_factory=dict)
+    #: real time: (the world's, the simulator's) tail error
+    tails: tuple[float, float] | None = None
 
 
 _SIM_CACHE: dict[str, simulator.Record] = {}
@@ -294,7 +299,8 @@ def run_one_rt(sc: Scenario, sched: Schedule) -> RunResult:
     wall = time.perf_counter() - t
     rec = _reference(sc)
     return RunResult(sched.seed, check_rt(sc, rec, out), wall, out.t_end, sc.n_rounds,
-                     {**out.drops, **{f"net:{k}": v for k, v in out.lost.items()}})
+                     {**out.drops, **{f"net:{k}": v for k, v in out.lost.items()}},
+                     tails=tail_errors(sc, rec, out))
 
 
 def tail_errors(sc: Scenario, rec: simulator.Record, out: Outcome) -> tuple[float, float]:
@@ -408,6 +414,20 @@ class Campaign:
     wall: float = 0.0
     slowest: tuple[float, int] = (0.0, -1)  # (wall s, seed)
     virtual: float = 0.0
+    #: real time: (the world's tail error over the simulator's, seed) of every schedule
+    ratios: list[tuple[float, int]] = field(default_factory=list)
+
+    def tail_ratio(self) -> dict[str, Any] | None:
+        """Real time: how far the world's tail error is from the simulator's, over the
+        schedules (the median, the 90th percentile, the worst and its seed, and how many were
+        within :data:`RT_FACTOR` of it); None for a lock-step campaign."""
+        if not self.ratios:
+            return None
+        rs = sorted(self.ratios)
+        q = np.array([r for r, _ in rs])
+        return {"median": float(np.median(q)), "p90": float(np.quantile(q, 0.9)),
+                "max": rs[-1][0], "worst_seed": rs[-1][1], "factor": RT_FACTOR,
+                "within": int(np.count_nonzero(q <= RT_FACTOR)), "of": len(rs)}
 
     @property
     def ok(self) -> bool:
@@ -418,7 +438,7 @@ class Campaign:
                 "failed": self.failed, "failures": self.failures, "wall_seconds": self.wall,
                 "schedules_per_second": self.schedules / self.wall if self.wall else None,
                 "slowest": {"wall_seconds": self.slowest[0], "seed": self.slowest[1]},
-                "virtual_seconds": self.virtual, "ok": self.ok}
+                "virtual_seconds": self.virtual, "tail_ratio": self.tail_ratio(), "ok": self.ok}
 
 
 def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Broken | None = None,
@@ -437,6 +457,8 @@ def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Broken | No
         c.schedules += 1
         c.virtual += r.t_virtual
         c.slowest = max(c.slowest, (r.wall, s))
+        if r.tails is not None and r.tails[1] > 0:
+            c.ratios.append((r.tails[0] / r.tails[1], s))
         for inv in invs:
             if inv in r.failed:
                 c.failed[inv] += 1

@@ -401,6 +401,26 @@ def test_chaos_realtime_passes_and_replays(capsys):
     assert "clock of agent 1: offset" in again and "tick jitter" in again and "pass" in again
 
 
+def test_chaos_realtime_reports_the_tail_error_over_the_simulators(capsys):
+    """A real-time campaign says how far each schedule's tail error is from the simulator's
+    (the issue's goal is every schedule within 2x): the figures are the schedules' own, the
+    worst seed's replay prints the same ratio, and a lock-step campaign has none."""
+    sc = scenario("rt_dat_six")
+    c = chaos.campaign(sc, "rt", 3, 11)
+    tr = c.tail_ratio()
+    assert tr is not None and tr["of"] == 3 and tr["factor"] == chaos.RT_FACTOR
+    ratios = {s: r for r, s in c.ratios}
+    assert sorted(ratios) == [11, 12, 13] and tr["max"] == max(ratios.values())
+    assert tr["within"] == sum(r <= chaos.RT_FACTOR for r in ratios.values())
+    worst = chaos.replay(sc, tr["worst_seed"], None)
+    assert worst.tails is not None
+    assert worst.tails[0] / worst.tails[1] == pytest.approx(tr["max"], rel=1e-12)
+    assert worst.tails[1] == pytest.approx(0.1247, abs=5e-4)  # the simulator's, h = 5 ms
+    assert main(["chaos", "scenarios/rt_dat_six.toml", "--replay", str(tr["worst_seed"])]) in (0, 1)
+    assert f"{tr['max']:.2f}x" in capsys.readouterr().out
+    assert chaos.campaign(chaos.shorten(scenario("fig4_ad_dat")), "fig4", 2, 0).tail_ratio() is None
+
+
 def test_chaos_realtime_skewed_clocks_that_broke_convergence_now_pass(capsys):
     """Schedule 6 of rt_dat_six with its network faults removed (``--keep none``, as the
     campaign shrank it): clocks within +-2 ms and +-50 ppm alone. With the neighbours'
