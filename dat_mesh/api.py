@@ -322,13 +322,14 @@ def simulate(scenario: ScenarioLike, *, out: str | Path | None = None,
                   Trajectory.from_record(rec, sc.offsets()), d)
 
 
-#: lock-step rounds per second of a six-agent networked run on two cores: 480 quiet, 90 with
-#: the cores shared (measured: Fig. 4, 3,000 rounds, 93.6 rounds/s at a load average of 8.6),
+#: lock-step rounds per second of a six-agent networked run on two cores: 730 quiet (measured:
+#: `make demo` from a fresh clone, 30,000 rounds at 732 rounds/s; 470-560 on other quiet days),
+#: 90 with the cores shared (Fig. 4, 3,000 rounds, 93.6 rounds/s at a load average of 8.6),
 #: and the processes' start-up [s] (3-8): the wall-time forecast of :func:`run_forecast`
-LOCKSTEP_RATE = (90.0, 480.0)
+LOCKSTEP_RATE = (90.0, 730.0)
 START_UP_S = (3.0, 8.0)
 #: a forecast whose longer end is this long [s] is said before the run starts (a 1 s Fig. 4
-#: run, 5-19 s, is not; a 3 s one, 9-41 s, is)
+#: run, 4-19 s, is not; a 3 s one, 7-41 s, is)
 FORECAST_AT_S = 20.0
 
 

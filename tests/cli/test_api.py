@@ -109,7 +109,7 @@ def test_run_forecast_for_long_runs_only():
 
     fig4 = dat_mesh.Scenario.load("fig4")
     lo, hi = run_forecast(fig4)  # 30,000 lock-step rounds
-    assert 60 < lo < hi < 400
+    assert 40 < lo < hi < 400
     note = forecast_note(fig4)
     assert note is not None and "30,000 lock-step rounds" in note and "wall time" in note
     assert "`dat-mesh simulate` computes the same numbers" in note
