@@ -43,6 +43,10 @@ log = logging.getLogger("dat_mesh.procs.supervisor")
 PRESPAWN_S = 4.0  # real-time rejoins start their process this long before the instant
 MAX_INTRUSIONS = 64  # distinct (key, reason) pairs remembered in full
 REAL_TIME_AHEAD_S = 1.0  # real-time: telemetry up to the tick due now plus this [s]
+#: meta/run lists the live graph's edges up to this many (the meta limits: 4,096 array items,
+#: 256 KiB); a larger graph's are omitted, counted in ``info.edges_omitted`` (a 10,000-agent
+#: graph's 20,000 edges made a 276 KB meta that every reader dropped as oversize)
+META_EDGES_MAX = 2000
 
 
 # ------------------------------------------------------------------------- roles
@@ -706,6 +710,9 @@ class SupervisorCore:
         mask = np.zeros(self.sc.network.agents, bool)
         mask[[a - 1 for a in live]] = True
         edges = self.sc.topology().induced(mask).edges_one_based() if live else []
+        omitted = 0
+        if len(edges) > META_EDGES_MAX:  # a large graph: its edges are in the scenario's text
+            omitted, edges = len(edges), []
         self._meta_seq += 1
         self._sent_meta.add(self._meta_seq)
         return self.keys.meta("run"), wire.Meta(
@@ -715,7 +722,7 @@ class SupervisorCore:
                   "nonce": self.auth.nonce.hex() if self.auth.secure else "",
                   # before the start ``start`` is a placeholder: a tool that attaches to the
                   # run (dat-mesh inject) waits for the clock
-                  "started": self.epoch is not None})
+                  "started": self.epoch is not None, "edges_omitted": omitted})
 
     # ------------------------------------------------------------ membership drills (engine/drills.py)
     def enacted_event(self, t_ev: float, tr: Transition, agents: list[int], now: float) -> None:

@@ -73,7 +73,9 @@ LIMITS: Final[dict[str, Limits]] = {
         max_map=FIELD_MAP,
     ),
     "cmd": Limits(16 * KiB, 0, 16 * KiB, max_str=1024, max_array=1024, max_map=64),
-    "meta": Limits(256 * KiB, 0, 256 * KiB, max_str=128 * KiB, max_array=4096, max_map=256),
+    # the scenario's text (a 10,000-agent graph written out edge by edge: 270 KB) and the live
+    # agents' ids (up to 32,768); the size cap bounds what a hostile meta costs to unpack
+    "meta": Limits(1024 * KiB, 0, 1024 * KiB, max_str=1024 * KiB, max_array=32_768, max_map=256),
     "status": Limits(32 * KiB, 0, 32 * KiB, max_str=8 * KiB, max_array=64, max_map=64),
     # a host's status lists the agents of its block that are out (left): up to a whole block
     "hstatus": Limits(256 * KiB, 0, 256 * KiB, max_str=8 * KiB, max_array=16_384, max_map=64),

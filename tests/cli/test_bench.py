@@ -69,3 +69,31 @@ def test_realtime_rows_and_their_overrides(tmp_path):
     with pytest.raises(DatMeshError, match="--runs 0"):
         bench.bench_realtime(tmp_path, runs=0)
 
+
+
+def test_a_10000_agent_runs_meta_fits_its_limits_its_edges_counted_not_listed():
+    """bench scale's 10,000 agents: meta/run (the scenario's text, 10,000 live ids, 20,000
+    edges) was over the meta limits and every reader dropped it. Now the text and the ids fit,
+    and past META_EDGES_MAX the edges are left to the scenario and counted. A small graph's
+    meta still lists them."""
+    from dat_mesh.engine.supervisor import META_EDGES_MAX, SupervisorCore
+    from dat_mesh.protocol import wire
+
+    sc = bench.large_scenario(10_000, 2)
+    c = SupervisorCore(sc, "big")
+    for a in range(1, 10_001):
+        c.on_token(c.keys.alive_agent(a), True, 0.0)
+    from dat_mesh.spec.scenario import dumps_toml
+
+    text = dumps_toml(sc)  # as bench scale writes it: every edge spelt out
+    assert len(text) > 256 * 1024
+    key, m = c.meta(0.0, scenario_text=text, endpoint="e", overrides_json="{}")
+    assert m.edges == [] and m.info["edges_omitted"] == len(sc.topology().edges) > META_EDGES_MAX
+    back = wire.decode("meta", wire.encode(m))  # the hostile-first decoder every reader uses
+    assert back.info["edges_omitted"] == m.info["edges_omitted"] and len(m.live) == 10_000
+    small = SupervisorCore(scenario("fig4_ad_dat"), "small")
+    for a in range(1, 7):
+        small.on_token(small.keys.alive_agent(a), True, 0.0)
+    _, m6 = small.meta(0.0, scenario_text="x", endpoint="e", overrides_json="{}")
+    assert len(m6.edges) == len(scenario("fig4_ad_dat").topology().edges)
+    assert m6.info["edges_omitted"] == 0
