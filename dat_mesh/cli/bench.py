@@ -634,6 +634,12 @@ def bench_recorder(rounds: int = 2000, scenario: str = "fig4_ad_dat", repeats: i
 #: shared machine), for one agent per process and for agent hosts.
 SCALE_ROUNDS_PROCESS = {6: 2000, 30: 1000, 100: 300, 300: 200, 1000: 100}
 PEER_MAX = 30  # bench scale: agent processes past this many are zenoh clients of the router
+#: bench scale: agent hosts of more agents than this in all are zenoh clients of the router.
+#: Each host declares one liveliness token per agent; four zenoh peers (1.10.2) declaring
+#: 2,500 each through a router saw only 8,194-9,112 of the 10,000 after 60 s, as clients all
+#: 10,000 in 13.5 s (measured with bare zenoh sessions), and a peer-mode run of 10,000 agents
+#: on 4 hosts never started (its hosts waited 60 s for neighbours' tokens).
+HOST_PEER_AGENTS_MAX = 2000
 SCALE_ROUNDS_HOSTS = {6: 2000, 30: 2000, 100: 2000, 300: 2000, 1000: 1000}
 
 
@@ -671,7 +677,8 @@ def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
                 sc = with_overrides(sc, **{"run.hosts": min(hosts, n)})
             # peers mesh (N (N - 1) / 2 TLS links): 100 peer processes did not come up within
             # 5 min on two cores, so past PEER_MAX processes go through the router (client)
-            zmode: AgentMode = "peer" if mode == "hosts" or n <= PEER_MAX else "client"
+            zmode: AgentMode = ("peer" if (n <= HOST_PEER_AGENTS_MAX if mode == "hosts"
+                                           else n <= PEER_MAX) else "client")
             d = out / f"scale-{mode}-{n}"
             d.mkdir(parents=True, exist_ok=True)
             path = d / "scenario.toml"
