@@ -638,7 +638,9 @@ PEER_MAX = 30  # bench scale: agent processes past this many are zenoh clients o
 #: Each host declares one liveliness token per agent; four zenoh peers (1.10.2) declaring
 #: 2,500 each through a router saw only 8,194-9,112 of the 10,000 after 60 s, as clients all
 #: 10,000 in 13.5 s (measured with bare zenoh sessions), and a peer-mode run of 10,000 agents
-#: on 4 hosts never started (its hosts waited 60 s for neighbours' tokens).
+#: on 4 hosts never started (its hosts waited 60 s for neighbours' tokens). As clients it does
+#: not start either yet: the supervisor (which then also routes every block) saw its hosts'
+#: statuses too late, "did not start within 30 s".
 HOST_PEER_AGENTS_MAX = 2000
 SCALE_ROUNDS_HOSTS = {6: 2000, 30: 2000, 100: 2000, 300: 2000, 1000: 1000}
 
