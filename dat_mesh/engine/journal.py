@@ -82,28 +82,31 @@ class Journal:
         """The next chunk when one is due, else None."""
         return self.chunk(t_ns) if self.due(t_ns) else None
 
-    def take(self, t_ns: int, last: bool = False) -> list[list[Any]] | None:
-        """The records since the last chunk, taken out (None: nothing to say). A driver takes
-        them under its lock and encodes them outside it (:meth:`encode`)."""
+    def take(self, t_ns: int, last: bool = False) -> tuple[int, list[list[Any]]] | None:
+        """The records since the last chunk, taken out with their chunk's sequence number
+        (None: nothing to say). A driver takes them under its lock and encodes them outside it
+        (:meth:`encode`): the number is handed out here, under the lock, so that two flushes
+        from two threads never encode one number twice (the reader keeps one chunk per number:
+        a loaded agent host lost a chunk's 4,600 rows to that race)."""
         if self.closed or (not self.recs and not last):
             return None
         recs, self.recs = self.recs, []
         self.last_flush = t_ns
         if last:
             self.closed = True
-        return recs
-
-    def encode(self, recs: list[list[Any]], last: bool = False) -> bytes:
-        """``recs`` (from :meth:`take`) as the next chunk of the segment."""
-        out = seg.encode_chunk(self.run, self.identity, self.inc, self.seq, recs, last)
-        self.seq += 1
+        seq, self.seq = self.seq, self.seq + 1
         self.records += len(recs)
-        return out
+        return seq, recs
+
+    def encode(self, taken: tuple[int, list[list[Any]]], last: bool = False) -> bytes:
+        """A chunk from :meth:`take` as bytes of the segment."""
+        seq, recs = taken
+        return seg.encode_chunk(self.run, self.identity, self.inc, seq, recs, last)
 
     def chunk(self, t_ns: int, last: bool = False) -> bytes | None:
         """Everything recorded since the last chunk, as one chunk (None: nothing to say)."""
-        recs = self.take(t_ns, last)
-        return None if recs is None else self.encode(recs, last)
+        taken = self.take(t_ns, last)
+        return None if taken is None else self.encode(taken, last)
 
     def close(self, t_ns: int) -> bytes | None:
         """The final chunk (marked ``last``): the process ended cleanly."""

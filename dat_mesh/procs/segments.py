@@ -56,18 +56,18 @@ class SegmentSink:
     def flush(self, last: bool = False) -> None:
         """Write what the journal holds now (the final chunk with ``last``)."""
         with self.locked():
-            recs = self._take(last)
-        if recs is not None:
-            self._out(self.journal.encode(recs, last))
+            taken = self._take(last)
+        if taken is not None:
+            self._out(self.journal.encode(taken, last))
 
     def flush_locked(self) -> None:
         """:meth:`flush` by a caller that holds the lock already (a rare event: the record
         must be on disk before a status that lets the supervisor kill the process)."""
-        recs = self._take(False)
-        if recs is not None:
-            self._out(self.journal.encode(recs))
+        taken = self._take(False)
+        if taken is not None:
+            self._out(self.journal.encode(taken))
 
-    def _take(self, last: bool) -> list | None:
+    def _take(self, last: bool) -> tuple[int, list] | None:
         j = self.journal
         return None if j.closed else j.take(time.time_ns(), last)
 
