@@ -679,8 +679,8 @@ def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
                 sc = with_overrides(sc, **{"run.hosts": min(hosts, n)})
             # peers mesh (N (N - 1) / 2 TLS links): 100 peer processes did not come up within
             # 5 min on two cores, so past PEER_MAX processes go through the router (client)
-            zmode: AgentMode = ("peer" if (n <= HOST_PEER_AGENTS_MAX if mode == "hosts"
-                                           else n <= PEER_MAX) else "client")
+            peer_max = HOST_PEER_AGENTS_MAX if mode == "hosts" else PEER_MAX
+            zmode: AgentMode = "peer" if n <= peer_max else "client"
             d = out / f"scale-{mode}-{n}"
             d.mkdir(parents=True, exist_ok=True)
             path = d / "scenario.toml"

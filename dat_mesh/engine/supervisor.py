@@ -43,9 +43,9 @@ log = logging.getLogger("dat_mesh.procs.supervisor")
 PRESPAWN_S = 4.0  # real-time rejoins start their process this long before the instant
 MAX_INTRUSIONS = 64  # distinct (key, reason) pairs remembered in full
 REAL_TIME_AHEAD_S = 1.0  # real-time: telemetry up to the tick due now plus this [s]
-#: meta/run lists the live graph's edges up to this many (the meta limits: 4,096 array items,
-#: 256 KiB); a larger graph's are omitted, counted in ``info.edges_omitted`` (a 10,000-agent
-#: graph's 20,000 edges made a 276 KB meta that every reader dropped as oversize)
+#: meta/run lists the live graph's edges up to this many; a larger graph's are left to the
+#: scenario's text and counted in ``info.edges_omitted`` (a 10,000-agent graph's 20,000 edges
+#: with the scenario made a meta that every reader dropped as oversize; see protocol/limits.py)
 META_EDGES_MAX = 2000
 
 

@@ -444,12 +444,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         report.update(asyncio.run(go()))
     except Exception as e:  # noqa: BLE001 - refused at connect is an outcome, not a crash
         report["error"] = f"{type(e).__name__}: {' '.join(str(e).split())[:300]}"
-        if not report.get("connected"):
-            # refused by a router that is there (its TCP port answers), or no router to refuse:
-            # only the first is the secure run's promise kept
-            from dat_mesh.net.zconf import endpoint_accepts
+        # refused by a router that is there (its TCP port answers), or no router to refuse:
+        # only the first is the secure run's promise kept
+        from dat_mesh.net.zconf import endpoint_accepts
 
-            report["listening"] = endpoint_accepts(a.connect)
+        report["listening"] = endpoint_accepts(a.connect)
     Path(a.report).write_text(json.dumps(report, indent=2) + "\n")
     return 0
 
