@@ -484,11 +484,28 @@ def compiled() -> SimpleNamespace:
     return _compiled
 
 
+#: Up to this many agent-rounds a simulation runs the plain kernels: loading the compiled
+#: ones costs a process about 0.8 s of CPU (numba's import 0.27 s, then each kernel's
+#: signature from the disk cache), which the plain ones spend on ~90,000 agent-rounds
+#: (9 us each for six agents, measured). The same functions, the same bits
+#: (tests/model/test_laws.py, tests/sim/test_simulator.py).
+PLAIN_AGENT_ROUNDS = 60_000
+
+
+def for_size(agent_rounds: int) -> SimpleNamespace:
+    """The kernels for a simulation of ``agent_rounds``: :data:`PLAIN` up to
+    :data:`PLAIN_AGENT_ROUNDS`, else :func:`compiled`."""
+    return PLAIN if agent_rounds <= PLAIN_AGENT_ROUNDS else compiled()
+
+
 def bind(kernel, *args):
     """``kernel`` (compiled) for the types of ``args``, as a callable that skips numba's
     per-call dispatch: it types every named tuple in Python on each call (about 10 us for a
     pass's five), more than a whole round costs at small N. Call it only with arguments of
-    those same types and layouts (the simulator's arrays are fixed for a run)."""
+    those same types and layouts (the simulator's arrays are fixed for a run). A plain
+    kernel is its own binding."""
+    if not hasattr(kernel, "compile"):
+        return kernel
     import numba
 
     return kernel.compile(tuple(numba.typeof(a) for a in args))

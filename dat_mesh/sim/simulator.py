@@ -1,8 +1,10 @@
 """The in-process reference simulator: the oracle of every networked test.
 
-All N agents at once with the compiled kernels of :mod:`dat_mesh.model.kernels` (the coupling edge
+All N agents at once with the kernels of :mod:`dat_mesh.model.kernels` (the coupling edge
 by edge over the live graph: the compact form B sigma(B^T x), eq. 12c), the same arithmetic
-an agent process runs as plain Python. Deterministic for a seed.
+an agent process runs as plain Python: compiled by numba for a large run, the plain
+functions themselves for a small one (:func:`~dat_mesh.model.kernels.for_size`; same bits).
+Deterministic for a seed.
 Membership events take effect at round ``round(t / h)``: an agent that leaves, crashes or
 freezes stops integrating and drops out of its neighbours' sums from that round on; a rejoin
 brings it back with its preserved state or a fresh random one; a partition cuts its links but
@@ -72,19 +74,20 @@ def simulate(
     """Run the scenario in-process. ``progress(k, n_rounds)`` is called now and then.
 
     Each round: the law for every agent with the coupling sums and inputs of round k, then
-    phi, x = z + phi and the coupling sums of round k+1 (:mod:`dat_mesh.model.kernels`, compiled,
-    in place; phi by :class:`~dat_mesh.model.signals.PhiClock`'s rotation). ``timings``, if
-    given, receives ``setup_s`` and ``loop_s`` (the stepping, with the kernels' first-call
-    compile or load from numba's cache).
+    phi, x = z + phi and the coupling sums of round k+1 (:mod:`dat_mesh.model.kernels`,
+    :func:`~dat_mesh.model.kernels.for_size`, in place; phi by
+    :class:`~dat_mesh.model.signals.PhiClock`'s rotation). ``timings``, if given, receives
+    ``setup_s`` and ``loop_s`` (the stepping, with the compiled kernels' first-call compile
+    or load from numba's cache).
     """
     import time
 
     from dat_mesh.model.signals import PhiClock
 
     t_setup = time.perf_counter()
-    kc = kernels.compiled()
     n, p, h = sc.network.agents, sc.signals.dim, sc.run.dt
     K = sc.n_rounds
+    kc = kernels.for_size(K * n)
     every = record_every or sc.run.record_every
     topo = sc.topology()
     params = sc.law_params()
