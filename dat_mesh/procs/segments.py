@@ -20,7 +20,29 @@ from pathlib import Path
 from typing import Any
 
 from dat_mesh.engine.journal import FLUSH_EVERY, Journal
-from dat_mesh.protocol.segment import segment_name
+from dat_mesh.errors import WireError
+from dat_mesh.protocol.segment import MAX_CHUNK, decode_chunk, segment_name
+
+
+def clear_stale(folder: Path, run: str) -> list[str]:
+    """Remove the segments an earlier run left in ``folder`` (a run into an ``--out`` used
+    before): files open with ``O_APPEND``, so the new run's chunks would follow the old
+    ones, and the judge would name each old chunk, rightly, as one of another run. A file is
+    stale when its first chunk names another run; one that does not decode is left for the
+    judge to report. Returns the names removed."""
+    gone: list[str] = []
+    for p in sorted(folder.glob("*.seg")) if folder.is_dir() else []:
+        try:
+            with p.open("rb") as f:
+                head = f.read(12)
+                size = int.from_bytes(head[4:8], "big") if len(head) == 12 else 0
+                chunk, _ = decode_chunk(head + f.read(min(size, MAX_CHUNK)))
+        except (OSError, WireError):
+            continue
+        if chunk.run != run:
+            p.unlink(missing_ok=True)
+            gone.append(p.name)
+    return gone
 
 
 class SegmentSink:

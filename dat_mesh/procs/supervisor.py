@@ -45,7 +45,7 @@ from dat_mesh.net.transport import RouterHandle, ZenohTransport, open_router
 from dat_mesh.net.zconf import AgentMode, accepts, agent_config
 from dat_mesh.procs.forkserver import ForkServer
 from dat_mesh.procs.launch import Launch
-from dat_mesh.procs.segments import SegmentSink
+from dat_mesh.procs.segments import SegmentSink, clear_stale
 from dat_mesh.procs.spawn import Child, child_env, spawn, stop_all
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
@@ -660,6 +660,10 @@ class Supervisor:
         from dat_mesh.procs.child import quiet_gc
 
         opts = self.opts
+        stale = clear_stale(self.seg_dir, self.run_id)
+        if stale:
+            print(f"removed {len(stale)} segments of an earlier run from {self.seg_dir}",
+                  file=sys.stderr, flush=True)
         self.creds = self._credentials()
         self.launch = Launch(opts.scenario_path, self.run_id, opts.mode, opts.out, self.seg_dir,
                              opts.zenoh_config, dict(opts.overrides), self.creds, hosts=self.hosts)

@@ -28,3 +28,28 @@ def test_two_flushes_encoding_out_of_order_keep_every_chunk(tmp_path):
     seqs = sorted(c.seq for c in read.chunks)
     assert seqs == list(range(len(seqs))) and len(seqs) == 3  # and the final chunk
     assert sum(len(c.recs) for c in read.chunks) == 3 and read.damage is None
+
+
+def _segment(folder, run: str, identity: str) -> None:
+    j = Journal(run, identity, 0)
+    sink = SegmentSink(j, folder)
+    j.event("started", 1)
+    sink._out(j.encode(j.take(10)))
+    sink.close()
+
+
+def test_a_run_into_a_used_folder_starts_from_no_segments(tmp_path):
+    """Segments open with O_APPEND: a second run into the same ``--out`` once followed the
+    first run's chunks with its own, and its judge named every old chunk as one of another
+    run (an intrusion in the summary of an honest run). The supervisor clears the stale
+    files first: those whose first chunk names another run; the run's own stay, and a file
+    that does not decode is left for the judge to report."""
+    from dat_mesh.procs.segments import clear_stale
+
+    _segment(tmp_path, "old-run", "agent-1")
+    _segment(tmp_path, "old-run", "supervisor")
+    _segment(tmp_path, "new-run", "agent-2")  # started by hand before the supervisor
+    (tmp_path / "agent-3.0.seg").write_bytes(b"not a segment")
+    assert clear_stale(tmp_path, "new-run") == ["agent-1.0.seg", "supervisor.0.seg"]
+    assert sorted(p.name for p in tmp_path.glob("*.seg")) == ["agent-2.0.seg", "agent-3.0.seg"]
+    assert clear_stale(tmp_path / "absent", "new-run") == []
