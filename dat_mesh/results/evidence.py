@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from dat_mesh.engine.journal import FLUSH_EVERY
 from dat_mesh.errors import WireError
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import segment as seg
@@ -69,6 +70,9 @@ HOSTILE = frozenset({"auth", "undecodable", "schema", "version", "non_finite", "
 #: taken), by this much more [s] when the sender streamed its record from another host (whose
 #: clock may differ by this).
 PROVENANCE_SLACK = 2.0
+#: A killed process loses the records of its last flush interval (the chunk it had not
+#: written): its messages from that long after its record stops are not denied by it [s].
+LOST_WITH_A_KILL = 2 * FLUSH_EVERY
 #: Intrusions remembered in full (the rest are counted in the first of their kind).
 MAX_ITEMS = 64
 #: Tolerance of a claimed phi against the scenario's (the agents' rotation between exact anchors
@@ -170,7 +174,7 @@ class Evidence:
         self.authenticated = auth.secure
         self.untrusted_claims: set[int] = set()  # agents whose rows contradict the evidence
         self.sent_by: dict[str, set[int]] = defaultdict(set)  # wire sender -> hashes it sent
-        self.received: list[tuple[str, str, str, int, int, bool]] = []  # (recv, sender, key, t,
+        self.received: list[tuple[str, str, str, int, int, bool, int | None]] = []  # (recv, sender, key, t,
         #                                                                   hash, taken)
         self.by_round: dict[tuple[int, int], list[_Est]] = defaultdict(list)  # (agent, k)
         # what the recording holds: every message as its sender sent it, and those taken that
@@ -367,11 +371,16 @@ def _sealed(ev: Evidence, who: str, sent: bool, key: str, sealed: bytes, t: int,
     if sent:
         if ident.on_wire(who) == sender:
             ev.sent_by[sender].add(hash(sealed))
-    else:
-        if not refused:
-            ev.arrivals[(who, key)][int(t // BUCKET_NS)] += 1
-        ev.received.append((who, sender, key, t, hash(sealed), not refused))
+    elif not refused:
+        ev.arrivals[(who, key)][int(t // BUCKET_NS)] += 1
     payload = ev.open(key, sealed)
+    if not sent:
+        # an estimate says which incarnation sealed it: its record alone can deny it
+        inc = None
+        if payload is not None and parts.kind == "est" and parts.agent is not None:
+            d = ev.estimate(payload, parts.agent)
+            inc = None if d is None else d[1]
+        ev.received.append((who, sender, key, t, hash(sealed), not refused, inc))
     if payload is None:
         if not refused:  # a genuine receiver took only what passed its own tag: record it
             ev.find(sender, "unverified", key,
@@ -457,18 +466,32 @@ def _provenance(ev: Evidence) -> None:
     that process's record runs on past it: someone else holds the sender's keys (an insider),
     or, in a run without authentication, anyone at all."""
     spans: dict[str, list[tuple[int, int]]] = defaultdict(list)  # what each record covers
+    # where a killed incarnation's record stops: what it sent in its last flush interval
+    # went with it, while the process of its rejoin (started before its event) has a record
+    # that covers those times; a message that says it is that incarnation's, from then, is
+    # not denied by the other's record
+    cut: dict[str, dict[int, int]] = defaultdict(dict)  # identity -> inc -> its record's end
     gaps: set[str] = set()
     slack = int(PROVENANCE_SLACK * 1e9)
+    lost = int(LOST_WITH_A_KILL * 1e9)
     for info in ev.segments.values():
         w = ident.on_wire(info.identity)
         if info.t0 is not None and info.t1 is not None:
             s = slack if info.streamed else 0
             spans[w].append((info.t0 + s, info.t1 - s))
+            if not info.clean_end:
+                cut[w][info.inc] = info.t1
         if info.missing:
             gaps.add(w)
-    for recv, sender, key, t, h, taken in ev.received:
+    for recv, sender, key, t, h, taken, inc in ev.received:
         if sender == "?" or sender in gaps or h in ev.sent_by.get(sender, ()):
             continue
+        # an estimate names its incarnation; other messages (telemetry, status) may be any
+        # cut incarnation's of the sender
+        ends = cut[sender].values() if inc is None else \
+            [cut[sender][inc]] if inc in cut[sender] else []
+        if any(end < t <= end + lost for end in ends):
+            continue  # lost with a killed incarnation's last chunk
         if not any(t0 <= t <= t1 for t0, t1 in spans.get(sender, ())):
             continue  # no record of the sender covers it (killed, or not kept): no judgement
         parts = parse_key(key)

@@ -253,6 +253,36 @@ def test_a_killed_agents_lost_chunk_is_named_and_its_rounds_come_from_its_neighb
     assert ev.findings == {}  # a lost chunk is no intrusion
 
 
+def test_a_killed_agents_last_messages_are_no_forgery_beside_its_rejoin(tmp_path):
+    """Agent 5 killed: its last two chunks (0.1 s of rounds) never reached its file, and the
+    process of its rejoin, started before its event, has a record from 50 ms after the cut.
+    What the neighbours took from the killed incarnation meanwhile is the killed one's, lost
+    with it: no forgery (a crash drill with its rejoin 3 s after it once failed on this). A
+    message sealed as that incarnation long after it died, inside the new one's record, is."""
+    sc = fig4(1.0)
+    run = make_run(sc)
+    folder = run.write(tmp_path / "segments", drop_last={"agent-5": 2})
+    cut_t = T0 + 899 * H_NS + 1000  # its last record in the chunks it wrote (round 899 taken)
+    j = Journal(RUN, "agent-5", 1)
+    j.event("started", cut_t + 50 * H_NS)
+    j.event("token", cut_t + 900 * H_NS, up=True)
+    (folder / seg.segment_name("agent-5", 1)).write_bytes(j.close(cut_t + 900 * H_NS))
+    # 0.7 s after the cut (past what a kill loses, evidence.LOST_WITH_A_KILL), agent 4 refuses
+    # an estimate sealed as the dead incarnation's
+    key = K_.est(5)
+    ghost = run.ring("agent-5").seal(key, wire.encode_estimate(5, 100, 0.1, 999_998, [0.0], 0))
+    j4 = Journal(RUN, "agent-4", 0)
+    j4.seq = len(run.chunks["agent-4"])
+    j4.dropped(key, "window", ghost, cut_t + 700 * H_NS)
+    with (folder / seg.segment_name("agent-4", 0)).open("ab") as f:
+        f.write(j4.chunk(cut_t + 700 * H_NS))
+    ev, rec, _ = run.judge(folder)
+    assert not ev.segments[("agent-5", 0)].clean_end and ev.segments[("agent-5", 0)].t1 == cut_t
+    forged = [f for f in ev.findings.values() if f.reason == "forged"]
+    assert [(f.sender, f.count, f.applied) for f in forged] == [("agent-5", 1, False)], forged
+    assert np.array_equal(rec.x, run.ref.x)
+
+
 def test_a_flood_of_sealed_copies_is_named_by_its_sender(tmp_path):
     sc = fig4()
 
