@@ -38,7 +38,9 @@ def test_inject_into_a_live_run_as_the_docs_say(tmp_path, watch):
     creds, port, out = tmp_path / "creds", free_port(), tmp_path / "rt-demo"
     assert main(["creds", "rt", "--run-id", "rt-demo", "--out", str(creds)]) == 0
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    run = subprocess.Popen(cli_argv("run", "rt", "--duration", "15", "--port", str(port),
+    # 9 s, not the docs' 60: inject's 2 s start as soon as the run's clock does, and a
+    # loaded machine takes a few seconds to start it
+    run = subprocess.Popen(cli_argv("run", "rt", "--duration", "9", "--port", str(port),
                                     "--creds", str(creds), "--out", str(out), "--quiet"),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                            env=env)

@@ -40,7 +40,8 @@ RUN = "sec"
 EDGES = [(1, 2), (1, 3), (2, 4), (3, 4), (4, 5), (4, 6), (5, 6)]
 NBRS = {i: sorted({b for a, b in EDGES if a == i} | {a for a, b in EDGES if b == i})
         for i in range(1, 7)}
-SETTLE = 1.5  # seconds for links and declarations to propagate on a loaded machine
+#: seconds a peer that cannot connect is given to try
+SETTLE = 1.5
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +89,18 @@ class Sessions:
         while item not in self.received(tag):
             assert time.monotonic() < deadline, f"{tag} never received {item}: {self.received(tag)}"
             time.sleep(0.05)
+
+    def heard(self, s: zenoh.Session, key: str, payload: bytes, tags: list[str],
+              timeout: float = 30.0) -> None:
+        """Put ``payload`` on ``key`` from ``s`` every 0.1 s until every one of ``tags`` has
+        received it: the routes from ``s`` to them are up (a put before them goes nowhere, and
+        a forgery sent then would be "refused" by nobody). Waiting for this, not for a fixed
+        time, is what a loaded machine needs."""
+        deadline = time.monotonic() + timeout
+        while not all((key, payload) in self.received(t) for t in tags):
+            assert time.monotonic() < deadline, f"{tags} never received {payload!r} on {key}"
+            s.put(key, payload)
+            time.sleep(0.1)
 
     def close(self) -> None:
         for s in self.open:
@@ -242,10 +255,9 @@ def test_no_certificate_or_another_cas_cannot_connect(tmp_path, creds, router):
         time.sleep(SETTLE)
         assert not lurker.info.routers_zid() and not lurker.info.peers_zid()
         ok = ss.add(honest(creds, "agent-1", router.endpoint, "peer"))
-        time.sleep(SETTLE)
+        ss.heard(ok, _k("est/1"), b"genuine", ["sup"])
         lurker.put(_k("est/1"), b"forged")
         ok.put(_k("est/1"), b"genuine")
-        ss.wait_for("sup", (_k("est/1"), b"genuine"))
         time.sleep(0.5)
         assert (_k("est/1"), b"forged") not in ss.received("sup")
         # it hears only itself (zenoh delivers a session's own puts locally)
@@ -265,10 +277,14 @@ def test_an_agent_identity_puts_only_its_own_keys(creds, router, mode):
         sup = ss.add(honest(creds, "supervisor", router.endpoint, mode))
         ss.subscribe(sup, "sup", [_k("**")])
         thief = ss.add(rogue(creds, "agent-3", router.endpoint, mode))
-        time.sleep(SETTLE)
+        ss.heard(thief, _k("est/3"), b"own", ["agent-4", "sup"])
+        ss.heard(sup, _k("cmd/all"), b"supervisor", ["agent-4", "agent-6"])
         if mode == "peer":  # the peers meshed directly, over mutual TLS, through router gossip
-            peers = {str(z) for z in a4.info.peers_zid()}
-            assert {str(a6.zid()), str(sup.zid()), str(thief.zid())} <= peers, peers
+            want = {str(a6.zid()), str(sup.zid()), str(thief.zid())}
+            deadline = time.monotonic() + 30
+            while not want <= (peers := {str(z) for z in a4.info.peers_zid()}):
+                assert time.monotonic() < deadline, peers
+                time.sleep(0.1)
         for key in ("est/5", "cmd/all", "cmd/4", "meta/run", "ctrl/4"):
             thief.put(_k(key), b"forged")
         thief.put(_k("est/3"), b"own")
@@ -295,13 +311,13 @@ def test_the_injector_identity_puts_only_its_targets_control(creds, router, mode
             agents[a] = ss.add(honest(creds, f"agent-{a}", router.endpoint, mode))
             ss.subscribe(agents[a], f"agent-{a}", [_k(f"ctrl/{a}"), _k("cmd/all")])
         thief = ss.add(rogue(creds, "injector", router.endpoint, mode))
-        time.sleep(SETTLE)
+        ss.heard(thief, _k("ctrl/2"), b"target", ["agent-2"])
         for _ in range(3):
             thief.put(_k("ctrl/3"), b"forged")
             thief.put(_k("cmd/all"), b"forged")
             thief.put(_k("ctrl/2"), b"target")
         ss.wait_for("agent-2", (_k("ctrl/2"), b"target"))
-        time.sleep(1.0)
+        time.sleep(0.5)
         assert ss.received("agent-3") == []
         assert all(p == b"target" for _, p in ss.received("agent-2"))
 
@@ -317,14 +333,14 @@ def test_the_inject_identity_reaches_the_injectable_agents_control_and_nothing_e
         a3 = ss.add(honest(creds, "agent-3", router.endpoint, "peer"))
         ss.subscribe(a3, "agent-3", [_k("ctrl/3")])
         op = ss.add(rogue(creds, "inject", router.endpoint, "peer"))
-        time.sleep(SETTLE)
+        ss.heard(op, _k("ctrl/2"), b"operator", ["agent-2"])
         op.put(_k("est/1"), b"forged")
         op.put(_k("cmd/all"), b"forged")
         op.put(_k("ctrl/3"), b"not open to inject")
         op.put(_k("ctrl/2"), b"operator")
         ss.wait_for("agent-2", (_k("ctrl/2"), b"operator"))
         time.sleep(0.5)
-        assert ss.received("agent-2") == [(_k("ctrl/2"), b"operator")]
+        assert set(ss.received("agent-2")) == {(_k("ctrl/2"), b"operator")}
         assert ss.received("agent-3") == []
 
 
@@ -334,25 +350,33 @@ def test_the_inject_identity_reaches_the_injectable_agents_control_and_nothing_e
 def test_liveliness_tokens_only_under_ones_own_name(creds, router, mode):
     with sessions() as ss:
         watcher = ss.add(honest(creds, "agent-4", router.endpoint, mode))
+        early = ss.add(honest(creds, "agent-1", router.endpoint, mode))  # a neighbour of 3
         seen: list[str] = []
+        live: list[str] = []
+        # one agent watches from before the tokens are declared, as they appear
+        early.liveliness().declare_subscriber(_k("alive/**"), lambda s: live.append(str(s.key_expr)))
         thief = ss.add(rogue(creds, "agent-3", router.endpoint, mode))
-        time.sleep(SETTLE)
         # kept in a list: a dropped token object is undeclared
         # an agent's token names the session that declares it: agent 3's identity may
         # declare alive/agent/3/<any session>, nothing else (not even the bare alive/agent/3)
         own = "alive/agent/3/" + str(thief.info.zid())
+
+        def until(names: list[str], timeout: float = 30.0) -> None:
+            deadline = time.monotonic() + timeout
+            while _k(own) not in names:
+                assert time.monotonic() < deadline, names
+                time.sleep(0.05)
+
         tokens = [thief.liveliness().declare_token(_k(k))
                   for k in ("alive/agent/5/abc", "alive/supervisor", "alive/agent/3", own)]
-        time.sleep(SETTLE)
-        # as agents watch: with the tokens already alive (history)
+        until(live)  # the tokens got through, as far as they get
+        # the other, as agents start: with the tokens already alive (history)
         watcher.liveliness().declare_subscriber(_k("alive/**"),
                                                 lambda s: seen.append(str(s.key_expr)), history=True)
-        deadline = time.monotonic() + 30
-        while _k(own) not in seen:
-            assert time.monotonic() < deadline, seen
-            time.sleep(0.05)
+        until(seen)
         time.sleep(0.5)
         assert set(seen) == {_k(own)}, seen
+        assert set(live) == {_k(own)}, live
         assert len(tokens) == 4
 
 

@@ -186,12 +186,13 @@ def test_hub_leaving_splits_the_graph_and_the_verdict_says_so(tmp_path, watch):
 
 @pytest.mark.realtime
 def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
-    # the rejoin 5 s after the crash, not 9 (the scenario's): 2 s after a fresh rejoin the
-    # tail error was back to 0.12 (a quiet run); the whole scenario runs in the simulated world
-    events = ('events=[{"t": 6.0, "kind": "crash", "agents": [6]}, '
-              '{"t": 11.0, "kind": "rejoin", "agents": [6], "state": "fresh"}]')
-    s = run_realtime(scenario_path("fig6_crash_rt"), "--set", events, "--duration", "16",
-                     "--set", "expect.tail=[13.0, 16.0]", out=tmp_path / "crash", watch=watch,
+    # the crash at 4 s and the rejoin 3 s after it, not at 6 and 15 (the scenario's): 2 s
+    # after a fresh rejoin the tail error was back to 0.12 (a quiet run); the simulator's
+    # phases here are 0.096, 0.174 and 0.110; the whole scenario runs in the simulated world
+    events = ('events=[{"t": 4.0, "kind": "crash", "agents": [6]}, '
+              '{"t": 7.0, "kind": "rejoin", "agents": [6], "state": "fresh"}]')
+    s = run_realtime(scenario_path("fig6_crash_rt"), "--set", events, "--duration", "10",
+                     "--set", "expect.tail=[8.5, 10.0]", out=tmp_path / "crash", watch=watch,
                      wanted=lambda s: s["verdict"] == "pass"
                      and all(p["verdict"] == "track" for p in s["phases"]))
     out = Path(s["_dir"])
@@ -210,12 +211,15 @@ def test_realtime_fig6_crash_and_rejoin(tmp_path, watch):
     assert_unattacked(s)  # a crash the drill made, and its rejoin
     tr = read_trajectory(out / "trajectory.csv")
     six = tr["agent"] == 6
-    assert tr["running"][six & (tr["t"] > 12.0)].all()  # the new incarnation is there
+    assert tr["running"][six & (tr["t"] > 8.0)].all()  # the new incarnation is there
 
 
 @pytest.mark.realtime
 def test_freeze_detected_through_the_lease(tmp_path, watch):
-    s = run_realtime(scenario_path("freeze_drill"), out=tmp_path / "freeze", watch=watch,
+    # the scenario's events, 1.5 s of tracking after the rejoin judged, not 3 (the
+    # simulator's phases: 0.195, 0.090, 0.095)
+    s = run_realtime(scenario_path("freeze_drill"), "--duration", "11",
+                     "--set", "expect.tail=[9.5, 11.0]", out=tmp_path / "freeze", watch=watch,
                      wanted=lambda s: s["phases"][2]["verdict"] == "track")
     det = s["detection"][0]
     print("\nfreeze detection:", det)

@@ -164,8 +164,9 @@ def test_a_second_ctrl_c_stops_the_judging_and_recover_judges_later(tmp_path, wa
     lines: queue.Queue[str] = queue.Queue()
     threading.Thread(target=lambda: [lines.put(ln) for ln in proc.stderr], daemon=True).start()
     try:
-        # ~4,000 rounds recorded: judging them takes a second or more on any machine
-        started(proc, out, watch, 7, min_bytes=25_000_000, timeout=180)
+        # the agents record ~1.8 KB a round: ~4,500 rounds, which take a second or more to
+        # judge on any machine (25 MB, ~14,000 rounds, took 29 s of the suite)
+        started(proc, out, watch, 7, min_bytes=8_000_000, timeout=180)
         proc.send_signal(signal.SIGINT)
         deadline = time.monotonic() + 120
         seen: list[str] = []
