@@ -494,8 +494,11 @@ PLAIN_AGENT_ROUNDS = 60_000
 
 def for_size(agent_rounds: int) -> SimpleNamespace:
     """The kernels for a simulation of ``agent_rounds``: :data:`PLAIN` up to
-    :data:`PLAIN_AGENT_ROUNDS`, else :func:`compiled`."""
-    return PLAIN if agent_rounds <= PLAIN_AGENT_ROUNDS else compiled()
+    :data:`PLAIN_AGENT_ROUNDS`, else :func:`compiled`; the compiled ones whatever the size
+    once this process has loaded them (a test worker, a campaign: no load left to save)."""
+    if _compiled is not None or agent_rounds > PLAIN_AGENT_ROUNDS:
+        return compiled()
+    return PLAIN
 
 
 def bind(kernel, *args):

@@ -449,6 +449,8 @@ def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Broken | No
     ``jobs`` > 1 runs the schedules in that many worker processes (each schedule is a pure
     function of its seed, so the result is the same; only the wall time differs)."""
     logging.getLogger("dat_mesh").setLevel(logging.ERROR)  # drops are counted, not logged
+    if n > CHUNK and jobs <= 1:
+        _compiled_kernels()
     invs = invariants(base)
     c = Campaign(path, passed=dict.fromkeys(invs, 0), failed=dict.fromkeys(invs, 0))
     memo = Memo(base)
@@ -481,6 +483,15 @@ def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Broken | No
 CHUNK = 10  # schedules a worker runs per task
 
 
+def _compiled_kernels() -> None:
+    """A campaign makes a reference per membership timeline: load the compiled kernels once
+    (about 0.8 s), which then serve every reference (kernels.for_size), rather than step
+    each with the plain ones."""
+    from dat_mesh.model import kernels
+
+    kernels.compiled()
+
+
 def _results(base: Scenario, seeds: range, knobs: Broken | None, memo: Memo,
              jobs: int) -> Iterator[tuple[int, RunResult]]:
     """(seed, result) in seed order, computed here or by ``jobs`` worker processes."""
@@ -506,6 +517,7 @@ def _run_chunk(base: Scenario, seeds: list[int],
                knobs: Broken | None) -> list[tuple[int, RunResult]]:
     """A worker's share: its own memo, kept across the chunks it is given."""
     logging.getLogger("dat_mesh").setLevel(logging.ERROR)
+    _compiled_kernels()
     memo = _WORKER_MEMO.get(base.name)
     if memo is None or not memo.fits(base):
         memo = _WORKER_MEMO[base.name] = Memo(base)

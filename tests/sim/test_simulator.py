@@ -19,11 +19,11 @@ def test_plain_and_compiled_kernels_simulate_the_same_bits(name, monkeypatch):
     # that each membership transition, injection and law runs through both kernel sets
     sc = scenario(name)
     sc = scenario(name, **{"run.dt": max(sc.run.dt, 0.01)})
-    picked: list[object] = []
-    real = kernels.for_size
-    monkeypatch.setattr(kernels, "for_size", lambda n: picked.append(real(n)) or picked[-1])
+    # every shipped scenario at this h is a small run: a process that has not loaded the
+    # compiled kernels runs it with the plain ones
+    assert sc.n_rounds * sc.network.agents <= kernels.PLAIN_AGENT_ROUNDS
+    monkeypatch.setattr(kernels, "for_size", lambda n: kernels.PLAIN)
     small = simulator.simulate(sc)
-    assert picked == [kernels.PLAIN]  # every shipped scenario at this h is a small run
     monkeypatch.setattr(kernels, "for_size", lambda n: kernels.compiled())
     large = simulator.simulate(sc)
     for f in ("x", "z", "phi", "u", "d", "est", "xhat", "live", "running"):
@@ -33,7 +33,10 @@ def test_plain_and_compiled_kernels_simulate_the_same_bits(name, monkeypatch):
             assert np.array_equal(a, b, equal_nan=True), f"{name}: {f} differs"
 
 
-def test_the_kernels_follow_the_runs_size():
+def test_the_kernels_follow_the_runs_size(monkeypatch):
+    monkeypatch.setattr(kernels, "_compiled", None)  # a process that has not loaded them
     assert kernels.for_size(kernels.PLAIN_AGENT_ROUNDS) is kernels.PLAIN
     big = kernels.for_size(kernels.PLAIN_AGENT_ROUNDS + 1)
     assert big is kernels.compiled() and big is not kernels.PLAIN
+    # loaded once, they serve every size: nothing is left to save
+    assert kernels.for_size(10) is big
