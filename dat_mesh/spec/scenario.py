@@ -17,6 +17,7 @@ import json
 import math
 import re
 import tomllib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -397,40 +398,10 @@ class Scenario(_Model):
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:
         """Everything that spans sections, every problem found (not the first only)."""
-        n = self.network.agents
-        bads = list(_graph_problems(n, self.network.edges))
-        bads += _signal_problems(n, self.signals)
-        if self.law.observer is not None:
-            bads += _observer_problems(self.law.observer)
-        for e, ev in enumerate(self.events):
-            bad = [a for a in ev.agents if not 1 <= a <= n]
-            if bad:
-                bads.append(_Bad(f"{at('events', e)}.agents", ev.agents, f"agent ids in 1..{n} "
-                                 f"(event at t = {ev.t:g} names {bad})"))
-            bad = [a for a in ev.peers or [] if not 1 <= a <= n]
-            if bad:
-                bads.append(_Bad(f"{at('events', e)}.peers", ev.peers, f"agent ids in 1..{n}"))
-            if ev.kind in ("netsplit", "netheal") and self.run.clock != "real-time":
-                bads.append(_Bad(
-                    f"{at('events', e)}.kind", ev.kind,
-                    "clock 'real-time' for a packet-level cut: a lock-step round waits for "
-                    "every scheduled neighbour, so a cut the schedule does not know would "
-                    "not be the simulator's partition (use 'partition' / 'heal' there)"))
+        bads = _cross_problems(self.network, self.run, self.law, self.signals, self.events,
+                               self.injections, self.formation)
         if not bads:  # the hosts' checks read agent ids as valid
             bads += _host_problems(self)
-        if isinstance(self.run.injectable, list):
-            bad = [a for a in self.run.injectable if not 1 <= a <= n]
-            if bad:
-                bads.append(_Bad("run.injectable", self.run.injectable, f"agent ids in 1..{n}"))
-        for j, inj in enumerate(self.injections):
-            if isinstance(inj.targets, list):
-                bad = [a for a in inj.targets if not 1 <= a <= n]
-                if bad:
-                    bads.append(_Bad(f"{at('injections', j)}.targets", inj.targets,
-                                     f"agent ids in 1..{n} ({bad} are not agents)"))
-        if self.formation is not None and len(self.formation.offsets) != n:
-            bads.append(_Bad("formation.offsets", f"{len(self.formation.offsets)} rows",
-                             f"one row per agent ({n})", shown=f"{len(self.formation.offsets)} rows"))
         _raise_all(bads)
         return self
 
@@ -499,6 +470,57 @@ class Scenario(_Model):
             return np.zeros((n, p))
         return np.asarray(self.formation.offsets, float).reshape(n, p)
 
+
+
+def _cross_problems(network: NetworkSection | None, run: RunSection | None,
+                    law: LawSection | None, signals: SignalsSection | None,
+                    events: Sequence[EventSpec | None],
+                    injections: Sequence[InjectionSpec | None],
+                    formation: FormationSection | None) -> list[_Bad]:
+    """The problems that span sections (the graph, the agents an event, an injection or
+    ``run.injectable`` names, the signals and offsets per agent, the observer), over the
+    sections given; None for one that did not validate skips the checks that read it, so
+    that a scenario with field errors still has its other problems reported with them."""
+    bads: list[_Bad] = []
+    n = network.agents if network is not None else None
+    if network is not None:
+        bads += _graph_problems(network.agents, network.edges)
+        if signals is not None:
+            bads += _signal_problems(network.agents, signals)
+    if law is not None and law.observer is not None:
+        bads += _observer_problems(law.observer)
+    if n is None:
+        return bads
+    for e, ev in enumerate(events):
+        if ev is None:
+            continue
+        bad = [a for a in ev.agents if not 1 <= a <= n]
+        if bad:
+            bads.append(_Bad(f"{at('events', e)}.agents", ev.agents, f"agent ids in 1..{n} "
+                             f"(event at t = {ev.t:g} names {bad})"))
+        bad = [a for a in ev.peers or [] if not 1 <= a <= n]
+        if bad:
+            bads.append(_Bad(f"{at('events', e)}.peers", ev.peers, f"agent ids in 1..{n}"))
+        if ev.kind in ("netsplit", "netheal") and run is not None and run.clock != "real-time":
+            bads.append(_Bad(
+                f"{at('events', e)}.kind", ev.kind,
+                "clock 'real-time' for a packet-level cut: a lock-step round waits for "
+                "every scheduled neighbour, so a cut the schedule does not know would "
+                "not be the simulator's partition (use 'partition' / 'heal' there)"))
+    if run is not None and isinstance(run.injectable, list):
+        bad = [a for a in run.injectable if not 1 <= a <= n]
+        if bad:
+            bads.append(_Bad("run.injectable", run.injectable, f"agent ids in 1..{n}"))
+    for j, inj in enumerate(injections):
+        if inj is not None and isinstance(inj.targets, list):
+            bad = [a for a in inj.targets if not 1 <= a <= n]
+            if bad:
+                bads.append(_Bad(f"{at('injections', j)}.targets", inj.targets,
+                                 f"agent ids in 1..{n} ({bad} are not agents)"))
+    if formation is not None and len(formation.offsets) != n:
+        bads.append(_Bad("formation.offsets", f"{len(formation.offsets)} rows",
+                         f"one row per agent ({n})", shown=f"{len(formation.offsets)} rows"))
+    return bads
 
 def _graph_problems(n: int, edges: list[tuple[int, int]]) -> list[_Bad]:
     """Every edge joins two different agents of 1..n once, and the graph is connected (judged
@@ -738,7 +760,43 @@ def parse_scenario(data: dict[str, Any], source: str | None = None) -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as e:
-        raise _translate(e, source, data) from e
+        err = _translate(e, source, data)
+        raise _with_cross_problems(err, e, data, source) from e
+
+
+def _section(model: type[BaseModel], raw: Any) -> Any:
+    """``raw`` validated as ``model``, or None where it is not."""
+    try:
+        return model.model_validate(raw)
+    except ValidationError:
+        return None
+
+
+def _items(model: type[BaseModel], raw: Any) -> list[Any]:
+    return [_section(model, x) for x in raw] if isinstance(raw, list) else []
+
+
+def _with_cross_problems(err: ScenarioError, e: ValidationError, data: Any,
+                         source: str | None) -> ScenarioError:
+    """Field errors stop pydantic before the checks across sections: those are run here over
+    the sections that are sound on their own, so that one report names a bad field and a bad
+    event target alike (not the second only once the first is fixed)."""
+    if not isinstance(data, dict) or any(x["loc"] == () for x in e.errors()):
+        return err  # not a table, or the checks across sections ran and are in ``err``
+    raw_run = data.get("run", {})
+    bads = _cross_problems(_section(NetworkSection, data.get("network")),
+                           _section(RunSection, raw_run) if isinstance(raw_run, dict) else None,
+                           _section(LawSection, data.get("law")),
+                           _section(SignalsSection, data.get("signals")),
+                           _items(EventSpec, data.get("events", [])),
+                           _items(InjectionSpec, data.get("injections", [])),
+                           _section(FormationSection, data["formation"])
+                           if data.get("formation") is not None else None)
+    have = list(err.errors) if isinstance(err, ScenarioErrors) else [err]
+    named = {x.field for x in have}
+    more = [ScenarioError(b.field, b.value, b.expected, source, problem=b.problem, shown=b.shown)
+            for b in bads if b.field not in named]
+    return ScenarioErrors(have + more, source) if more else err
 
 
 def load_scenario(path: str | Path) -> Scenario:

@@ -147,6 +147,19 @@ def test_every_problem_across_tables_at_once():
     assert "(5, 9): names agent 9" in str(e) and "(3, 3): a self loop" in str(e)
 
 
+def test_field_errors_and_problems_across_tables_in_one_report():
+    """A field error stops pydantic before the checks across sections; they run over the
+    sections sound on their own, so one report names both (a bad step and an event naming an
+    agent the network does not have), and a section that is not sound is not checked."""
+    events = '\n[[events]]\nt = 1.0\nkind = "leave"\nagents = [7]\n'
+    e = scenario_text_error(("seed = 1", "seed = true"), ('preset = "eq48"', f'preset = "eq48"{events}'))
+    assert [x.field for x in e.errors] == ["run.seed", "events[1].agents"], str(e)
+    assert "events[1].agents = [7]: expected agent ids in 1..6 (event at t = 1 names [7])" in str(e)
+    # the network itself unsound: the agents an event names are not judged against it
+    e = scenario_text_error(("agents = 6", "agents = 0"), ('preset = "eq48"', f'preset = "eq48"{events}'))
+    assert [x.field for x in ([e] if not hasattr(e, "errors") else e.errors)] == ["network.agents"]
+
+
 def test_paths_count_array_items_from_1():
     e = scenario_text_error(('targets = "all"\nA', 'targets = "all"\nstart = 5.0\nstop = 2.0\nA'))
     assert "injections[1].stop = 2.0" in str(e)
