@@ -251,7 +251,9 @@ class SupervisorCore:
         self.injections = resolve_injections(sc)
         self.drops = wire.DropCounter("supervisor")
         self.partitioned_agents = {a for ev in sc.events if ev.kind == "partition" for a in ev.agents}
-        topo = sc.topology()
+        # built once: a run descriptor goes out on every membership change, and building the
+        # graph of 10,000 agents (20,000 edges) each time took 40 ms a token
+        self.topology = topo = sc.topology()
         self.neighbours = {a: {j + 1 for j in topo.neighbours(a - 1)} for a in self.views}
         self.epoch: float | None = None
         self.started = False  # the start command went out
@@ -709,7 +711,7 @@ class SupervisorCore:
         live = [a for a, v in self.views.items() if v.alive]
         mask = np.zeros(self.sc.network.agents, bool)
         mask[[a - 1 for a in live]] = True
-        edges = self.sc.topology().induced(mask).edges_one_based() if live else []
+        edges = self.topology.induced(mask).edges_one_based() if live else []
         omitted = 0
         if len(edges) > META_EDGES_MAX:  # a large graph: its edges are in the scenario's text
             omitted, edges = len(edges), []

@@ -144,6 +144,7 @@ class Supervisor:
         self._sink_task: asyncio.Future | None = None
         self._streams: dict[str, int] = {}  # identity -> fd of the chunks it streams
         self._meta: tuple[str, bytes] | None = None  # the last run descriptor sent
+        self._meta_pending = False  # one is due once the loop is free (_meta_soon)
         self.live_rec: Recorder | None = None  # --live: the view's channels (no file)
         self.recorded = 0  # messages in recording.mcap
         self.aborted: str | None = None  # why the run could not go on
@@ -228,9 +229,24 @@ class Supervisor:
         self.journal.event("token", t_ns, key=key, alive=alive)
         if self.live_rec is not None:
             self.live_rec.record(key, b"", "put" if alive else "delete", t_ns)
-        for _ in self.core.on_token(key, alive, t_ns / 1e9):
-            self.publish_meta()
+        if self.core.on_token(key, alive, t_ns / 1e9):
+            self._meta_soon()
         self.wake.set()
+
+    def _meta_soon(self) -> None:
+        """One run descriptor for a burst of membership changes, once the loop is free: the
+        tokens of 10,000 hosted agents arrive by thousands, and a descriptor each (the
+        scenario and the live graph, sealed: hundreds of kB) held the supervisor's loop for
+        minutes."""
+        if self._meta_pending:
+            return
+        self._meta_pending = True
+
+        def publish() -> None:
+            self._meta_pending = False
+            self.publish_meta()
+
+        asyncio.get_running_loop().call_soon(publish)
 
     async def _nap(self, timeout: float) -> None:
         """Until a message or liveliness change wakes the supervisor, or ``timeout``."""
@@ -333,13 +349,13 @@ class Supervisor:
             self.check_children()
             dead = self.core.failures_as_dicts()
             if dead or time.monotonic() > deadline or self.stop_event.is_set():
-                what = ", ".join(map(str, missing)) or "-"
+                what = _agents_text(missing) if missing else "-"
                 tails = "\n".join(f"--- {f['role']} exit {f['exit_code']}:\n{f['stderr_tail']}"
                                   for f in dead)
                 if self.stop_event.is_set():
                     raise RuntimeFailure("interrupted while waiting for the agents")
                 raise RuntimeFailure(
-                    f"agents not live after {self.opts.live_timeout:g} s: {what}"
+                    f"not live after {self.opts.live_timeout:g} s: {what}"
                     + (" and the injector" if need_inj else "") + (f"\n{tails}" if tails else ""))
             await self._nap(0.1)
 
@@ -364,7 +380,8 @@ class Supervisor:
             if not slow:
                 return
             if time.monotonic() > deadline:
-                raise RuntimeFailure(f"agents {slow} did not start within {START_TIMEOUT:g} s")
+                raise RuntimeFailure(f"{_agents_text(slow)} did not start within "
+                                     f"{START_TIMEOUT:g} s")
             await self._nap(0.2)
 
     def publish_meta(self) -> None:
@@ -850,6 +867,21 @@ class Supervisor:
             if self.own_creds and self.creds is not None:
                 self.creds.forget_secrets()  # a finished run's keys serve nobody
 
+
+
+#: the longest list of agents an error line spells out [characters]
+AGENTS_TEXT_MAX = 160
+
+
+def _agents_text(ids: list[int]) -> str:
+    """``agents 2,5`` or ``10000 agents: 1..10000``: an error line names a large run's agents
+    as runs of ids, cut at :data:`AGENTS_TEXT_MAX` characters (it once listed 10,000)."""
+    from dat_mesh.results.tables import id_ranges
+
+    text = id_ranges(list(ids))
+    if len(text) > AGENTS_TEXT_MAX:
+        text = text[:AGENTS_TEXT_MAX].rsplit(",", 1)[0] + ",..."
+    return f"agents {text}" if len(ids) <= 12 else f"{len(ids)} agents: {text}"
 
 
 def run_networked(opts: RunOptions) -> dict:

@@ -367,3 +367,27 @@ def test_injector_control_bytes_are_the_models() -> None:
     inj.send(2, 0, 0.0, np.array([0.5]), 1.0)  # one round: no span field, as before windows
     assert tr.sent[-1][1] == wire.encode(one.model_copy(update={"seq": inj.seq}))
     tr.close()
+
+
+def test_a_burst_of_membership_changes_sends_one_run_descriptor(tmp_path: Path) -> None:
+    """Each token that comes or goes after the start re-publishes the run descriptor (the
+    scenario and the live graph, sealed): the tokens of 10,000 hosted agents came by the
+    thousand, and a descriptor each held the supervisor's loop for minutes. A burst handled
+    in one turn of the loop sends one, once the loop is free; the next burst another."""
+    sup = _supervisor(tmp_path, scenario("fig4_ad_dat"))
+    sent: list[float] = []
+    sup.publish_meta = lambda: sent.append(time.monotonic())  # type: ignore[method-assign]
+    sup.core.started = True
+
+    async def go() -> None:
+        for k in range(50):
+            for a in range(1, 7):
+                sup.on_liveliness(f"dat/{RUN}/alive/agent/{a}/s{k % 2}", k % 2 == 0)
+        assert sent == []  # nothing yet: the loop is busy with the burst
+        await asyncio.sleep(0)
+        assert len(sent) == 1
+        sup.on_liveliness(f"dat/{RUN}/alive/agent/1/s0", False)  # agent 1 gone
+        await asyncio.sleep(0)
+        assert len(sent) == 2
+
+    asyncio.run(asyncio.wait_for(go(), 30))
