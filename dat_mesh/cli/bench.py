@@ -638,11 +638,12 @@ PEER_MAX = 30  # bench scale: agent processes past this many are zenoh clients o
 #: Each host declares one liveliness token per agent; four zenoh peers (1.10.2) declaring
 #: 2,500 each through a router saw only 8,194-9,112 of the 10,000 after 60 s, as clients all
 #: 10,000 in 13.5 s (measured with bare zenoh sessions), and a peer-mode run of 10,000 agents
-#: on 4 hosts never started (its hosts waited 60 s for neighbours' tokens). As clients it does
-#: not start either yet: the supervisor (which then also routes every block) saw its hosts'
-#: statuses too late, "did not start within 30 s".
+#: on 4 hosts never started (its hosts waited 60 s for neighbours' tokens). As clients, with
+#: the supervisor publishing one run descriptor per burst of token changes and a lease of
+#: SCALE_CLIENT_LEASE_MS, 10,000 agents on 4 hosts ran 1,000 rounds at 179 rounds/s.
 HOST_PEER_AGENTS_MAX = 2000
-SCALE_ROUNDS_HOSTS = {6: 2000, 30: 2000, 100: 2000, 300: 2000, 1000: 1000}
+SCALE_CLIENT_LEASE_MS = 10_000
+SCALE_ROUNDS_HOSTS = {6: 2000, 30: 2000, 100: 2000, 300: 2000, 1000: 1000, 10000: 1000}
 
 
 def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
@@ -681,6 +682,11 @@ def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
             # 5 min on two cores, so past PEER_MAX processes go through the router (client)
             peer_max = HOST_PEER_AGENTS_MAX if mode == "hosts" else PEER_MAX
             zmode: AgentMode = "peer" if n <= peer_max else "client"
+            if mode == "hosts" and zmode == "client":
+                # every host's 2,500 tokens and the run descriptor through the router, in
+                # the supervisor's process: with the 1 s lease its links (its own session's
+                # too) timed out while it routed them, and 2,096 tokens came and went
+                sc = with_overrides(sc, **{"network.lease_ms": SCALE_CLIENT_LEASE_MS})
             d = out / f"scale-{mode}-{n}"
             d.mkdir(parents=True, exist_ok=True)
             path = d / "scenario.toml"
