@@ -66,19 +66,16 @@ FAMILIES = ("spoof", "far", "replay", "command", "telemetry", "flood", "fuzz", "
 #: families run only when asked for (``--families``)
 EXTRA_FAMILIES = ("equivocate", "forge_telemetry", "forge_status", "second_token", "copy_token",
                   "equivocate_seq", "sealed_flood", "huge_control")
-#: when each family strikes, as a fraction of the run's rounds (the rounds it has seen). The
-#: standard families strike in the first 40 %: a rogue's own flood and fuzz (7,000 puts) hold
-#: its loop for a while, and beside two CPU burners one spread over 65 % of a 1.5 s lock-step
-#: run once reached "command" after the run had ended
-AT = {"far": 0.05, "spoof": 0.10, "replay": 0.15, "telemetry": 0.20, "flood": 0.25,
-      "fuzz": 0.30, "amplify": 0.35, "command": 0.40, "equivocate": 0.30,
+#: when each family strikes, as a fraction of the run's rounds
+AT = {"far": 0.10, "spoof": 0.20, "replay": 0.30, "telemetry": 0.40, "flood": 0.50,
+      "fuzz": 0.55, "amplify": 0.60, "command": 0.65, "equivocate": 0.30,
       "forge_telemetry": 0.30, "forge_status": 0.35, "second_token": 0.10, "copy_token": 0.0,
       "equivocate_seq": 0.40, "sealed_flood": 0.50, "huge_control": 0.0}
 #: families that need no estimate seen first (the ``inject`` identity sees none)
 BLIND = frozenset({"huge_control"})
 SEALED_FLOOD = 50_000
 EQUIVOCATE_TIMES = 5  # equivocate: this many times, a few rounds apart
-STOP_AT = 0.6  # the forged stop on cmd/all, last
+STOP_AT = 0.85  # the forged stop on cmd/all, last
 FLOOD = 5_000
 FUZZ = 2_000
 
