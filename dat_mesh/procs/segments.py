@@ -20,8 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from dat_mesh.engine.journal import FLUSH_EVERY, Journal
-from dat_mesh.errors import WireError
-from dat_mesh.protocol.segment import MAX_CHUNK, decode_chunk, segment_name
+from dat_mesh.protocol.segment import first_chunk, segment_name
 
 
 def clear_stale(folder: Path, run: str) -> list[str]:
@@ -32,14 +31,8 @@ def clear_stale(folder: Path, run: str) -> list[str]:
     judge to report. Returns the names removed."""
     gone: list[str] = []
     for p in sorted(folder.glob("*.seg")) if folder.is_dir() else []:
-        try:
-            with p.open("rb") as f:
-                head = f.read(12)
-                size = int.from_bytes(head[4:8], "big") if len(head) == 12 else 0
-                chunk, _ = decode_chunk(head + f.read(min(size, MAX_CHUNK)))
-        except (OSError, WireError):
-            continue
-        if chunk.run != run:
+        chunk = first_chunk(p)
+        if chunk is not None and chunk.run != run:
             p.unlink(missing_ok=True)
             gone.append(p.name)
     return gone

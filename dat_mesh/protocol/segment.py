@@ -211,6 +211,20 @@ def read_segment(path: Path) -> SegmentRead:
     return SegmentRead(path, chunks)
 
 
+def first_chunk(path: Path) -> Chunk | None:
+    """The first chunk of a segment file, reading no more of it (None: it does not start
+    with a whole chunk)."""
+    try:
+        with path.open("rb") as f:
+            head = f.read(_HEAD.size)
+            if len(head) < _HEAD.size:
+                return None
+            _, n, _ = _HEAD.unpack(head)
+            return decode_chunk(head + f.read(min(n, MAX_CHUNK)))[0]
+    except (OSError, WireError):
+        return None
+
+
 def iter_segments(folder: Path) -> Iterator[SegmentRead]:
     """The segments of a run directory's ``segments/`` folder, by file name."""
     for p in sorted(folder.glob("*.seg")):

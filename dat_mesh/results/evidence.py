@@ -174,8 +174,8 @@ class Evidence:
         self.authenticated = auth.secure
         self.untrusted_claims: set[int] = set()  # agents whose rows contradict the evidence
         self.sent_by: dict[str, set[int]] = defaultdict(set)  # wire sender -> hashes it sent
-        self.received: list[tuple[str, str, str, int, int, bool, int | None]] = []  # (recv, sender, key, t,
-        #                                                                   hash, taken)
+        # (receiver, sender, key, t, hash, taken, the incarnation an estimate names)
+        self.received: list[tuple[str, str, str, int, int, bool, int | None]] = []
         self.by_round: dict[tuple[int, int], list[_Est]] = defaultdict(list)  # (agent, k)
         # what the recording holds: every message as its sender sent it, and those taken that
         # no sender sent (forgeries), with their times: (t_ns, key, opened payload, hash)
@@ -374,13 +374,12 @@ def _sealed(ev: Evidence, who: str, sent: bool, key: str, sealed: bytes, t: int,
     elif not refused:
         ev.arrivals[(who, key)][int(t // BUCKET_NS)] += 1
     payload = ev.open(key, sealed)
+    est = (ev.estimate(payload, parts.agent)
+           if payload is not None and parts.kind == "est" and parts.agent is not None else None)
     if not sent:
-        # an estimate says which incarnation sealed it: its record alone can deny it
-        inc = None
-        if payload is not None and parts.kind == "est" and parts.agent is not None:
-            d = ev.estimate(payload, parts.agent)
-            inc = None if d is None else d[1]
-        ev.received.append((who, sender, key, t, hash(sealed), not refused, inc))
+        # an estimate says which incarnation sealed it (see _provenance)
+        ev.received.append((who, sender, key, t, hash(sealed), not refused,
+                            None if est is None else est[1]))
     if payload is None:
         if not refused:  # a genuine receiver took only what passed its own tag: record it
             ev.find(sender, "unverified", key,
@@ -397,10 +396,8 @@ def _sealed(ev: Evidence, who: str, sent: bool, key: str, sealed: bytes, t: int,
         if k is not None and ev.host_k.get(who) != k:
             ev.host_k[who] = k
             ev.own_rounds[who][int(t // BUCKET_NS)] += 1
-    if parts.kind == "est" and parts.agent is not None:
-        est = ev.estimate(payload, parts.agent)
-        if est is not None:
-            _estimate(ev, who, sent, *est, t, refused)
+    if est is not None:
+        _estimate(ev, who, sent, *est, t, refused)
     elif parts.kind == "cmd" and sent and who == ident.SUPERVISOR:
         try:
             c = wire.decode_command(payload)
@@ -488,8 +485,8 @@ def _provenance(ev: Evidence) -> None:
             continue
         # an estimate names its incarnation; other messages (telemetry, status) may be any
         # cut incarnation's of the sender
-        ends = cut[sender].values() if inc is None else \
-            [cut[sender][inc]] if inc in cut[sender] else []
+        of = cut.get(sender, {})
+        ends = of.values() if inc is None else [of[inc]] if inc in of else []
         if any(end < t <= end + lost for end in ends):
             continue  # lost with a killed incarnation's last chunk
         if not any(t0 <= t <= t1 for t0, t1 in spans.get(sender, ())):

@@ -471,7 +471,6 @@ class Scenario(_Model):
         return np.asarray(self.formation.offsets, float).reshape(n, p)
 
 
-
 def _cross_problems(network: NetworkSection | None, run: RunSection | None,
                     law: LawSection | None, signals: SignalsSection | None,
                     events: Sequence[EventSpec | None],
@@ -521,6 +520,7 @@ def _cross_problems(network: NetworkSection | None, run: RunSection | None,
         bads.append(_Bad("formation.offsets", f"{len(formation.offsets)} rows",
                          f"one row per agent ({n})", shown=f"{len(formation.offsets)} rows"))
     return bads
+
 
 def _graph_problems(n: int, edges: list[tuple[int, int]]) -> list[_Bad]:
     """Every edge joins two different agents of 1..n once, and the graph is connected (judged
@@ -794,8 +794,7 @@ def _with_cross_problems(err: ScenarioError, e: ValidationError, data: Any,
                            if data.get("formation") is not None else None)
     have = list(err.errors) if isinstance(err, ScenarioErrors) else [err]
     named = {x.field for x in have}
-    more = [ScenarioError(b.field, b.value, b.expected, source, problem=b.problem, shown=b.shown)
-            for b in bads if b.field not in named]
+    more = [_from_bad({"loc": ()}, b, source) for b in bads if b.field not in named]
     return ScenarioErrors(have + more, source) if more else err
 
 
