@@ -168,7 +168,16 @@ def test_a_foxglove_client_decodes_every_channel_and_sees_the_runs_figures(tmp_p
         for a in range(1, agents + 1):
             want = abs(float(x[rs[a - 1], a - 1]) - c)
             assert m["per_agent"][f"a{a}"] == pytest.approx(want, abs=1e-9), (m["k"], a)
+    # and a frame's largest error is the run's own error at those rows, give or take how far
+    # the frame's centroid (of rows of different rounds) is from each row's round's centroid:
+    # by the triangle inequality, whatever the rounds the machine's load spread the rows over
     a, b = s["tail_window"]
-    tail = [m["max"] for m in errors if a <= m["t"] <= b]
+    target = phi.mean(axis=1)
+    tail = [m for m in errors if a <= m["t"] <= b and m["k"] in at]
     assert tail, "the client saw no round of the tail window"
-    assert max(tail) <= s["tail_max_error"] + 0.02
+    for m in tail:
+        rs = at[m["k"]]
+        assert m["max"] == pytest.approx(max(m["per_agent"].values()), abs=1e-12), m["k"]
+        c = float(np.mean([phi[r, i] for i, r in enumerate(rs)]))
+        skew = max(abs(float(target[r]) - c) for r in rs)
+        assert m["max"] <= s["tail_max_error"] + skew + 1e-9, (m["k"], m["max"], skew)
