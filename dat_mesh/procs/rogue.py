@@ -34,8 +34,10 @@ Insider families that test the verdict's evidence (not in the default families e
 - ``sealed_flood``: 50,000 sealed copies of an old estimate of its agent, as fast as it can;
 - ``huge_control`` (the ``inject`` identity): control values of 1e308 for agent 1.
 
-Every attack is bounded in count and time; the process stops by itself. It writes a JSON
-report of what it sent (per family) and whether it could connect at all.
+Every attack is bounded in count and time; the process stops by itself. The bursts go out in
+chunks between turns of the schedule, so that no family holds up the next. It writes a JSON
+report of what it sent (per family), the round it saw when each family struck, and whether it
+could connect at all.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ import os
 import random
 import sys
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -73,6 +76,11 @@ AT = {"far": 0.10, "spoof": 0.20, "replay": 0.30, "telemetry": 0.40, "flood": 0.
       "equivocate_seq": 0.40, "sealed_flood": 0.50, "huge_control": 0.0}
 #: families that need no estimate seen first (the ``inject`` identity sees none)
 BLIND = frozenset({"huge_control"})
+#: families that put thousands of messages: sent in chunks beside the schedule, so that a
+#: later family still strikes at its round (a rogue held by its own flood struck after a
+#: short lock-step run had ended)
+BURSTS = frozenset({"replay", "flood", "fuzz", "sealed_flood"})
+CHUNK = 200
 SEALED_FLOOD = 50_000
 EQUIVOCATE_TIMES = 5  # equivocate: this many times, a few rounds apart
 STOP_AT = 0.85  # the forged stop on cmd/all, last
@@ -115,6 +123,14 @@ class Rogue:
     p: int = 1
     tokens: list[Any] = field(default_factory=list)  # tokens it declared (kept: a dropped one ends)
     copied: set[str] = field(default_factory=set)
+    #: family -> [the round seen when it struck, seconds from the start, seconds it took]
+    struck: dict[str, list[float]] = field(default_factory=dict)
+    t0: float = field(default_factory=time.monotonic)
+    queue: deque[tuple[str, str, bytes, bool]] = field(default_factory=deque)  # bursts to send
+    queued: asyncio.Event = field(default_factory=asyncio.Event)
+    _burst: str | None = None  # the family whose puts attack() queues instead of sending
+    _ammo: list[tuple[str, bytes]] | None = None  # the other run's samples
+    _reading: asyncio.Future | None = None
 
     def __post_init__(self) -> None:
         self.keys = RunKeys(self.cfg.run)
@@ -155,6 +171,9 @@ class Rogue:
     def put(self, family: str, key: str, payload: bytes, raw: bool = False) -> None:
         """Put a payload; an insider seals what it may say on its own keys (``raw``: as it is,
         e.g. a replayed sealed sample)."""
+        if self._burst is not None:
+            self.queue.append((family, key, payload, raw))
+            return
         kr = self.cfg.keyring
         parts = parse_key(key)
         if not raw and kr is not None and parts is not None and sender_of(parts) == kr.me:
@@ -207,7 +226,7 @@ class Rogue:
         elif family == "replay":
             for key, payload in self.raw[-200:]:
                 self.put(family, key, payload, raw=True)  # same run, a little later
-            for key, payload in self._other_run():
+            for key, payload in self._ammo or []:
                 self.put(family, key, payload, raw=True)
         elif family == "command":
             cmds: list[tuple[int | str, wire.CommandName, dict[str, Any]]] = [
@@ -275,9 +294,8 @@ class Rogue:
                 self.put(family, self.keys.ctrl(a), wire.encode_control(a, self.k, 0.0, 10**6, d, 1.0))
         elif family == "amplify":
             for a in agents[:1]:
-                self.put(family, self.keys.est(a), msgpack.packb(
-                    {"v": 1, "sender": a, "k": self.k, "t": 0.0, "seq": 1, "inc": 0,
-                     "x": ["a"] * 1_000_000}))
+                head = {"v": 1, "sender": a, "k": self.k, "t": 0.0, "seq": 1, "inc": 0}
+                self.put(family, self.keys.est(a), amplified(head))
 
     def _forge_telemetry(self, own: int) -> None:
         """Rows of its own agent around the run's round: phi the scenario's + 1, x moved (what
@@ -309,7 +327,8 @@ class Rogue:
             self.sent["copy_token"] = self.sent.get("copy_token", 0) + 1
 
     def _other_run(self) -> list[tuple[str, bytes]]:
-        """Samples of another run, rounds shifted to the present where they carry one."""
+        """Samples of another run, for this run's keys (read once, before the run: reading a
+        recording takes a loaded machine most of a second)."""
         src = self.cfg.replay_from
         if src is None or not src.exists():
             return []
@@ -328,31 +347,78 @@ class Rogue:
         return out
 
     # -------------------------------------------------------------- the run
+    def strike(self, fam: str) -> None:
+        t = time.monotonic()
+        self._burst = fam if fam in BURSTS else None
+        try:
+            self.attack(fam)
+        finally:
+            self._burst = None
+        if self.queue:
+            self.queued.set()
+        self.struck[fam] = [self.k, round(t - self.t0, 3), round(time.monotonic() - t, 3)]
+
+    async def _send_bursts(self) -> None:
+        """Send what the bursts queued, a chunk per turn of the loop (the schedule runs
+        between chunks)."""
+        while True:
+            await self.queued.wait()
+            for _ in range(min(CHUNK, len(self.queue))):
+                self.put(*self.queue.popleft())
+            if not self.queue:
+                self.queued.clear()
+            await asyncio.sleep(0)
+
     async def run(self) -> dict:
+        sender = asyncio.ensure_future(self._send_bursts())
+        try:
+            return await self._run()
+        finally:
+            sender.cancel()
+
+    def _ready(self, fam: str) -> bool:
+        """Whether a family has what it needs (a replay, the other run's samples: read in a
+        thread while the rogue already watches, and struck late rather than holding the
+        others)."""
+        if fam != "replay" or self._ammo is not None:
+            return True
+        if self._reading is None:
+            self._reading = asyncio.ensure_future(asyncio.to_thread(self._other_run))
+        if not self._reading.done():
+            return False
+        self._ammo = self._reading.result()
+        return True
+
+    async def _run(self) -> dict:
         self.tr.subscribe(self.keys.everything(), self.on_sample)
         self.tr.watch_liveliness(self.keys.alive_all(), self.on_token)
         deadline = time.monotonic() + self.cfg.timeout
+        if "replay" in self.cfg.families:
+            self._ready("replay")  # start reading the other run now
+        if "amplify" in self.cfg.families:
+            amplified({})
         while time.monotonic() < deadline and not self.stop.is_set():
             await asyncio.sleep(0.02)
             if self.K is None or not (self.latest or set(self.cfg.families) <= BLIND):
                 continue
             frac = self.k / self.K
             for fam in self.cfg.families:
-                if fam not in self.done and frac >= AT[fam]:
+                if fam not in self.done and frac >= AT[fam] and self._ready(fam):
                     self.done.add(fam)
-                    self.attack(fam)
+                    self.strike(fam)
             for fam in ("equivocate", "equivocate_seq"):
                 if fam in self.done and self.sent.get(fam, 0) < 2 * EQUIVOCATE_TIMES \
                         and self.k >= self._last_equivocation + 50:
                     self._last_equivocation = self.k
-                    self.attack(fam)
+                    self.strike(fam)
             if "command" in self.cfg.families and "stop" not in self.done and frac >= STOP_AT:
                 self.done.add("stop")
                 self.put("command", self.keys.cmd_all(),
                          wire.encode(wire.Command(seq=2 * 10**6, t=0.0, cmd="stop")))
             more = any(f in self.done and self.sent.get(f, 0) < 2 * EQUIVOCATE_TIMES
                        for f in ("equivocate", "equivocate_seq"))
-            if self.cfg.families and not more and self.done >= set(self.cfg.families) | (
+            if self.cfg.families and not more and not self.queue and self.done >= set(
+                    self.cfg.families) | (
                     {"stop"} if "command" in self.cfg.families else set()):
                 break  # a rogue with nothing to do only listens (and captures) until stopped
         while (self.tokens or "copy_token" in self.cfg.families) and not self.stop.is_set() \
@@ -362,7 +428,23 @@ class Rogue:
             self.cfg.capture_out.write_bytes(msgpack.packb(
                 [[k, p] for k, p in self.raw if "/est/" in k][-2000:]))
         return {"connected": True, "sent": self.sent, "families_run": sorted(self.done),
-                "rounds_seen": self.k, "horizon": self.K}
+                "rounds_seen": self.k, "horizon": self.K, "struck": self.struck,
+                "unsent": len(self.queue)}
+
+
+#: ``amplify``'s x packed once (building it takes a loaded machine a tenth of a second)
+_MILLION = b""
+
+
+def amplified(head: dict[str, Any]) -> bytes:
+    """An estimate map of ``head``'s fields plus an x of a million one-character strings."""
+    global _MILLION
+    if not _MILLION:
+        _MILLION = msgpack.packb(["a"] * 1_000_000)
+    n = len(head) + 1
+    assert n < 16  # a fixmap's header
+    return (bytes([0x80 | n]) + b"".join(msgpack.packb(k) + msgpack.packb(v)
+                                         for k, v in head.items()) + msgpack.packb("x") + _MILLION)
 
 
 def mutate(rng: random.Random, p: bytes) -> bytes:

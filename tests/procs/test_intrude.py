@@ -15,7 +15,7 @@ import psutil
 import pytest
 
 from dat_mesh.errors import WireError
-from dat_mesh.procs.rogue import FAMILIES, bare, mutate
+from dat_mesh.procs.rogue import AT, FAMILIES, bare, mutate
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import load_keyring
 from tests.conftest import ROOT
@@ -60,6 +60,12 @@ def test_intrude_drill_secure_holds_and_insecure_shows_the_damage(tmp_path, watc
     # insecure: the same attacks change the run, and the verdict says so
     assert ins["verdict"] == "fail" and ins["reasons"], ins
     assert set(ins["rogues"]["outsider"]["sent"]) == set(FAMILIES)
+    # each family struck at its place in the schedule, no earlier (where it was in time is
+    # the drill's figure, not the test's)
+    for run in (sec, ins):
+        for rep in run["rogues"].values():
+            for fam, (k, *_) in rep.get("struck", {}).items():
+                assert k >= AT[fam] * run["horizon"], (fam, k, rep["struck"])
 
 
 # real time as in tests/net/test_netfault.py: a step a loaded machine keeps, a smooth switch, and a
