@@ -304,7 +304,8 @@ class RtRow:
 
 #: The rows of ``bench realtime`` (issue goals: h = 5 ms for rt_dat_six and fig6_crash_rt,
 #: compensation on and off; the paper's h = 1 ms with six agents and the injector: Fig. 4
-#: in real time, its last 3 of 8 s as the tail).
+#: in real time, its last 3 of 8 s as the tail, one process per agent and on agent hosts,
+#: which evaluate the block's disturbance themselves, as the injector would).
 RT_ROWS = (
     RtRow("rt_dat_six 5 ms", "rt_dat_six", 0.005, True),
     RtRow("rt_dat_six 5 ms", "rt_dat_six", 0.005, False),
@@ -312,6 +313,12 @@ RT_ROWS = (
     RtRow("fig6_crash_rt 5 ms", "fig6_crash_rt", 0.005, False),
     RtRow("fig4 real-time 1 ms", "fig4_ad_dat", 0.001, True,
           (("run.clock", "real-time"), ("run.duration", 8.0), ("run.age_limit", 0.05),
+           ("expect.tail", [5.0, 8.0]))),
+    RtRow("fig4 real-time 1 ms, 2 hosts", "fig4_ad_dat", 0.001, True,
+          (("run.clock", "real-time"), ("run.duration", 8.0), ("run.hosts", 2),
+           ("expect.tail", [5.0, 8.0]))),
+    RtRow("fig4 real-time 1 ms, 3 hosts", "fig4_ad_dat", 0.001, True,
+          (("run.clock", "real-time"), ("run.duration", 8.0), ("run.hosts", 3),
            ("expect.tail", [5.0, 8.0]))),
 )
 
@@ -425,7 +432,9 @@ def bench_realtime(out: Path, *, runs: int = 5, seconds: float | None = None,
     for i in range(runs):
         for r, row in enumerate(rows):
             sc, sim = sims[r]
-            name = f"rt-{row.scenario}-{row.h:g}-{'comp' if row.compensate else 'nocomp'}-{i}"
+            hosts = dict(row.overrides).get("run.hosts")
+            name = (f"rt-{row.scenario}-{row.h:g}-{'comp' if row.compensate else 'nocomp'}"
+                    f"{f'-{hosts}hosts' if hosts else ''}-{i}")
             d = out / name
             stop, data = out / f"bare-{name}.stop", out / f"bare-{name}.json"
             stop.unlink(missing_ok=True)

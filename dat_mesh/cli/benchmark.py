@@ -52,7 +52,13 @@ def cmd_bench(a: argparse.Namespace) -> int:
         table("lock-step Fig. 4, six agents + injector + recording, next to the bare exchange "
               "in the same session (efficiency = rounds/s x hop p50)", results["lockstep"])
     if "realtime" in which:
-        results["realtime"] = bench.bench_realtime(out, runs=a.runs, seconds=a.seconds)
+        rows = tuple(r for r in bench.RT_ROWS if not a.rt_rows or any(
+            w in r.label for w in a.rt_rows))
+        if not rows:
+            raise DatMeshError(f"bench realtime: --rt-rows {a.rt_rows} matches none of "
+                               f"{sorted({r.label for r in bench.RT_ROWS})}")
+        results["realtime"] = bench.bench_realtime(out, runs=a.runs, seconds=a.seconds,
+                                                   rows=rows)
         table(f"real-time, {a.runs} runs per row, against the simulator at the same h and a "
               "bare asyncio loop", results["realtime"])
     if "security" in which:
@@ -88,6 +94,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="simulated seconds per network run (default 4; realtime: each "
                         "scenario's own duration)")
     b.add_argument("--runs", type=int, default=5, help="realtime: runs per row (default 5)")
+    b.add_argument("--rt-rows", nargs="+", default=[], metavar="TEXT",
+                   help="realtime: only the rows whose label holds one of these (e.g. '1 ms')")
     b.add_argument("--out", help="where the benchmark runs are written")
     b.add_argument("--minutes", type=float, default=10.0, help="soak: minutes of real time")
     b.add_argument("--scale-sizes", type=int, nargs="+", default=[6, 30, 100, 300, 1000],

@@ -441,8 +441,15 @@ class BlockCore:
                 return False
         if not self._controls(k):
             return False
+        return self._step(k, out)
+
+    def _step(self, k: int, out: list[BlockAction]) -> bool:
+        """Round k of every row: the ghost rows of each host whose round-k block is in take
+        it (in lock-step every one is), the coupling, the law; the round's actions."""
         for b in self.need:
-            self.x_all[self.recv_rows[b]] = self.inbox[b][k]
+            x = self.inbox[b].get(k)
+            if x is not None:
+                self.x_all[self.recv_rows[b]] = x
         st = self.st
         pre = (st.z.copy(), st.zhat + self.phi if self.params.law.observer == "eso" else None) \
             if self.telemetry else None

@@ -305,7 +305,8 @@ class SupervisorCore:
             elif parts.kind == "htel" and self.hosts is not None:
                 self._on_host_telemetry(parts.host, payload, key, now)
             elif parts.kind == "hstatus" and self.hosts is not None:
-                self._on_host_status(wire.decode_host_status(payload, key_host=parts.host), key)
+                self._on_host_status(wire.decode_host_status(payload, key_host=parts.host), key,
+                                     now)
         except WireError as e:
             self.drops.drop_error(e, key)
         except KeyError:
@@ -372,7 +373,7 @@ class SupervisorCore:
             v.top = max(v.top, top)
             v.rounds = max(v.rounds, top + 1)
 
-    def _on_host_status(self, msg: wire.HostStatus, key: str) -> None:
+    def _on_host_status(self, msg: wire.HostStatus, key: str, now: float) -> None:
         """A host's status, as each of its agents' state: the agents it has out (left)
         are ``stopped`` at their round, the others share the host's state and halt."""
         assert self.hosts is not None and self.blocks is not None
@@ -380,7 +381,7 @@ class SupervisorCore:
             self.drops.drop("not_agent", f"no host {msg.sender}", key)
             return
         block = self.blocks[msg.sender]
-        if msg.rounds > self.telemetry_limit(block[0], 0.0) + 1:
+        if msg.rounds > self.telemetry_limit(block[0], now) + 1:
             self.drops.drop("ahead", f"host {msg.sender} status at round {msg.rounds}", key)
             return
         self.hosts.status[msg.sender] = msg.model_dump()

@@ -41,7 +41,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar, cast
+from typing import cast
 
 import numpy as np
 
@@ -67,7 +67,8 @@ from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.model import laws
 from dat_mesh.net.transport import Token, Transport
-from dat_mesh.procs.driving import LockstepDriving
+from dat_mesh.procs.driving import RT_GC_THRESHOLD, LockstepDriving, sleep_until
+from dat_mesh.procs.lateness import Lateness
 from dat_mesh.procs.segments import SegmentSink, process_sink, pumping
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
@@ -87,28 +88,6 @@ log = logging.getLogger("dat_mesh.agent")
 #: injector's pacing get one sampled row on ``tel/<i>`` (dat_mesh.engine.telemetry).
 #: real-time windows (RT_WINDOW_S, CTRL_VALID_MAX, EVENT_SLACK): see dat_mesh.engine.realtime;
 #: which commands are obeyed (sequence, start skew, schedule): dat_mesh.engine.commands.
-
-#: real-time: the asyncio sleep ends this long before a tick's deadline and a blocking sleep
-#: takes the rest [s]. The loop's timer waits in whole milliseconds (epoll rounds the timeout
-#: up), so an asyncio sleep alone wakes up to 1 ms late; time.sleep is precise to ~0.1 ms and
-#: holds the loop at most this long (what arrives meanwhile is taken just before the tick).
-RT_NAP = 0.0015
-#: real-time: the collector's first-generation threshold while ticking (700 by default: a
-#: young collection every few ticks; the setup is frozen out of the collector's sight).
-RT_GC_THRESHOLD = 20_000
-
-
-async def _sleep_until(deadline: float) -> None:
-    """Sleep until ``deadline`` on the monotonic clock: asyncio until RT_NAP before it, then a
-    precise blocking nap, then one pass of the loop for what arrived meanwhile."""
-    wait = deadline - time.monotonic()
-    if wait > RT_NAP:
-        await asyncio.sleep(wait - RT_NAP)
-        wait = deadline - time.monotonic()
-    if wait > 0:
-        time.sleep(wait)
-    await asyncio.sleep(0)
-
 
 class AgentStatus(enum.Enum):
     STARTING = "starting"
@@ -135,40 +114,6 @@ class AgentConfig:
     #: where the journal's segment goes (the run's segments/ folder); None: streamed to the
     #: supervisor on seg/<identity> (a process started by hand on another host)
     segments: Path | None = None
-
-
-@dataclass
-class Lateness:
-    """Tick lateness of the real-time loop [s]: how long after its due time a step ran.
-
-    Bounded, so that a soak of hours holds no more than WINDOW samples: percentiles are over
-    the last WINDOW ticks (all of them in runs shorter than that), ``p99_recent`` over the
-    last RECENT (what a soak plots to see drift); ticks, max and mean over the whole run.
-    """
-
-    WINDOW: ClassVar[int] = 20_000
-    RECENT: ClassVar[int] = 1_000
-    samples: deque[float] = field(default_factory=lambda: deque(maxlen=Lateness.WINDOW))
-    catchup_steps: int = 0
-    ticks: int = 0
-    total: float = 0.0
-    worst: float = 0.0
-
-    def add(self, late: float) -> None:
-        self.samples.append(late)
-        self.ticks += 1
-        self.total += late
-        self.worst = max(self.worst, late)
-
-    def stats(self) -> dict[str, float]:
-        if not self.samples:
-            return {}
-        a = np.asarray(self.samples)
-        recent = a[-self.RECENT:]
-        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-                "max": self.worst, "mean": self.total / self.ticks, "ticks": float(self.ticks),
-                "catchup_steps": float(self.catchup_steps),
-                "p99_recent": float(np.percentile(recent, 99))}
 
 
 class Agent(LockstepDriving):
@@ -631,7 +576,7 @@ class Agent(LockstepDriving):
             if core.waiting:  # its neighbours' samples of the tick: woken by their arrival
                 await self._sleep_until_woken(max(0.0, core.deadline - time.monotonic()))
             else:
-                await _sleep_until(core.deadline)
+                await sleep_until(core.deadline)
 
     async def _realtime_action(self, act: rtc.Action) -> bool:
         """Carry out one action of the real-time core; True when the loop is over."""

@@ -1,7 +1,8 @@
 """The lock-step drive loop that an agent and an agent host share: their engine is polled by
 whichever thread holds the lock (a delivery thread as a message arrives, or the event loop at
 the engine's deadline), and the loop sleeps until a delivery thread moves the deadline
-earlier or an action ends the lock-step part of the run."""
+earlier or an action ends the lock-step part of the run. A real-time loop sleeps to its tick
+with :func:`sleep_until` (precise to ~0.1 ms, where the loop's own timer is not)."""
 
 from __future__ import annotations
 
@@ -108,6 +109,28 @@ class LockstepDriving(Combining):
             self._loop.call_soon_threadsafe(self._wake)
         except RuntimeError:  # the loop is closed: the run is over
             pass
+
+
+#: real-time: the asyncio sleep ends this long before a tick's deadline and a blocking sleep
+#: takes the rest [s]. The loop's timer waits in whole milliseconds (epoll rounds the timeout
+#: up), so an asyncio sleep alone wakes up to 1 ms late; time.sleep is precise to ~0.1 ms and
+#: holds the loop at most this long (what arrives meanwhile is taken just before the tick).
+RT_NAP = 0.0015
+#: real-time: the collector's first-generation threshold while ticking (700 by default: a
+#: young collection every few ticks; the setup is frozen out of the collector's sight).
+RT_GC_THRESHOLD = 20_000
+
+
+async def sleep_until(deadline: float) -> None:
+    """Sleep until ``deadline`` on the monotonic clock: asyncio until RT_NAP before it, then a
+    precise blocking nap, then one pass of the loop for what arrived meanwhile."""
+    wait = deadline - time.monotonic()
+    if wait > RT_NAP:
+        await asyncio.sleep(wait - RT_NAP)
+        wait = deadline - time.monotonic()
+    if wait > 0:
+        time.sleep(wait)
+    await asyncio.sleep(0)
 
 
 def _resolve(fut: asyncio.Future) -> None:

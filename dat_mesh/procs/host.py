@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import os
 import threading
@@ -46,13 +47,15 @@ import numpy as np
 
 from dat_mesh.engine import block as blk
 from dat_mesh.engine import lockstep as ls
+from dat_mesh.engine.block_realtime import RealtimeBlockCore
 from dat_mesh.engine.commands import CommandGate
 from dat_mesh.engine.journal import Journal
 from dat_mesh.engine.telemetry import HOST_SAMPLE_EVERY, Sampler
 from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.net.transport import Token, Transport
-from dat_mesh.procs.driving import LockstepDriving
+from dat_mesh.procs.driving import RT_GC_THRESHOLD, LockstepDriving, sleep_until
+from dat_mesh.procs.lateness import Lateness
 from dat_mesh.procs.segments import SegmentSink, process_sink, pumping
 from dat_mesh.protocol import identity as ident
 from dat_mesh.protocol import wire
@@ -111,8 +114,12 @@ class Host(LockstepDriving):
         self.drops = wire.DropCounter(f"host {self.h}")
         self.guard = wire.SequenceGuard()
         rows = np.asarray(self.agents) - 1
-        self.core = blk.BlockCore(sc, self.h, blocks, blk.initial_block_state(sc, rows),
-                                  drops=self.drops, guard=self.guard)
+        self.realtime = sc.run.clock == "real-time"
+        kind = RealtimeBlockCore if self.realtime else blk.BlockCore
+        self.core = kind(sc, self.h, blocks, blk.initial_block_state(sc, rows),
+                         drops=self.drops, guard=self.guard)
+        self.epoch: float | None = None  # real time: the run's start epoch (wall time)
+        self.lateness = Lateness()
         self.p = sc.signals.dim
         self.K = sc.n_rounds
         self.law = sc.law.kind
@@ -203,6 +210,8 @@ class Host(LockstepDriving):
                 return
             self.journal.took(key, payload, time.time_ns())
         if msg.cmd == "start":
+            if self.epoch is None:
+                self.epoch = wire.start_epoch(msg)
             self.started.set()
         elif msg.cmd == "gone":  # tokens that outlived their process: as if withdrawn
             a, keys = msg.args.get("agent"), msg.args.get("keys")
@@ -301,7 +310,7 @@ class Host(LockstepDriving):
         st = wire.HostStatus.model_construct(
             v=wire.VERSION, sender=self.h, seq=self.seq, t=self.core.k * self.sc.run.dt, inc=0,
             state=self.state, rounds=self.core.k, drops=self.drops.as_dict(),
-            msgs=dict(self.msgs), detail=self.detail[:2000],
+            msgs=self._msgs(), lateness=self._lateness(), detail=self.detail[:2000],
             halt=None if self.halt is None else self.halt[0],
             halt_round=None if self.halt is None else self.halt[1], out=out,
             out_round=[self.out[a] for a in out],
@@ -314,6 +323,19 @@ class Host(LockstepDriving):
     def publish_status(self) -> None:
         with self._locked():
             self._publish_status()
+
+    def _msgs(self) -> dict[str, int]:
+        """Messages in and out, and in real time the rounds' counts (ticks, catch-ups, rounds
+        that went on at the receive deadline, blocks taken after their round)."""
+        rt = getattr(self.core, "rt", None)
+        return {**self.msgs, **({f"rt_{k}": v for k, v in rt.items()} if rt else {})}
+
+    def _lateness(self) -> dict[str, float]:
+        rt = getattr(self.core, "rt", None)
+        if rt is None:
+            return {}
+        self.lateness.catchup_steps = rt["catchup"]
+        return self.lateness.stats()
 
     def _token(self, act: blk.Token) -> None:
         a = act.agent
@@ -344,6 +366,8 @@ class Host(LockstepDriving):
                 self._publish_block(act)
             elif isinstance(act, blk.BlockStep):
                 self._telemetry(act)
+                if isinstance(core, RealtimeBlockCore):
+                    self.lateness.add(time.monotonic() - core.due_at(act.k))
                 if (act.k + 1) % STATUS_EVERY == 0:
                     self._publish_status()
             elif isinstance(act, blk.Token):
@@ -356,6 +380,39 @@ class Host(LockstepDriving):
 
     async def run_lockstep(self) -> object:
         return await self._drive_lockstep(self.core)
+
+    async def run_realtime(self) -> object:
+        """Drive the real-time block core (:mod:`dat_mesh.engine.block_realtime`) on the
+        monotonic clock: the loop sleeps precisely to the next round's due time, or, while a
+        round waits for a neighbouring host's block, until the block's arrival (a delivery
+        thread computes the round as it takes the block) or the receive deadline."""
+        core = self.core
+        assert isinstance(core, RealtimeBlockCore) and self.epoch is not None
+        core.start(self.epoch - time.time() + time.monotonic())  # once: no wall-clock steps
+        gc.collect()
+        gc.freeze()  # the setup's objects, out of the young collections' sight
+        gc.set_threshold(RT_GC_THRESHOLD, *gc.get_threshold()[1:])
+        self._loop = asyncio.get_running_loop()
+        self._loop_thread = threading.get_ident()
+        with self._locked():
+            self._end = None
+            self._driving = True
+        try:
+            while not self.stop_requested.is_set():
+                with self._locked():
+                    self._drive()
+                    end, waiting = self._end, core.waiting
+                    self._armed = deadline = core.deadline
+                if end is not None:
+                    return end
+                if waiting:
+                    await self._sleep_until_woken(max(0.0, deadline - time.monotonic()))
+                else:
+                    await sleep_until(deadline)
+            return None
+        finally:
+            with self._locked():
+                self._driving = False
 
     # ---------------------------------------------------------------- lifecycle
     def _sink(self) -> SegmentSink:
@@ -373,8 +430,8 @@ class Host(LockstepDriving):
             finally:
                 with self._locked():
                     self.journal.event("end", time.time_ns(), k=self.core.k, state=self.state,
-                                       drops=self.drops.as_dict(), msgs=dict(self.msgs),
-                                       detail=self.detail[:2000])
+                                       drops=self.drops.as_dict(), msgs=self._msgs(),
+                                       lateness=self._lateness(), detail=self.detail[:2000])
 
     async def _run(self) -> int:
         tr, keys, h = self.tr, self.keys, self.h
@@ -402,7 +459,7 @@ class Host(LockstepDriving):
             self.state = "running"
             self.publish_status()
             await self._wait_for_peers()
-            end = await self.run_lockstep()
+            end = await (self.run_realtime() if self.realtime else self.run_lockstep())
             self.flush_telemetry()
             if isinstance(end, ls.Stalled | ls.Failed):
                 raise RuntimeFailure(f"host {h}: {end.detail}")

@@ -190,6 +190,7 @@ class HostStatus(_Msg):
     rounds: Annotated[int, Field(ge=0)] = 0
     drops: dict[str, int] = Field(default_factory=dict)
     msgs: dict[str, int] = Field(default_factory=dict)
+    lateness: dict[str, float] = Field(default_factory=dict)  # real time: its rounds' [s]
     detail: str = ""
     halt: HaltCause | None = None  # the whole block stopped early (a crash / freeze drill)
     halt_round: Round | None = None

@@ -145,7 +145,9 @@ def summary(core: SupervisorCore, ev: Evidence, rec: Record, counts: dict, wall:
     rounds_done = min(per_agent, default=0)
     ends = _final_events(ev)
     fields = evidence.summary_fields(ev, counts)
-    lateness = {str(a): (ends.get(ident.agent(a), {}).get("lateness")
+    # an agent of a host ticks when its host does: the host's lateness is each of its agents'
+    host_of = {a: ident.host(h) for h, ids in enumerate(core.sc.host_blocks() or []) for a in ids}
+    lateness = {str(a): (ends.get(host_of.get(a, ident.agent(a)), {}).get("lateness")
                          or v.status.get("lateness", {})) for a, v in core.views.items()}
     msgs = {who: {**dict(c), **{k: v for k, v in ends.get(who, {}).get("msgs", {}).items()}}
             for who, c in ev.msgs.items()}

@@ -1202,7 +1202,12 @@ class HostWorld:
         self.now = 0.0
         self.heap: list[tuple[float, int, Callable[..., None], tuple]] = []
         self.seq = 0
-        self.cores = [blk.BlockCore(sc, h, blocks, blk.initial_block_state(
+        kind = blk.BlockCore
+        if sc.run.clock == "real-time":
+            from dat_mesh.engine.block_realtime import RealtimeBlockCore
+
+            kind = RealtimeBlockCore
+        self.cores = [kind(sc, h, blocks, blk.initial_block_state(
             sc, np.asarray(ids) - 1), drops=wire.DropCounter(ident.host(h))) for h, ids in enumerate(blocks)]
         self.out_seq = [0] * len(blocks)
         n, p, K = sc.network.agents, sc.signals.dim, sc.n_rounds
@@ -1222,6 +1227,8 @@ class HostWorld:
         for h, core in enumerate(self.cores):
             for j in core.ghosts:
                 core.on_token(int(j), True, 0.0)
+            if hasattr(core, "start"):  # real time: every host's epoch is virtual time 0
+                core.start(0.0)
             self.at(0.0, self._poll, h)
         while self.heap and not all(self.done):
             t, _, fn, args = heapq.heappop(self.heap)

@@ -131,7 +131,7 @@ class RunSection(_Model):
     #: default). An integer H splits agents 1..N into H contiguous blocks of near-equal size;
     #: a list gives each host's agent ids explicitly (every agent in exactly one host).
     hosts: PositiveInt | list[list[int]] | None = Field(
-        None, description="agent hosts: a count, or each host's agent ids (lock-step only)")
+        None, description="agent hosts: a count, or each host's agent ids")
 
     @model_validator(mode="after")
     def _rounds(self) -> RunSection:
@@ -989,18 +989,21 @@ def host_blocks(n: int, hosts: int | list[list[int]] | None) -> list[list[int]] 
 
 
 def _host_problems(sc: Scenario) -> list[_Bad]:
-    """``run.hosts``: lock-step only, blocks that partition the agents, and a crash or freeze
-    (a signal to a process) naming whole hosts, since it takes the host's whole block. Hosts
-    are numbered from 0, as their identities (``host-0``) are."""
+    """``run.hosts``: blocks that partition the agents, and a crash or freeze (a signal to a
+    process) naming whole hosts, since it takes the host's whole block; in real time, no
+    membership events (the hosts' real-time ticker, :mod:`dat_mesh.engine.block_realtime`,
+    carries none yet). Hosts are numbered from 0, as their identities (``host-0``) are."""
     hosts = sc.run.hosts
     if hosts is None:
         return []
     n = sc.network.agents
     if isinstance(hosts, int) and hosts > n:
         return [_Bad("run.hosts", hosts, f"at most one host per agent ({n} agents)")]
-    if sc.run.clock != "lock-step":
-        return [_Bad("run.hosts", hosts, "clock 'lock-step': agent hosts run lock-step only "
-                     "(a real-time run keeps one process per agent: leave run.hosts unset)")]
+    if sc.run.clock == "real-time" and sc.events:
+        return [_Bad("events", f"{len(sc.events)} events", "none with run.hosts in real time: "
+                     "agent hosts tick in real time without leave, rejoin, crash, freeze or "
+                     "partition (leave run.hosts unset for a real-time membership drill, or "
+                     "run it lock-step)", shown=f"{len(sc.events)} events")]
     out = []
     if isinstance(hosts, list):
         seen: dict[int, int] = {}

@@ -82,3 +82,32 @@ def test_crash_drill_on_a_host_kills_its_block(tmp_path, watch):
     # carried out within seconds, even on a loaded machine: a supervisor that waited for the
     # statuses of agents 5 and 6 after it had killed their host took 120 s here
     assert s["events"][0]["t_enacted"] < 30.0, s["events"]
+
+
+@pytest.mark.realtime
+def test_fig4_on_three_hosts_in_real_time_keeps_the_clock_and_tracks(tmp_path, watch):
+    """Agent hosts in real time (:mod:`dat_mesh.engine.block_realtime`): three host processes
+    tick Fig. 4 on the wall clock, one block message per neighbouring host per round. At a
+    step a loaded machine keeps (h = 5 ms; the paper's 1 ms is `bench realtime`'s figure),
+    every host computes every round, the verdict is the simulator's (the bound 0.5 judges the
+    network, not the scheduler: the simulator's tail at this h is 0.151), and each host says how
+    its rounds went: how many were catch-ups, went on at the receive deadline, took a block
+    after its round, and how late they ran."""
+    out = tmp_path / "rt-hosts"
+    r = run_cli("run", scenario_path("fig4_ad_dat"), "--set", "run.hosts=3", "--set",
+                'run.clock="real-time"', "--set", "run.dt=0.005", "--duration", "4", "--set",
+                "expect.tail=[3.0, 4.0]", "--set", "expect.error_bound=0.5", "--out", str(out),
+                "--quiet", watch=watch, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = summary(out)
+    assert s["failures"] == [] and s["intrusions"] == [] and s["supervisor_drops"] == {}
+    assert s["hosts"]["blocks"] == ["1..2", "3..4", "5..6"]
+    assert s["verdict"] == s["simulator"]["verdict"] == "pass", s["verdict_reasons"]
+    K = 800
+    for h in range(3):
+        m = s["process_messages"][f"host-{h}"]
+        assert m["rt_ticks"] == K and m["blk_out"] >= K, m
+        assert m["rt_catchup"] <= K and m["rt_deadline"] <= K
+    for a in map(str, range(1, 7)):  # each agent ticks with its host
+        lat = s["lateness"][a]
+        assert lat["ticks"] == K and 0.0 <= lat["p50"] <= lat["p99"] <= lat["max"], lat

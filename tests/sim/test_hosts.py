@@ -79,13 +79,6 @@ def test_one_host_per_agent_blocks_equal_simulator():
 
 
 # ------------------------------------------------------------------ scenario validation
-def test_hosts_real_time_is_a_scenario_error():
-    sc = load_scenario("scenarios/fig4_ad_dat.toml")
-    with pytest.raises(ScenarioError) as e:
-        with_overrides(sc, **{"run.hosts": 2, "run.clock": "real-time"})
-    assert "run.hosts" in str(e.value) and "lock-step" in str(e.value)
-
-
 def test_hosts_crash_must_name_a_whole_host():
     sc = load_scenario("scenarios/fig4_ad_dat.toml")
     with pytest.raises(ScenarioError) as e:
@@ -190,3 +183,55 @@ def test_crash_of_a_whole_host_equals_simulator():
     assert out.finished
     assert _max_diff(sc, out) <= 1e-9
     assert not out.running[100:, 40:].any() and out.running[100:, :40].all()
+
+
+# ------------------------------------------------------------------ agent hosts in real time
+def _rt(sc, **more):
+    return with_overrides(sc, **{"run.clock": "real-time", **more})
+
+
+@pytest.mark.parametrize("hosts", [2, 3])
+def test_realtime_hosts_with_every_block_on_time_have_the_simulators_bits(hosts):
+    """Time-triggered rounds: a round whose neighbouring hosts' blocks all came before its
+    receive deadline is the simulator's step, so with the links well inside a tick (50 us +
+    jitter at h = 1 ms) the whole run is the simulator's, bit for bit."""
+    sc = _rt(load_scenario("scenarios/fig4_ad_dat.toml"),
+             **{"run.duration": 0.6, "run.hosts": hosts})
+    w = HostWorld(sc, seed=3)
+    out = w.run()
+    assert out.finished
+    rec = simulate(sc, record_every=1)
+    assert np.array_equal(out.x, rec.x) and np.array_equal(out.z, rec.z)
+    assert np.array_equal(out.u, rec.u)
+    for core in w.cores:
+        assert core.rt["ticks"] == sc.n_rounds and core.rt["deadline"] == 0, core.rt
+        assert core.rt["catchup"] == 0
+    # virtual time: the last round was computed when it was due, not sooner
+    assert out.t_end == pytest.approx((sc.n_rounds - 1) * sc.run.dt, abs=2 * sc.run.dt)
+
+
+def test_realtime_hosts_go_on_at_the_deadline_without_a_lost_block():
+    """5 % of block messages lost (none re-sent in real time, but a first one): a round whose
+    block is missing goes on at its receive deadline with the newest x of that host; the run
+    keeps its clock, stays finite and tracks within twice the simulator's error (measured:
+    1.35x over 1 s, 1.47x over 3 s; 10 % loss 2.2-2.3x)."""
+    sc = _rt(load_scenario("scenarios/fig4_ad_dat.toml"),
+             **{"run.duration": 1.0, "run.hosts": 3})
+    w = HostWorld(sc, seed=5, loss=0.05)
+    out = w.run()
+    assert out.finished and np.isfinite(out.x).all()
+    assert all(c.rt["ticks"] == sc.n_rounds for c in w.cores)
+    deadline = sum(c.rt["deadline"] for c in w.cores)
+    assert deadline > 0.02 * sc.n_rounds, [c.rt for c in w.cores]
+    rec = simulate(sc, record_every=1)
+    tail = sc.n_rounds // 2
+    target = rec.target()[tail:]
+    err, sim = np.abs(out.x[tail:] - target).max(), np.abs(rec.x[tail:] - target).max()
+    assert sim < err <= 2 * sim, (err, sim)
+
+
+def test_realtime_hosts_refuse_membership_events():
+    sc = load_scenario("scenarios/fig6_leave_rejoin.toml")
+    with pytest.raises(ScenarioError, match="events") as e:
+        _rt(sc, **{"run.hosts": 2})
+    assert "real time" in str(e.value)
