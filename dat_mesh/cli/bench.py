@@ -314,12 +314,9 @@ RT_ROWS = (
     RtRow("fig4 real-time 1 ms", "fig4_ad_dat", 0.001, True,
           (("run.clock", "real-time"), ("run.duration", 8.0), ("run.age_limit", 0.05),
            ("expect.tail", [5.0, 8.0]))),
-    RtRow("fig4 real-time 1 ms, 2 hosts", "fig4_ad_dat", 0.001, True,
-          (("run.clock", "real-time"), ("run.duration", 8.0), ("run.hosts", 2),
-           ("expect.tail", [5.0, 8.0]))),
-    RtRow("fig4 real-time 1 ms, 3 hosts", "fig4_ad_dat", 0.001, True,
-          (("run.clock", "real-time"), ("run.duration", 8.0), ("run.hosts", 3),
-           ("expect.tail", [5.0, 8.0]))),
+    *(RtRow(f"fig4 real-time 1 ms, {n} hosts", "fig4_ad_dat", 0.001, comp,
+            (("run.clock", "real-time"), ("run.duration", 8.0), ("run.hosts", n),
+             ("expect.tail", [5.0, 8.0]))) for n in (2, 3) for comp in (True, False)),
 )
 
 

@@ -456,6 +456,7 @@ class BlockCore:
         x_k = self.x_own.copy() if self.telemetry else None
         phi_k = self.phi.copy() if self.telemetry else None
         self._couple(self.x_all, self.ea, self.eb, self.sw, self.width, self.S_all, True)
+        self._adjust(k)
         self._advance(self.params.law.code, self.params.gains, st, self._io, self._running,
                       self.h, True, self.xi, self.phi_clock.rotor(), k + 1, False, self._frame)
         self.phi_clock.last = k + 1
@@ -475,6 +476,9 @@ class BlockCore:
             self.inbox[b].pop(k, None)
         self.k = k + 1
         return True
+
+    def _adjust(self, k: int) -> None:
+        """Between the coupling and the law of round k (lock-step: nothing to adjust)."""
 
     def _wait_round(self, now: float, out: list[BlockAction]) -> None:
         if self.phase is not Phase.ROUND:

@@ -15,7 +15,13 @@ neighbouring host per tick):
   keep the newest x taken from it (a zero-order hold), and a block that arrives after its
   round was computed is taken as that host's newest x (``late``). A round whose blocks all
   came computes exactly the simulator's step, so a run whose messages are all on time has the
-  simulator's bits (``tests/engine/test_block_realtime.py``);
+  simulator's bits (``tests/sim/test_hosts.py``);
+- pairing (``run.compensate``, on by default): the late block's round is coupled once more,
+  exactly: what our rows should have received at that round from that host's edges, less
+  what the held x gave them, is owed and paid into the next rounds' coupling (at most
+  ``DEBT_MAX`` per component a round). The other end coupled our exact x of that round (it
+  had our block), so both ends' terms of the round become equal and opposite again and
+  sum(u_i) = 0 over the graph holds whatever was late;
 - a poll that finds several rounds due computes them all (a catch-up), each waiting for its
   inputs only while the catch-up gains on the clock (the one-agent core's rule);
 - every round's x(k + 1) goes to the neighbouring hosts as soon as round k is computed, so
@@ -33,11 +39,17 @@ receive deadline.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
+
+import numpy as np
 
 from dat_mesh.engine.block import BlockAction, BlockCore, BlockMsg
 from dat_mesh.engine.lockstep import INFINITY, Phase, Stalled, _stall_detail
-from dat_mesh.engine.realtime import DUE_EPS, RT_WAIT
+from dat_mesh.engine.realtime import DEBT_MAX, DUE_EPS, RT_WAIT
+
+#: Rounds a held ghost value is kept for, so that its block, arriving late, can still pair it.
+PAIR_ROUNDS = 100
 
 
 @dataclass
@@ -57,8 +69,15 @@ class RealtimeBlockCore(BlockCore):
         self.held = {b: -1 for b in self.peers}  # host -> the round its ghost rows hold
         #: rounds computed; of them catch-ups (the next one was due too), at the receive
         #: deadline without a host's block; blocks taken after their round (``late``)
-        self.rt = {"ticks": 0, "catchup": 0, "deadline": 0, "late": 0}
+        self.rt = {"ticks": 0, "catchup": 0, "deadline": 0, "late": 0, "paired": 0}
         self.waiting = False  # the round due waits for a host's block (until :attr:`deadline`)
+        self.pair = self.sc.run.compensate
+        #: (host, round) -> the x its ghost rows held when that round went on without its block
+        self.used: dict[tuple[int, int], np.ndarray] = {}
+        self._used_order: deque[tuple[int, int]] = deque()
+        self.debt = np.zeros((self.m, self.p))  # coupling owed to our rows (see _pair_late)
+        self._x_tmp = np.zeros_like(self.x_all)
+        self._S_tmp = np.zeros_like(self.S_all)
 
     def start(self, epoch: float) -> None:
         """The run's epoch on the driver's clock: round k is due at epoch + k h."""
@@ -87,6 +106,8 @@ class RealtimeBlockCore(BlockCore):
             if reason is not None:
                 self.drops.drop(reason, f"host {b} round {msg.k}", key)
                 return False
+            if self.pair:
+                self._pair_late(b, msg.k, msg.x)
             self.x_all[self.recv_rows[b]] = msg.x
             self.held[b] = msg.k
             self.rt["late"] += 1
@@ -139,12 +160,47 @@ class RealtimeBlockCore(BlockCore):
         for b in self.need:
             if k in self.inbox[b]:
                 self.held[b] = k
+            elif self.pair:  # what it goes on with, for the block's late arrival
+                self.used[(b, k)] = self.x_all[self.recv_rows[b]].copy()
+                self._used_order.append((b, k))
+        while self._used_order and self._used_order[0][1] < k - PAIR_ROUNDS:
+            self.used.pop(self._used_order.popleft(), None)
         if not self._step(k, out):
             return False
         self.rt["ticks"] += 1
         if now >= self.due_at(k + 1) - DUE_EPS * h:
             self.rt["catchup"] += 1
         return True
+
+    def _pair_late(self, b: int, r: int, x: np.ndarray) -> None:
+        """Host b's block of round r came after round r went on with its held x: what our
+        rows should have received from b's edges at round r, less what they did, is owed to
+        them. Host b coupled our exact x(r) (it had our block): paying the difference makes
+        both ends' terms of round r equal and opposite again, so sum(u_i) = 0 over the graph
+        holds whatever was late (the pairing of the one-agent core, for a block)."""
+        held = self.used.pop((b, r), None)
+        own = self.history.get(r)
+        if held is None or own is None:
+            return
+        xt, St = self._x_tmp, self._S_tmp
+        xt[:] = self.x_all
+        xt[:self.m] = own
+        rows = self.recv_rows[b]
+        xt[rows] = held
+        self._couple(xt, self.ea, self.eb, self.sw, self.width, St, True)
+        before = St[:self.m].copy()
+        xt[rows] = x
+        self._couple(xt, self.ea, self.eb, self.sw, self.width, St, True)
+        self.debt += St[:self.m] - before
+        self.rt["paired"] += 1
+
+    def _adjust(self, k: int) -> None:
+        """The owed coupling, at most DEBT_MAX per component a round (one term's worth)."""
+        d = self.debt
+        if d.any():
+            pay = np.clip(d, -DEBT_MAX, DEBT_MAX)
+            self.S_all[:self.m] += pay
+            d -= pay
 
     def _wait_round(self, now: float, out: list[BlockAction]) -> None:
         # no stall timeout and no re-sends: a round goes on at its deadline, a host that is

@@ -383,9 +383,9 @@ class Host(LockstepDriving):
 
     async def run_realtime(self) -> object:
         """Drive the real-time block core (:mod:`dat_mesh.engine.block_realtime`) on the
-        monotonic clock: the loop sleeps precisely to the next round's due time, or, while a
-        round waits for a neighbouring host's block, until the block's arrival (a delivery
-        thread computes the round as it takes the block) or the receive deadline."""
+        monotonic clock: the loop sleeps precisely to the next round's due time or, while a
+        round waits for a neighbouring host's block, to its receive deadline (a delivery
+        thread computes the round as it takes the block)."""
         core = self.core
         assert isinstance(core, RealtimeBlockCore) and self.epoch is not None
         core.start(self.epoch - time.time() + time.monotonic())  # once: no wall-clock steps
@@ -401,14 +401,14 @@ class Host(LockstepDriving):
             while not self.stop_requested.is_set():
                 with self._locked():
                     self._drive()
-                    end, waiting = self._end, core.waiting
+                    end = self._end
                     self._armed = deadline = core.deadline
                 if end is not None:
                     return end
-                if waiting:
-                    await self._sleep_until_woken(max(0.0, deadline - time.monotonic()))
-                else:
-                    await sleep_until(deadline)
+                # precisely, also to a receive deadline: the loop's own timer wakes up to
+                # 1 ms late, which at h = 1 ms made a round that went on at its deadline a
+                # catch-up; a block arriving meanwhile is computed by its delivery thread
+                await sleep_until(deadline)
             return None
         finally:
             with self._locked():
