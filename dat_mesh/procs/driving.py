@@ -46,8 +46,12 @@ class LockstepDriving(Combining):
     def _drive(self) -> None:
         raise NotImplementedError
 
-    async def _drive_lockstep(self, core: Deadlined) -> object | None:
-        """Drive until an action ends the loop (returned) or a stop is asked (None)."""
+    async def _drive_lockstep(self, core: Deadlined, precise: bool = False) -> object | None:
+        """Drive until an action ends the loop (returned) or a stop is asked (None).
+        ``precise`` (a real-time host): the loop sleeps to each deadline with
+        :func:`sleep_until`, since its own timer wakes up to 1 ms late (at h = 1 ms a round
+        going on at its receive deadline became a catch-up); a message arriving meanwhile is
+        driven by its delivery thread all the same."""
         self._loop = asyncio.get_running_loop()
         self._loop_thread = threading.get_ident()
         with self._locked():
@@ -63,7 +67,10 @@ class LockstepDriving(Combining):
                     timeout = core.deadline - time.monotonic()
                 if end is not None:
                     return end
-                await self._sleep_until_woken(max(0.0, timeout))
+                if precise:
+                    await sleep_until(self._armed)
+                else:
+                    await self._sleep_until_woken(max(0.0, timeout))
             return None
         finally:
             with self._locked():

@@ -54,7 +54,7 @@ from dat_mesh.engine.telemetry import HOST_SAMPLE_EVERY, Sampler
 from dat_mesh.engine.tokens import TokenBook
 from dat_mesh.errors import DatMeshError, RuntimeFailure, WireError
 from dat_mesh.net.transport import Token, Transport
-from dat_mesh.procs.driving import RT_GC_THRESHOLD, LockstepDriving, sleep_until
+from dat_mesh.procs.driving import RT_GC_THRESHOLD, LockstepDriving
 from dat_mesh.procs.lateness import Lateness
 from dat_mesh.procs.segments import SegmentSink, process_sink, pumping
 from dat_mesh.protocol import identity as ident
@@ -392,27 +392,7 @@ class Host(LockstepDriving):
         gc.collect()
         gc.freeze()  # the setup's objects, out of the young collections' sight
         gc.set_threshold(RT_GC_THRESHOLD, *gc.get_threshold()[1:])
-        self._loop = asyncio.get_running_loop()
-        self._loop_thread = threading.get_ident()
-        with self._locked():
-            self._end = None
-            self._driving = True
-        try:
-            while not self.stop_requested.is_set():
-                with self._locked():
-                    self._drive()
-                    end = self._end
-                    self._armed = deadline = core.deadline
-                if end is not None:
-                    return end
-                # precisely, also to a receive deadline: the loop's own timer wakes up to
-                # 1 ms late, which at h = 1 ms made a round that went on at its deadline a
-                # catch-up; a block arriving meanwhile is computed by its delivery thread
-                await sleep_until(deadline)
-            return None
-        finally:
-            with self._locked():
-                self._driving = False
+        return await self._drive_lockstep(core, precise=True)
 
     # ---------------------------------------------------------------- lifecycle
     def _sink(self) -> SegmentSink:

@@ -42,6 +42,20 @@ def _seq(msgs):
         yield blk.BlockMsg(m.sender, m.to, m.k, m.k + 1 + i, 0, m.x)
 
 
+def _round0(a, b):
+    """Round 0's blocks exchanged and round 0 computed at the epoch by both hosts; host 1's
+    blocks of round 1 (held back from host 0 by the caller)."""
+    ma, _ = _poll(a, 0.0)
+    mb, _ = _poll(b, 0.0)
+    for m in _seq(mb):
+        a.on_block(m)
+    for m in _seq(ma):
+        b.on_block(m)
+    _poll(a, 0.0)
+    mb1, _ = _poll(b, 0.0)
+    return mb1
+
+
 def test_nothing_is_computed_before_its_round_is_due():
     sc, (a, b) = _pair()
     h = sc.run.dt
@@ -62,14 +76,7 @@ def test_a_late_block_is_held_then_paired_so_both_ends_apply_opposite_terms():
     the coupling of the next round."""
     sc, (a, b) = _pair()
     h = sc.run.dt
-    ma, _ = _poll(a, 0.0)
-    mb, _ = _poll(b, 0.0)
-    for m in _seq(mb):
-        a.on_block(m)
-    for m in _seq(ma):
-        b.on_block(m)
-    ma1, _ = _poll(a, 0.0)  # round 0 computed: x(1) out
-    mb1, _ = _poll(b, 0.0)
+    mb1 = _round0(a, b)
     x_held = a.x_all[a.recv_rows[1]].copy()  # host 1's x of round 0
     _, steps = _poll(a, h)  # round 1 due: host 1's block is not in, it waits
     assert steps == [] and a.waiting and a.deadline == pytest.approx(1.5 * h)
@@ -102,14 +109,7 @@ def test_a_late_block_is_held_then_paired_so_both_ends_apply_opposite_terms():
 def test_without_compensation_a_late_block_is_held_and_not_paired():
     sc, (a, b) = _pair(compensate=False)
     h = sc.run.dt
-    ma, _ = _poll(a, 0.0)
-    mb, _ = _poll(b, 0.0)
-    for m in _seq(mb):
-        a.on_block(m)
-    for m in _seq(ma):
-        b.on_block(m)
-    _poll(a, 0.0)
-    mb1, _ = _poll(b, 0.0)
+    mb1 = _round0(a, b)
     _poll(a, h)
     _poll(a, 1.5 * h)
     assert a.on_block(next(_seq(mb1))) and a.rt["late"] == 1 and a.rt["paired"] == 0
