@@ -397,6 +397,17 @@ def _lateness_figures(s: dict) -> dict:
             "steps_per_agent": ticks / len(lat)}
 
 
+def _networked(opts: RunOptions) -> dict:
+    """A benchmark's networked run. Ctrl-C (or SIGTERM) ends the benchmark, not only the run
+    it interrupts (which is judged as interrupted, as any run is)."""
+    from dat_mesh.procs.supervisor import run_networked
+
+    s = run_networked(opts)
+    if s.get("interrupted"):
+        raise KeyboardInterrupt
+    return s
+
+
 def _ratio(a: float | None, b: float | None) -> float | None:
     return a / b if a is not None and b else None
 
@@ -415,7 +426,7 @@ def bench_realtime(out: Path, *, runs: int = 5, seconds: float | None = None,
     import statistics
     import subprocess
 
-    from dat_mesh.procs.supervisor import RunOptions, run_networked
+    from dat_mesh.procs.supervisor import RunOptions
 
     if runs < 1:
         raise DatMeshError(f"bench realtime: --runs {runs}: expected 1 or more")
@@ -438,7 +449,7 @@ def bench_realtime(out: Path, *, runs: int = 5, seconds: float | None = None,
             load0 = os.getloadavg()[0]
             bare_p = subprocess.Popen(_bare_loop_cmd(row.h, stop, data))
             try:
-                s = run_networked(RunOptions(
+                s = _networked(RunOptions(
                     scenario_path=ROOT / "scenarios" / f"{row.scenario}.toml", out=d,
                     progress=progress, overrides=rt_overrides(row, seconds)))
             finally:
@@ -519,13 +530,13 @@ def bench_security(out: Path, *, seconds: float = 3.0, repeats: int = 3,
     per-message cost of sealing and opening (:func:`dat_mesh.protocol.auth.auth_microbench`)."""
     import statistics
 
-    from dat_mesh.procs.supervisor import RunOptions, run_networked
+    from dat_mesh.procs.supervisor import RunOptions
     from dat_mesh.protocol.auth import auth_microbench
 
     rps: dict[str, list[float]] = {"secure": [], "insecure": []}
     for i in range(repeats):
         for label in ("secure", "insecure"):
-            s = run_networked(RunOptions(scenario_path=ROOT / "scenarios" / "fig4_ad_dat.toml",
+            s = _networked(RunOptions(scenario_path=ROOT / "scenarios" / "fig4_ad_dat.toml",
                                          out=out / f"security-{label}-{i}", progress=progress,
                                          insecure=label == "insecure",
                                          overrides={"run.duration": seconds}))
@@ -553,9 +564,9 @@ def bench_soak(out: Path, *, minutes: float = 10.0, progress: bool = True) -> di
     """Six real-time agents (rt_dat_six) for ``minutes``: resident memory per process at the
     start and at the end, drops, and the drift of tick lateness (p99 of the first minute
     against the last). Printed, not a test."""
-    from dat_mesh.procs.supervisor import RunOptions, run_networked
+    from dat_mesh.procs.supervisor import RunOptions
 
-    s = run_networked(RunOptions(scenario_path=ROOT / "scenarios" / "rt_dat_six.toml",
+    s = _networked(RunOptions(scenario_path=ROOT / "scenarios" / "rt_dat_six.toml",
                                  out=out / "soak", progress=progress,
                                  overrides={"run.duration": minutes * 60.0}))
     drops: dict[str, int] = {}
@@ -670,7 +681,7 @@ def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
     import json
     import resource
 
-    from dat_mesh.procs.supervisor import RunOptions, run_networked
+    from dat_mesh.procs.supervisor import RunOptions
     from dat_mesh.spec.scenario import dumps_toml, with_overrides
 
     rows = []
@@ -699,7 +710,7 @@ def bench_scale(out: Path, *, sizes: tuple[int, ...] = (6, 30, 100, 300, 1000),
             path.write_text(dumps_toml(sc))
             c0, s0, t0 = (resource.getrusage(resource.RUSAGE_CHILDREN),
                           resource.getrusage(resource.RUSAGE_SELF), time.perf_counter())
-            s = run_networked(RunOptions(scenario_path=path, out=d / "run", progress=progress,
+            s = _networked(RunOptions(scenario_path=path, out=d / "run", progress=progress,
                                          live_timeout=900.0, mode=zmode))
             c1, s1, wall = (resource.getrusage(resource.RUSAGE_CHILDREN),
                             resource.getrusage(resource.RUSAGE_SELF), time.perf_counter() - t0)

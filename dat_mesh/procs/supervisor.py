@@ -145,6 +145,7 @@ class Supervisor:
         self._streams: dict[str, int] = {}  # identity -> fd of the chunks it streams
         self._meta: tuple[str, bytes] | None = None  # the last run descriptor sent
         self._meta_pending = False  # one is due once the loop is free (_meta_soon)
+        self._drills_over = False  # the running phase ended: the drills loop stops
         self.live_rec: Recorder | None = None  # --live: the view's channels (no file)
         self.recorded = 0  # messages in recording.mcap
         self.aborted: str | None = None  # why the run could not go on
@@ -404,7 +405,7 @@ class Supervisor:
         plan's steps at their round or time, rejoins in their order, restarts; until the run
         stops."""
         d = self.drills
-        while not self.stop_event.is_set():
+        while not self.stop_event.is_set() and not self._drills_over:
             self.check_children()  # exits first: a rejoin waits on its predecessor's
             for act in d.poll(time.time()):
                 await self._carry_out(act)
@@ -736,6 +737,10 @@ class Supervisor:
             with progress_bar(f"run {self.sc.name}", self.sc.n_rounds, self.opts.progress) as upd:
                 await self.monitor(upd)
         finally:
+            # the flag as well as the cancel: on Python 3.11 asyncio.wait_for (the drills'
+            # nap) swallows a cancel that comes as the event it waits for is set, and the
+            # drills' loop went on for ever (a real-time crash drill's run hung after its end)
+            self._drills_over = True
             drills.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await drills
