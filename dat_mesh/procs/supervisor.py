@@ -250,10 +250,15 @@ class Supervisor:
         asyncio.get_running_loop().call_soon(publish)
 
     async def _nap(self, timeout: float) -> None:
-        """Until a message or liveliness change wakes the supervisor, or ``timeout``."""
+        """Until a message or liveliness change wakes the supervisor, or ``timeout``. Not
+        asyncio.wait_for: on Python 3.11 it swallows a cancel that comes as the event is set,
+        and the cancelled loop goes on (asyncio.wait lets the cancel through)."""
         self.wake.clear()
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self.wake.wait(), timeout)
+        waiter = asyncio.ensure_future(self.wake.wait())
+        try:
+            await asyncio.wait({waiter}, timeout=timeout)
+        finally:
+            waiter.cancel()
 
     # ------------------------------------------------------------ processes
     def _adopt(self, role: Role, c: Child) -> None:

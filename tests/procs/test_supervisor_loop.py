@@ -43,3 +43,28 @@ def test_the_drills_loop_ends_with_the_running_phase_even_when_a_cancel_is_swall
         assert naps < 300, naps
 
     asyncio.run(main())
+
+
+def test_a_cancel_that_comes_as_the_nap_is_woken_ends_the_nap(tmp_path):
+    """The nap itself lets a cancel through when the event it waits for is set in the same
+    turn of the loop (asyncio.wait_for on Python 3.11 returned normally there)."""
+    path = ROOT / "scenarios" / "fig4_ad_dat.toml"
+    sup = Supervisor(scenario("fig4_ad_dat"), RunOptions(scenario_path=path, out=tmp_path),
+                     path.read_text())
+
+    async def main() -> int:
+        swallowed = 0
+        for _ in range(200):
+            nap = asyncio.ensure_future(sup._nap(1.0))
+            await asyncio.sleep(0)  # the nap waits
+            sup.wake.set()
+            await asyncio.sleep(0)  # the event's waiter is done, the nap not yet resumed
+            nap.cancel()
+            try:
+                await nap
+            except asyncio.CancelledError:
+                continue
+            swallowed += 1
+        return swallowed
+
+    assert asyncio.run(main()) == 0
