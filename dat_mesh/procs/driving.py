@@ -67,8 +67,8 @@ class LockstepDriving(Combining):
                     timeout = core.deadline - time.monotonic()
                 if end is not None:
                     return end
-                if precise:
-                    await sleep_until(self._armed)
+                if precise:  # a stop is seen within STOP_CHECK, whatever the deadline
+                    await sleep_until(min(self._armed, time.monotonic() + STOP_CHECK))
                 else:
                     await self._sleep_until_woken(max(0.0, timeout))
             return None
@@ -126,6 +126,8 @@ RT_NAP = 0.0015
 #: real-time: the collector's first-generation threshold while ticking (700 by default: a
 #: young collection every few ticks; the setup is frozen out of the collector's sight).
 RT_GC_THRESHOLD = 20_000
+#: real-time: the longest precise sleep, so that a stop (which does not wake it) is seen [s]
+STOP_CHECK = 0.1
 
 
 async def sleep_until(deadline: float) -> None:

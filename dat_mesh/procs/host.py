@@ -327,14 +327,16 @@ class Host(LockstepDriving):
     def _msgs(self) -> dict[str, int]:
         """Messages in and out, and in real time the rounds' counts (ticks, catch-ups, rounds
         that went on at the receive deadline, blocks taken after their round)."""
-        rt = getattr(self.core, "rt", None)
-        return {**self.msgs, **({f"rt_{k}": v for k, v in rt.items()} if rt else {})}
+        core = self.core
+        if not isinstance(core, RealtimeBlockCore):
+            return dict(self.msgs)
+        return {**self.msgs, **{f"rt_{k}": v for k, v in core.rt.items()}}
 
     def _lateness(self) -> dict[str, float]:
-        rt = getattr(self.core, "rt", None)
-        if rt is None:
+        core = self.core
+        if not isinstance(core, RealtimeBlockCore):
             return {}
-        self.lateness.catchup_steps = rt["catchup"]
+        self.lateness.catchup_steps = core.rt["catchup"]  # the core counts them
         return self.lateness.stats()
 
     def _token(self, act: blk.Token) -> None:

@@ -1202,11 +1202,9 @@ class HostWorld:
         self.now = 0.0
         self.heap: list[tuple[float, int, Callable[..., None], tuple]] = []
         self.seq = 0
-        kind = blk.BlockCore
-        if sc.run.clock == "real-time":
-            from dat_mesh.engine.block_realtime import RealtimeBlockCore
+        from dat_mesh.engine.block_realtime import RealtimeBlockCore
 
-            kind = RealtimeBlockCore
+        kind = RealtimeBlockCore if sc.run.clock == "real-time" else blk.BlockCore
         self.cores = [kind(sc, h, blocks, blk.initial_block_state(
             sc, np.asarray(ids) - 1), drops=wire.DropCounter(ident.host(h))) for h, ids in enumerate(blocks)]
         self.out_seq = [0] * len(blocks)
@@ -1224,10 +1222,12 @@ class HostWorld:
         heapq.heappush(self.heap, (t, self.seq, fn, args))
 
     def run(self) -> HostOutcome:
+        from dat_mesh.engine.block_realtime import RealtimeBlockCore
+
         for h, core in enumerate(self.cores):
             for j in core.ghosts:
                 core.on_token(int(j), True, 0.0)
-            if hasattr(core, "start"):  # real time: every host's epoch is virtual time 0
+            if isinstance(core, RealtimeBlockCore):  # every host's epoch is virtual time 0
                 core.start(0.0)
             self.at(0.0, self._poll, h)
         while self.heap and not all(self.done):

@@ -119,15 +119,20 @@ def test_without_compensation_a_late_block_is_held_and_not_paired():
 def test_every_round_computed_and_done_at_the_horizon():
     sc, (a, b) = _pair()
     h, K = sc.run.dt, sc.n_rounds
-    t, done = 0.0, False
-    while not done and t < 2 * K * h:
-        ma, sa = _poll(a, t)
-        mb, sb = _poll(b, t)
-        for m in _seq(mb):
+    t, ends = 0.0, {0: [], 1: []}
+    while not (ends[0] and ends[1]) and t < 2 * K * h:
+        out = {}
+        for c in (a, b):
+            acts = c.poll(t)
+            ends[c.host] += [x for x in acts if isinstance(x, Done)]
+            out[c.host] = [blk.BlockMsg(c.host, x.to, x.k, 0, 0, x.x.copy()) for x in acts
+                           if isinstance(x, blk.PublishBlock)]
+        for m in _seq(out[1]):
             a.on_block(m)
-        for m in _seq(ma):
+        for m in _seq(out[0]):
             b.on_block(m)
-        done = a.k >= K and b.k >= K
         t += 0.25 * h
-    assert done and a.rt["ticks"] == b.rt["ticks"] == K and a.rt["deadline"] == 0
-    assert any(isinstance(x, Done) for x in a.poll(t)) or a.k == K
+    assert [d.k for d in ends[0]] == [d.k for d in ends[1]] == [K]
+    assert a.rt["ticks"] == b.rt["ticks"] == K and a.rt["deadline"] == 0
+    # no round before its time: the last was computed at its due time, K - 1 ticks in
+    assert t - 0.25 * h >= (K - 1) * h

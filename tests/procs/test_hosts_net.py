@@ -107,7 +107,8 @@ def test_fig4_on_three_hosts_in_real_time_keeps_the_clock_and_tracks(tmp_path, w
     for h in range(3):
         m = s["process_messages"][f"host-{h}"]
         assert m["rt_ticks"] == K and m["blk_out"] >= K, m
-        assert m["rt_catchup"] <= K and m["rt_deadline"] <= K
+        # with pairing on (the default), a block taken after its round is paired with it
+        assert m["rt_paired"] <= m["rt_late"], m
     for a in map(str, range(1, 7)):  # each agent ticks with its host
         lat = s["lateness"][a]
         assert lat["ticks"] == K and 0.0 <= lat["p50"] <= lat["p99"] <= lat["max"], lat
