@@ -82,6 +82,12 @@ BLIND = frozenset({"huge_control"})
 BURSTS = frozenset({"replay", "flood", "fuzz", "sealed_flood"})
 CHUNK = 200
 SEALED_FLOOD = 50_000
+#: an estimate this many rounds past the newest seen is taken for a forgery (``far``: 1,000
+#: ahead), unless its sender's next estimates confirm it: a rogue that missed more rounds than
+#: this (zenoh drops puts to a busy subscriber) would otherwise never see the run move again
+AHEAD = 100
+CONFIRM = 5
+MINE_MAX = 200_000
 EQUIVOCATE_TIMES = 5  # equivocate: this many times, a few rounds apart
 STOP_AT = 0.85  # the forged stop on cmd/all, last
 FLOOD = 5_000
@@ -126,11 +132,22 @@ class Rogue:
     #: family -> [the round seen when it struck, seconds from the start, seconds it took]
     struck: dict[str, list[float]] = field(default_factory=dict)
     t0: float = field(default_factory=time.monotonic)
+    #: burst family -> [the round seen, seconds from the start] when its last put went out
+    sent_out: dict[str, list[float]] = field(default_factory=dict)
     queue: deque[tuple[str, str, bytes, bool]] = field(default_factory=deque)  # bursts to send
     queued: asyncio.Event = field(default_factory=asyncio.Event)
     _burst: str | None = None  # the family whose puts attack() queues instead of sending
     _ammo: list[tuple[str, bytes]] | None = None  # the other run's samples
     _reading: asyncio.Future | None = None
+    #: agent -> (round, count) of its estimates seen past the window, in a row
+    _ahead: dict[int, tuple[int, int]] = field(default_factory=dict)
+    skipped: int = 0  # estimates past the window, not (yet) taken
+    gap: int = 0  # the most rounds between two estimates of one agent it took (missed ones)
+    #: hashes of what it put itself (zenoh hands a session its own puts): never taken for
+    #: the run's traffic, so its far-ahead forgeries and replays of another run neither move
+    #: its clock nor seed its fuzz
+    _mine: set[int] = field(default_factory=set)
+    jumps: int = 0  # confirmed jumps past the window (rounds this rogue missed)
 
     def __post_init__(self) -> None:
         self.keys = RunKeys(self.cfg.run)
@@ -138,7 +155,7 @@ class Rogue:
 
     # -------------------------------------------------------------- watching
     def on_sample(self, key: str, payload: bytes, kind: str) -> None:
-        if kind != "put":
+        if kind != "put" or hash((key, payload)) in self._mine:
             return
         parts = parse_key(key)
         if parts is None:
@@ -152,7 +169,10 @@ class Rogue:
         if not isinstance(obj, dict):
             return
         if parts.kind == "est" and parts.agent is not None and isinstance(obj.get("k"), int):
-            if self.k == 0 or obj["k"] <= self.k + 100:  # not our own far-future forgeries
+            if self._plausible(parts.agent, obj["k"]):
+                prev = self.latest.get(parts.agent)
+                if prev is not None and isinstance(prev[0].get("k"), int):
+                    self.gap = max(self.gap, obj["k"] - prev[0]["k"])
                 self.latest[parts.agent] = (obj, payload)
                 self.k = max(self.k, obj["k"])
         elif parts.kind == "meta" and self.K is None and isinstance(obj.get("scenario"), str):
@@ -166,6 +186,22 @@ class Rogue:
                 self.p = self.sc.signals.dim
             except Exception:  # noqa: BLE001 - a forged meta: keep watching
                 pass
+
+    def _plausible(self, a: int, k: int) -> bool:
+        """Whether agent ``a``'s estimate for round ``k`` is the run's: within ``AHEAD`` of the
+        newest round seen, or the ``CONFIRM``-th of a stream past it (one forgery is a single
+        sample far ahead; the genuine stream after a gap goes on round by round)."""
+        if self.k == 0 or k <= self.k + AHEAD:
+            return True
+        last, n = self._ahead.get(a, (k, 0))
+        n = n + 1 if 0 < k - last <= AHEAD else 1
+        if n >= CONFIRM:
+            self._ahead.clear()
+            self.jumps += 1
+            return True
+        self._ahead[a] = (k, n)
+        self.skipped += 1
+        return False
 
     # -------------------------------------------------------------- sending
     def put(self, family: str, key: str, payload: bytes, raw: bool = False) -> None:
@@ -182,6 +218,9 @@ class Rogue:
                 to = [s for s, r in kr.pairs if r == kr.me and s != kr.me]
                 kr.set_recipients(key, to)
             payload = kr.seal(key, payload)
+        if len(self._mine) > MINE_MAX:
+            self._mine.clear()
+        self._mine.add(hash((key, payload)))
         try:
             self.tr.put(key, payload)
         except Exception:  # noqa: BLE001 - denied or closed: the attempt still counts
@@ -364,7 +403,10 @@ class Rogue:
         while True:
             await self.queued.wait()
             for _ in range(min(CHUNK, len(self.queue))):
-                self.put(*self.queue.popleft())
+                item = self.queue.popleft()
+                self.put(*item)
+                if not self.queue or self.queue[0][0] != item[0]:  # that family's last put
+                    self.sent_out[item[0]] = [self.k, round(time.monotonic() - self.t0, 3)]
             if not self.queue:
                 self.queued.clear()
             await asyncio.sleep(0)
@@ -429,7 +471,8 @@ class Rogue:
                 [[k, p] for k, p in self.raw if "/est/" in k][-2000:]))
         return {"connected": True, "sent": self.sent, "families_run": sorted(self.done),
                 "rounds_seen": self.k, "horizon": self.K, "struck": self.struck,
-                "unsent": len(self.queue)}
+                "unsent": len(self.queue), "skipped": self.skipped, "jumps": self.jumps,
+                "gap": self.gap, "sent_out": self.sent_out}
 
 
 #: ``amplify``'s x packed once (building it takes a loaded machine a tenth of a second)

@@ -451,11 +451,10 @@ def _equivocation(ev: Evidence) -> None:
         takers = sorted({r for b in forged for r in e.taken.get(b, ())})
         applied = any(e.first_taken.get(r) in forged for r in takers)
         vals = ", ".join(np.array2string(e.values[b], precision=6) for b in list(e.values)[:3])
-        ev.find(ident.agent(a), "equivocation", f"dat/{ev.run}/est/{a}",
-                f"round {k} (incarnation {inc}): {len(e.values)} different sealed estimates "
-                f"({vals}); the forged one taken by {takers or 'nobody'}", e.t, applied=applied)
-        for r in takers:
-            ev.findings[(ident.agent(a), "equivocation", f"dat/{ev.run}/est/{a}")].receivers.add(r)
+        f = ev.find(ident.agent(a), "equivocation", f"dat/{ev.run}/est/{a}",
+                    f"round {k} (incarnation {inc}): {len(e.values)} different sealed estimates "
+                    f"({vals}); the forged one taken by {takers or 'nobody'}", e.t, applied=applied)
+        f.receivers.update(takers)  # (beyond MAX_ITEMS kinds it is the sender's "*" finding)
 
 
 def _provenance(ev: Evidence) -> None:

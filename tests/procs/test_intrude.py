@@ -59,7 +59,10 @@ def test_intrude_drill_secure_holds_and_insecure_shows_the_damage(tmp_path, watc
     assert not any(d["applied"] for d in sec["detected"]), sec["detected"]
     # insecure: the same attacks change the run, and the verdict says so
     assert ins["verdict"] == "fail" and ins["reasons"], ins
-    assert set(ins["rogues"]["outsider"]["sent"]) == set(FAMILIES)
+    # (the report says when each family struck, when its bursts went out, how many rounds the
+    # rogue missed at most and how far it saw the run: what a missing family needs explained)
+    out_rep = {k: v for k, v in ins["rogues"]["outsider"].items() if k != "identity"}
+    assert set(out_rep["sent"]) == set(FAMILIES), (ins["rounds"], out_rep)
     # each family struck at its place in the schedule, no earlier (where it was in time is
     # the drill's figure, not the test's)
     for run in (sec, ins):
@@ -105,7 +108,7 @@ def test_intrude_drill_in_real_time_secure_passes_as_without_the_attack(tmp_path
     assert set(sec["equivocation"]) <= {"agent-3"}, sec["equivocation"]
     assert "agent-3" in {d["sender"] for d in sec["detected"]}, sec["detected"]
     assert sec["rounds"] == sec["horizon"]
-    assert set(sec["rogues"]["insider"]["sent"]) == set(FAMILIES)
+    assert set(sec["rogues"]["insider"]["sent"]) == set(FAMILIES), sec["rogues"]["insider"]
     assert sec["agent_drops"].get("auth", 0) > 0 and sec["agent_drops"].get("undecodable", 0) > 0
     assert not any(d["applied"] for d in sec["detected"]), sec["detected"]
     assert ins["verdict"] == "fail" and any("did not send" in x for x in ins["reasons"]), ins

@@ -237,6 +237,29 @@ def test_equivocation_with_a_higher_seq_is_named_whatever_the_stale_copy(tmp_pat
     assert np.array_equal(rec.x, run.ref.x)  # the record holds what agent 3's process sent
 
 
+def test_equivocation_beyond_the_findings_bound_is_still_named(tmp_path, monkeypatch):
+    """Past MAX_ITEMS kinds of findings (a hostile run fills them) an equivocation is counted
+    under its sender's catch-all finding, with its receivers; judging does not crash."""
+    sc = fig4()
+
+    def forge(run, k, rings):
+        if k == 150:
+            key = K_.est(3)
+            forged = rings["agent-3"].seal(key, wire.encode_estimate(
+                3, k, k * sc.run.dt, 10_000, (run.ref.x[k, 2] + 0.5).tolist(), 0))
+            j1 = run.journals["agent-1"]
+            genuine = next(r for r in reversed(j1.recs) if r[0] == seg.TOOK and r[2] == key)
+            j1.recs.remove(genuine)
+            j1.took(key, forged, genuine[1] - 10)
+
+    monkeypatch.setattr(evidence, "MAX_ITEMS", 0)  # every kind already taken
+    run = make_run(sc, tamper=forge)
+    ev, _, _ = run.judge(run.write(tmp_path / "segments"))
+    eq = [f for f in ev.findings.values() if f.reason == "equivocation"]
+    assert len(eq) == 1 and eq[0].sender == "agent-3" and eq[0].key == "*"
+    assert "agent-1" in eq[0].receivers and eq[0].applied
+
+
 def test_a_killed_agents_lost_chunk_is_named_and_its_rounds_come_from_its_neighbours(tmp_path):
     """Agent 5's last two chunks never reached its file (SIGKILL): its segment has no final
     chunk; the rounds it ran meanwhile are in its neighbours' records of what they took."""
