@@ -13,9 +13,13 @@ def cmd_chaos(a: argparse.Namespace) -> int:
     from dat_mesh.engine.drills import Knobs as DrillKnobs
     from dat_mesh.engine.lockstep import Knobs
     from dat_mesh.sim import chaos
+    from dat_mesh.spec import metrics
     from dat_mesh.spec.scenario import load_scenario
 
     full = load_scenario(a.scenario)
+    if a.explain and full.run.clock != "real-time":
+        raise SystemExit(f"dat-mesh chaos: --explain {a.explain}: a real-time scenario's (it "
+                         f"explains tail errors past the simulator's); {full.name} is lock-step")
     base = chaos.shorten(full, a.duration)
     _warn_moved(full, base)
     off = set(a.disable or [])
@@ -50,11 +54,48 @@ def cmd_chaos(a: argparse.Namespace) -> int:
     with con.progress_bar(f"chaos {base.name}", a.schedules, not a.json) as upd:
         c = chaos.campaign(base, a.scenario, a.schedules, a.seed, knobs=knobs, progress=upd,
                            cli_extra=extra, jobs=a.jobs)
+    explained = _explain(base, c, a.explain, not a.json) if a.explain else []
     if a.json:
-        print(json.dumps(c.to_dict(), indent=2))
+        print(json.dumps({**c.to_dict(), **({"explained": explained} if a.explain else {})},
+                         indent=2))
     else:
         _chaos_table(c)
+        _explained_table(explained, metrics.tail_window(base))
     return 0 if c.ok else 1
+
+
+def _explain(base: Any, c: Any, n: int, show: bool) -> list[dict]:
+    """The ``n`` worst real-time schedules past the factor, each fault replayed alone."""
+    from dat_mesh import console as con
+    from dat_mesh.sim import chaos
+
+    worst = [s for r, s in sorted(c.ratios, reverse=True) if r > chaos.RT_FACTOR][:n]
+    out = []
+    with con.progress_bar("explaining", len(worst), show) as upd:
+        for i, s in enumerate(worst):
+            out.append(chaos.explain_rt(base, chaos.draw(base, s)))
+            upd(i + 1, len(worst))
+    return out
+
+
+def _explained_table(explained: list[dict], tail: Any) -> None:
+    """What each explained schedule's ratio comes from, and a count by culprit."""
+    from collections import Counter
+
+    if not explained:
+        return
+    by = Counter((e["kind"], e["in_tail"]) for e in explained)
+    print(f"past the factor, by the fault that alone takes the tail error there "
+          f"(tail window [{tail[0]:g}, {tail[1]:g}] s):")
+    for (kind, in_tail), count in by.most_common():
+        print(f"  {count:3d}  {kind}" + ("" if kind in ("clocks and jitter", "a combination")
+                                         else " in the tail window" if in_tail else
+                                         " before the tail window"))
+    for e in explained:
+        print(f"seed {e['seed']}: {e['ratio']:.2f}x; clocks and jitter alone "
+              f"{e['clocks_and_jitter']:.2f}x")
+        for text, r in e["alone"]:
+            print(f"    {r:5.2f}x  {text}")
 
 
 def _warn_moved(full: Any, short: Any) -> None:
@@ -115,5 +156,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     ch.add_argument("--disable", action="append",
                     choices=["resend", "answer-limit", "answer-next", "token-wait"],
                     help=argparse.SUPPRESS)  # break a rule on purpose: the campaign's own test
+    ch.add_argument("--explain", type=int, default=0, metavar="N",
+                    help="real time: replay the N worst schedules past the factor with each "
+                    "fault alone, and say which fault takes the tail error there")
     ch.add_argument("--json", action="store_true", help="print the results as JSON")
     ch.set_defaults(func=cmd_chaos)

@@ -586,6 +586,13 @@ def test_chaos_says_where_the_shortened_events_went(capsys):
             "0.04 s; rejoin of [6] at 15 s -> 0.1 s") in err
 
 
+def test_chaos_explain_is_refused_for_a_lock_step_scenario_before_any_schedule_runs():
+    with pytest.raises(SystemExit) as e:
+        main(["chaos", "fig4_ad_dat", "--schedules", "500", "--explain", "3"])
+    assert "--explain 3: a real-time scenario's" in str(e.value)
+    assert "fig4_ad_dat is lock-step" in str(e.value)
+
+
 def lateness(ticks: int, steps: int, p50: float) -> dict:
     return {"ticks": float(ticks), "catchup_steps": float(steps), "p50": p50, "p99": 3 * p50}
 

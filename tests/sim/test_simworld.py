@@ -13,6 +13,7 @@ from dat_mesh.cli.main import main
 from dat_mesh.engine.lockstep import Knobs, Publish
 from dat_mesh.sim import chaos, simulator
 from dat_mesh.sim.world import Clock, Fault, Jitter, Net, RealtimeWorld, Stalls, World
+from dat_mesh.spec import metrics
 from tests.conftest import scenario
 
 NOISY = Net(loss=0.2, dup=0.2, reorder=0.2)
@@ -419,6 +420,32 @@ def test_chaos_realtime_reports_the_tail_error_over_the_simulators(capsys):
     assert main(["chaos", "scenarios/rt_dat_six.toml", "--replay", str(tr["worst_seed"])]) in (0, 1)
     assert f"{tr['max']:.2f}x" in capsys.readouterr().out
     assert chaos.campaign(chaos.shorten(scenario("fig4_ad_dat")), "fig4", 2, 0).tail_ratio() is None
+
+
+def test_chaos_explains_a_schedule_past_the_factor_by_its_faults(capsys):
+    """Schedule 62 of rt_dat_six (5.45x the simulator's tail error): its clocks and jitter
+    alone stay within the factor, its link 4 -> 2 losing 85 % inside the tail window alone
+    takes it past; --explain picks the schedules past the factor and prints that, with the
+    count by culprit."""
+    from dat_mesh.cli.chaos import _explain, _explained_table
+
+    sc = scenario("rt_dat_six")
+    base = chaos.shorten(sc)
+    sched = chaos.draw(base, 62)
+    c = chaos.Campaign("rt", ratios=[(5.45, 62), (1.1, 63)])
+    got = _explain(base, c, 5, False)
+    assert [g["seed"] for g in got] == [62]
+    e = got[0]
+    assert e["ratio"] == pytest.approx(chaos.run_one_rt(base, sched).tails[0] / 0.1247, rel=0.01)
+    assert e["ratio"] > chaos.RT_FACTOR > e["clocks_and_jitter"]
+    ratios = dict(e["alone"])
+    assert len(ratios) == len(sched.faults) == 2
+    assert e["culprit"].startswith("link agent 4 -> agent 2") and e["in_tail"]
+    assert ratios[e["culprit"]] == max(ratios.values()) > chaos.RT_FACTOR
+    assert e["kind"] == "a lossy link"
+    _explained_table(got, metrics.tail_window(base))
+    out = capsys.readouterr().out
+    assert "1  a lossy link in the tail window" in out and f"{e['ratio']:.2f}x" in out
 
 
 def test_chaos_realtime_skewed_clocks_that_broke_convergence_now_pass(capsys):
