@@ -52,8 +52,8 @@ def cmd_chaos(a: argparse.Namespace) -> int:
                   f"{r.wall:.2f} s wall)")
         return 1 if r.failed else 0
     with con.progress_bar(f"chaos {base.name}", a.schedules, not a.json) as upd:
-        c = chaos.campaign(base, a.scenario, a.schedules, a.seed, knobs=knobs, progress=upd,
-                           cli_extra=extra, jobs=a.jobs)
+        c = chaos.campaign(base, getattr(a, "scenario_as_given", a.scenario), a.schedules,
+                           a.seed, knobs=knobs, progress=upd, cli_extra=extra, jobs=a.jobs)
     explained = _explain(base, c, a.explain, not a.json) if a.explain else []
     if a.json:
         print(json.dumps({**c.to_dict(), **({"explained": explained} if a.explain else {})},

@@ -55,6 +55,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             # a shipped scenario's name (``fig4``) or a path: a path from here on
             from dat_mesh.spec.catalog import resolve
 
+            args.scenario_as_given = args.scenario  # (what a printed command repeats)
             args.scenario = str(resolve(args.scenario))
         return int(args.func(args))
     except DatMeshError as e:

@@ -72,11 +72,11 @@ def test_chaos_fig4_passes(capsys):
 def test_chaos_catches_a_core_without_resends_and_replays_it(capsys):
     """Re-sends disabled: a lost estimate stalls its round. The campaign fails, prints a
     replay command with the shrunk faults, and the replay fails the same way."""
-    argv = ["chaos", "scenarios/fig4_ad_dat.toml", "--schedules", "4", "--disable", "resend"]
+    argv = ["chaos", "fig4_ad_dat", "--schedules", "4", "--disable", "resend"]
     assert main(argv) == 1
     out = capsys.readouterr().out
     replay = next(line.split("replay: ", 1)[1] for line in out.splitlines() if "replay: " in line)
-    assert replay.startswith("dat-mesh chaos scenarios/fig4_ad_dat.toml --replay ")
+    assert replay.startswith("dat-mesh chaos fig4_ad_dat --replay ")  # as it was given
     assert main(shlex.split(replay)[1:]) == 1
     again = capsys.readouterr().out
     assert "FAIL no_deadlock" in again and "stalled" in again
