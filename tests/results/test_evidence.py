@@ -210,11 +210,10 @@ def test_a_halt_stamped_just_before_the_stop_record_is_no_false_stop(tmp_path):
 
 
 # ------------------------------------------------------------------------- evidence
-def test_equivocation_with_a_higher_seq_is_named_whatever_the_stale_copy(tmp_path):
-    """The insider seals another x for agent 3's round 150 with a seq above the genuine one:
-    agent 1 takes the forged copy first and refuses the genuine one as stale (as a receiver's
-    guard does). Two sealed values for one round: equivocation, naming agent 3, applied."""
-    sc = fig4()
+def forge_round_150(sc, stale: bool):
+    """A tamper: the insider seals another x for agent 3's round 150 with a seq above the
+    genuine one, and agent 1 takes it first (``stale``: and refuses the genuine one as stale,
+    as a receiver's guard does)."""
 
     def forge(run, k, rings):
         if k == 150:
@@ -225,9 +224,17 @@ def test_equivocation_with_a_higher_seq_is_named_whatever_the_stale_copy(tmp_pat
             genuine = next(r for r in reversed(j1.recs) if r[0] == seg.TOOK and r[2] == key)
             j1.recs.remove(genuine)
             j1.took(key, forged, genuine[1] - 10)
-            j1.dropped(key, "stale", genuine[3], genuine[1])
+            if stale:
+                j1.dropped(key, "stale", genuine[3], genuine[1])
 
-    run = make_run(sc, tamper=forge)
+    return forge
+
+
+def test_equivocation_with_a_higher_seq_is_named_whatever_the_stale_copy(tmp_path):
+    """Two sealed values for one round (:func:`forge_round_150`): equivocation, naming
+    agent 3, applied."""
+    sc = fig4()
+    run = make_run(sc, tamper=forge_round_150(sc, stale=True))
     ev, rec, _ = run.judge(run.write(tmp_path / "segments"))
     eq = [f for f in ev.findings.values() if f.reason == "equivocation"]
     assert len(eq) == 1 and eq[0].sender == "agent-3" and eq[0].applied
@@ -241,19 +248,8 @@ def test_equivocation_beyond_the_findings_bound_is_still_named(tmp_path, monkeyp
     """Past MAX_ITEMS kinds of findings (a hostile run fills them) an equivocation is counted
     under its sender's catch-all finding, with its receivers; judging does not crash."""
     sc = fig4()
-
-    def forge(run, k, rings):
-        if k == 150:
-            key = K_.est(3)
-            forged = rings["agent-3"].seal(key, wire.encode_estimate(
-                3, k, k * sc.run.dt, 10_000, (run.ref.x[k, 2] + 0.5).tolist(), 0))
-            j1 = run.journals["agent-1"]
-            genuine = next(r for r in reversed(j1.recs) if r[0] == seg.TOOK and r[2] == key)
-            j1.recs.remove(genuine)
-            j1.took(key, forged, genuine[1] - 10)
-
     monkeypatch.setattr(evidence, "MAX_ITEMS", 0)  # every kind already taken
-    run = make_run(sc, tamper=forge)
+    run = make_run(sc, tamper=forge_round_150(sc, stale=False))
     ev, _, _ = run.judge(run.write(tmp_path / "segments"))
     eq = [f for f in ev.findings.values() if f.reason == "equivocation"]
     assert len(eq) == 1 and eq[0].sender == "agent-3" and eq[0].key == "*"
