@@ -88,9 +88,14 @@ def _explained_table(explained: list[dict], tail: Any) -> None:
     print(f"past the factor, by the fault that alone takes the tail error there "
           f"(tail window [{tail[0]:g}, {tail[1]:g}] s):")
     for (kind, in_tail), count in by.most_common():
-        print(f"  {count:3d}  {kind}" + ("" if kind in ("clocks and jitter", "a combination")
-                                         else " in the tail window" if in_tail else
-                                         " before the tail window"))
+        if kind == "clocks and jitter":
+            where = ""
+        elif kind == "a combination":
+            where = (" (one of its faults in the tail window)" if in_tail else
+                     " (all its faults before the tail window)")
+        else:
+            where = " in the tail window" if in_tail else " before the tail window"
+        print(f"  {count:3d}  {kind}{where}")
     for e in explained:
         print(f"seed {e['seed']}: {e['ratio']:.2f}x; clocks and jitter alone "
               f"{e['clocks_and_jitter']:.2f}x")

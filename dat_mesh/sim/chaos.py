@@ -428,7 +428,8 @@ def explain_rt(base: Scenario, sched: Schedule) -> dict[str, Any]:
         f = worst[0]
         culprit, kind, in_tail = _fault_text(f), _KIND_NAMES[f.kind], f.t0 < t1 and f.t1 > t0
     else:
-        culprit, kind, in_tail = "a combination", "a combination", True
+        culprit, kind = "a combination", "a combination"
+        in_tail = any(f.t0 < t1 and f.t1 > t0 for f in sched.faults)
     return {"seed": sched.seed, "ratio": ratio(sched), "clocks_and_jitter": quiet,
             "alone": [(_fault_text(f), r) for f, r in alone], "culprit": culprit,
             "kind": kind, "in_tail": in_tail}

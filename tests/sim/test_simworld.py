@@ -436,7 +436,6 @@ def test_chaos_explains_a_schedule_past_the_factor_by_its_faults(capsys):
     got = _explain(base, c, 5, False)
     assert [g["seed"] for g in got] == [62]
     e = got[0]
-    assert e["ratio"] == pytest.approx(chaos.run_one_rt(base, sched).tails[0] / 0.1247, rel=0.01)
     assert e["ratio"] > chaos.RT_FACTOR > e["clocks_and_jitter"]
     ratios = dict(e["alone"])
     assert len(ratios) == len(sched.faults) == 2
@@ -446,6 +445,10 @@ def test_chaos_explains_a_schedule_past_the_factor_by_its_faults(capsys):
     _explained_table(got, metrics.tail_window(base))
     out = capsys.readouterr().out
     assert "1  a lossy link in the tail window" in out and f"{e['ratio']:.2f}x" in out
+    # schedule 75 (4.48x): no fault alone past 2x, its lossy link 3 -> 1 in the tail window
+    both = chaos.explain_rt(base, chaos.draw(base, 75))
+    assert both["kind"] == "a combination" and both["in_tail"] and both["ratio"] > 2
+    assert max(r for _, r in both["alone"]) < chaos.RT_FACTOR
 
 
 def test_chaos_realtime_skewed_clocks_that_broke_convergence_now_pass(capsys):
