@@ -17,9 +17,14 @@ def cmd_chaos(a: argparse.Namespace) -> int:
     from dat_mesh.spec.scenario import load_scenario
 
     full = load_scenario(a.scenario)
+    if a.explain < 0:
+        raise SystemExit(f"dat-mesh chaos: --explain {a.explain}: N must be >= 1 (0: none)")
+    if a.explain and a.replay is not None:
+        raise SystemExit(f"dat-mesh chaos: --explain {a.explain} explains a campaign's "
+                         f"schedules, not a --replay; leave one out")
     if a.explain and full.run.clock != "real-time":
-        raise SystemExit(f"dat-mesh chaos: --explain {a.explain}: a real-time scenario's (it "
-                         f"explains tail errors past the simulator's); {full.name} is lock-step")
+        raise SystemExit(f"dat-mesh chaos: --explain needs a real-time scenario (it explains "
+                         f"tail errors past the simulator's); {full.name} is lock-step")
     base = chaos.shorten(full, a.duration)
     _warn_moved(full, base)
     off = set(a.disable or [])
@@ -54,13 +59,14 @@ def cmd_chaos(a: argparse.Namespace) -> int:
     with con.progress_bar(f"chaos {base.name}", a.schedules, not a.json) as upd:
         c = chaos.campaign(base, getattr(a, "scenario_as_given", a.scenario), a.schedules,
                            a.seed, knobs=knobs, progress=upd, cli_extra=extra, jobs=a.jobs)
-    explained = _explain(base, c, a.explain, not a.json) if a.explain else []
+    explained = _explain(base, c, a.explain, not a.json) if a.explain else None
     if a.json:
-        print(json.dumps({**c.to_dict(), **({"explained": explained} if a.explain else {})},
-                         indent=2))
+        print(json.dumps({**c.to_dict(), **({} if explained is None else
+                                            {"explained": explained})}, indent=2))
     else:
         _chaos_table(c)
-        _explained_table(explained, metrics.tail_window(base))
+        if explained is not None:
+            _explained_table(explained, metrics.tail_window(base))
     return 0 if c.ok else 1
 
 
@@ -69,11 +75,11 @@ def _explain(base: Any, c: Any, n: int, show: bool) -> list[dict]:
     from dat_mesh import console as con
     from dat_mesh.sim import chaos
 
-    worst = [s for r, s in sorted(c.ratios, reverse=True) if r > chaos.RT_FACTOR][:n]
+    worst = [(r, s) for r, s in sorted(c.ratios, reverse=True) if r > chaos.RT_FACTOR][:n]
     out = []
     with con.progress_bar("explaining", len(worst), show) as upd:
-        for i, s in enumerate(worst):
-            out.append(chaos.explain_rt(base, chaos.draw(base, s)))
+        for i, (r, s) in enumerate(worst):
+            out.append(chaos.explain_rt(base, chaos.draw(base, s), ratio=r))
             upd(i + 1, len(worst))
     return out
 
@@ -83,6 +89,7 @@ def _explained_table(explained: list[dict], tail: Any) -> None:
     from collections import Counter
 
     if not explained:
+        print("no schedule past the factor: nothing to explain")
         return
     by = Counter((e["kind"], e["in_tail"]) for e in explained)
     print(f"past the factor, by the fault that alone takes the tail error there "

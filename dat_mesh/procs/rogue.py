@@ -83,8 +83,12 @@ BURSTS = frozenset({"replay", "flood", "fuzz", "sealed_flood"})
 CHUNK = 200
 SEALED_FLOOD = 50_000
 #: an estimate this many rounds past the newest seen is taken for a forgery (``far``: 1,000
-#: ahead), unless its sender's next estimates confirm it: a rogue that missed more rounds than
-#: this (zenoh drops puts to a busy subscriber) would otherwise never see the run move again
+#: ahead), unless CONFIRM rising estimates of its sender past the window confirm it (a
+#: re-sent older round between them neither counts nor resets): a rogue that missed more
+#: rounds than this (zenoh drops puts to a busy subscriber) would otherwise never see the
+#: run move again. The limit: CONFIRM rising forgeries of one agent far ahead (another
+#: rogue's replay of a later run) would be taken; a drill runs one rogue per run, and a
+#: rogue's own puts never count.
 AHEAD = 100
 CONFIRM = 5
 MINE_MAX = 200_000
@@ -139,7 +143,8 @@ class Rogue:
     _burst: str | None = None  # the family whose puts attack() queues instead of sending
     _ammo: list[tuple[str, bytes]] | None = None  # the other run's samples
     _reading: asyncio.Future | None = None
-    #: agent -> (round, count) of its estimates seen past the window, in a row
+    #: agent -> (highest round, count) of its rising estimates seen past the window since
+    #: its last one within it
     _ahead: dict[int, tuple[int, int]] = field(default_factory=dict)
     skipped: int = 0  # estimates past the window, not (yet) taken
     gap: int = 0  # the most rounds between two estimates of one agent it took (missed ones)
@@ -189,12 +194,19 @@ class Rogue:
 
     def _plausible(self, a: int, k: int) -> bool:
         """Whether agent ``a``'s estimate for round ``k`` is the run's: within ``AHEAD`` of the
-        newest round seen, or the ``CONFIRM``-th of a stream past it (one forgery is a single
-        sample far ahead; the genuine stream after a gap goes on round by round)."""
+        newest round seen, or the ``CONFIRM``-th rising one of a stream past it (a forgery is
+        a single sample far ahead; the genuine stream after a gap goes on round by round)."""
         if self.k == 0 or k <= self.k + AHEAD:
+            self._ahead.pop(a, None)
             return True
         last, n = self._ahead.get(a, (k, 0))
-        n = n + 1 if 0 < k - last <= AHEAD else 1
+        if n and last - AHEAD <= k <= last:
+            # a round re-sent (lock-step re-sends and answers a little behind): no news
+            self.skipped += 1
+            return False
+        # rising within AHEAD: the stream goes on; anything else (far below, e.g. after a
+        # forgery far ahead, or far above) starts a stream from here
+        n = n + 1 if n and 0 < k - last <= AHEAD else 1
         if n >= CONFIRM:
             self._ahead.clear()
             self.jumps += 1

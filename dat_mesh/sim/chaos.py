@@ -404,33 +404,35 @@ def parse_keep(sched: Schedule, arg: str | None) -> Schedule:
 
 
 # ------------------------------------------------------------------------- explaining
-def explain_rt(base: Scenario, sched: Schedule) -> dict[str, Any]:
+def explain_rt(base: Scenario, sched: Schedule, ratio: float | None = None) -> dict[str, Any]:
     """Real time: what takes a schedule's tail error past :data:`RT_FACTOR` times the
-    simulator's. Its ratio with all its faults, with its clocks and jitter alone (every
-    schedule has them), and with each network fault alone beside them; ``culprit`` is the
-    fault whose ratio alone is the largest, if that is past the factor ("clocks and jitter"
-    if they alone are, "a combination" if no fault alone is), with whether it overlaps the
-    tail window (``in_tail``)."""
+    simulator's. Its ratio with all its faults (``ratio``: as its campaign found it), with
+    its clocks and jitter alone (every schedule has them), and with each network fault alone
+    beside them; ``culprit`` is the fault whose ratio alone is the largest, if that is past
+    the factor ("clocks and jitter" if they alone are, "a combination" if no fault alone
+    is). ``in_tail``: whether that fault overlaps the tail window (for a combination: any of
+    its faults; None for the clocks and jitter, which run throughout)."""
 
-    def ratio(s: Schedule) -> float:
+    def ratio_of(s: Schedule) -> float:
         tails = run_one_rt(base, s).tails
         assert tails is not None  # (a real-time run's)
         w, m = tails
         return w / m if m > 0 else math.nan
 
     t0, t1 = metrics.tail_window(base)
-    alone = [(f, ratio(sched.keep([("f", i)]))) for i, f in enumerate(sched.faults)]
-    quiet = ratio(sched.keep([]))
+    alone = [(f, ratio_of(sched.keep([("f", i)]))) for i, f in enumerate(sched.faults)]
+    quiet = ratio_of(sched.keep([]))
     worst = max(alone, key=lambda fr: fr[1], default=None)
     if quiet > RT_FACTOR:
-        culprit, kind, in_tail = "clocks and jitter", "clocks and jitter", True
+        culprit, kind, in_tail = "clocks and jitter", "clocks and jitter", None
     elif worst is not None and worst[1] > RT_FACTOR:
         f = worst[0]
         culprit, kind, in_tail = _fault_text(f), _KIND_NAMES[f.kind], f.t0 < t1 and f.t1 > t0
     else:
         culprit, kind = "a combination", "a combination"
         in_tail = any(f.t0 < t1 and f.t1 > t0 for f in sched.faults)
-    return {"seed": sched.seed, "ratio": ratio(sched), "clocks_and_jitter": quiet,
+    return {"seed": sched.seed, "ratio": ratio_of(sched) if ratio is None else ratio,
+            "clocks_and_jitter": quiet,
             "alone": [(_fault_text(f), r) for f, r in alone], "culprit": culprit,
             "kind": kind, "in_tail": in_tail}
 

@@ -586,11 +586,24 @@ def test_chaos_says_where_the_shortened_events_went(capsys):
             "0.04 s; rejoin of [6] at 15 s -> 0.1 s") in err
 
 
-def test_chaos_explain_is_refused_for_a_lock_step_scenario_before_any_schedule_runs():
-    with pytest.raises(SystemExit) as e:
-        main(["chaos", "fig4_ad_dat", "--schedules", "500", "--explain", "3"])
-    assert "--explain 3: a real-time scenario's" in str(e.value)
-    assert "fig4_ad_dat is lock-step" in str(e.value)
+def test_chaos_explain_is_refused_where_it_cannot_explain_before_any_schedule_runs(monkeypatch):
+    from dat_mesh.sim import chaos
+
+    def no_campaign(*_a, **_k):
+        raise AssertionError("a campaign ran")
+
+    monkeypatch.setattr(chaos, "campaign", no_campaign)
+    monkeypatch.setattr(chaos, "replay", no_campaign)
+    for argv, says in (
+            (["fig4_ad_dat", "--schedules", "500", "--explain", "3"],
+             "--explain needs a real-time scenario (it explains tail errors past the "
+             "simulator's); fig4_ad_dat is lock-step"),
+            (["rt_dat_six", "--explain", "-3"], "--explain -3: N must be >= 1"),
+            (["rt_dat_six", "--replay", "62", "--explain", "2"],
+             "--explain 2 explains a campaign's schedules, not a --replay")):
+        with pytest.raises(SystemExit) as e:
+            main(["chaos", *argv])
+        assert says in str(e.value), (argv, str(e.value))
 
 
 def lateness(ticks: int, steps: int, p50: float) -> dict:

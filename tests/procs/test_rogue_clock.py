@@ -59,6 +59,35 @@ def test_a_gap_longer_than_the_window_is_taken_once_the_stream_confirms_it():
     assert r.k == start + CONFIRM
 
 
+def test_re_sent_rounds_inside_a_stream_past_the_window_neither_count_nor_reset_it():
+    """Lock-step agents re-send a round or two back (a re-send, an answer): the stream past
+    the window is still confirmed after CONFIRM rising rounds; a forgery far ahead of it
+    first does not hold it up."""
+    r, keys = _rogue()
+    r.on_sample(keys.est(1), _est(1, 3), "put")
+    start = 3 + AHEAD + 300
+    r.on_sample(keys.est(1), _est(1, start + 5000), "put")  # someone's far-ahead forgery
+    rounds = [start]
+    for i in range(1, CONFIRM):
+        rounds += [start + i - 1, start + i]  # the last round again (a re-send), the next
+    for k in rounds[:-1]:
+        r.on_sample(keys.est(1), _est(1, k), "put")
+        assert r.k == 3
+    r.on_sample(keys.est(1), _est(1, rounds[-1]), "put")
+    assert r.k == start + CONFIRM - 1 and r.jumps == 1
+
+
+def test_an_estimate_within_the_window_ends_a_stream_past_it():
+    r, keys = _rogue()
+    r.on_sample(keys.est(1), _est(1, 3), "put")
+    far = 3 + AHEAD + 10
+    for i in range(CONFIRM - 1):  # one short of confirming ...
+        r.on_sample(keys.est(1), _est(1, far + i), "put")
+    r.on_sample(keys.est(1), _est(1, 4), "put")  # ... then the run's own next round
+    r.on_sample(keys.est(1), _est(1, far + CONFIRM), "put")  # counts from one again
+    assert r.k == 4 and r.jumps == 0
+
+
 def test_its_own_puts_coming_back_are_not_the_runs_traffic():
     r, keys = _rogue()
     for k in range(3):
@@ -69,4 +98,5 @@ def test_its_own_puts_coming_back_are_not_the_runs_traffic():
         for key, payload in r.tr.puts:  # type: ignore[attr-defined]
             r.on_sample(key, payload, "put")
     assert r.k == 2 and r.skipped == 0
+    assert r.latest[2][0]["seq"] == 2  # not its own seq = 2**63 copy of the round in hand
     assert all(p != payload for _, p in r.raw for _, payload in r.tr.puts)  # type: ignore[attr-defined]

@@ -449,6 +449,8 @@ def test_chaos_explains_a_schedule_past_the_factor_by_its_faults(capsys):
     both = chaos.explain_rt(base, chaos.draw(base, 75))
     assert both["kind"] == "a combination" and both["in_tail"] and both["ratio"] > 2
     assert max(r for _, r in both["alone"]) < chaos.RT_FACTOR
+    _explained_table([], metrics.tail_window(base))
+    assert "no schedule past the factor" in capsys.readouterr().out
 
 
 def test_chaos_realtime_skewed_clocks_that_broke_convergence_now_pass(capsys):
