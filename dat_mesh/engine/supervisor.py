@@ -274,6 +274,8 @@ class SupervisorCore:
         self._cmd_seq = 0
         self._meta_seq = 0
         self._sent_cmds: set[int] = set()
+        #: the seq of the stop that ends the run (sent once every agent looked finished)
+        self.final_stop: int | None = None
         self._sent_meta: set[int] = set()
 
     # ------------------------------------------------------------ clocks
@@ -704,6 +706,8 @@ class SupervisorCore:
         key = self.keys.cmd_all() if target is None else self.keys.cmd(target)
         self._cmd_seq += 1
         self._sent_cmds.add(self._cmd_seq)
+        if cmd == "stop" and target is None and self.stopping and self.final_stop is None:
+            self.final_stop = self._cmd_seq
         return key, wire.Command(seq=self._cmd_seq, t=self.run_time(now), cmd=cmd, args=args)
 
     def meta(self, now: float, *, scenario_text: str, endpoint: str,
@@ -771,12 +775,16 @@ class SupervisorCore:
         return out
 
     def judge_integrity(self, summary: dict, security: dict, findings: list[dict],
-                        reasons: list[str], command_halts: list[tuple[int, int]]) -> None:
+                        reasons: list[str],
+                        command_halts: list[tuple[int, int, int | None]]) -> None:
         """What the verdict must also say: how the run was secured, what the evidence shows
         (``findings``: intrusions by sender, ``reasons``: those that changed what agents
         computed), the agents that stopped early by a command (``command_halts``: (agent,
-        round) from their own records), and, in lock-step, any difference from the simulator
-        (which must be none). A reason marks the run and fails its verdict."""
+        round, the command's seq) from their own records), and, in lock-step, any difference
+        from the simulator (which must be none). A reason marks the run and fails its verdict.
+        An early halt by this supervisor's own final stop means it took progress claims
+        (statuses, telemetry) that the agents' records do not bear out: an unauthenticated
+        run's forgeries can end it so."""
         summary["security"] = security
         summary["intrusions"] = self.live_intrusions() + findings
         reasons = summary.setdefault("verdict_reasons", []) + list(reasons)
@@ -788,8 +796,15 @@ class SupervisorCore:
         if self.sc.run.clock == "lock-step" and diff is not None and diff > 0.0:
             reasons.append(f"lock-step run differs from the simulator: max |x - x_sim| = {diff:.3g}")
         ended_early = self.interrupted or bool(self.failures)  # then our own stop came early
-        stopped = [f"agent {a}: stopped by command at round {k} of {self.sc.n_rounds}"
-                   for a, k in command_halts if not ended_early and k < self.sc.n_rounds]
+        K = self.sc.n_rounds
+        early = [(a, k, seq) for a, k, seq in command_halts if not ended_early and k < K]
+        ours = [f"agent {a} at round {k} of {K}" for a, k, seq in early
+                if seq is not None and seq == self.final_stop]
+        stopped = [f"agent {a}: stopped by command at round {k} of {K}" for a, k, seq in early
+                   if seq is None or seq != self.final_stop]
+        if ours:
+            reasons.append("ended before the horizon on progress claims (status, telemetry) "
+                           "that the agents' own records do not bear out: " + "; ".join(ours))
         if stopped:
             reasons.append("stopped before the horizon by a command this run did not schedule: "
                            + "; ".join(stopped))

@@ -373,7 +373,7 @@ class Agent(LockstepDriving):
             if self.k < self.K and self.status is AgentStatus.RUNNING:
                 self.detail = f"stopped by command at round {self.k} of {self.K}"
                 self.halt = ("command", self.k)
-                self.journal.event("halt", time.time_ns(), cause="command", k=self.k)
+                self.journal.event("halt", time.time_ns(), cause="command", k=self.k, seq=msg.seq)
             self.stop_requested.set()
             self.started.set()
         elif msg.cmd == "gone":  # tokens that outlived their process: as if withdrawn

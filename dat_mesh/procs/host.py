@@ -225,7 +225,8 @@ class Host(LockstepDriving):
                 self.detail = f"stopped by command at round {self.core.k} of {self.K}"
                 self.halt = ("command", self.core.k)
                 with self._locked():
-                    self.journal.event("halt", time.time_ns(), cause="command", k=self.core.k)
+                    self.journal.event("halt", time.time_ns(), cause="command", k=self.core.k,
+                                       seq=msg.seq)
             self.stop_requested.set()
             self.started.set()
         self._wake()

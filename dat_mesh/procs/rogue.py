@@ -12,7 +12,8 @@ of the run's rounds so that their effects can be told apart:
   shifted to the present;
 - ``command``: ``start`` with an epoch 10^6 s in the past, ``leave`` and ``partition`` of one
   agent, and ``stop`` on ``cmd/all`` late in the run;
-- ``telemetry``: a batch per agent claiming x = phi = 0 up to the horizon, and a "stopped" status;
+- ``telemetry``: a batch per agent claiming x = phi = 0 up to the horizon, and a "stopped" status
+  (in lock-step it strikes last: see ``AT_LOCKSTEP``);
 - ``flood``: junk estimates as fast as it can, bounded in count;
 - ``fuzz``: payloads mutated from real ones, on every key kind;
 - ``amplify``: one 2 MB estimate whose x holds a million one-character strings;
@@ -74,6 +75,20 @@ AT = {"far": 0.10, "spoof": 0.20, "replay": 0.30, "telemetry": 0.40, "flood": 0.
       "fuzz": 0.55, "amplify": 0.60, "command": 0.65, "equivocate": 0.30,
       "forge_telemetry": 0.30, "forge_status": 0.35, "second_token": 0.10, "copy_token": 0.0,
       "equivocate_seq": 0.40, "sealed_flood": 0.50, "huge_control": 0.0}
+#: In lock-step the supervisor ends the run once every agent's status or telemetry says it
+#: reached the horizon, and an unauthenticated run's forged ``telemetry`` (rows and "stopped"
+#: statuses up to the horizon) can say so for every agent: in lock-step that family strikes
+#: after the others, whose effects need a run that goes on. In real time the supervisor bounds
+#: a claim by the wall clock and refuses these until the run's last second: there it keeps its
+#: place.
+AT_LOCKSTEP = {**AT, "telemetry": 0.70}
+
+
+def strike_at(family: str, clock: str) -> float:
+    """The fraction of the run's rounds at which ``family`` strikes, for a run on ``clock``."""
+    return (AT_LOCKSTEP if clock == "lock-step" else AT)[family]
+
+
 #: families that need no estimate seen first (the ``inject`` identity sees none)
 BLIND = frozenset({"huge_control"})
 #: families that put thousands of messages: sent in chunks beside the schedule, so that a
@@ -456,8 +471,9 @@ class Rogue:
             if self.K is None or not (self.latest or set(self.cfg.families) <= BLIND):
                 continue
             frac = self.k / self.K
+            clock = self.sc.run.clock
             for fam in self.cfg.families:
-                if fam not in self.done and frac >= AT[fam] and self._ready(fam):
+                if fam not in self.done and frac >= strike_at(fam, clock) and self._ready(fam):
                     self.done.add(fam)
                     self.strike(fam)
             for fam in ("equivocate", "equivocate_seq"):

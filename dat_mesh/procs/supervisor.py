@@ -596,7 +596,7 @@ class Supervisor:
 
     def judge_integrity(self, summary: dict, findings: list[dict] | None = None,
                         reasons: list[str] | None = None,
-                        command_halts: list[tuple[int, int]] | None = None) -> None:
+                        command_halts: list[tuple[int, int, int | None]] | None = None) -> None:
         """The core's integrity judgement, with how this run was secured."""
         security = {**self._security_summary(),
                     "message_auth": "keyed blake2b-128 per sender-recipient pair"

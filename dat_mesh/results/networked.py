@@ -125,14 +125,16 @@ def _by_agent(per_identity: dict[str, dict]) -> tuple[dict[str, dict], dict[str,
     return agents, others
 
 
-def command_halts(ev: Evidence) -> list[tuple[int, int]]:
-    """(agent, round) of every stop by command an agent's own record tells of."""
-    out = []
+def command_halts(ev: Evidence) -> list[tuple[int, int, int | None]]:
+    """(agent, round, the command's seq) of every stop by command an agent's own record
+    tells of."""
+    out: list[tuple[int, int, int | None]] = []
     for who, events in ev.events.items():
         a = ident.agent_of(who)
         for _, name, f in events:
             if a is not None and name == "halt" and f.get("cause") == "command":
-                out.append((a, int(f.get("k", 0))))
+                seq = f.get("seq")
+                out.append((a, int(f.get("k", 0)), seq if isinstance(seq, int) else None))
     return out
 
 

@@ -317,20 +317,41 @@ def test_the_evidence_findings_and_reasons_mark_the_verdict() -> None:
 def test_a_stop_by_command_before_the_horizon_and_a_lock_step_difference_fail_the_run() -> None:
     c = live_core(fig4())
     summary = {"simulator": {"max_abs_diff_x": 1e-3}, "verdict": "pass"}
-    c.judge_integrity(summary, {}, [], [], [(5, 40)])  # agent 5's own record: a stop at 40
+    c.judge_integrity(summary, {}, [], [], [(5, 40, 99)])  # agent 5's own record: a stop at 40
     r = summary["verdict_reasons"]
     assert any("differs from the simulator" in x for x in r)
     assert any("agent 5: stopped by command at round 40" in x for x in r)
     clean = live_core(fig4())
     ok = {"simulator": {"max_abs_diff_x": 0.0}, "verdict": "pass"}
-    clean.judge_integrity(ok, {"mode": "x"}, [], [], [(5, clean.sc.n_rounds)])  # at the end
+    clean.judge_integrity(ok, {"mode": "x"}, [], [], [(5, clean.sc.n_rounds, 1)])  # at the end
     assert ok["verdict"] == "pass" and "marked" not in ok and ok["verdict_reasons"] == []
     # our own early stop (the run was interrupted) is no forged one
     c2 = live_core(fig4())
     c2.interrupted = True
     s2 = {"simulator": {"max_abs_diff_x": 0.0}, "verdict": "pass"}
-    c2.judge_integrity(s2, {}, [], [], [(5, 40)])
+    c2.judge_integrity(s2, {}, [], [], [(5, 40, None)])
     assert s2["verdict"] == "pass"
+
+
+def test_an_early_halt_by_our_own_final_stop_says_the_progress_claims_were_false() -> None:
+    """The supervisor stops the run once every agent looks finished; an agent whose own record
+    says that stop halted it before the horizon was ended on claims it never made (forged
+    statuses or telemetry of an unauthenticated run): the verdict says so, and blames no
+    forged command for it."""
+    c = live_core(fig4())
+    c.command("stop", 2, 0.0)  # a drill's stop of one agent is not the run's end
+    assert c.final_stop is None
+    c.stopping = True
+    _, msg = c.command("stop", None, 0.0)
+    c.command("stop", None, 0.0)  # sent again: the first is the one that ended the run
+    assert c.final_stop == msg.seq
+    s = {"simulator": {"max_abs_diff_x": 0.0}, "verdict": "pass"}
+    c.judge_integrity(s, {}, [], [], [(1, 774, msg.seq), (2, 773, msg.seq), (3, 40, 10**6)])
+    ours, forged = s["verdict_reasons"]
+    assert s["verdict"] == "fail"
+    assert ours.startswith("ended before the horizon on progress claims") and \
+        "agent 1 at round 774" in ours and "agent 2 at round 773" in ours, ours
+    assert "agent 3: stopped by command at round 40" in forged and "agent 1" not in forged
 
 
 # ------------------------------------------------------------------------- the results

@@ -15,7 +15,7 @@ import psutil
 import pytest
 
 from dat_mesh.errors import WireError
-from dat_mesh.procs.rogue import AT, FAMILIES, bare, mutate
+from dat_mesh.procs.rogue import FAMILIES, bare, mutate, strike_at
 from dat_mesh.protocol import wire
 from dat_mesh.protocol.auth import load_keyring
 from tests.conftest import ROOT
@@ -68,7 +68,8 @@ def test_intrude_drill_secure_holds_and_insecure_shows_the_damage(tmp_path, watc
     for run in (sec, ins):
         for rep in run["rogues"].values():
             for fam, (k, *_) in rep.get("struck", {}).items():
-                assert k >= AT[fam] * run["horizon"], (fam, k, rep["struck"])
+                # as the rogue compares (0.55 * 1500 is 825.0000000000001 in floats)
+                assert k / run["horizon"] >= strike_at(fam, res["clock"]), (fam, k, rep["struck"])
 
 
 # real time as in tests/net/test_netfault.py: a step a loaded machine keeps, a smooth switch, and a
