@@ -56,7 +56,8 @@ class SequenceGuard:
     - ``duplicate``: the last accepted sequence number again (a replay);
     - ``jump``: a jump no genuine sender makes: a newer incarnation while the current one is
       still alive (a sender's incarnation changes only after its token vanished, see
-      :meth:`forget`; then it may grow by at most :data:`INC_JUMP`), or a sequence number
+      :meth:`forget`; then it may grow by at most :data:`INC_JUMP`, even when late messages
+      of the forgotten incarnation came first), or a sequence number
       further ahead than :data:`SEQ_JUMP` plus :data:`SEQ_PER_ROUND` per round advanced.
 
     A later message of the same round (same ``k``, higher ``seq``) is accepted: a re-send
@@ -74,14 +75,19 @@ class SequenceGuard:
 
     def check(self, sender: Hashable, k: int, seq: int, inc: int = 0) -> str | None:
         cur = self._state.get(sender)
-        if cur is None:
-            floor = self._open.get(sender)
+        floor = self._open.get(sender)
+        if cur is None or (floor is not None and inc > cur[0]):
+            # the sender's token vanished: the next incarnation may come. Messages of the
+            # forgotten one are still taken (the same process back after its token lapsed)
+            # but do not close the door: one of them arriving late, after the token vanished
+            # (in flight, or delayed), had locked the rejoined process out for good ("jump")
             if floor is not None:
                 if inc < floor:
                     return "stale"
                 if inc > floor + INC_JUMP:
                     return "jump"
-                del self._open[sender]
+                if inc > floor:
+                    del self._open[sender]
             self._state[sender] = (inc, k, seq)
             return None
         c_inc, c_k, c_seq = cur

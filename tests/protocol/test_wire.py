@@ -294,6 +294,22 @@ def test_guard_incarnations() -> None:
     assert g.check(3, k=0, seq=0, inc=1 + INC_JUMP) is None
 
 
+def test_guard_a_late_message_of_a_forgotten_incarnation_does_not_lock_out_its_successor() -> None:
+    """Agent 6's last estimates were delayed (a 50 ms spike) past its crash: one arrived
+    after its token vanished. It is taken (the same process may come back after a lapse),
+    but the rejoined process's new incarnation is still admitted, and the old one's
+    stragglers are stale from then on (a chaos schedule of fig6_crash_rt: the neighbour had
+    refused the rejoin as a "jump" for the rest of the run)."""
+    g = SequenceGuard()
+    assert g.check(6, k=1200, seq=1300, inc=0) is None
+    g.forget(6)
+    assert g.check(6, k=1201, seq=1301, inc=0) is None  # in flight when the token vanished
+    assert g.check(6, k=3000, seq=1, inc=1) is None  # the rejoin
+    assert g.check(6, k=1202, seq=1302, inc=0) == "stale"
+    assert g.check(6, k=3001, seq=2, inc=2) == "jump"  # the door is closed again
+    assert g.newest(6) == (1, 3000, 1)
+
+
 def test_guard_bounds_sequence_jumps_and_absurd_seq_turns_nothing() -> None:
     g = SequenceGuard()
     assert g.check(3, k=10, seq=10) is None
