@@ -25,6 +25,9 @@ def cmd_chaos(a: argparse.Namespace) -> int:
     if a.explain and full.run.clock != "real-time":
         raise SystemExit(f"dat-mesh chaos: --explain needs a real-time scenario (it explains "
                          f"tail errors past the simulator's); {full.name} is lock-step")
+    if a.faults_in_tail and full.run.clock != "real-time":
+        raise SystemExit(f"dat-mesh chaos: --faults-in-tail is for a real-time scenario (where "
+                         f"the tail error is judged); {full.name} is lock-step")
     base = chaos.shorten(full, a.duration)
     _warn_moved(full, base)
     off = set(a.disable or [])
@@ -37,10 +40,11 @@ def cmd_chaos(a: argparse.Namespace) -> int:
                              "goes alone, not with an agent's")
         knobs = DrillKnobs(await_token=False)
     extra = (f" --duration {a.duration:g}" if a.duration != chaos.DURATION else "") + "".join(
-        f" --disable {d}" for d in (a.disable or []))
+        f" --disable {d}" for d in (a.disable or [])) + (
+        " --faults-in-tail" if a.faults_in_tail else "")
     if a.replay is not None:
-        r = chaos.replay(base, a.replay, a.keep, knobs)
-        sched = chaos.parse_keep(chaos.draw(base, a.replay), a.keep)
+        r = chaos.replay(base, a.replay, a.keep, knobs, tail_faults=a.faults_in_tail)
+        sched = chaos.parse_keep(chaos.draw(base, a.replay, tail_faults=a.faults_in_tail), a.keep)
         if a.json:
             print(json.dumps({"seed": a.replay, "failed": r.failed, "faults": sched.describe(),
                               "drops": r.drops, "virtual_seconds": r.t_virtual,
@@ -58,8 +62,10 @@ def cmd_chaos(a: argparse.Namespace) -> int:
         return 1 if r.failed else 0
     with con.progress_bar(f"chaos {base.name}", a.schedules, not a.json) as upd:
         c = chaos.campaign(base, getattr(a, "scenario_as_given", a.scenario), a.schedules,
-                           a.seed, knobs=knobs, progress=upd, cli_extra=extra, jobs=a.jobs)
-    explained = _explain(base, c, a.explain, not a.json) if a.explain else None
+                           a.seed, knobs=knobs, progress=upd, cli_extra=extra, jobs=a.jobs,
+                           tail_faults=a.faults_in_tail)
+    explained = (_explain(base, c, a.explain, not a.json, a.faults_in_tail) if a.explain
+                 else None)
     if a.json:
         print(json.dumps({**c.to_dict(), **({} if explained is None else
                                             {"explained": explained})}, indent=2))
@@ -70,7 +76,7 @@ def cmd_chaos(a: argparse.Namespace) -> int:
     return 0 if c.ok else 1
 
 
-def _explain(base: Any, c: Any, n: int, show: bool) -> list[dict]:
+def _explain(base: Any, c: Any, n: int, show: bool, tail_faults: bool = False) -> list[dict]:
     """The ``n`` worst real-time schedules past the factor, each fault replayed alone."""
     from dat_mesh import console as con
     from dat_mesh.sim import chaos
@@ -79,7 +85,8 @@ def _explain(base: Any, c: Any, n: int, show: bool) -> list[dict]:
     out = []
     with con.progress_bar("explaining", len(worst), show) as upd:
         for i, (r, s) in enumerate(worst):
-            out.append(chaos.explain_rt(base, chaos.draw(base, s), ratio=r))
+            out.append(chaos.explain_rt(base, chaos.draw(base, s, tail_faults=tail_faults),
+                                        ratio=r))
             upd(i + 1, len(worst))
     return out
 
@@ -171,5 +178,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     ch.add_argument("--explain", type=int, default=0, metavar="N",
                     help="real time: replay the N worst schedules past the factor with each "
                     "fault alone, and say which fault takes the tail error there")
+    ch.add_argument("--faults-in-tail", action="store_true",
+                    help="real time: draw the network faults anywhere in the run, the tail "
+                    "window too (by default they heal before it, and every schedule is held "
+                    "to 2x the simulator's tail error)")
     ch.add_argument("--json", action="store_true", help="print the results as JSON")
     ch.set_defaults(func=cmd_chaos)

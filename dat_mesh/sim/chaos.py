@@ -26,10 +26,17 @@ A real-time scenario (``run.clock = "real-time"``) keeps its duration (its bound
 over its tail) and runs in :class:`dat_mesh.sim.world.RealtimeWorld`: every schedule also
 draws each process's clock (a constant offset and a rate error) and its tick jitter (late
 wake-ups and rare longer pauses), network faults but no partitions, and the scenario's own
-events only. Invariants (:data:`RT_INVARIANTS`):
+events only. Its network faults heal by the start of the tail window, where the error is
+judged (``tail_faults=True``, ``--faults-in-tail``: anywhere in the run, as a stress test).
+Invariants (:data:`RT_INVARIANTS`):
 
 - ``converges``: where the simulator's tail error is within the scenario's bound, the
   world's is too (x of every agent against the simulator's targets over the tail window);
+- ``tracks``: a schedule whose network faults all ended by the tail window's start has a
+  tail error within :data:`RT_FACTOR` times the simulator's (clocks and jitter go on in the
+  tail: what real time costs, as against what a fault does while it lasts; one inside the
+  window is a different network than the simulator's, and no coupling makes it invisible:
+  docs/performance.md, "Real-time chaos campaigns");
 - ``ran``: every agent that is to run reaches the horizon;
 - ``finite``, ``counted`` and ``supervised``, as above.
 
@@ -61,9 +68,9 @@ INVARIANTS = ("equal", "no_deadlock", "finite", "counted", "verdicts", "supervis
 #: a deliberately broken rule, what a campaign must catch: an agent's (lock-step engine) or
 #: the supervisor's (its drills)
 Broken = Knobs | dr.Knobs
-RT_INVARIANTS = ("converges", "ran", "finite", "counted", "supervised")
-#: real time: the factor over the simulator's tail error a campaign's figures are read
-#: against (the goal: every schedule within it); measured and printed, not an invariant
+RT_INVARIANTS = ("converges", "tracks", "ran", "finite", "counted", "supervised")
+#: real time: the factor over the simulator's tail error that ``tracks`` holds a schedule to
+#: once its faults have healed (every schedule's ratio is printed too)
 RT_FACTOR = 2.0
 #: real-time schedules: clock offsets up to this [s] and rate errors up to this (hosts kept
 #: by NTP on one network), tick jitter of mean up to RT_JITTER [s], pauses up to RT_PAUSE [s]
@@ -75,6 +82,8 @@ RT_RATE = 5e-5
 RT_JITTER = 0.001
 RT_PAUSE = 0.03
 RT_PAUSE_P = 0.02
+#: real time: the network faults of a schedule end this long before the tail window [s]
+RT_HEAL = 1.0
 TOL = 1e-9
 DURATION = 0.2  # run time of a shortened scenario [s] (200 rounds at h = 1 ms)
 STALL_S = 5.0  # virtual stall timeout in a campaign [s]
@@ -150,10 +159,11 @@ def shorten(sc: Scenario, duration: float = DURATION) -> Scenario:
                                  "run.stall_timeout": STALL_S, "events": events})
 
 
-def draw(sc: Scenario, seed: int, members: bool = True) -> Schedule:
-    """One random schedule for the (shortened) scenario ``sc``: what, where, when, how much."""
+def draw(sc: Scenario, seed: int, members: bool = True, tail_faults: bool = False) -> Schedule:
+    """One random schedule for the (shortened) scenario ``sc``: what, where, when, how much
+    (``tail_faults``: real time, network faults anywhere in the run, see :func:`draw_rt`)."""
     if sc.run.clock == "real-time":
-        return draw_rt(sc, seed)
+        return draw_rt(sc, seed, tail_faults)
     rng = random.Random(seed)
     n, T = sc.network.agents, sc.run.duration
     span = T * 1.5  # virtual time roughly follows run time (about 1 ms a round)
@@ -185,11 +195,15 @@ def draw(sc: Scenario, seed: int, members: bool = True) -> Schedule:
     return Schedule(seed, tuple(faults), drawn, close=rng.uniform(0.001, 0.03))
 
 
-def draw_rt(sc: Scenario, seed: int) -> Schedule:
+def draw_rt(sc: Scenario, seed: int, tail_faults: bool = False) -> Schedule:
     """One random real-time schedule: clocks, jitter and network faults (no partitions, no
-    membership beyond the scenario's: the simulator's timeline is the scenario's)."""
+    membership beyond the scenario's: the simulator's timeline is the scenario's). The
+    faults start and end before the tail window (cut at its start), unless ``tail_faults``:
+    then anywhere in the run. A seed draws the same clocks, jitter and kinds of fault either
+    way; their times differ."""
     rng = random.Random(seed)
     n, T = sc.network.agents, sc.run.duration
+    heal = T if tail_faults else max(0.0, metrics.tail_window(sc)[0] - RT_HEAL)
     clocks = tuple(Clock(rng.uniform(-RT_OFFSET, RT_OFFSET), rng.uniform(-RT_RATE, RT_RATE))
                    for _ in range(n))
     jitter = Jitter(rng.uniform(0.0, RT_JITTER), rng.uniform(0.0, RT_PAUSE_P),
@@ -197,8 +211,9 @@ def draw_rt(sc: Scenario, seed: int) -> Schedule:
     edges = [(a - 1, b - 1) for a, b in sc.network.edges]
     faults: list[Fault] = []
     for _ in range(rng.randrange(0, 6)):
-        t0 = rng.uniform(0.0, T)
-        t1 = t0 + rng.uniform(0.05, 0.3 * T)
+        t0 = rng.uniform(0.0, heal)
+        t1 = min(t0 + rng.uniform(0.05, 0.3 * T), heal) if not tail_faults else \
+            t0 + rng.uniform(0.05, 0.3 * T)
         kind = rng.choice(("noise", "link", "link", "spike", "rogue"))
         if kind == "noise":
             faults.append(Fault("noise", t0, t1, loss=rng.uniform(0, 0.3), dup=rng.uniform(0, 0.3),
@@ -298,7 +313,8 @@ def run_one_rt(sc: Scenario, sched: Schedule) -> RunResult:
                         jitter=sched.jitter).run()  # (no broken rule here: lock-step only)
     wall = time.perf_counter() - t
     rec = _reference(sc)
-    return RunResult(sched.seed, check_rt(sc, rec, out), wall, out.t_end, sc.n_rounds,
+    return RunResult(sched.seed, check_rt(sc, rec, out, sched.faults), wall, out.t_end,
+                     sc.n_rounds,
                      {**out.drops, **{f"net:{k}": v for k, v in out.lost.items()}},
                      tails=tail_errors(sc, rec, out))
 
@@ -313,14 +329,21 @@ def tail_errors(sc: Scenario, rec: simulator.Record, out: Outcome) -> tuple[floa
     return float(world), float(sim)
 
 
-def check_rt(sc: Scenario, rec: simulator.Record, out: Outcome) -> dict[str, str]:
-    """The real-time invariants that do not hold, each with a line saying why."""
+def check_rt(sc: Scenario, rec: simulator.Record, out: Outcome,
+             faults: tuple[Fault, ...] | None = None) -> dict[str, str]:
+    """The real-time invariants that do not hold, each with a line saying why (``tracks``
+    only given the schedule's ``faults``)."""
     bad: dict[str, str] = {}
     b = sc.expect.error_bound
     world, sim = tail_errors(sc, rec, out)
     if sim < b and not world < b:
         bad["converges"] = (f"tail error {world:.4g} against the bound {b:g} "
                             f"(the simulator: {sim:.4g})")
+    t_tail = metrics.tail_window(sc)[0]
+    if faults is not None and all(f.t1 <= t_tail for f in faults) and sim > 0 \
+            and not world <= RT_FACTOR * sim:
+        bad["tracks"] = (f"tail error {world:.4g}, {world / sim:.2f}x the simulator's {sim:.4g} "
+                         f"(at most {RT_FACTOR:g}x once the faults have healed)")
     if not out.done:
         behind = [f"agent {i + 1}" for i in range(sc.network.agents)
                   if rec.running[-1, i] and np.isnan(out.x[-1, i, 0])]
@@ -481,11 +504,12 @@ class Campaign:
 
 def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Broken | None = None,
              progress=None, max_failures: int = 3, cli_extra: str = "",
-             jobs: int = 1) -> Campaign:
+             jobs: int = 1, tail_faults: bool = False) -> Campaign:
     """Run ``n`` schedules (seeds seed .. seed + n - 1); shrink up to ``max_failures``.
 
     ``jobs`` > 1 runs the schedules in that many worker processes (each schedule is a pure
-    function of its seed, so the result is the same; only the wall time differs)."""
+    function of its seed, so the result is the same; only the wall time differs).
+    ``tail_faults``: real time, faults drawn anywhere in the run (:func:`draw_rt`)."""
     logging.getLogger("dat_mesh").setLevel(logging.ERROR)  # drops are counted, not logged
     if n > CHUNK and jobs <= 1:
         _compiled_kernels()
@@ -493,7 +517,7 @@ def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Broken | No
     c = Campaign(path, passed=dict.fromkeys(invs, 0), failed=dict.fromkeys(invs, 0))
     memo = Memo(base)
     t0 = time.perf_counter()
-    for s, r in _results(base, range(seed, seed + n), knobs, memo, jobs):
+    for s, r in _results(base, range(seed, seed + n), knobs, memo, jobs, tail_faults):
         c.schedules += 1
         c.virtual += r.t_virtual
         c.slowest = max(c.slowest, (r.wall, s))
@@ -505,7 +529,7 @@ def campaign(base: Scenario, path: str, n: int, seed: int, *, knobs: Broken | No
             else:
                 c.passed[inv] += 1
         if r.failed and len(c.failures) < max_failures:
-            sched = draw(base, s)
+            sched = draw(base, s, tail_faults=tail_faults)
             small = shrink(base, sched, knobs, memo)
             again = run_one(base, small, knobs, memo).failed or r.failed
             c.failures.append({
@@ -531,11 +555,11 @@ def _compiled_kernels() -> None:
 
 
 def _results(base: Scenario, seeds: range, knobs: Broken | None, memo: Memo,
-             jobs: int) -> Iterator[tuple[int, RunResult]]:
+             jobs: int, tail_faults: bool = False) -> Iterator[tuple[int, RunResult]]:
     """(seed, result) in seed order, computed here or by ``jobs`` worker processes."""
     if jobs <= 1:
         for s in seeds:
-            yield s, run_one(base, draw(base, s), knobs, memo)
+            yield s, run_one(base, draw(base, s, tail_faults=tail_faults), knobs, memo)
         return
     import concurrent.futures as cf
     import multiprocessing as mp
@@ -543,7 +567,7 @@ def _results(base: Scenario, seeds: range, knobs: Broken | None, memo: Memo,
     chunks = [seeds[i:i + CHUNK] for i in range(0, len(seeds), CHUNK)]
     # spawn: a fresh interpreter per worker, nothing inherited from the caller's threads
     with cf.ProcessPoolExecutor(jobs, mp.get_context("spawn")) as ex:
-        futs = [ex.submit(_run_chunk, base, list(ch), knobs) for ch in chunks]
+        futs = [ex.submit(_run_chunk, base, list(ch), knobs, tail_faults) for ch in chunks]
         for fut in futs:
             yield from fut.result()
 
@@ -551,21 +575,23 @@ def _results(base: Scenario, seeds: range, knobs: Broken | None, memo: Memo,
 _WORKER_MEMO: dict[str, Memo] = {}
 
 
-def _run_chunk(base: Scenario, seeds: list[int],
-               knobs: Broken | None) -> list[tuple[int, RunResult]]:
+def _run_chunk(base: Scenario, seeds: list[int], knobs: Broken | None,
+               tail_faults: bool = False) -> list[tuple[int, RunResult]]:
     """A worker's share: its own memo, kept across the chunks it is given."""
     logging.getLogger("dat_mesh").setLevel(logging.ERROR)
     _compiled_kernels()
     memo = _WORKER_MEMO.get(base.name)
     if memo is None or not memo.fits(base):
         memo = _WORKER_MEMO[base.name] = Memo(base)
-    return [(s, run_one(base, draw(base, s), knobs, memo)) for s in seeds]
+    return [(s, run_one(base, draw(base, s, tail_faults=tail_faults), knobs, memo))
+            for s in seeds]
 
 
-def replay(base: Scenario, seed: int, keep: str | None, knobs: Broken | None = None) -> RunResult:
+def replay(base: Scenario, seed: int, keep: str | None, knobs: Broken | None = None,
+           tail_faults: bool = False) -> RunResult:
     """Run exactly the schedule of ``seed`` (with only the faults ``keep`` names)."""
     logging.getLogger("dat_mesh").setLevel(logging.ERROR)
-    return run_one(base, parse_keep(draw(base, seed), keep), knobs)
+    return run_one(base, parse_keep(draw(base, seed, tail_faults=tail_faults), keep), knobs)
 
 
 def rate(c: Campaign) -> float:

@@ -323,12 +323,18 @@ def test_realtime_world_persistent_skew_and_rounds_coupled_by_their_round(compen
     rec = simulator.simulate(sc, record_every=1)
     shared = RealtimeWorld(sc, 2).run()
     skewed = RealtimeWorld(sc, 2, clocks=tuple(Clock(0.0008 * (i - 2.5)) for i in range(6))).run()
-    assert chaos.check_rt(sc, rec, shared) == {}
-    bad = chaos.check_rt(sc, rec, skewed)
-    assert set(bad) == (set() if compensate else {"converges"}), bad
+    assert chaos.check_rt(sc, rec, shared, faults=()) == {}
+    bad = chaos.check_rt(sc, rec, skewed, faults=())
+    assert set(bad) == (set() if compensate else {"converges", "tracks"}), bad
     if compensate:
         world, sim = chaos.tail_errors(sc, rec, skewed)
         assert world < 1.5 * sim, (world, sim)  # 0.112 against the simulator's 0.112 (0.66 off)
+    else:
+        world, sim = chaos.tail_errors(sc, rec, skewed)
+        assert f"{world / sim:.2f}x the simulator's" in bad["tracks"], bad
+        # a fault inside the tail window: the run is not held to the factor (only to the bound)
+        late = (Fault("link", 9.5, 10.0, a=0, b=1, loss=0.5),)
+        assert set(chaos.check_rt(sc, rec, skewed, faults=late)) == {"converges"}
 
 
 def test_realtime_world_compensation_brings_the_tail_error_closer_to_the_simulator():
@@ -422,8 +428,32 @@ def test_chaos_realtime_reports_the_tail_error_over_the_simulators(capsys):
     assert chaos.campaign(chaos.shorten(scenario("fig4_ad_dat")), "fig4", 2, 0).tail_ratio() is None
 
 
+def test_realtime_schedules_heal_before_the_tail_unless_asked_otherwise(capsys):
+    """A real-time schedule's network faults end RT_HEAL before the tail window, where the
+    error is judged and ``tracks`` holds it to 2x the simulator's; ``tail_faults`` draws
+    them anywhere, with the same clocks, jitter and kinds of fault per seed."""
+    base = chaos.shorten(scenario("rt_dat_six"))
+    t_tail = metrics.tail_window(base)[0]
+    healed = [chaos.draw(base, s) for s in range(60)]
+    anywhere = [chaos.draw(base, s, tail_faults=True) for s in range(60)]
+    assert all(f.t1 <= t_tail - chaos.RT_HEAL for h in healed for f in h.faults)
+    assert sum(any(f.t1 > t_tail for f in a.faults) for a in anywhere) > 20
+    for h, a in zip(healed, anywhere, strict=True):
+        assert (h.clocks, h.jitter) == (a.clocks, a.jitter)
+        assert [f.kind for f in h.faults] == [f.kind for f in a.faults]
+    # the flag reaches the replay command a failure prints (seed 62: a link losing 85 % in
+    # the tail window), and a lock-step scenario refuses it
+    assert main(["chaos", "scenarios/rt_dat_six.toml", "--seed", "62", "--schedules", "1",
+                 "--faults-in-tail"]) == 1
+    assert "--replay 62 --keep" in (out := capsys.readouterr().out) and \
+        out.rstrip().endswith("--faults-in-tail"), out
+    with pytest.raises(SystemExit, match="real-time"):
+        main(["chaos", "scenarios/fig4_ad_dat.toml", "--faults-in-tail"])
+
+
 def test_chaos_explains_a_schedule_past_the_factor_by_its_faults(capsys):
-    """Schedule 62 of rt_dat_six (5.45x the simulator's tail error): its clocks and jitter
+    """Schedule 62 of rt_dat_six with its faults anywhere (``--faults-in-tail``; 5.45x the
+    simulator's tail error): its clocks and jitter
     alone stay within the factor, its link 4 -> 2 losing 85 % inside the tail window alone
     takes it past; --explain picks the schedules past the factor and prints that, with the
     count by culprit."""
@@ -431,9 +461,9 @@ def test_chaos_explains_a_schedule_past_the_factor_by_its_faults(capsys):
 
     sc = scenario("rt_dat_six")
     base = chaos.shorten(sc)
-    sched = chaos.draw(base, 62)
+    sched = chaos.draw(base, 62, tail_faults=True)
     c = chaos.Campaign("rt", ratios=[(5.45, 62), (1.1, 63)])
-    got = _explain(base, c, 5, False)
+    got = _explain(base, c, 5, False, tail_faults=True)
     assert [g["seed"] for g in got] == [62]
     e = got[0]
     assert e["ratio"] > chaos.RT_FACTOR > e["clocks_and_jitter"]
@@ -446,7 +476,7 @@ def test_chaos_explains_a_schedule_past_the_factor_by_its_faults(capsys):
     out = capsys.readouterr().out
     assert "1  a lossy link in the tail window" in out and f"{e['ratio']:.2f}x" in out
     # schedule 75 (4.48x): no fault alone past 2x, its lossy link 3 -> 1 in the tail window
-    both = chaos.explain_rt(base, chaos.draw(base, 75))
+    both = chaos.explain_rt(base, chaos.draw(base, 75, tail_faults=True))
     assert both["kind"] == "a combination" and both["in_tail"] and both["ratio"] > 2
     assert max(r for _, r in both["alone"]) < chaos.RT_FACTOR
     _explained_table([], metrics.tail_window(base))
@@ -465,7 +495,7 @@ def test_chaos_realtime_skewed_clocks_that_broke_convergence_now_pass(capsys):
     assert main(["chaos", "scenarios/rt_dat_six.toml", "--replay", "6", "--keep", "none"]) == 0
     assert "pass" in capsys.readouterr().out
     off = chaos.run_one_rt(scenario("rt_dat_six", **{"run.compensate": False}), sched)
-    assert set(off.failed) == {"converges"} and "tail error" in off.failed["converges"]
+    assert set(off.failed) == {"converges", "tracks"} and "tail error" in off.failed["converges"]
 
 
 def test_chaos_catches_a_supervisor_that_rejoins_under_the_old_token(capsys):
