@@ -36,7 +36,7 @@ TESTS_PARALLEL := -m "not network and not realtime" -n auto --maxprocesses 4
 TESTS_SERIAL := -m "network or realtime"
 
 test: $(STAMP) bytecode
-	@echo "Running the test suite (9 minutes on 2 quiet cores): 740 in-process tests (~1.5 min), then 78 that start real processes (~7 min)."
+	@echo "Running the test suite (9-10 minutes on 2 quiet cores): 743 in-process tests (~1.5 min), then 78 that start real processes (7-9 min)."
 	@rc=0; \
 	$(BIN)/python -m pytest -q -p no:cacheprovider $(TESTS_PARALLEL) || rc=1; \
 	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=12 $(TESTS_SERIAL) || rc=1; \
