@@ -212,8 +212,9 @@ def draw_rt(sc: Scenario, seed: int, tail_faults: bool = False) -> Schedule:
     faults: list[Fault] = []
     for _ in range(rng.randrange(0, 6)):
         t0 = rng.uniform(0.0, heal)
-        t1 = min(t0 + rng.uniform(0.05, 0.3 * T), heal) if not tail_faults else \
-            t0 + rng.uniform(0.05, 0.3 * T)
+        t1 = t0 + rng.uniform(0.05, 0.3 * T)
+        if not tail_faults:
+            t1 = min(t1, heal)
         kind = rng.choice(("noise", "link", "link", "spike", "rogue"))
         if kind == "noise":
             faults.append(Fault("noise", t0, t1, loss=rng.uniform(0, 0.3), dup=rng.uniform(0, 0.3),

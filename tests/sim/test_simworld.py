@@ -466,6 +466,9 @@ def test_chaos_explains_a_schedule_past_the_factor_by_its_faults(capsys):
     got = _explain(base, c, 5, False, tail_faults=True)
     assert [g["seed"] for g in got] == [62]
     e = got[0]
+    assert e["ratio"] == 5.45  # the campaign's figure, not run again
+    world, sim = chaos.run_one_rt(base, sched).tails
+    assert world / sim == pytest.approx(5.45, rel=0.01)  # ... and the schedule's own
     assert e["ratio"] > chaos.RT_FACTOR > e["clocks_and_jitter"]
     ratios = dict(e["alone"])
     assert len(ratios) == len(sched.faults) == 2
