@@ -3,11 +3,13 @@
 Each child of a run is a fresh Python that imports numpy, pydantic, msgpack, zenoh and the
 project before it does anything: about 0.3 s of CPU, seven times over at the start of every
 run and again at each rejoin, most of the 1.4 s a six-agent run spent before its agents were
-live on two cores. The fork server pays that once per run. It is started first, imports
-``agents`` and ``injector`` while the supervisor makes the run's credentials and opens its
-router, and then forks each child on request. A forked child is an OS process like an exec'd
-one: its own PID, process group, zenoh session, identity, log file and exit status; ``ps``
-shows the command it stands for (``python -m agents --id 3 ...``).
+live on two cores. The fork server pays that once per run: the supervisor forks it from itself before its
+event loop, threads or zenoh session exist (:func:`prefork`), so it has what the supervisor
+imported and adds only the agents' modules; where the supervisor cannot fork safely
+(:func:`fork_safe`) it is exec'd and imports everything while the supervisor makes the run's
+credentials and opens its router. It forks each child on request. A forked child is an OS
+process like an exec'd one: its own PID, process group, zenoh session, identity, log file and
+exit status; ``ps`` shows the command it stands for (``python -m agents --id 3 ...``).
 
 Only ``python -m agents``, ``python -m injector`` and ``python -m dat_mesh.procs.rogue`` are
 forked; anything else (``ip netns exec ...``, other companions of a drill) is exec'd as
@@ -18,7 +20,7 @@ Why it is safe to fork here: the server opens no zenoh session and starts no thr
 fork handlers), it runs no event loop, and it holds no secret: each child reads its own
 identity after the fork.
 
-Protocol, over a socket pair inherited as a file descriptor: frames of a 4-byte big-endian
+Protocol, over a socket pair (inherited as a file descriptor when exec'd): frames of a 4-byte big-endian
 length and a msgpack map. The server says ``{"ready": pid}`` once its imports are done; the
 supervisor asks ``{"argv": [...], "env": {...}, "log": path, "cwd": path}`` and the server
 answers ``{"pid": pid}`` (or ``{"error": text}``) in order; ``{"exit": pid, "code": rc}``
@@ -31,13 +33,17 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ctypes
 import importlib
 import os
 import signal
 import socket
 import struct
 import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import msgpack
 
@@ -180,7 +186,7 @@ def _child(argv: list[str], env: dict, logfd: int, cwd: str | None, close: tuple
     with contextlib.suppress(ImportError):  # before the environment changes (it shares the area)
         import setproctitle
 
-        setproctitle.setproctitle(" ".join(argv))
+        _set_title(setproctitle, " ".join(argv))
         name = argv[2] + (f" {argv[argv.index('--id') + 1]}" if "--id" in argv[:-1] else "")
         setproctitle.setthreadtitle(name[:15])  # what top shows: "agents 3", "injector"
     os.environ.clear()
@@ -200,6 +206,177 @@ def _child(argv: list[str], env: dict, logfd: int, cwd: str | None, close: tuple
     with contextlib.suppress(Exception):
         atexit._run_exitfuncs()  # what a normal interpreter exit runs
     return int(rc or 0)
+
+
+# ------------------------------------------------------------------ forked by the supervisor
+
+#: glibc's mallopt parameter for the number of malloc arenas (what MALLOC_ARENA_MAX sets at
+#: an exec; a forked process has the parent's allocator, so the server sets it itself)
+M_ARENA_MAX = -8
+
+
+@dataclass
+class Preforked:
+    """A fork server the supervisor forked from itself (:func:`prefork`): its PID and the
+    supervisor's end of the socket pair, until :meth:`ForkServer.attach` takes them."""
+
+    pid: int
+    sock: socket.socket
+    log_path: Path
+    attached: bool = False
+
+    def discard(self, grace: float = 2.0) -> None:
+        """Never attached (the run ended before it spawned): close our end, which ends the
+        server, and reap it."""
+        if self.attached:
+            return
+        self.attached = True
+        self.sock.close()
+        proc = _ServerProcess(self.pid)
+        deadline = time.monotonic() + grace
+        while proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if proc.poll() is None:
+            proc.kill()
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(self.pid, 0)
+
+
+def fork_safe() -> str | None:
+    """Why this process may not fork a server now, or None. A fork copies one thread: another
+    thread's locks would be held for ever in the copy. Python threads (an earlier run's
+    reference) and a zenoh runtime (its threads outlive every session: ``acc-0``, ``net-0``,
+    ...) forbid it; OpenBLAS's thread pool, named as the main thread, is parked by its own fork
+    handlers, as in the exec'd server."""
+    import threading
+
+    if not hasattr(os, "fork"):
+        return "no fork on this platform"
+    if threading.active_count() != 1:
+        return f"{threading.active_count()} Python threads"
+    try:
+        main = Path(f"/proc/self/task/{os.getpid()}/comm").read_text()
+        others = {Path(f"/proc/self/task/{t}/comm").read_text()
+                  for t in os.listdir("/proc/self/task") if t != str(os.getpid())}
+    except OSError:
+        return "no /proc to count the threads by"
+    foreign = sorted(n.strip() for n in others if n != main)
+    return f"native threads {', '.join(foreign)}" if foreign else None
+
+
+def prefork(log_path: Path, env: dict[str, str]) -> Preforked | None:
+    """Fork the run's fork server from this process, before its event loop, threads or zenoh
+    session exist; None when it cannot (:func:`fork_safe`: the exec'd server is used then).
+
+    The copy has what the supervisor imported (numpy, pydantic, zenoh, the scenario, most of
+    the project): it imports only what agents add (tens of ms), where the exec'd server paid
+    0.6 s of CPU per run for its imports and was ready 0.6 s later."""
+    if fork_safe() is not None:
+        return None
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    mine, theirs = socket.socketpair()
+    logfd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    sys.stdout.flush()  # what is buffered would be written twice, once by the copy
+    sys.stderr.flush()
+    parent = os.getpid()
+    try:
+        pid = os.fork()
+    except OSError:
+        os.close(logfd)
+        mine.close()
+        theirs.close()
+        return None
+    if pid == 0:
+        code = 1
+        try:  # the server: never returns into the supervisor
+            mine.close()
+            code = _server_child(theirs.fileno(), logfd, env, parent)
+        except BaseException:  # noqa: BLE001 - reported in the server's log, then its exit
+            import traceback
+
+            traceback.print_exc()
+        finally:
+            with contextlib.suppress(Exception):
+                sys.stdout.flush()
+                sys.stderr.flush()
+            os._exit(code)
+    os.close(logfd)
+    theirs.close()
+    return Preforked(pid, mine, log_path)
+
+
+def _server_child(fd: int, logfd: int, env: dict[str, str], parent: int) -> int:
+    """The forked server's set-up, as the exec'd one starts: default signals, death with the
+    supervisor, its log as stdout and stderr, the children's environment, then :func:`serve`."""
+    from dat_mesh.procs.child import die_with_parent
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    die_with_parent()
+    if os.getppid() != parent:
+        return 1  # the supervisor ended between the fork and the line above
+    null = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(null, 0)
+    os.dup2(logfd, 1)
+    os.dup2(logfd, 2)
+    os.close(null)
+    os.close(logfd)
+    with contextlib.suppress(ImportError):  # before the environment changes (it shares the area)
+        import setproctitle
+
+        _set_title(setproctitle, f"{sys.executable} -m dat_mesh.procs.forkserver {fd}")
+        setproctitle.setthreadtitle("forkserver")
+    os.environ.clear()
+    os.environ.update(env)
+    arenas = env.get("MALLOC_ARENA_MAX", "")
+    if arenas.isdigit():
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL("libc.so.6").mallopt(M_ARENA_MAX, int(arenas))
+    return serve(fd)
+
+
+class _ServerProcess:
+    """The forked server as a process handle (``pid``, ``returncode``, ``wait()``, ``kill()``):
+    it is this process's own child, reaped by PID."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:  # reaped already: its status is lost
+                self.returncode = -signal.SIGTERM
+                return self.returncode
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    async def wait(self) -> int:
+        while self.poll() is None:
+            await asyncio.sleep(0.01)
+        assert self.returncode is not None
+        return self.returncode
+
+    def kill(self) -> None:
+        if self.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGKILL)
+
+
+def _set_title(setproctitle: Any, text: str) -> None:
+    """The command line ``ps`` and ``/proc/PID/cmdline`` show. A title shorter than the
+    inherited argument area (a supervisor's long command) would be followed by NULs, which
+    ``/proc`` hands out as empty arguments after one argument holding the whole title
+    (psutil: ``['python -m agents --id 3 ...', '', '']``); padded to fill the area, it is
+    read as the words of a command line."""
+    try:
+        area = len(Path("/proc/self/cmdline").read_bytes())
+    except OSError:
+        area = 0
+    setproctitle.setproctitle(text.ljust(area))
 
 
 def main() -> int:
@@ -238,7 +415,7 @@ class ForkedProcess:
 class ForkServer:
     """The supervisor's handle on one fork server (one per run)."""
 
-    def __init__(self, proc: asyncio.subprocess.Process, reader: asyncio.StreamReader,
+    def __init__(self, proc: Any, reader: asyncio.StreamReader,
                  writer: asyncio.StreamWriter, log_path: Path) -> None:
         self.proc = proc
         self.log_path = log_path
@@ -268,6 +445,13 @@ class ForkServer:
                 theirs.close()
         reader, writer = await asyncio.open_unix_connection(sock=mine, limit=MAX_FRAME)
         return cls(proc, reader, writer, log_path)
+
+    @classmethod
+    async def attach(cls, pre: Preforked) -> ForkServer:
+        """The handle on a server the supervisor forked before its loop (:func:`prefork`)."""
+        pre.attached = True
+        reader, writer = await asyncio.open_unix_connection(sock=pre.sock, limit=MAX_FRAME)
+        return cls(_ServerProcess(pre.pid), reader, writer, pre.log_path)
 
     async def _read(self) -> None:
         try:

@@ -43,7 +43,7 @@ from dat_mesh.errors import RuntimeFailure
 from dat_mesh.net.security import DEFAULT_HOSTS, Identity, RunCredentials
 from dat_mesh.net.transport import RouterHandle, ZenohTransport, open_router
 from dat_mesh.net.zconf import AgentMode, accepts, agent_config
-from dat_mesh.procs.forkserver import ForkServer
+from dat_mesh.procs.forkserver import ForkServer, Preforked, prefork
 from dat_mesh.procs.launch import Launch
 from dat_mesh.procs.segments import SegmentSink, clear_stale
 from dat_mesh.procs.spawn import Child, child_env, spawn, stop_all
@@ -160,9 +160,22 @@ class Supervisor:
         #: run's secrets (private keys, message keys) in memory, off the disk
         self.launch: Launch
         self.forks: ForkServer | None = None  # the run's fork server, when it has one
+        #: the fork server forked from this process before its loop (run_networked)
+        self.preforked: Preforked | None = None
         self._losses: dict[int, str] = {}  # netloss event index -> installed fault
         self._router_starts = 0
         self.cpu_running: dict[str, float] = {}  # CPU s of each child while the rounds ran
+
+    def _forkserver_log(self) -> Path:
+        return self.opts.out / "logs" / "forkserver.log"
+
+    def prefork(self) -> None:
+        """Fork the run's fork server from this process while it has no loop, thread or
+        zenoh session yet (:func:`dat_mesh.procs.forkserver.prefork`); :meth:`run` then
+        attaches to it. Where this process cannot fork (a second run in one process: the
+        first run's zenoh runtime lives on), :meth:`run` starts the exec'd server."""
+        if self.opts.spawn and self.opts.fork and self.hosts is None:
+            self.preforked = prefork(self._forkserver_log(), child_env())
 
     # the core's books, under the names the tools and tests read
     @property
@@ -614,9 +627,10 @@ class Supervisor:
         wall = 0.0
         self.reference = results.reference_in_background(self.sc)
         try:
-            if opts.spawn and opts.fork and self.hosts is None:  # its imports overlap _open
-                self.forks = await ForkServer.start(opts.out / "logs" / "forkserver.log",
-                                                    child_env())
+            if self.preforked is not None:
+                self.forks = await ForkServer.attach(self.preforked)
+            elif opts.spawn and opts.fork and self.hosts is None:  # its imports overlap _open
+                self.forks = await ForkServer.start(self._forkserver_log(), child_env())
             await self._open(loop)
             if opts.spawn:
                 await self.spawn_all()
@@ -906,9 +920,14 @@ def run_networked(opts: RunOptions) -> dict:
                              " they need every process in its own network namespace "
                              "(dat-mesh run --netns, as root with nftables)")
     sup = Supervisor(sc, opts, text)
-    if not opts.netns:
+    if opts.netns:
+        return _run_in_namespaces(sup)
+    sup.prefork()
+    try:
         return asyncio.run(sup.run())
-    return _run_in_namespaces(sup)
+    finally:
+        if sup.preforked is not None:
+            sup.preforked.discard()
 
 
 def _run_in_namespaces(sup: Supervisor) -> dict:

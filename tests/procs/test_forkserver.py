@@ -4,6 +4,7 @@ the command shown in ps, death with their parent), and what cannot be forked is 
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import signal
 import subprocess
@@ -144,3 +145,64 @@ def test_a_cancelled_spawn_leaves_no_child_and_the_next_answers_pair(tmp_path):
     pid, kids, rc = asyncio.run(go())
     assert (tmp_path / "lost.log").exists()  # the server did fork the cancelled one
     assert kids == [pid] and rc == -signal.SIGTERM
+
+
+#: a supervisor in miniature: fork the server from itself before its loop, serve through it,
+#: then open a zenoh session (whose runtime threads outlive it) and ask again
+PREFORKED = textwrap.dedent("""
+    import asyncio, json, os, signal, sys
+    from pathlib import Path
+    import psutil
+    from dat_mesh.procs.forkserver import ForkServer, fork_safe, prefork
+    from dat_mesh.procs.spawn import child_env, spawn, stop_all
+
+    tmp, waiting = Path(sys.argv[1]), json.loads(sys.argv[2])
+    before = fork_safe()
+    pre = prefork(tmp / "fs.log", child_env())
+
+    async def go():
+        fs = await ForkServer.attach(pre)
+        try:
+            ok = await spawn("help", [sys.executable, "-m", "agents", "--help"], tmp / "help.log",
+                             forks=fs)
+            alone = await spawn("alone", waiting + ["1"], tmp / "alone.log", forks=fs)
+            term = await spawn("term", waiting + ["60"], tmp / "term.log", forks=fs)
+            codes = {c.role: await asyncio.wait_for(c.proc.wait(), 60) for c in (ok, alone)}
+            await asyncio.sleep(0.5)
+            p = psutil.Process(term.pid)
+            seen = {"parent": p.ppid(), "cmd": p.cmdline(),
+                    "server_parent": psutil.Process(fs.proc.pid).ppid(),
+                    "server_cmd": psutil.Process(fs.proc.pid).cmdline()}
+            await stop_all([term], grace=20.0)
+            codes["term"] = term.returncode
+            return {"codes": codes, "server": fs.proc.pid, **seen}
+        finally:
+            await fs.close()
+
+    r = asyncio.run(go())
+    r["server_alive"] = psutil.pid_exists(r["server"])
+    import zenoh
+    zenoh.open(zenoh.Config()).close()
+    r.update(me=os.getpid(), before=before, after=fork_safe(), again=prefork(tmp / "x.log", {}))
+    print(json.dumps(r, default=str))
+""")
+
+
+@pytest.mark.timeout(120)
+def test_a_server_forked_from_the_supervisor_serves_as_the_execd_one(tmp_path, watch):
+    """``prefork``: the server is the supervisor's own fork, its children end as exec'd ones
+    do and show their command lines; once a zenoh runtime runs in the process (its
+    threads outlive every session) it forks no more and says why."""
+    proc = subprocess.run([sys.executable, "-c", PREFORKED, str(tmp_path), json.dumps(WAITING)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=100)
+    watch.scan()
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert r["before"] is None
+    assert r["codes"] == {"help": 0, "alone": 2, "term": -signal.SIGTERM}
+    assert r["server_parent"] == r["me"] and r["parent"] == r["server"]
+    assert r["server_cmd"][1:3] == ["-m", "dat_mesh.procs.forkserver"]
+    assert r["cmd"][1:3] == ["-m", "agents"] and not r["server_alive"]
+    assert "native threads" in r["after"] and r["again"] is None
+    assert "usage: dat-mesh-agent" in (tmp_path / "help.log").read_text()
+    assert "no run answered" in (tmp_path / "alone.log").read_text()
