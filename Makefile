@@ -28,19 +28,14 @@ bytecode: $(STAMP)
 demo: $(STAMP) bytecode
 	$(BIN)/dat-mesh run $(DEMO) --out runs/demo
 
-# Two passes: the in-process tests on every core (xdist), then the ones that start real
-# processes or follow the wall clock one at a time: a lock-step run uses both cores while it
-# runs, and a real-time run beside anything CPU-bound is starved (docs/architecture.md, Tests).
-# Both passes run; either failing fails the target.
-TESTS_PARALLEL := -m "not network and not realtime" -n auto --maxprocesses 4
-TESTS_SERIAL := -m "network or realtime"
-
+# Two passes side by side (tests/suite.py): the tests that start real processes or follow the
+# wall clock one at a time at normal priority (a lock-step run uses both cores while its rounds
+# run, and a real-time run beside a lock-step one misses its ticks), and beside them the
+# in-process tests on two workers at nice 10, on what the runs leave of the cores. Both
+# passes run; either failing fails the target.
 test: $(STAMP) bytecode
-	@echo "Running the test suite (9-10 minutes on 2 quiet cores): 743 in-process tests (~1.5 min), then 78 that start real processes (7-9 min)."
-	@rc=0; \
-	$(BIN)/python -m pytest -q -p no:cacheprovider $(TESTS_PARALLEL) || rc=1; \
-	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=12 $(TESTS_SERIAL) || rc=1; \
-	exit $$rc
+	@echo "Running the test suite (about 8.5 minutes on 2 quiet cores): 79 tests that start real processes, one at a time, beside 744 in-process tests at nice 10."
+	$(BIN)/python -m tests.suite
 
 bench: $(STAMP) bytecode
 	$(BIN)/dat-mesh bench
