@@ -100,6 +100,10 @@ def main(argv: list[str]) -> int:
             except subprocess.TimeoutExpired:
                 proc.send_signal(signal.SIGKILL)
                 proc.wait()
+        for name, (_, log) in started.items():
+            if log is not None:
+                print(f"\n---- the {name} pass, interrupted ({log.relative_to(ROOT)}) ----\n"
+                      + log.read_text(errors="replace")[-3000:])
         return 130
     for name, (_, log) in started.items():
         if log is not None:
