@@ -34,7 +34,7 @@ demo: $(STAMP) bytecode
 # in-process tests on two workers at nice 10, on what the runs leave of the cores. Both
 # passes run; either failing fails the target.
 test: $(STAMP) bytecode
-	@echo "Running the test suite (about 8.5 minutes on 2 quiet cores): 79 tests that start real processes, one at a time, beside 744 in-process tests at nice 10."
+	@echo "Running the test suite (8-9 minutes on 2 quiet cores): 79 tests that start real processes, one at a time, beside 744 in-process tests at nice 10."
 	$(BIN)/python -m tests.suite
 
 bench: $(STAMP) bytecode
