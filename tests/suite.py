@@ -44,8 +44,10 @@ class Pass:
 #: while its rounds run; a real-time run beside a lock-step one, even one at nice 19, had its
 #: p99 tick lateness moved from 7-13 ms to 80-110 ms: a lock-step run's messages cost the
 #: kernel's time as well as its own); beside it, the in-process tests on two workers at nice
-#: 10, CPU-bound, which take the cores the runs leave (beside two such processes a real-time
-#: run's p99 lateness stayed 6 ms against 7 ms alone).
+#: 10, which take the cores the runs leave. Beside two CPU spinners at nice 10 a real-time
+#: run's p99 lateness stayed 6 ms (7 ms alone); beside the in-process pass, whose tests also
+#: start processes, the real-time runs of a quiet CI had a median p99 of 26 ms, below the 50 ms
+#: at which tests/netutil.run_realtime judges a run starved.
 PASSES = (
     Pass("processes", "network or realtime", 0, ("--durations=12",)),
     Pass("in-process", "not network and not realtime", 10, ("-n", "2"), live=True),
