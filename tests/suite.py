@@ -12,6 +12,9 @@ Measured on two quiet cores, one after the other the passes took 108 s + 456 s; 
 with the contention: 995 s of CPU for the suite against 799 s) and lock-step runs beside the
 real-time ones (:data:`PASSES`).
 
+When the process pass ends first (a loaded machine), the in-process pass goes back to nice 0
+where the user may raise priorities (:func:`_unnice`).
+
 Ctrl-C reaches both passes (one process group): each stops its runs and reports, and the
 runner waits for them. Extra arguments go to both passes (``-x``, ``-k EXPR``).
 """
@@ -70,6 +73,32 @@ def _start(p: Pass, argv: list[str]) -> tuple[subprocess.Popen, Path | None]:
     return proc, log
 
 
+def _unnice(started: dict[str, tuple[subprocess.Popen, Path | None]]) -> None:
+    """The process pass is over: nothing is left to protect, so the passes still running go
+    back to normal priority (beside two CPU burners, at nice 10 the in-process pass had done 38 %
+    of its tests when the process pass ended, after 10 minutes). Raising a priority takes
+    CAP_SYS_NICE (root, as in CI); without it they go on at their niceness."""
+    import psutil
+
+    for name, (proc, _) in started.items():
+        if proc.poll() is not None:
+            continue
+        try:
+            tree = [psutil.Process(proc.pid), *psutil.Process(proc.pid).children(recursive=True)]
+        except psutil.Error:
+            continue
+        raised = 0
+        for q in tree:
+            for t in q.threads():  # the niceness is each thread's own
+                try:
+                    os.setpriority(os.PRIO_PROCESS, t.id, 0)
+                    raised += 1
+                except (PermissionError, ProcessLookupError):
+                    pass
+        print(f"{name} pass: back to nice 0 ({raised} threads)" if raised else
+              f"{name} pass: stays at its niceness (raising it needs CAP_SYS_NICE)", flush=True)
+
+
 def main(argv: list[str]) -> int:
     t0 = time.monotonic()
     started: dict[str, tuple[subprocess.Popen, Path | None]] = {}
@@ -94,6 +123,8 @@ def main(argv: list[str]) -> int:
                     for p in PASSES:
                         if p.after == name:
                             start(p)
+                    if name == "processes":
+                        _unnice(started)
             time.sleep(0.2)
     except KeyboardInterrupt:  # every pass got the SIGINT too: let them stop their runs
         for proc, _ in started.values():
