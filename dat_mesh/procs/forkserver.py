@@ -41,9 +41,10 @@ import socket
 import struct
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import msgpack
 
@@ -146,10 +147,16 @@ def _fork(req: dict, close: tuple) -> int:
     if pid:
         os.close(logfd)
         return pid
+    _exit_with(lambda: _child(argv, env, logfd, cwd, close, server))
+
+
+def _exit_with(body: Callable[[], int]) -> NoReturn:
+    """The rest of a forked process's life: ``body``'s result is its exit status, an exception
+    a traceback in its log (and status 1); it never returns into the loop it was forked from."""
     code = 1
-    try:  # the child: never returns into the server's loop
-        code = _child(argv, env, logfd, cwd, close, server)
-    except BaseException:  # noqa: BLE001 - reported in the child's log, then its exit
+    try:
+        code = body()
+    except BaseException:  # noqa: BLE001 - reported in the process's log, then its exit
         import traceback
 
         traceback.print_exc()
@@ -158,6 +165,24 @@ def _fork(req: dict, close: tuple) -> int:
             sys.stdout.flush()
             sys.stderr.flush()
         os._exit(code)
+
+
+def _own_footing(logfd: int, parent: int) -> bool:
+    """A forked process on its own: SIGTERM when ``parent`` ends and a process group of its
+    own, /dev/null as stdin and its log as stdout and stderr. False (nothing redirected) when
+    the parent ended between the fork and the ``prctl``."""
+    from dat_mesh.procs.child import die_with_parent
+
+    die_with_parent()
+    if os.getppid() != parent:
+        return False
+    null = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(null, 0)
+    os.dup2(logfd, 1)
+    os.dup2(logfd, 2)
+    os.close(null)
+    os.close(logfd)
+    return True
 
 
 def _child(argv: list[str], env: dict, logfd: int, cwd: str | None, close: tuple,
@@ -170,17 +195,8 @@ def _child(argv: list[str], env: dict, logfd: int, cwd: str | None, close: tuple
     sock.close()
     os.close(wake_r)
     os.close(wake_w)
-    from dat_mesh.procs.child import die_with_parent
-
-    die_with_parent()  # SIGTERM when the server ends; a process group of its own
-    if os.getppid() != server:
-        return 1  # the server ended between the fork and the line above
-    null = os.open(os.devnull, os.O_RDONLY)
-    os.dup2(null, 0)
-    os.dup2(logfd, 1)
-    os.dup2(logfd, 2)
-    os.close(null)
-    os.close(logfd)
+    if not _own_footing(logfd, server):
+        return 1  # the server ended meanwhile
     if cwd:
         os.chdir(cwd)
     with contextlib.suppress(ImportError):  # before the environment changes (it shares the area)
@@ -287,19 +303,8 @@ def prefork(log_path: Path, env: dict[str, str]) -> Preforked | None:
         theirs.close()
         return None
     if pid == 0:
-        code = 1
-        try:  # the server: never returns into the supervisor
-            mine.close()
-            code = _server_child(theirs.fileno(), logfd, env, parent)
-        except BaseException:  # noqa: BLE001 - reported in the server's log, then its exit
-            import traceback
-
-            traceback.print_exc()
-        finally:
-            with contextlib.suppress(Exception):
-                sys.stdout.flush()
-                sys.stderr.flush()
-            os._exit(code)
+        mine.close()
+        _exit_with(lambda: _server_child(theirs.fileno(), logfd, env, parent))
     os.close(logfd)
     theirs.close()
     return Preforked(pid, mine, log_path)
@@ -308,19 +313,10 @@ def prefork(log_path: Path, env: dict[str, str]) -> Preforked | None:
 def _server_child(fd: int, logfd: int, env: dict[str, str], parent: int) -> int:
     """The forked server's set-up, as the exec'd one starts: default signals, death with the
     supervisor, its log as stdout and stderr, the children's environment, then :func:`serve`."""
-    from dat_mesh.procs.child import die_with_parent
-
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    die_with_parent()
-    if os.getppid() != parent:
-        return 1  # the supervisor ended between the fork and the line above
-    null = os.open(os.devnull, os.O_RDONLY)
-    os.dup2(null, 0)
-    os.dup2(logfd, 1)
-    os.dup2(logfd, 2)
-    os.close(null)
-    os.close(logfd)
+    if not _own_footing(logfd, parent):
+        return 1  # the supervisor ended meanwhile
     with contextlib.suppress(ImportError):  # before the environment changes (it shares the area)
         import setproctitle
 
