@@ -169,12 +169,18 @@ class Supervisor:
     def _forkserver_log(self) -> Path:
         return self.opts.out / "logs" / "forkserver.log"
 
+    @property
+    def _forks_children(self) -> bool:
+        """Whether this run's agents and injector come from a fork server (not --no-fork,
+        --attach or --netns)."""
+        return self.opts.spawn and self.opts.fork and self.hosts is None
+
     def prefork(self) -> None:
         """Fork the run's fork server from this process while it has no loop, thread or
         zenoh session yet (:func:`dat_mesh.procs.forkserver.prefork`); :meth:`run` then
         attaches to it. Where this process cannot fork (a second run in one process: the
         first run's zenoh runtime lives on), :meth:`run` starts the exec'd server."""
-        if self.opts.spawn and self.opts.fork and self.hosts is None:
+        if self._forks_children:
             self.preforked = prefork(self._forkserver_log(), child_env())
 
     # the core's books, under the names the tools and tests read
@@ -629,7 +635,7 @@ class Supervisor:
         try:
             if self.preforked is not None:
                 self.forks = await ForkServer.attach(self.preforked)
-            elif opts.spawn and opts.fork and self.hosts is None:  # its imports overlap _open
+            elif self._forks_children:  # its imports overlap _open
                 self.forks = await ForkServer.start(self._forkserver_log(), child_env())
             await self._open(loop)
             if opts.spawn:
