@@ -40,7 +40,6 @@ class Pass:
     nice: int  # the pass's processes' niceness
     args: tuple[str, ...] = ()
     live: bool = False  # its output on the terminal as it runs (else in runs/test-NAME.log)
-    after: str | None = None  # starts when this pass has ended (else at once)
 
 
 #: the processes pass one test at a time at normal priority (a lock-step run uses both cores
@@ -74,14 +73,15 @@ def _start(p: Pass, argv: list[str]) -> tuple[subprocess.Popen, Path | None]:
 
 
 def _unnice(started: dict[str, tuple[subprocess.Popen, Path | None]]) -> None:
-    """The process pass is over: nothing is left to protect, so the passes still running go
-    back to normal priority (beside two CPU burners, at nice 10 the in-process pass had done 38 %
+    """The passes at nice 0 are over: nothing is left to protect, so the niced passes still
+    running go back to normal priority (beside two CPU burners, at nice 10 the in-process pass had done 38 %
     of its tests when the process pass ended, after 10 minutes). Raising a priority takes
     CAP_SYS_NICE (root, as in CI); without it they go on at their niceness."""
     import psutil
 
+    niced = {p.name for p in PASSES if p.nice}
     for name, (proc, _) in started.items():
-        if proc.poll() is not None:
+        if name not in niced or proc.poll() is not None:
             continue
         try:
             tree = [psutil.Process(proc.pid), *psutil.Process(proc.pid).children(recursive=True)]
@@ -104,26 +104,19 @@ def main(argv: list[str]) -> int:
     started: dict[str, tuple[subprocess.Popen, Path | None]] = {}
     ends: dict[str, float] = {}
 
-    def start(p: Pass) -> None:
+    for p in PASSES:
         proc, log = started[p.name] = _start(p, argv)
         where = f"output in {log.relative_to(ROOT)}" if log else "below"
-        print(f"{p.name} pass started at {time.monotonic() - t0:.0f} s (pid {proc.pid}, nice "
-              f"{p.nice}, {where})", flush=True)
-
-    for p in PASSES:
-        if p.after is None:
-            start(p)
+        print(f"{p.name} pass started (pid {proc.pid}, nice {p.nice}, {where})", flush=True)
+    at_nice_0 = {p.name for p in PASSES if not p.nice}
     try:
         while len(ends) < len(PASSES):
-            for name, (proc, _) in list(started.items()):
+            for name, (proc, _) in started.items():
                 if name not in ends and proc.poll() is not None:
                     ends[name] = time.monotonic() - t0
                     print(f"{name} pass ended at {ends[name]:.0f} s (exit {proc.returncode})",
                           flush=True)
-                    for p in PASSES:
-                        if p.after == name:
-                            start(p)
-                    if name == "processes":
+                    if name in at_nice_0 and at_nice_0 <= ends.keys():
                         _unnice(started)
             time.sleep(0.2)
     except KeyboardInterrupt:  # every pass got the SIGINT too: let them stop their runs
@@ -149,6 +142,7 @@ def main(argv: list[str]) -> int:
         f"{name} pass {'passed' if ok[name] else f'FAILED (exit {codes[name]})'} in "
         f"{ends[name]:.0f} s" for name in started) + f"; {max(ends.values()):.0f} s wall in all")
     return 0 if all(ok.values()) and set(codes.values()) != {5} else 1
+
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))
